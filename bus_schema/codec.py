@@ -1,0 +1,124 @@
+"""msgpack encoding, validated decoding and JSON Schemas of the bus messages."""
+
+from __future__ import annotations
+
+import json
+import re
+from functools import lru_cache
+from typing import TypeVar
+
+import msgspec
+
+from .messages import MESSAGE_TYPES, SCHEMA_VERSION, Message
+
+M = TypeVar("M", bound=Message)
+
+_encoder = msgspec.msgpack.Encoder()
+_FIELD_RE = re.compile(r"at `\$\.?([^`]*)`")
+_NAMED_RE = re.compile(r"field `([^`]+)`")
+
+
+class MessageError(ValueError):
+    """A bus message that cannot be decoded as its type.
+
+    Attributes
+    ----------
+    type_name : str
+        The expected message type.
+    field : str or None
+        The offending field (``accel_mps2[1]`` style path), when known.
+    problem : str
+        What was wrong.
+    """
+
+    def __init__(self, type_name: str, field: str | None, problem: str):
+        self.type_name = type_name
+        self.field = field
+        self.problem = problem
+        where = f" field `{field}`" if field else ""
+        super().__init__(f"bad {type_name}{where}: {problem}")
+
+
+class _Header(msgspec.Struct):
+    v: object = None
+
+
+_header_decoder = msgspec.msgpack.Decoder(_Header)
+
+
+@lru_cache(maxsize=None)
+def _decoder(cls: type[Message]) -> msgspec.msgpack.Decoder:
+    return msgspec.msgpack.Decoder(cls)
+
+
+def encode(msg: Message) -> bytes:
+    """Encode a message to msgpack bytes (a map with string keys)."""
+    return _encoder.encode(msg)
+
+
+def decode(cls: type[M], data: bytes | bytearray | memoryview) -> M:
+    """Decode and validate msgpack ``data`` as message type ``cls``.
+
+    Raises
+    ------
+    MessageError
+        Naming the field and the problem: missing field, wrong type, wrong
+        vector length, non-finite float, unknown schema version, or bytes that
+        are not msgpack at all.
+    """
+    try:
+        return _decoder(cls).decode(data)
+    except msgspec.ValidationError as exc:
+        raise _explain(cls, data, exc) from None
+    except msgspec.DecodeError as exc:
+        raise MessageError(cls.TYPE_NAME, None, f"not a msgpack message ({exc})") from None
+
+
+def _explain(cls: type[Message], data, exc: msgspec.ValidationError) -> MessageError:
+    try:
+        version = _header_decoder.decode(data).v
+    except (msgspec.ValidationError, msgspec.DecodeError):
+        version = None
+    if version is None:
+        return MessageError(cls.TYPE_NAME, "v", "missing schema version")
+    if version != SCHEMA_VERSION:
+        return MessageError(cls.TYPE_NAME, "v", f"unknown schema version {version!r}")
+    text = str(exc)
+    match = _FIELD_RE.search(text)
+    field = match.group(1) if match else None
+    if field is None:
+        named = _NAMED_RE.search(text)
+        field = named.group(1) if named else None
+    problem = _FIELD_RE.sub("", text).strip(" -")
+    return MessageError(cls.TYPE_NAME, field or None, problem)
+
+
+def decode_any(type_name: str, data: bytes) -> Message:
+    """Decode ``data`` as the message type called ``type_name``."""
+    try:
+        cls = MESSAGE_TYPES[type_name]
+    except KeyError:
+        raise MessageError(type_name, None, "unknown message type") from None
+    return decode(cls, data)
+
+
+def to_dict(msg: Message) -> dict:
+    """The message as plain Python builtins (what a msgpack map holds)."""
+    return msgspec.to_builtins(msg)
+
+
+@lru_cache(maxsize=None)
+def json_schema(cls: type[Message]) -> dict:
+    """JSON Schema (draft 2020-12) of a message type, from its one declaration."""
+    schema = msgspec.json.schema(cls)
+    defs = schema.get("$defs", {})
+    body = dict(defs.pop(cls.__name__, schema))
+    body["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    body["$id"] = f"d2s2/{cls.TYPE_NAME}/v{SCHEMA_VERSION}"
+    if defs:
+        body["$defs"] = defs
+    return body
+
+
+def json_schema_bytes(cls: type[Message]) -> bytes:
+    return json.dumps(json_schema(cls), sort_keys=True).encode()

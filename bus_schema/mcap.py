@@ -1,0 +1,178 @@
+"""MCAP files of bus messages: one channel per key, msgpack messages, jsonschema schemas.
+
+The one writer and reader used by the recorder, the simulator's batch mode,
+``fusion offline`` and the GPX exporter, so that every file the product writes
+follows DESIGN.md section 9 the same way.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO, Iterable, Iterator
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from . import codec, keys
+from .messages import MESSAGE_TYPES, Message
+
+MESSAGE_ENCODING = "msgpack"
+SCHEMA_ENCODING = "jsonschema"
+PROFILE = "d2s2"
+
+
+class BusMcapWriter:
+    """Write bus messages to an MCAP file.
+
+    Parameters
+    ----------
+    path : path-like or binary stream
+        Output file (created, truncated) or an open binary stream.
+    chunk_size : int
+        Uncompressed bytes per chunk before a chunk is closed.
+    compression : str
+        "zstd" (default), "lz4" or "none".
+    """
+
+    def __init__(self, path, *, chunk_size: int = 256 * 1024, compression: str = "zstd"):
+        if isinstance(path, (str, os.PathLike)):
+            self.path = Path(path)
+            self._stream: BinaryIO = open(self.path, "wb")
+            self._owns = True
+        else:
+            self.path = None
+            self._stream = path
+            self._owns = False
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=comp)
+        self._writer.start(profile=PROFILE, library="d2s2-nav")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self.count = 0
+        self.bytes = 0
+        self._finished = False
+
+    def schema_id(self, type_name: str, data: bytes | None = None, encoding: str = SCHEMA_ENCODING) -> int:
+        sid = self._schemas.get(type_name)
+        if sid is None:
+            if data is None:
+                data = codec.json_schema_bytes(MESSAGE_TYPES[type_name])
+            sid = self._writer.register_schema(name=type_name, encoding=encoding, data=data)
+            self._schemas[type_name] = sid
+        return sid
+
+    def channel_id(self, topic: str, type_name: str | None = None, *, message_encoding: str = MESSAGE_ENCODING,
+                   metadata: dict[str, str] | None = None) -> int:
+        """The channel of ``topic``, registered on first use with the type its key carries."""
+        cid = self._channels.get(topic)
+        if cid is None:
+            if type_name is None:
+                cls = keys.message_type(topic)
+                if cls is None:
+                    raise ValueError(f"key {topic!r} carries no message type")
+                type_name = cls.TYPE_NAME
+            sid = self.schema_id(type_name)
+            cid = self._writer.register_channel(topic=topic, message_encoding=message_encoding,
+                                                schema_id=sid, metadata=metadata or {})
+            self._channels[topic] = cid
+        return cid
+
+    def write_bytes(self, topic: str, data: bytes, *, log_time_ns: int, publish_time_ns: int | None = None,
+                    sequence: int = 0, type_name: str | None = None) -> None:
+        """Write an already encoded message (as received from the bus)."""
+        cid = self.channel_id(topic, type_name)
+        self._writer.add_message(channel_id=cid, log_time=int(log_time_ns),
+                                 publish_time=int(publish_time_ns if publish_time_ns is not None else log_time_ns),
+                                 data=bytes(data), sequence=int(sequence) & 0xFFFFFFFF)
+        self.count += 1
+        self.bytes += len(data)
+
+    def write(self, topic: str, msg: Message, *, publish_time_ns: int | None = None) -> None:
+        """Encode and write a message; log_time is its ``t_ns``, sequence its ``seq``."""
+        self.write_bytes(topic, codec.encode(msg), log_time_ns=msg.t_ns, publish_time_ns=publish_time_ns,
+                         sequence=msg.seq, type_name=msg.TYPE_NAME)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+
+    def flush(self, fsync: bool = False) -> None:
+        """Close the chunk in progress and push everything to the file."""
+        self._writer.flush()
+        if fsync and self._owns:
+            os.fsync(self._stream.fileno())
+
+    def close(self) -> None:
+        if self._finished:
+            return
+        self._finished = True
+        self._writer.finish()
+        if self._owns:
+            self._stream.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@dataclass(frozen=True)
+class Record:
+    """One message read back from an MCAP file."""
+
+    topic: str
+    type_name: str
+    data: bytes
+    log_time_ns: int
+    publish_time_ns: int
+    sequence: int
+
+    def decode(self) -> Message:
+        return codec.decode_any(self.type_name, self.data)
+
+
+def iter_records(path, topics: Iterable[str] | None = None, *, log_time_order: bool = True) -> Iterator[Record]:
+    """Every message of a bus MCAP file, in log-time (= ``t_ns``) order.
+
+    Channels whose schema is not a bus type are skipped (other publishers'
+    extra channels). A channel recorded under another publisher's schema name
+    is accepted when its key says which bus type it carries.
+    """
+    with open(path, "rb") as stream:
+        reader = make_reader(stream)
+        for schema, channel, message in reader.iter_messages(topics=list(topics) if topics else None,
+                                                             log_time_order=log_time_order):
+            if channel.message_encoding != MESSAGE_ENCODING:
+                continue
+            type_name = schema.name if schema is not None and schema.name in MESSAGE_TYPES else None
+            if type_name is None:
+                try:
+                    cls = keys.message_type(channel.topic)
+                except ValueError:
+                    continue
+                if cls is None:
+                    continue
+                type_name = cls.TYPE_NAME
+            yield Record(channel.topic, type_name, message.data, message.log_time, message.publish_time,
+                         message.sequence)
+
+
+def read_metadata(path) -> dict[str, list[dict[str, str]]]:
+    """Metadata records of a file, by name (a name can occur more than once)."""
+    out: dict[str, list[dict[str, str]]] = {}
+    with open(path, "rb") as stream:
+        for meta in make_reader(stream).iter_metadata():
+            out.setdefault(meta.name, []).append(dict(meta.metadata))
+    return out
+
+
+def topics(path) -> dict[str, str]:
+    """Map of topic -> schema name of a file (from its summary)."""
+    with open(path, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    if summary is None:
+        return {}
+    return {ch.topic: (summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "")
+            for ch in summary.channels.values()}

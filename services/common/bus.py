@@ -1,0 +1,106 @@
+"""Bus options and Zenoh sessions: the one place that builds a ``zenoh.Config``.
+
+Every service is a Zenoh *client* of its host's router, with explicit connect
+endpoints and multicast scouting off (it does not cross routers or
+containers). Moving a service between the CIM and the station is a change of
+``--connect``, nothing else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from dataclasses import dataclass, field
+
+import zenoh
+
+from bus_schema import keys
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+DEFAULT_PREFIX = "d2s2"
+DEFAULT_UNIT = "unit1"
+
+
+class ConfigError(Exception):
+    """A bad configuration: the program stops with this one-line reason."""
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Where a service connects and under which keys it lives."""
+
+    connect: tuple[str, ...] = (DEFAULT_CONNECT,)
+    zenoh_config: str | None = None
+    prefix: str = DEFAULT_PREFIX
+    unit: str = DEFAULT_UNIT
+    extra: dict = field(default_factory=dict)
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the common bus options (``--connect``, ``--zenoh-config``, ``--prefix``, ``--unit``)."""
+    group = parser.add_argument_group("bus")
+    group.add_argument("--connect", action="append", metavar="ENDPOINT",
+                       help=f"router endpoint, repeatable (env D2S2_CONNECT, comma-separated; default {DEFAULT_CONNECT})")
+    group.add_argument("--zenoh-config", metavar="FILE.json5",
+                       help="Zenoh JSON5 config file applied before the options above")
+    group.add_argument("--prefix", help=f"key prefix (env D2S2_PREFIX; default {DEFAULT_PREFIX})")
+    group.add_argument("--unit", help=f"unit id (env D2S2_UNIT; default {DEFAULT_UNIT})")
+
+
+def bus_config_from_args(args: argparse.Namespace, environ: dict | None = None) -> BusConfig:
+    """Resolve bus options: command line, then environment, then defaults.
+
+    Raises
+    ------
+    ConfigError
+        For an endpoint, prefix or unit that cannot work.
+    """
+    env = os.environ if environ is None else environ
+    connect = args.connect or [e for e in env.get("D2S2_CONNECT", "").split(",") if e.strip()] or [DEFAULT_CONNECT]
+    connect = tuple(e.strip() for e in connect)
+    for endpoint in connect:
+        proto, sep, addr = endpoint.partition("/")
+        if not sep or not addr or proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream"):
+            raise ConfigError(f"bad --connect endpoint {endpoint!r} (expected e.g. tcp/127.0.0.1:7447)")
+    prefix = args.prefix or env.get("D2S2_PREFIX") or DEFAULT_PREFIX
+    unit = args.unit or env.get("D2S2_UNIT") or DEFAULT_UNIT
+    try:
+        keys.unit_all(prefix, unit)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    zconf = getattr(args, "zenoh_config", None)
+    if zconf and not os.path.isfile(zconf):
+        raise ConfigError(f"--zenoh-config {zconf}: no such file")
+    return BusConfig(connect=connect, zenoh_config=zconf, prefix=prefix, unit=unit)
+
+
+def zenoh_config(bus: BusConfig, *, mode: str = "client", listen: tuple[str, ...] = ()) -> zenoh.Config:
+    """Build the ``zenoh.Config`` of a session (client) or a router.
+
+    The file from ``--zenoh-config`` is the base; mode, endpoints and
+    scouting are then set explicitly so a service never discovers peers by
+    multicast.
+    """
+    try:
+        conf = zenoh.Config.from_file(bus.zenoh_config) if bus.zenoh_config else zenoh.Config()
+    except Exception as exc:  # zenoh raises its own error type for a bad file
+        reason = str(exc).split(" at /")[0]
+        raise ConfigError(f"config {bus.zenoh_config}: {reason}") from None
+    conf.insert_json5("mode", json.dumps(mode))
+    if bus.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(bus.connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if mode == "client":
+        # Keep trying the router at start-up instead of failing: services
+        # and the router start in any order (compose, systemd).
+        conf.insert_json5("connect/timeout_ms", json.dumps({"client": -1}))
+        conf.insert_json5("connect/exit_on_failure", json.dumps({"client": False}))
+    return conf
+
+
+def open_session(bus: BusConfig) -> zenoh.Session:
+    """Open a client session to the local router."""
+    return zenoh.open(zenoh_config(bus))
