@@ -1,0 +1,123 @@
+"""The bus contract with real processes: a real d2s2-router, separate publisher and subscriber processes."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import pytest
+import zenoh
+
+from bus_schema import keys
+from services.common import BusConfig, open_session
+from support import PYTHON, ROOT, free_port, wait_for
+
+PEER = str(ROOT / "tests" / "bus_peer.py")
+
+
+def peer(procs, mode, endpoint, *args, name="bus-peer"):
+    return procs.start([PYTHON, PEER, mode, "--connect", endpoint, "--name", name, *args])
+
+
+def test_burst_of_10000_arrives_complete_and_in_order(procs, router, tmp_path):
+    out = tmp_path / "sub.json"
+    sub = peer(procs, "sub", router, "--count", "10000", "--out", str(out), name="sink")
+    sub.wait_line("ready")
+    pub = peer(procs, "pub", router, "--count", "10000", "--wait-subscriber", "10", name="source")
+    pub.wait_line('"sent"', timeout=60)
+    sub.wait_line("done", timeout=60)
+    result = json.loads(out.read_text())
+    assert result["seqs"] == list(range(10000))
+    assert result["counters"].get("bad_messages", 0) == 0
+    sent = json.loads(pub.wait_line('"sent"'))
+    print(f"burst: sent 10000 in {sent['seconds']:.3f} s; received all in {result['seconds']:.3f} s")
+    assert pub.wait(timeout=20) == 0
+
+
+def test_subscriber_fed_garbage_keeps_running_and_counts(procs, router, tmp_path):
+    out = tmp_path / "sub.json"
+    sub = peer(procs, "sub", router, "--count", "5", "--out", str(out), name="sink")
+    sub.wait_line("ready")
+    peer(procs, "garbage", router, "--count", "5", "--wait-subscriber", "10", name="source")
+    sub.wait_line("done", timeout=30)
+    result = json.loads(out.read_text())
+    assert result["seqs"] == list(range(5))
+    assert result["counters"]["bad_messages"] == 4
+
+
+def _alive_tokens(session, prefix="d2s2"):
+    replies = session.liveliness().get(f"{prefix}/**", timeout=2.0)
+    return {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
+
+
+def test_liveliness_token_follows_the_process(procs, router):
+    with open_session(BusConfig(connect=(router,))) as session:
+        events = []
+        listener = session.liveliness().declare_subscriber(
+            "d2s2/**", lambda s: events.append((str(s.key_expr), s.kind, time.monotonic())))
+        svc = peer(procs, "idle", router, name="probe")
+        svc.wait_line("ready")
+        key = keys.alive("d2s2", "unit1", "probe")
+        wait_for(lambda: key in _alive_tokens(session), 10, what="liveliness token")
+        t_kill = time.monotonic()
+        svc.signal(signal.SIGKILL)
+        wait_for(lambda: any(k == key and kind == zenoh.SampleKind.DELETE for k, kind, _ in events), 5,
+                 what="token withdrawal")
+        t_gone = next(t for k, kind, t in events if k == key and kind == zenoh.SampleKind.DELETE)
+        assert t_gone - t_kill < 2.0
+        assert key not in _alive_tokens(session)
+        listener.undeclare()
+
+
+def test_sigterm_ends_a_service_with_status_0(procs, router):
+    svc = peer(procs, "idle", router, name="probe")
+    svc.wait_line("ready")
+    svc.signal(signal.SIGTERM)
+    assert svc.wait(timeout=10) == 0
+
+
+def test_health_is_published_at_1hz(procs, router):
+    svc = peer(procs, "idle", router, name="probe")
+    svc.wait_line("ready")
+    from bus_schema import Health, decode
+
+    got = []
+    with open_session(BusConfig(connect=(router,))) as session:
+        sub = session.declare_subscriber(keys.health("d2s2", "unit1", "probe"),
+                                         lambda s: got.append(decode(Health, s.payload.to_bytes())))
+        wait_for(lambda: len(got) >= 2, 10, what="two health reports")
+        sub.undeclare()
+    assert got[0].service == "probe" and got[0].status == "ok"
+    assert got[1].seq == got[0].seq + 1
+
+
+def test_two_linked_routers_carry_a_subscription_across(procs, tmp_path):
+    """CIM router <-> station router: publisher on one, subscriber on the other."""
+    _, station = procs.router()
+    _, cim = procs.router("--connect", station)
+    out = tmp_path / "sub.json"
+    sub = peer(procs, "sub", station, "--count", "100", "--out", str(out), name="station-sink")
+    sub.wait_line("ready")
+    peer(procs, "pub", cim, "--count", "100", "--wait-subscriber", "15", name="cim-source")
+    sub.wait_line("done", timeout=30)
+    assert json.loads(out.read_text())["seqs"] == list(range(100))
+
+
+@pytest.mark.parametrize("args, reason", [
+    (["--connect", "nonsense"], "bad --connect endpoint"),
+    (["--unit", "a/b"], "unit must be"),
+    (["--zenoh-config", "/no/such.json5"], "no such file"),
+])
+def test_bad_configuration_is_one_line_exit_2(procs, args, reason):
+    proc = procs.start([PYTHON, PEER, "idle", *args])
+    assert proc.wait(timeout=20) == 2
+    assert len(proc.stderr_lines) == 1 and reason in proc.stderr_lines[0]
+
+
+def test_router_bad_config_file(procs, tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 'router', listen: { endpoints: 7 } }")
+    proc = procs.module("services.router", "--config", str(bad), "--listen", f"tcp/127.0.0.1:{free_port()}")
+    assert proc.wait(timeout=20) == 2
+    assert len(proc.stderr_lines) == 1 and "error" in proc.stderr_lines[0]
