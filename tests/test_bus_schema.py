@@ -186,3 +186,22 @@ def test_msgspec_encoding_is_plain_msgpack():
     """Third parties with a plain msgpack library read and write the same bytes."""
     msg = _example()
     assert msgpack.packb(msgspec.to_builtins(msg)) == bs.encode(msg)
+
+
+def test_docs_examples_decode():
+    """docs/bus.md shows an example of every type; each one is a valid message."""
+    import json
+    import re
+
+    from bus_schema.examples import EXAMPLES, as_json
+    from support import ROOT
+
+    text = (ROOT / "docs" / "bus.md").read_text()
+    blocks = re.findall(r"### (\w+)\n.*?```json\n(.*?)\n```", text, re.S)
+    assert {name for name, _ in blocks} == set(bs.MESSAGE_TYPES)
+    for name, body in blocks:
+        assert body == as_json(EXAMPLES[name])
+        plain = json.loads(body)
+        if name == "RawChunk":
+            plain["data"] = EXAMPLES[name].data
+        assert bs.decode(bs.MESSAGE_TYPES[name], msgpack.packb(plain)) == EXAMPLES[name]
