@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import re
 from functools import lru_cache
-from typing import TypeVar
+from typing import Callable, TypeVar
 
 import msgspec
 
@@ -46,6 +46,12 @@ class _Header(msgspec.Struct):
 _header_decoder = msgspec.msgpack.Decoder(_Header)
 
 
+# Older schema versions still decode: (type name, version) -> function that
+# turns the older message (a plain dict) into the current version's dict.
+# A change to a type bumps SCHEMA_VERSION and registers its upgrader here.
+UPGRADERS: dict[tuple[str, int], Callable[[dict], dict]] = {}
+
+
 @lru_cache(maxsize=None)
 def _decoder(cls: type[Message]) -> msgspec.msgpack.Decoder:
     return msgspec.msgpack.Decoder(cls)
@@ -69,7 +75,12 @@ def decode(cls: type[M], data: bytes | bytearray | memoryview) -> M:
     try:
         return _decoder(cls).decode(data)
     except msgspec.ValidationError as exc:
-        raise _explain(cls, data, exc) from None
+        error = _explain(cls, data, exc)
+        if error.field == "v":
+            upgraded = _upgrade(cls, data)
+            if upgraded is not None:
+                return upgraded
+        raise error from None
     except msgspec.DecodeError as exc:
         raise MessageError(cls.TYPE_NAME, None, f"not a msgpack message ({exc})") from None
 
@@ -91,6 +102,19 @@ def _explain(cls: type[Message], data, exc: msgspec.ValidationError) -> MessageE
         field = named.group(1) if named else None
     problem = _FIELD_RE.sub("", text).strip(" -")
     return MessageError(cls.TYPE_NAME, field or None, problem)
+
+
+def _upgrade(cls: type[M], data) -> M | None:
+    try:
+        plain = msgspec.msgpack.decode(data)
+    except msgspec.DecodeError:
+        return None
+    if not isinstance(plain, dict):
+        return None
+    upgrader = UPGRADERS.get((cls.TYPE_NAME, plain.get("v")))
+    if upgrader is None:
+        return None
+    return decode(cls, _encoder.encode(upgrader(plain)))
 
 
 def decode_any(type_name: str, data: bytes) -> Message:

@@ -205,3 +205,23 @@ def test_docs_examples_decode():
         if name == "RawChunk":
             plain["data"] = EXAMPLES[name].data
         assert bs.decode(bs.MESSAGE_TYPES[name], msgpack.packb(plain)) == EXAMPLES[name]
+
+
+def test_an_older_version_with_an_upgrader_still_decodes(monkeypatch):
+    """The mechanism a v2 will use to keep decoding v1: a registered upgrader."""
+    from bus_schema import codec
+
+    old = msgpack.unpackb(bs.encode(_example()))
+    old["v"] = 0
+    old["accel_g"] = [0.0, 0.0, -1.0]  # pretend v0 sent g instead of m/s^2
+    del old["accel_mps2"]
+    wire = msgpack.packb(old)
+    with pytest.raises(bs.MessageError, match="unknown schema version 0"):
+        bs.decode(bs.ImuSample, wire)
+
+    def upgrade(m):
+        m = dict(m, v=1, accel_mps2=[a * 9.8 for a in m.pop("accel_g")])
+        return m
+
+    monkeypatch.setitem(codec.UPGRADERS, ("ImuSample", 0), upgrade)
+    assert bs.decode(bs.ImuSample, wire).accel_mps2 == [0.0, 0.0, -9.8]
