@@ -81,14 +81,14 @@ def decode(cls: type[M], data: bytes | bytearray | memoryview) -> M:
             if upgraded is not None:
                 return upgraded
         raise error from None
-    except msgspec.DecodeError as exc:
+    except (msgspec.DecodeError, UnicodeDecodeError) as exc:
         raise MessageError(cls.TYPE_NAME, None, f"not a msgpack message ({exc})") from None
 
 
 def _explain(cls: type[Message], data, exc: msgspec.ValidationError) -> MessageError:
     try:
         version = _header_decoder.decode(data).v
-    except (msgspec.ValidationError, msgspec.DecodeError):
+    except (msgspec.ValidationError, msgspec.DecodeError, UnicodeDecodeError):
         version = None
     if version is None:
         return MessageError(cls.TYPE_NAME, "v", "missing schema version")
@@ -107,7 +107,7 @@ def _explain(cls: type[Message], data, exc: msgspec.ValidationError) -> MessageE
 def _upgrade(cls: type[M], data) -> M | None:
     try:
         plain = msgspec.msgpack.decode(data)
-    except msgspec.DecodeError:
+    except (msgspec.DecodeError, UnicodeDecodeError):
         return None
     if not isinstance(plain, dict):
         return None
