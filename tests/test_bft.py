@@ -1,0 +1,65 @@
+"""bft at the station: real router, a real publisher process, the web feed and CoT out."""
+
+from __future__ import annotations
+
+import json
+import socket
+import urllib.request
+import xml.etree.ElementTree as ET
+
+from bus_schema import NavState
+from services.bft.team import TeamPicture, cot_event
+from support import PYTHON, ROOT, free_port, wait_for
+
+
+def _nav(unit="unit1", t_ns=1_000, mode="gps", lat=52.0):
+    return NavState(v=1, unit=unit, src="fusion-x", seq=0, t_ns=t_ns, source="fused", mode=mode, aiding=[],
+                    lat_deg=lat, lon_deg=4.0, h_m=1.0, vel_ned_mps=[1.0, 1.0, 0.0], roll_deg=0.0, pitch_deg=0.0,
+                    yaw_deg=-90.0, pos_std_ned_m=[3.0, 4.0, 2.0], vel_std_ned_mps=[0.1] * 3,
+                    att_std_deg=[1.0] * 3, gyro_bias_radps=[0.0] * 3, accel_bias_mps2=[0.0] * 3, dist_m=12.0)
+
+
+def test_team_picture_keeps_newest_and_marks_stale():
+    team = TeamPicture()
+    team.on_nav(_nav(t_ns=2_000, lat=52.1), t_recv_ns=0)
+    team.on_nav(_nav(t_ns=1_000, lat=52.0), t_recv_ns=0)  # late duplicate
+    team.on_nav(_nav(unit="unit2", mode="dead_reckoning"), t_recv_ns=9_000_000_000)
+    rows = {r["unit"]: r for r in team.rows(now_ns=10_000_000_000)}
+    assert rows["unit1"]["lat_deg"] == 52.1 and rows["unit1"]["status"] == "STALE"
+    assert rows["unit2"]["status"] == "dead_reckoning" and rows["unit2"]["source"] == "dead reckoning"
+    assert rows["unit1"]["sigma_h_m"] == 5.0
+    assert "unit2" in team.table(now_ns=10_000_000_000)
+
+
+def test_cot_event_is_valid_xml_with_errors():
+    event = ET.fromstring(cot_event(_nav(mode="dead_reckoning")))
+    assert event.get("uid") == "d2s2-unit1" and event.get("how") == "h-e"
+    point = event.find("point")
+    assert float(point.get("ce")) == 5.0 and float(point.get("lat")) == 52.0
+    assert float(event.find("detail/track").get("course")) == 270.0
+
+
+def test_bft_process_sees_a_unit(procs, router, tmp_path):
+    web_port = free_port()
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    udp.settimeout(10)
+    snapshot = tmp_path / "team.json"
+    bft = procs.module("services.bft", "--connect", router, "--web", f"127.0.0.1:{web_port}",
+                       "--cot", f"udp://127.0.0.1:{udp.getsockname()[1]}", "--snapshot", str(snapshot),
+                       "--table-period", "0.5")
+    pub = procs.start([PYTHON, str(ROOT / "tests" / "bus_peer.py"), "pub", "--connect", router, "--count", "50",
+                       "--wait-subscriber", "15", "--unit", "alpha"])
+    pub.wait_line('"sent"', timeout=30)
+    rows = wait_for(lambda: snapshot.exists() and [r for r in json.loads(snapshot.read_text())
+                                                   if r["unit"] == "alpha" and r["messages"] == 50],
+                    20, what="alpha in the snapshot")
+    assert rows[0]["lat_deg"] is not None
+    web = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{web_port}/units.json", timeout=5).read())
+    assert [r["unit"] for r in web] == ["alpha"]
+    assert b"d2s2 team" in urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=5).read()
+    datagram, _ = udp.recvfrom(65536)
+    assert ET.fromstring(datagram).get("uid") == "d2s2-alpha"
+    udp.close()
+    assert bft.stop() == 0
+    assert "alpha" in bft.output
