@@ -1,0 +1,63 @@
+"""Station router with user/password authentication and access control (config/acl/)."""
+
+from __future__ import annotations
+
+import json
+import re
+
+from support import PYTHON, ROOT
+
+PEER = str(ROOT / "tests" / "bus_peer.py")
+
+
+def _station_config(tmp_path):
+    text = (ROOT / "config" / "acl" / "router-station-acl.json5").read_text()
+    text = text.replace('"config/acl/users.txt"', json.dumps(str(ROOT / "config" / "acl" / "users.txt")))
+    text = re.sub(r'listen: \{ endpoints: \[[^\]]*\] \},', "", text)
+    path = tmp_path / "station.json5"
+    path.write_text(text)
+    return path
+
+
+def test_unit_publishes_own_keys_only_and_station_reads(procs, tmp_path):
+    _, station = procs.router("--config", str(_station_config(tmp_path)))
+    unit1 = str(ROOT / "config" / "acl" / "client-unit1.json5")
+    station_creds = str(ROOT / "config" / "acl" / "client-station.json5")
+
+    own = tmp_path / "own.json"
+    sink = procs.start([PYTHON, PEER, "sub", "--connect", station, "--zenoh-config", station_creds,
+                        "--count", "20", "--out", str(own), "--unit", "unit1", "--name", "sink"])
+    sink.wait_line("ready")
+    pub = procs.start([PYTHON, PEER, "pub", "--connect", station, "--zenoh-config", unit1, "--count", "20",
+                       "--wait-subscriber", "15", "--unit", "unit1", "--name", "src"])
+    sink.wait_line("done", timeout=30)
+    assert json.loads(own.read_text())["seqs"] == list(range(20))
+    pub.wait(timeout=20)
+
+    # unit1's credentials publishing as unit2: the router drops it.
+    other = tmp_path / "other.json"
+    spoof_sink = procs.start([PYTHON, PEER, "sub", "--connect", station, "--zenoh-config", station_creds,
+                              "--count", "1", "--out", str(other), "--unit", "unit2", "--name", "sink2"])
+    spoof_sink.wait_line("ready")
+    spoof = procs.start([PYTHON, PEER, "pub", "--connect", station, "--zenoh-config", unit1, "--count", "20",
+                         "--wait-subscriber", "3", "--unit", "unit2", "--name", "spoof"])
+    spoof.wait_line('"sent"', timeout=30)
+    spoof.wait(timeout=20)
+    assert not other.exists()
+
+
+def test_wrong_password_cannot_connect(procs, tmp_path):
+    _, station = procs.router("--config", str(_station_config(tmp_path)))
+    bad = tmp_path / "bad.json5"
+    bad.write_text('{ transport: { auth: { usrpwd: { user: "unit1", password: "wrong" } } } }')
+    out = tmp_path / "x.json"
+    station_creds = str(ROOT / "config" / "acl" / "client-station.json5")
+    sink = procs.start([PYTHON, PEER, "sub", "--connect", station, "--zenoh-config", station_creds,
+                        "--count", "1", "--out", str(out), "--name", "sink"])
+    sink.wait_line("ready")
+    intruder = procs.start([PYTHON, PEER, "pub", "--connect", station, "--zenoh-config", str(bad),
+                            "--count", "5", "--name", "intruder"])
+    import time
+    time.sleep(4)
+    assert "ready" not in intruder.output  # never got a session: the router refused it
+    assert not out.exists()
