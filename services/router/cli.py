@@ -24,25 +24,29 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="d2s2-router", description=__doc__.splitlines()[0])
     parser.add_argument("--listen", action="append", default=[], metavar="EP",
-                        help=f"endpoint to listen on, repeatable (default {DEFAULT_LISTEN} unless the config has one)")
+                        help=f"endpoint to listen on, added to the config's, repeatable (default {DEFAULT_LISTEN} if none)")
     parser.add_argument("--connect", action="append", default=[], metavar="EP",
-                        help="another router to link to (e.g. the station across the radio), repeatable")
+                        help="another router to link to (e.g. the station across the radio), added to the config's, repeatable")
     parser.add_argument("--config", metavar="FILE.json5", help="router config in zenohd's JSON5 format")
     return parser.parse_args(argv)
 
 
+def _endpoints(conf: zenoh.Config, path: str) -> list[str]:
+    value = json.loads(conf.get_json(path) or "null") or []
+    if isinstance(value, dict):  # per-mode form: {router: [...], peer: [...]}
+        value = value.get("router", [])
+    return list(value)
+
+
 def build_config(args: argparse.Namespace) -> zenoh.Config:
+    """The config file (if any), with ``--listen`` and ``--connect`` added to its endpoints."""
     if args.config and not os.path.isfile(args.config):
         raise ConfigError(f"--config {args.config}: no such file")
-    bus = BusConfig(connect=tuple(args.connect), zenoh_config=args.config)
-    listen = tuple(args.listen)
-    if not listen:
-        has_listen = False
-        if args.config:
-            conf = zenoh_config(bus, mode="router")
-            has_listen = bool(json.loads(conf.get_json("listen/endpoints") or "null"))
-        listen = () if has_listen else (DEFAULT_LISTEN,)
-    return zenoh_config(bus, mode="router", listen=listen)
+    base = zenoh_config(BusConfig(connect=(), zenoh_config=args.config), mode="router")
+    listen = _endpoints(base, "listen/endpoints") + list(args.listen)
+    connect = _endpoints(base, "connect/endpoints") + list(args.connect)
+    return zenoh_config(BusConfig(connect=tuple(dict.fromkeys(connect)), zenoh_config=args.config), mode="router",
+                        listen=tuple(dict.fromkeys(listen or [DEFAULT_LISTEN])))
 
 
 @cli
@@ -56,9 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
         raise ConfigError(f"cannot start router: {exc}") from None
-    endpoints = json.loads(conf.get_json("listen/endpoints") or "[]")
-    if isinstance(endpoints, dict):
-        endpoints = endpoints.get("router", [])
+    endpoints = _endpoints(conf, "listen/endpoints")
     print(f"d2s2-router {session.zid()} listening on {', '.join(endpoints)}", flush=True)
     try:
         stop.wait()
