@@ -1,0 +1,13 @@
+# One image for every d2s2 service; the compose service picks the console script.
+FROM python:3.11-slim
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY bus_schema ./bus_schema
+COPY services ./services
+COPY simulator ./simulator
+RUN pip install --no-cache-dir .
+COPY config ./config
+ENV D2S2_CONNECT=tcp/router:7447 PYTHONUNBUFFERED=1
+# compose sends SIGTERM; every service ends cleanly on it.
+STOPSIGNAL SIGTERM
+CMD ["d2s2-router", "--help"]
