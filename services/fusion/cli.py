@@ -1,0 +1,99 @@
+"""Command line of ``fusion`` (live) and ``fusion offline IN.mcap -o OUT.mcap``."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+from services.common.bus import ConfigError, add_bus_arguments, bus_config_from_args
+from services.common.service import cli
+
+from .engine import FusionConfig
+
+
+def _position(text: str) -> tuple[float, float, float]:
+    try:
+        parts = [float(p) for p in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"--initial-position {text!r}: expected LAT,LON,H in degrees, degrees, metres") from None
+    if len(parts) != 3 or not all(math.isfinite(p) for p in parts):
+        raise ConfigError(f"--initial-position {text!r}: expected LAT,LON,H in degrees, degrees, metres")
+    lat, lon, h = parts
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and -1000 <= h <= 10000):
+        raise ConfigError(f"--initial-position {text!r}: out of range")
+    return lat, lon, h
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--aiding", choices=("full", "ins"), default="full",
+                        help="full: GPS, compass, pedestrian aids; ins: zero-velocity updates only (thesis INS track)")
+    parser.add_argument("--initial-position", metavar="LAT,LON,H",
+                        help="start position (deg, deg, m ellipsoidal) instead of the first good GPS fix")
+    parser.add_argument("--declination-deg", type=float, default=None,
+                        help="magnetic declination, true = magnetic + declination (default 0; offline: "
+                             "the recording's scenario metadata when present)")
+    parser.add_argument("--rate", type=float, default=10.0, help="NavState rate, Hz (default 10)")
+
+
+def _fusion_config(args) -> FusionConfig:
+    if not 0.1 <= args.rate <= 100.0:
+        raise ConfigError(f"--rate {args.rate}: must be within 0.1..100 Hz")
+    if args.declination_deg is not None and not -90 <= args.declination_deg <= 90:
+        raise ConfigError(f"--declination-deg {args.declination_deg}: must be within -90..90")
+    return FusionConfig(aiding=args.aiding, rate_hz=args.rate,
+                        initial_position=_position(args.initial_position) if args.initial_position else None,
+                        declination_deg=args.declination_deg or 0.0)
+
+
+def offline_main(argv: list[str]) -> int:
+    from pathlib import Path
+
+    from .offline import NoImuError, run_offline, scenario_declination_deg
+
+    parser = argparse.ArgumentParser(prog="fusion offline",
+                                     description="Run the fusion engine on a recording as fast as possible.")
+    parser.add_argument("input", metavar="IN.mcap")
+    parser.add_argument("-o", "--output", metavar="OUT.mcap", required=True)
+    parser.add_argument("--unit", help="unit to navigate when the recording holds several (default: the first)")
+    _common(parser)
+    args = parser.parse_args(argv)
+    if not Path(args.input).is_file():
+        raise ConfigError(f"{args.input}: no such file")
+    config = _fusion_config(args)
+    if args.declination_deg is None:
+        dec = scenario_declination_deg(args.input)
+        if dec is not None:
+            config.declination_deg = dec
+    t0 = time.perf_counter()
+    try:
+        res = run_offline(args.input, args.output, config, unit=args.unit)
+    except NoImuError as exc:
+        raise ConfigError(str(exc)) from None
+    dt = time.perf_counter() - t0
+    print(f"fusion offline: {res.prefix}/{res.unit}: {res.imu_samples} IMU samples in {dt:.2f} s "
+          f"({res.imu_samples / max(dt, 1e-9):.0f}/s), {res.nav_messages} nav, {res.aid_reports} aid reports, "
+          f"{res.bad_messages} bad messages -> {args.output}")
+    return 0
+
+
+def live_main(argv: list[str]) -> int:
+    from .service import LiveConfig, run
+
+    parser = argparse.ArgumentParser(
+        prog="fusion", description="Strapdown INS + error-state EKF: subscribes the unit's sensors, "
+                                   "publishes nav/fused (or nav/ins), AidReports and nav/last. "
+                                   "Use 'fusion offline IN.mcap -o OUT.mcap' for recordings.")
+    _common(parser)
+    add_bus_arguments(parser)
+    args = parser.parse_args(argv)
+    return run(LiveConfig(bus=bus_config_from_args(args), fusion=_fusion_config(args)))
+
+
+@cli
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "offline":
+        return offline_main(argv[1:])
+    return live_main(argv)

@@ -1,0 +1,124 @@
+"""Stationary and step detectors on the chest-worn IMU, per sample, plain floats."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+
+class StationaryDetector:
+    """Fires when the specific-force magnitude and the rate are quiet over a window.
+
+    Statistics are kept per block of samples (sum and sum of squares) so the
+    per-sample cost is a few additions; the decision uses the last
+    ``blocks`` blocks.
+
+    Parameters
+    ----------
+    accel_std_mps2 : float
+        Maximum standard deviation of |f_b| over the window.
+    gyro_rms_radps : float
+        Maximum RMS of the bias-corrected rate over the window.
+    """
+
+    def __init__(self, accel_std_mps2: float = 0.35, gyro_rms_radps: float = 0.08, blocks: int = 5):
+        self.accel_std = accel_std_mps2
+        self.gyro_rms = gyro_rms_radps
+        self.blocks: deque = deque(maxlen=blocks)
+        self._n = 0
+        self._sa = self._saa = self._sw = 0.0
+        self._sg = [0.0, 0.0, 0.0]
+        self.stationary = False
+        self.mean_gyro = (0.0, 0.0, 0.0)
+        self.mean_accel_norm = 0.0
+
+    def add(self, fx, fy, fz, wx, wy, wz, bgx, bgy, bgz) -> None:
+        a = math.sqrt(fx * fx + fy * fy + fz * fz)
+        self._sa += a
+        self._saa += a * a
+        ux, uy, uz = wx - bgx, wy - bgy, wz - bgz
+        self._sw += ux * ux + uy * uy + uz * uz
+        sg = self._sg
+        sg[0] += wx; sg[1] += wy; sg[2] += wz
+        self._n += 1
+
+    def end_block(self) -> bool:
+        """Close the current block and re-evaluate; returns ``stationary``."""
+        if self._n:
+            self.blocks.append((self._n, self._sa, self._saa, self._sw, tuple(self._sg)))
+        self._n = 0
+        self._sa = self._saa = self._sw = 0.0
+        self._sg = [0.0, 0.0, 0.0]
+        if len(self.blocks) < self.blocks.maxlen:
+            self.stationary = False
+            return False
+        n = sa = saa = sw = 0.0
+        gx = gy = gz = 0.0
+        for bn, bsa, bsaa, bsw, bsg in self.blocks:
+            n += bn; sa += bsa; saa += bsaa; sw += bsw
+            gx += bsg[0]; gy += bsg[1]; gz += bsg[2]
+        mean = sa / n
+        var = max(saa / n - mean * mean, 0.0)
+        self.mean_accel_norm = mean
+        self.mean_gyro = (gx / n, gy / n, gz / n)
+        self.stationary = math.sqrt(var) < self.accel_std and math.sqrt(sw / n) < self.gyro_rms
+        return self.stationary
+
+
+class StepDetector:
+    """Steps from peaks of the low-passed specific-force magnitude (chest bounce).
+
+    A step is a maximum of the filtered |f_b| above ``g + threshold``, at
+    least ``min_interval_s`` after the previous one. ``frequency_hz`` is the
+    inverse of the mean of the last intervals (bounded to a walking range).
+    """
+
+    def __init__(self, g_mps2: float = 9.81, threshold_mps2: float = 1.0, cutoff_hz: float = 3.0,
+                 min_interval_s: float = 0.3, max_interval_s: float = 1.2, rate_hz: float = 100.0):
+        self.g = g_mps2
+        self.threshold = threshold_mps2
+        self.min_interval_ns = int(min_interval_s * 1e9)
+        self.max_interval_ns = int(max_interval_s * 1e9)
+        self._alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz / rate_hz)
+        self._lp = g_mps2
+        self._above = False
+        self._peak = 0.0
+        self._peak_t = 0
+        self.last_step_ns: int | None = None
+        self.intervals: deque = deque(maxlen=4)
+        self.steps = 0
+        self.new_step = False
+
+    def add(self, t_ns: int, fx: float, fy: float, fz: float) -> bool:
+        """Feed one sample; True when a step has just been completed."""
+        a = math.sqrt(fx * fx + fy * fy + fz * fz)
+        lp = self._lp + self._alpha * (a - self._lp)
+        self._lp = lp
+        if lp > self.g + self.threshold:
+            if not self._above or lp > self._peak:
+                self._peak, self._peak_t = lp, t_ns
+            self._above = True
+            return False
+        if self._above and lp < self.g:
+            self._above = False
+            t = self._peak_t
+            last = self.last_step_ns
+            if last is None or t - last >= self.min_interval_ns:
+                if last is not None and t - last <= self.max_interval_ns:
+                    self.intervals.append(t - last)
+                elif last is not None:
+                    self.intervals.clear()
+                self.last_step_ns = t
+                self.steps += 1
+                return True
+        return False
+
+    def walking(self, t_ns: int) -> bool:
+        return self.last_step_ns is not None and t_ns - self.last_step_ns < self.max_interval_ns * 1.5 \
+            and len(self.intervals) > 0
+
+    @property
+    def frequency_hz(self) -> float:
+        if not self.intervals:
+            return 0.0
+        return 1e9 * len(self.intervals) / sum(self.intervals)

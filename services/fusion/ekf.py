@@ -1,0 +1,144 @@
+"""Closed-loop error-state Kalman filter: covariance propagation, gated correction.
+
+The filter estimates the error of the nominal :class:`~.strapdown.Strapdown`
+state (layout in :mod:`.state`); after every correction the estimate is fed
+back into the nominal state and the error state is zero again, so only the
+covariance ``P`` is carried.
+
+Continuous error model (estimate minus truth, ``C = C_nb``)::
+
+    d(pos)/dt = vel
+    d(vel)/dt = [f_n x] att - C ba - (2 omega_ie_n + omega_en_n) x vel
+    d(att)/dt = -omega_in_n x att + C bg
+    d(ba)/dt  = -ba / tau_a + w_ba      d(bg)/dt = -bg / tau_g + w_bg
+    d(step)/dt = w_step
+
+Propagation uses ``Phi = I + F T + (F T)^2 / 2`` over an interval ``T`` of
+several IMU samples, with ``f_n`` the mean specific force over the interval.
+
+Measurements follow pyins: ``z = h(x_hat) - observation = H dx + noise``
+(PX4's innovation sign: prediction minus observation).
+
+References
+----------
+P. D. Groves, 2013, sec. 14.2; pyins ``kalman.correct``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .state import S
+
+# Chi-square quantiles, chi2.ppf(p, dof) for dof 1..3 (no scipy dependency).
+CHI2 = {
+    0.99: (6.635, 9.210, 11.345),
+    0.999: (10.828, 13.816, 16.266),
+    0.9999: (15.137, 18.421, 21.108),
+}
+
+
+def chi2_threshold(prob: float, dof: int) -> float:
+    return CHI2[prob][dof - 1]
+
+
+def skew(v) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@dataclass
+class Correction:
+    """The outcome of one gated measurement (what the AidReport carries)."""
+
+    innovation: np.ndarray
+    innovation_var: np.ndarray
+    test_ratio: float
+    rejected: bool
+    fused: bool
+    dx: np.ndarray | None
+
+
+class ErrorStateEKF:
+    """Covariance ``P`` (N, N) of the error state and the generic update.
+
+    Parameters
+    ----------
+    P0 : ndarray (N,)
+        Initial variances.
+    noise : dict
+        ``accel_psd`` (m/s^2)^2/Hz, ``gyro_psd`` (rad/s)^2/Hz, ``ba_psd``,
+        ``bg_psd`` (bias random walks), ``tau_ba_s``, ``tau_bg_s`` (bias
+        correlation times), ``step_psd`` m^2/s.
+    """
+
+    def __init__(self, P0: np.ndarray, noise: dict):
+        self.N = S.N
+        self.P = np.diag(np.asarray(P0, float))
+        self.noise = dict(noise)
+        self._I = np.eye(self.N)
+        self._F = np.zeros((self.N, self.N))
+        q = np.zeros(self.N)
+        q[S.vel] = noise["accel_psd"]
+        q[S.att] = noise["gyro_psd"]
+        q[S.ba] = noise["ba_psd"]
+        q[S.bg] = noise["bg_psd"]
+        q[S.step] = noise["step_psd"]
+        self._qc = q
+        self._F[S.pos, S.vel] = np.eye(3)
+        self._F[S.ba, S.ba] = -np.eye(3) / noise["tau_ba_s"]
+        self._F[S.bg, S.bg] = -np.eye(3) / noise["tau_bg_s"]
+
+    def propagate(self, T: float, f_n: np.ndarray, C_nb: np.ndarray, omega_in_n: np.ndarray,
+                  coriolis_n: np.ndarray, extra_q: np.ndarray | None = None) -> None:
+        """Propagate ``P`` over ``T`` s with the mean specific force ``f_n`` (3,)."""
+        if T <= 0.0:
+            return
+        F = self._F
+        F[S.vel, S.att] = skew(f_n)
+        F[S.vel, S.ba] = -C_nb
+        F[S.vel, S.vel] = -skew(coriolis_n)
+        F[S.att, S.att] = -skew(omega_in_n)
+        F[S.att, S.bg] = C_nb
+        FT = F * T
+        Phi = self._I + FT + 0.5 * (FT @ FT)
+        P = Phi @ self.P @ Phi.T
+        q = self._qc * T
+        if extra_q is not None:
+            q = q + extra_q * T
+        P[np.diag_indices_from(P)] += q
+        # position picks up the integrated velocity noise (T^3/3 term)
+        P[S.pos, S.pos] += np.eye(3) * (self.noise["accel_psd"] * T ** 3 / 3.0)
+        self.P = 0.5 * (P + P.T)
+
+    def correct(self, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float | None,
+                fuse: bool = True) -> Correction:
+        """Gate and fuse ``z = H dx + v``, ``v ~ N(0, R)``.
+
+        ``gate`` is the chi-square threshold (None: no gate). The test ratio is
+        ``z' S^-1 z / gate`` (reject when > 1), as PX4 EKF2 reports it.
+        Returns the :class:`Correction`; its ``dx`` is the error estimate to feed back.
+        """
+        P = self.P
+        PHt = P @ H.T
+        Sm = H @ PHt + R
+        try:
+            Sinv = np.linalg.inv(Sm)
+        except np.linalg.LinAlgError:
+            return Correction(z, np.diag(Sm).copy(), math.inf, True, False, None)
+        d2 = float(z @ Sinv @ z)
+        ratio = d2 / gate if gate else 0.0
+        rejected = bool(gate is not None and ratio > 1.0)
+        if rejected or not fuse:
+            return Correction(z, np.diag(Sm).copy(), ratio, rejected, False, None)
+        K = PHt @ Sinv
+        dx = K @ z
+        IKH = self._I - K @ H
+        P = IKH @ P @ IKH.T + K @ R @ K.T   # Joseph form: stays symmetric positive
+        self.P = 0.5 * (P + P.T)
+        return Correction(z, np.diag(Sm).copy(), ratio, False, True, dx)
+
+    def std(self, block: slice) -> np.ndarray:
+        return np.sqrt(np.maximum(np.diag(self.P)[block], 0.0))

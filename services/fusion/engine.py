@@ -1,0 +1,523 @@
+"""The fusion engine: one class for live and offline, ordered by sample time.
+
+Feed it decoded bus messages in any order with :meth:`FusionEngine.push`;
+it keeps a small reorder buffer (``reorder_ns`` of sample time), releases
+messages in ``(t_ns, kind, arrival)`` order, runs the strapdown
+mechanization on every IMU sample, propagates the covariance every
+``cov_every`` samples, applies each measurement at its own time, and
+collects outputs (NavState fields on a grid of IMU time, AidReport fields)
+in ``outputs``. The live service and ``fusion offline`` both drain those
+outputs, so for a given input the outputs are the same however it arrived.
+
+Modes: ``initializing`` (no alignment yet), ``stationary`` (the stationary
+detector fires), ``gps`` (a GPS position fused in the last
+``gps_mode_s``), ``dead_reckoning`` otherwise.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import aids as A
+from . import earth
+from .detectors import StationaryDetector, StepDetector
+from .ekf import ErrorStateEKF, chi2_threshold
+from .state import S
+from .strapdown import Strapdown, dcm_to_euler
+
+RANK = {"imu": 0, "gps": 1, "compass": 2}
+UNKNOWN_STD = 1.0e4   # reported sigma while a quantity is not initialised yet
+DEG = math.pi / 180.0
+
+
+@dataclass
+class FusionConfig:
+    """Everything that tunes the engine (defaults: the benchmark-tuned values)."""
+
+    aiding: str = "full"                          # "full" | "ins" (ZUPT only)
+    pedestrian: bool = True                       # step speed, chest-worn constraints, height hold
+    rate_hz: float = 10.0                         # NavState output rate, on a grid of IMU time
+    initial_position: tuple[float, float, float] | None = None   # lat_deg, lon_deg, h_m
+    declination_deg: float = 0.0                  # true = magnetic + declination
+    cov_every: int = 10                           # IMU samples per covariance step
+    reorder_ns: int = 300_000_000                 # reorder buffer, sample time
+    max_gap_s: float = 0.5                        # longer IMU gaps are not integrated
+    align_s: float = 1.0
+    yaw_wait_s: float = 3.0                       # wait this long for a compass heading
+    # process noise (PSDs) and initial sigmas
+    accel_psd: float = 4e-3                       # (m/s^2)^2/Hz
+    gyro_psd: float = 2e-5                        # (rad/s)^2/Hz
+    ba_psd: float = 1e-6
+    bg_psd: float = 1e-9
+    tau_ba_s: float = 600.0
+    tau_bg_s: float = 1200.0
+    step_psd: float = 1e-6
+    sigma_ba0: float = 0.3
+    sigma_bg0: float = 0.5 * DEG
+    sigma_att0: tuple[float, float, float] = (2 * DEG, 2 * DEG, 10 * DEG)
+    step_len0_m: float = 0.7
+    sigma_step0_m: float = 0.15
+    # aids
+    gps_gate: float = 0.999
+    gps_uere_m: float = 3.0
+    gps_reacquire_n: int = 10                     # consecutive rejections before re-acquisition
+    gps_reacquire_spread_m: float = 8.0           # max spread of those innovations
+    gps_mode_s: float = 2.5
+    compass_sigma_deg: float = 3.0
+    compass_gate: float = 0.999
+    compass_min_interval_s: float = 0.2
+    mag_ref_ut: float | None = None               # reference field strength; learnt when None
+    mag_dip_deg: float | None = None              # reference dip; learnt when None
+    mag_norm_tol: float = 0.08                    # relative
+    mag_dip_tol_deg: float = 4.0
+    zupt_sigma_mps: float = 0.02
+    zaru_sigma_radps: float = 0.003
+    nhc_lateral_sigma_mps: float = 0.12
+    nhc_vertical_sigma_mps: float = 0.08
+    step_sigma_mps: float = 0.12
+    height_sigma0_m: float = 1.0
+    height_drift_m2ps: float = 0.02
+    stationary_accel_std_mps2: float = 0.35
+    stationary_gyro_rms_radps: float = 0.08
+    step_threshold_mps2: float = 1.0
+
+
+class FusionEngine:
+    """Strapdown INS + closed-loop error-state EKF with gated aids.
+
+    Outputs are appended to ``outputs`` as ``("nav", fields)`` and
+    ``("aid", name, fields)``; ``fields`` are the message fields without
+    ``v``/``unit``/``src``/``seq``. ``counters`` counts what was skipped.
+    """
+
+    def __init__(self, config: FusionConfig | None = None):
+        self.cfg = cfg = config or FusionConfig()
+        if cfg.aiding not in ("full", "ins"):
+            raise ValueError(f"aiding must be full or ins, not {cfg.aiding!r}")
+        self.full = cfg.aiding == "full"
+        self.source = "fused" if self.full else "ins"
+        self.counters: Counter = Counter()
+        self.outputs: list = []
+        self.latest_nav: dict | None = None
+        self._heap: list = []
+        self._arrival = 0
+        self._released_t = -(1 << 62)
+        self._newest_t = -(1 << 62)
+        self._period_ns = int(round(1e9 / cfg.rate_hz))
+        self._next_out_ns: int | None = None
+        # aids
+        self.aid_gps_pos = A.GpsPosition("gps_pos", cfg.gps_gate, uere_m=cfg.gps_uere_m)
+        self.aid_gps_vel = A.GpsVelocity("gps_vel", cfg.gps_gate)
+        self.aid_heading = A.CompassHeading("heading", cfg.compass_gate, sigma_rad=cfg.compass_sigma_deg * DEG)
+        self.aid_zupt = A.ZeroVelocity("zupt", 0.9999, sigma_mps=cfg.zupt_sigma_mps)
+        self.aid_zaru = A.ZeroRate("zaru", 0.9999, sigma_radps=cfg.zaru_sigma_radps)
+        self.aid_nhc = A.PedestrianConstraint("nhc", 0.999, lateral_sigma_mps=cfg.nhc_lateral_sigma_mps,
+                                              vertical_sigma_mps=cfg.nhc_vertical_sigma_mps)
+        self.aid_step = A.StepSpeed("step", 0.999, sigma_mps=cfg.step_sigma_mps)
+        self.aid_height = A.HeightHold("height", 0.999, sigma0_m=cfg.height_sigma0_m,
+                                       drift_m2ps=cfg.height_drift_m2ps)
+        self.stationary = StationaryDetector(cfg.stationary_accel_std_mps2, cfg.stationary_gyro_rms_radps)
+        self.steps = StepDetector(threshold_mps2=cfg.step_threshold_mps2)
+        # state
+        self.ins: Strapdown | None = None
+        self.ekf: ErrorStateEKF | None = None
+        self.step_len = cfg.step_len0_m
+        self.t_ns: int | None = None          # time of the INS state (last IMU sample)
+        self._last_imu_t: int | None = None
+        self._n_in_block = 0
+        self._align_blocks: deque = deque(maxlen=max(1, int(round(cfg.align_s * 10))))
+        self._align_acc = [0.0] * 7
+        self._align_first_t: int | None = None
+        self._pos_candidate: tuple[float, float, float, float] | None = None   # lat, lon, h, sigma
+        if cfg.initial_position is not None:
+            lat, lon, h = cfg.initial_position
+            self._pos_candidate = (lat * DEG, lon * DEG, float(h), 5.0)
+        self._yaw_candidate: float | None = None
+        self._last_fused: dict[str, int] = {}
+        self._gps_rejects: list = []
+        self._last_gps_t: int | None = None
+        self._last_gps_pos_fused_t: int | None = None
+        self._h_ref: float | None = None
+        self._h_ref_t: int | None = None
+        self._last_height_t = 0
+        self._last_compass_t: int | None = None
+        self._last_compass_fuse_t = -(1 << 62)
+        self._compass_hist: deque = deque(maxlen=10)
+        self._mag_samples: list = []
+        self._mag_ref = (cfg.mag_ref_ut, cfg.mag_dip_deg)
+        self._step_sum = [0.0, 0.0, 0.0, 0]
+        self._pending_step: tuple | None = None
+        self._last_nostep_t = 0
+        self.dist_m = 0.0
+        self._block_start_t: int | None = None
+
+    # ------------------------------------------------------------------ input
+    def push(self, kind: str, msg) -> None:
+        """Queue one decoded sensor message (ImuSample / CompassSample / GpsFix)."""
+        t = msg.t_ns
+        if t < self._released_t:
+            self.counters[f"{kind}_late"] += 1
+            return
+        self._arrival += 1
+        heapq.heappush(self._heap, (t, RANK[kind], self._arrival, kind, msg))
+        if t > self._newest_t:
+            self._newest_t = t
+            self._release(t - self.cfg.reorder_ns)
+
+    def finish(self) -> None:
+        """Process everything still buffered (end of a recording, or an idle live input)."""
+        self._release(self._newest_t)
+
+    def _release(self, upto_t: int) -> None:
+        heap = self._heap
+        while heap and heap[0][0] <= upto_t:
+            t, _, _, kind, msg = heapq.heappop(heap)
+            self._released_t = t
+            if kind == "imu":
+                a, g = msg.accel_mps2, msg.gyro_radps
+                self.on_imu(t, a[0], a[1], a[2], g[0], g[1], g[2])
+            elif kind == "gps":
+                self.on_gps(msg)
+            else:
+                self.on_compass(msg)
+
+    # ------------------------------------------------------------------ IMU
+    def on_imu(self, t: int, fx: float, fy: float, fz: float, wx: float, wy: float, wz: float) -> None:
+        last = self._last_imu_t
+        if last is not None and t <= last:
+            self.counters["imu_out_of_order"] += 1
+            return
+        if not (abs(fx) < 200.0 and abs(fy) < 200.0 and abs(fz) < 200.0
+                and abs(wx) < 40.0 and abs(wy) < 40.0 and abs(wz) < 40.0):   # also false for NaN
+            self.counters["imu_absurd"] += 1
+            return
+        self._last_imu_t = t
+        self.counters["imu"] += 1
+        if last is None:
+            return
+        dt = (t - last) * 1e-9
+        ins = self.ins
+        if dt > self.cfg.max_gap_s:
+            self.counters["imu_gaps"] += 1
+            if ins is not None:
+                self._propagate_cov(extra_T=dt)
+            self.t_ns = t
+            return
+        if ins is None:
+            self._align_add(t, fx, fy, fz, wx, wy, wz)
+            return
+        ins.step(dt, wx, wy, wz, fx, fy, fz)
+        self.t_ns = t
+        bg = ins.bg
+        self.stationary.add(fx, fy, fz, wx, wy, wz, bg[0], bg[1], bg[2])
+        ss = self._step_sum
+        ss[0] += ins.vn; ss[1] += ins.ve; ss[2] += ins.vd; ss[3] += 1
+        if self.full and self.steps.add(t, fx, fy, fz):
+            n = ss[3]
+            if n:
+                self._pending_step = (ss[0] / n, ss[1] / n, ss[2] / n)
+            ss[0] = ss[1] = ss[2] = 0.0
+            ss[3] = 0
+        self._n_in_block += 1
+        if self._n_in_block >= self.cfg.cov_every:
+            self._n_in_block = 0
+            self._block(t)
+        if t >= self._next_out_ns:
+            self._emit_nav(t)
+
+    def _align_add(self, t, fx, fy, fz, wx, wy, wz) -> None:
+        acc = self._align_acc
+        acc[0] += fx; acc[1] += fy; acc[2] += fz
+        acc[3] += wx; acc[4] += wy; acc[5] += wz; acc[6] += 1
+        if self._align_first_t is None:
+            self._align_first_t = t
+            self._next_out_ns = (t // self._period_ns + 1) * self._period_ns
+        if acc[6] >= self.cfg.cov_every:
+            self._align_blocks.append(tuple(acc))
+            for i in range(7):
+                acc[i] = 0.0
+            self._try_align(t)
+        if t >= self._next_out_ns:
+            self._emit_nav(t)
+
+    def _try_align(self, t: int) -> None:
+        cfg = self.cfg
+        if len(self._align_blocks) < self._align_blocks.maxlen or self._pos_candidate is None:
+            return
+        waited = (t - self._align_first_t) * 1e-9
+        if self._yaw_candidate is None and waited < cfg.align_s + cfg.yaw_wait_s:
+            return
+        tot = [sum(b[i] for b in self._align_blocks) for i in range(7)]
+        n = tot[6]
+        fx, fy, fz = tot[0] / n, tot[1] / n, tot[2] / n
+        roll = math.atan2(-fy, -fz)
+        pitch = math.atan2(fx, math.hypot(fy, fz))
+        yaw = self._yaw_candidate if self._yaw_candidate is not None else 0.0
+        lat, lon, h, sig_pos = self._pos_candidate
+        ins = Strapdown(lat, lon, h, rpy_rad=(roll, pitch, yaw))
+        # the gyro mean at rest is the first bias estimate (Earth rate is below one count)
+        ins.bg = [tot[3] / n, tot[4] / n, tot[5] / n]
+        self.ins = ins
+        P0 = np.zeros(S.N)
+        P0[S.pos] = sig_pos ** 2
+        P0[S.pos.start + 2] = (2.0 * sig_pos) ** 2
+        P0[S.vel] = 0.3 ** 2
+        att0 = np.array(cfg.sigma_att0)
+        if self._yaw_candidate is None:
+            att0[2] = math.pi
+        P0[S.att] = att0 ** 2
+        P0[S.ba] = cfg.sigma_ba0 ** 2
+        P0[S.bg] = cfg.sigma_bg0 ** 2
+        P0[S.step] = cfg.sigma_step0_m ** 2
+        self.ekf = ErrorStateEKF(P0, dict(accel_psd=cfg.accel_psd, gyro_psd=cfg.gyro_psd, ba_psd=cfg.ba_psd,
+                                          bg_psd=cfg.bg_psd, tau_ba_s=cfg.tau_ba_s, tau_bg_s=cfg.tau_bg_s,
+                                          step_psd=cfg.step_psd))
+        self.t_ns = t
+        self._h_ref, self._h_ref_t = h, t
+        self._block_start_t = t
+        self.counters["aligned"] += 1
+
+    # ------------------------------------------------------------------ filter steps
+    def _propagate_cov(self, extra_T: float = 0.0) -> None:
+        ins = self.ins
+        dv, T = ins.take_accumulated()
+        if T > 0.0:
+            f_n = dv / T
+            w_in = ins.omega_in_n()
+            cor = w_in + np.array([ins.wie_n, 0.0, ins.wie_d])
+            self.ekf.propagate(T, f_n, ins.C_nb(), w_in, cor)
+        if extra_T > 0.0:
+            self.ekf.propagate(extra_T, np.array([0.0, 0.0, -ins.g]), ins.C_nb(), ins.omega_in_n(), np.zeros(3))
+
+    def _block(self, t: int) -> None:
+        """Every ``cov_every`` IMU samples: covariance step, detectors, periodic aids."""
+        ins = self.ins
+        T_block = (t - self._block_start_t) * 1e-9 if self._block_start_t is not None else 0.0
+        self._block_start_t = t
+        self._propagate_cov()
+        stationary = self.stationary.end_block()
+        if not stationary:
+            self.dist_m += math.hypot(ins.vn, ins.ve) * T_block
+        if stationary:
+            self.apply(self.aid_zupt, t, self.aid_zupt.matrices(ins.v_n()), observation=[0.0, 0.0, 0.0])
+            if self.full:
+                omega_ie_b = ins.C_nb().T @ np.array([ins.wie_n, 0.0, ins.wie_d])
+                mg = np.array(self.stationary.mean_gyro)
+                self.apply(self.aid_zaru, t, self.aid_zaru.matrices(mg, np.array(ins.bg), omega_ie_b),
+                           observation=list(mg))
+        if not (self.full and self.cfg.pedestrian):
+            return
+        if self._pending_step is not None:
+            v_mean = np.array(self._pending_step)
+            self._pending_step = None
+            if not stationary and self.steps.walking(t):
+                C = ins.C_nb()
+                yaw = math.atan2(C[1, 0], C[0, 0])
+                self.apply(self.aid_nhc, t, self.aid_nhc.matrices(yaw, v_mean, C), observation=[0.0, 0.0])
+                f = self.steps.frequency_hz
+                self.apply(self.aid_step, t, self.aid_step.matrices(yaw, v_mean, C, self.step_len, f),
+                           observation=[self.step_len * f])
+        elif not stationary and not self.steps.walking(t) and t - self._last_nostep_t >= 500_000_000:
+            # not stepping and not quiet: standing and fidgeting, not travelling
+            self._last_nostep_t = t
+            C = ins.C_nb()
+            yaw = math.atan2(C[1, 0], C[0, 0])
+            v_now = ins.v_n()
+            self.apply(self.aid_step, t, self.aid_step.matrices(yaw, v_now, C, self.step_len, 0.0),
+                       observation=[0.0])
+        gps_recent = self._last_gps_pos_fused_t is not None and t - self._last_gps_pos_fused_t < 2_000_000_000
+        if not gps_recent and t - self._last_height_t >= 1_000_000_000:
+            self._last_height_t = t
+            age = (t - self._h_ref_t) * 1e-9
+            self.apply(self.aid_height, t, self.aid_height.matrices(ins.h, self._h_ref, age),
+                       observation=[self._h_ref])
+
+    def apply(self, aid: A.Aid, t_ns: int, zHR, observation, fuse: bool = True, gate: bool = True):
+        """Gate, fuse, feed back and report one measurement ``(z, H, R)``; returns the Correction."""
+        if zHR is None:
+            return None
+        z, H, R = zHR
+        thr = chi2_threshold(aid.gate_prob, len(z)) if (gate and aid.gate_prob is not None) else None
+        res = self.ekf.correct(z, H, R, thr, fuse=fuse)
+        if res.fused:
+            dx = res.dx
+            self.ins.correct(dx[S.pos], dx[S.vel], dx[S.att], dx[S.ba], dx[S.bg])
+            self.step_len -= float(dx[S.step.start])
+            self._last_fused[aid.name] = t_ns
+        self.counters[f"aid_{aid.name}_{'fused' if res.fused else 'rejected' if res.rejected else 'skipped'}"] += 1
+        self.outputs.append(("aid", aid.name, dict(
+            t_ns=int(t_ns), aid=aid.name, observation=[float(v) for v in observation],
+            innovation=[float(v) for v in res.innovation], innovation_var=[float(v) for v in res.innovation_var],
+            test_ratio=float(res.test_ratio) if math.isfinite(res.test_ratio) else 1e9,
+            rejected=res.rejected, fused=res.fused)))
+        return res
+
+    # ------------------------------------------------------------------ GPS
+    def on_gps(self, msg) -> None:
+        t = msg.t_ns
+        if self._last_gps_t is not None and t <= self._last_gps_t:
+            self.counters["gps_out_of_order"] += 1
+            return
+        self._last_gps_t = t
+        if msg.fix == 0 or msg.lat_deg is None or msg.lon_deg is None:
+            self.counters["gps_nofix"] += 1
+            return
+        h = None
+        if msg.alt_msl_m is not None:
+            h = msg.alt_msl_m + (msg.geoid_sep_m or 0.0)
+        lat, lon = msg.lat_deg * DEG, msg.lon_deg * DEG
+        sigma = self.aid_gps_pos.sigma(msg.fix, msg.hdop, msg.pos_std_m)
+        if self.ins is None:
+            if self.cfg.initial_position is None and (msg.hdop is None or msg.hdop < 5.0):
+                self._pos_candidate = (lat, lon, h if h is not None else 0.0, float(sigma[0]))
+            return
+        if not self.full:
+            return
+        self._propagate_cov()
+        ins = self.ins
+        dt_ex = (t - self.t_ns) * 1e-9         # measurement applied at its own time
+        rn_h, re_h = ins.r_n + ins.h, ins.r_e + ins.h
+        d = np.array([(ins.lat - lat) * rn_h + ins.vn * dt_ex,
+                      (ins.lon - lon) * re_h * ins.cos_lat + ins.ve * dt_ex,
+                      -(ins.h - (h if h is not None else ins.h)) + ins.vd * dt_ex])
+        z, H, R = self.aid_gps_pos.matrices(d, sigma)
+        obs = [msg.lat_deg, msg.lon_deg, h if h is not None else ins.h]
+        if h is None:
+            z, H, R = z[:2], H[:2], R[:2, :2]
+            obs = obs[:2]
+        res = self.apply(self.aid_gps_pos, t, (z, H, R), observation=obs, fuse=True)
+        if res.fused:
+            self._gps_rejects.clear()
+            self._last_gps_pos_fused_t = t
+            self._h_ref, self._h_ref_t = ins.h, t
+        else:
+            self._gps_rejects.append(d[:2].copy())
+            self._maybe_reacquire(t, z, H, R, obs)
+        if msg.speed_mps is not None and msg.course_deg is not None and res.fused:
+            zHR = self.aid_gps_vel.matrices(ins.v_n(), msg.speed_mps, msg.course_deg * DEG)
+            self.apply(self.aid_gps_vel, t, zHR, observation=[msg.speed_mps, msg.course_deg])
+
+    def _maybe_reacquire(self, t, z, H, R, obs) -> None:
+        """After a run of rejected fixes that agree with each other, trust GPS again.
+
+        A multipath blunder jumps around; a filter that drifted sees GPS
+        steadily offset. When the last ``gps_reacquire_n`` rejected innovations
+        have a spread below ``gps_reacquire_spread_m``, the position covariance
+        is widened by their mean offset and the fix is fused without the gate.
+        """
+        cfg = self.cfg
+        rej = self._gps_rejects
+        if len(rej) < cfg.gps_reacquire_n:
+            return
+        arr = np.array(rej[-cfg.gps_reacquire_n:])
+        spread = float(np.sqrt(np.mean(np.sum((arr - arr.mean(axis=0)) ** 2, axis=1))))
+        if spread > cfg.gps_reacquire_spread_m:
+            return
+        off = arr.mean(axis=0)
+        P = self.ekf.P
+        for i in range(2):
+            k = S.pos.start + i
+            P[k, :] = 0.0
+            P[:, k] = 0.0
+            P[k, k] = off[i] ** 2 + R[i, i]
+        self.counters["gps_reacquired"] += 1
+        rej.clear()
+        res = self.apply(self.aid_gps_pos, t, (z, H, R), observation=obs, gate=False)
+        if res is not None and res.fused:
+            self._last_gps_pos_fused_t = t
+
+    # ------------------------------------------------------------------ compass
+    def on_compass(self, msg) -> None:
+        t = msg.t_ns
+        if self._last_compass_t is not None and t <= self._last_compass_t:
+            self.counters["compass_out_of_order"] += 1
+            return
+        self._last_compass_t = t
+        if msg.heading_deg is None:
+            return
+        yaw_obs = msg.heading_deg * DEG
+        if not msg.true_north:
+            yaw_obs += self.cfg.declination_deg * DEG
+        yaw_obs = A.wrap_pi(yaw_obs)
+        if self.ins is None:
+            self._yaw_candidate = yaw_obs
+            return
+        if not self.full or t - self._last_compass_fuse_t < int(self.cfg.compass_min_interval_s * 1e9):
+            return
+        self._last_compass_fuse_t = t
+        self._propagate_cov()
+        C = self.ins.C_nb()
+        field_ok = self._field_ok(msg.mag_ut, C)
+        zHR = self.aid_heading.matrices(C, yaw_obs)
+        hist = self._compass_hist
+        persistently_bad = len(hist) == hist.maxlen and sum(hist) >= hist.maxlen // 2
+        res = self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg],
+                         fuse=field_ok and not persistently_bad)
+        hist.append(1 if res.test_ratio > 1.0 else 0)
+        if not field_ok:
+            self.counters["compass_field_rejected"] += 1
+        elif persistently_bad:
+            self.counters["compass_inconsistent"] += 1
+
+    def _field_ok(self, mag_ut, C_nb: np.ndarray) -> bool:
+        """Field strength and dip against the reference (learnt over the first samples)."""
+        if mag_ut is None:
+            return True
+        m_n = C_nb @ np.asarray(mag_ut, float)
+        norm = float(np.linalg.norm(m_n))
+        if norm <= 0.0:
+            return False
+        dip = math.degrees(math.atan2(m_n[2], math.hypot(m_n[0], m_n[1])))
+        ref_norm, ref_dip = self._mag_ref
+        if ref_norm is None or ref_dip is None:
+            self._mag_samples.append((norm, dip))
+            if len(self._mag_samples) < 20:
+                return True
+            arr = np.array(self._mag_samples)
+            self._mag_ref = (ref_norm if ref_norm is not None else float(np.median(arr[:, 0])),
+                             ref_dip if ref_dip is not None else float(np.median(arr[:, 1])))
+            ref_norm, ref_dip = self._mag_ref
+        return abs(norm - ref_norm) <= self.cfg.mag_norm_tol * ref_norm and \
+            abs(dip - ref_dip) <= self.cfg.mag_dip_tol_deg
+
+    # ------------------------------------------------------------------ output
+    def mode(self, t: int) -> str:
+        if self.ins is None:
+            return "initializing"
+        if self.stationary.stationary:
+            return "stationary"
+        if self._last_gps_pos_fused_t is not None and t - self._last_gps_pos_fused_t < self.cfg.gps_mode_s * 1e9:
+            return "gps"
+        return "dead_reckoning"
+
+    def _emit_nav(self, t: int) -> None:
+        self._next_out_ns = (t // self._period_ns + 1) * self._period_ns
+        ins = self.ins
+        aiding = sorted(name for name, tf in self._last_fused.items() if t - tf <= 1_000_000_000)
+        if ins is None:
+            nav = dict(t_ns=int(t), source=self.source, mode="initializing", aiding=[], lat_deg=None, lon_deg=None,
+                       h_m=None, vel_ned_mps=[0.0, 0.0, 0.0], roll_deg=0.0, pitch_deg=0.0, yaw_deg=0.0,
+                       pos_std_ned_m=[UNKNOWN_STD] * 3, vel_std_ned_mps=[UNKNOWN_STD] * 3,
+                       att_std_deg=[180.0] * 3, gyro_bias_radps=[0.0] * 3, accel_bias_mps2=[0.0] * 3, dist_m=0.0)
+        else:
+            roll, pitch, yaw = dcm_to_euler(ins.C_nb())
+            d = np.sqrt(np.maximum(np.diag(self.ekf.P), 0.0))
+            nav = dict(t_ns=int(t), source=self.source, mode=self.mode(t), aiding=aiding,
+                       lat_deg=math.degrees(ins.lat), lon_deg=math.degrees(A.wrap_pi(ins.lon)), h_m=ins.h,
+                       vel_ned_mps=[ins.vn, ins.ve, ins.vd],
+                       roll_deg=math.degrees(roll), pitch_deg=math.degrees(pitch), yaw_deg=math.degrees(yaw) % 360.0,
+                       pos_std_ned_m=d[S.pos].tolist(), vel_std_ned_mps=d[S.vel].tolist(),
+                       att_std_deg=np.degrees(d[S.att]).tolist(), gyro_bias_radps=list(ins.bg),
+                       accel_bias_mps2=list(ins.ba), dist_m=self.dist_m)
+        self.latest_nav = nav
+        self.outputs.append(("nav", nav))
+
+    def drain(self) -> list:
+        out = self.outputs
+        self.outputs = []
+        return out

@@ -1,0 +1,134 @@
+"""``fusion offline``: the engine on a recording, as fast as the CPU allows.
+
+Reads any contract-following MCAP (any prefix and unit; extra channels
+ignored; a missing compass or GPS channel is fine; channels recorded under
+another publisher's schema name are accepted when the key says what they
+carry and the messages decode as v1). Writes NavState on
+``{prefix}/{unit}/nav/{fused|ins}`` and AidReports on
+``{prefix}/{unit}/nav/aid/{aid}`` with :class:`bus_schema.mcap.BusMcapWriter`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bus_schema import codec, keys
+from bus_schema.mcap import BusMcapWriter, iter_records, read_metadata, topics
+from bus_schema.messages import AidReport, NavState
+
+from .engine import FusionConfig, FusionEngine
+
+
+@dataclass
+class OfflineResult:
+    prefix: str
+    unit: str
+    imu_samples: int = 0
+    nav_messages: int = 0
+    aid_reports: int = 0
+    bad_messages: int = 0
+    counters: dict = field(default_factory=dict)
+
+
+class NoImuError(ValueError):
+    """The recording has no IMU channel to navigate from."""
+
+
+def sensor_channels(path, unit: str | None = None) -> tuple[str, str, dict[str, str]]:
+    """(prefix, unit, {device: topic}) of the recording's sensor channels."""
+    found: dict[tuple[str, str], dict[str, str]] = {}
+    for topic in topics(path):
+        try:
+            key = keys.parse(topic)
+        except ValueError:
+            continue
+        if key.kind == "sensor":
+            found.setdefault((key.prefix, key.unit), {})[key.name] = topic
+    candidates = [(pu, devs) for pu, devs in sorted(found.items()) if "imu" in devs and (unit is None or pu[1] == unit)]
+    if not candidates:
+        raise NoImuError(f"{path}: no sensor/imu channel" + (f" for unit {unit}" if unit else ""))
+    (prefix, unit_found), devs = candidates[0]
+    return prefix, unit_found, devs
+
+
+def scenario_declination_deg(path) -> float | None:
+    """Declination from a simulator recording's "scenario" metadata, when it has one."""
+    try:
+        meta = read_metadata(path)
+    except Exception:  # a recording without a readable summary has no metadata to give
+        return None
+    for record in meta.get("scenario", []):
+        for name in ("declination_deg", "magnetic_declination_deg"):
+            if name in record:
+                try:
+                    value = float(record[name])
+                except ValueError:
+                    continue
+                if math.isfinite(value):
+                    return value
+        if "json" in record or "scenario" in record:
+            import json
+            try:
+                data = json.loads(record.get("json") or record.get("scenario"))
+                value = float(data["magnetic"]["declination_deg"])
+                return value
+            except (ValueError, KeyError, TypeError):
+                continue
+    return None
+
+
+def run_offline(in_path, out_path, config: FusionConfig, *, unit: str | None = None,
+                src: str | None = None, engine: FusionEngine | None = None) -> OfflineResult:
+    """Run the engine over ``in_path`` and write its outputs to ``out_path``."""
+    prefix, unit, devs = sensor_channels(in_path, unit)
+    engine = engine or FusionEngine(config)
+    src = src or ("fusion-offline" if engine.full else "fusion-ins-offline")
+    nav_key = keys.nav(prefix, unit, engine.source)
+    kind_of = {topic: dev for dev, topic in devs.items()}
+    cls_of = {topic: keys.SENSOR_TYPES[dev] for dev, topic in devs.items()}
+    result = OfflineResult(prefix, unit)
+    seq: dict[str, int] = {}
+    aid_keys: dict[str, str] = {}
+    decode = codec.decode
+    MessageError = codec.MessageError
+    push = engine.push
+
+    with BusMcapWriter(out_path) as writer:
+        def write_outputs():
+            for item in engine.drain():
+                if item[0] == "nav":
+                    fields = item[1]
+                    n = seq.get(nav_key, 0)
+                    seq[nav_key] = n + 1
+                    writer.write(nav_key, NavState(v=1, unit=unit, src=src, seq=n, **fields))
+                    result.nav_messages += 1
+                else:
+                    name, fields = item[1], item[2]
+                    key = aid_keys.get(name)
+                    if key is None:
+                        key = aid_keys[name] = keys.aid(prefix, unit, name)
+                    n = seq.get(key, 0)
+                    seq[key] = n + 1
+                    writer.write(key, AidReport(v=1, unit=unit, src=src, seq=n, **fields))
+                    result.aid_reports += 1
+
+        count = 0
+        for rec in iter_records(in_path, topics=list(devs.values())):
+            topic = rec.topic
+            try:
+                msg = decode(cls_of[topic], rec.data)
+            except MessageError:
+                result.bad_messages += 1
+                continue
+            push(kind_of[topic], msg)
+            count += 1
+            if count >= 2000:
+                count = 0
+                write_outputs()
+        engine.finish()
+        write_outputs()
+    result.imu_samples = engine.counters["imu"]
+    result.counters = dict(engine.counters)
+    return result

@@ -1,0 +1,212 @@
+"""Pure fusion: mechanization with perfect sensors, EKF consistency, aid gates, bad input."""
+
+import math
+from types import SimpleNamespace as NS
+
+import numpy as np
+import pytest
+
+from services.fusion import earth
+from services.fusion.engine import FusionConfig, FusionEngine
+from services.fusion.state import S
+from services.fusion.strapdown import Strapdown
+from services.fusion.synth import SynthSpec, generate, truth_at
+
+
+def _ned_error(lat, lon, h, tlat, tlon, th):
+    r_n, r_e = earth.radii(tlat)
+    return np.array([(lat - tlat) * (r_n + th), (lon - tlon) * (r_e + th) * math.cos(tlat), -(h - th)])
+
+
+def _run_strapdown(spec: SynthSpec) -> tuple[Strapdown, float]:
+    lat, lon = math.radians(spec.lat_deg), math.radians(spec.lon_deg)
+    ins = Strapdown(lat, lon, spec.h_m, v_n=spec.v_ned_mps, rpy_rad=(0.0, 0.0, math.radians(spec.yaw_deg)))
+    last = None
+    for kind, msg in generate(spec):
+        if kind != "imu":
+            continue
+        if last is not None:
+            ins.step((msg.t_ns - last) * 1e-9, *msg.gyro_radps, *msg.accel_mps2)
+        last = msg.t_ns
+    return ins, (last - next(generate(spec))[1].t_ns) * 1e-9
+
+
+@pytest.mark.parametrize("v_ned", [(0.0, 0.0, 0.0), (1.5, 0.0, 0.0), (0.0, 1.5, 0.0), (1.0, -1.0, 0.2)])
+def test_mechanization_perfect_sensors_stays_on_truth_60s(v_ned):
+    spec = SynthSpec(v_ned_mps=v_ned, yaw_deg=30.0, duration_s=60.01)
+    ins, t_end = _run_strapdown(spec)
+    err = _ned_error(ins.lat, ins.lon, ins.h, *truth_at(spec, t_end))
+    assert np.linalg.norm(err) < 0.01, err          # sub-centimetre over 60 s
+    assert np.linalg.norm(ins.v_n() - np.array(v_ned)) < 1e-3
+
+
+def test_engine_stationary_perfect_sensors_stays_put():
+    spec = SynthSpec(duration_s=60.0, compass_sigma_deg=0.0)
+    engine = FusionEngine(FusionConfig(initial_position=(spec.lat_deg, spec.lon_deg, spec.h_m)))
+    for kind, msg in generate(spec):
+        if kind != "truth":
+            engine.push(kind, msg)
+    engine.finish()
+    navs = [o[1] for o in engine.drain() if o[0] == "nav"]
+    last = navs[-1]
+    assert last["mode"] == "stationary"
+    err = _ned_error(math.radians(last["lat_deg"]), math.radians(last["lon_deg"]), last["h_m"],
+                     math.radians(spec.lat_deg), math.radians(spec.lon_deg), spec.h_m)
+    assert np.linalg.norm(err) < 0.01
+    assert navs[0]["mode"] == "initializing"
+    times = [n["t_ns"] for n in navs]
+    assert times == sorted(times) and all(t % 100_000_000 == 0 for t in times)
+
+
+def _consistency_run(seed: int):
+    spec = SynthSpec(v_ned_mps=(0.9, 0.8, 0.0), yaw_deg=math.degrees(math.atan2(0.8, 0.9)), duration_s=150.0,
+                     accel_sigma=0.15, gyro_sigma=0.01, accel_bias=(0.05, -0.04, 0.03),
+                     gyro_bias=(0.004, -0.003, 0.002), gps_sigma_m=3.0, compass_sigma_deg=2.0, seed=seed)
+    cfg = FusionConfig(pedestrian=False, accel_psd=0.15 ** 2 / 100, gyro_psd=0.01 ** 2 / 100,
+                       compass_sigma_deg=2.0, sigma_ba0=0.1, sigma_bg0=0.01,
+                       stationary_accel_std_mps2=0.0)   # a constant-velocity body looks at rest to an IMU
+    engine = FusionEngine(cfg)
+    truth = {}
+    for kind, msg in generate(spec):
+        if kind == "truth":
+            truth[msg.t_ns] = msg
+        else:
+            engine.push(kind, msg)
+    engine.finish()
+    z = []
+    for item in engine.drain():
+        if item[0] != "nav" or item[1]["mode"] == "initializing" or item[1]["t_ns"] not in truth:
+            continue
+        nav, tr = item[1], truth[item[1]["t_ns"]]
+        if nav["t_ns"] - spec_start(spec) < 30e9:       # after the filter has converged
+            continue
+        e = _ned_error(math.radians(nav["lat_deg"]), math.radians(nav["lon_deg"]), nav["h_m"],
+                       math.radians(tr.lat_deg), math.radians(tr.lon_deg), tr.h_m)
+        ev = np.array(nav["vel_ned_mps"]) - np.array(tr.vel_ned_mps)
+        z.append(np.concatenate([e / nav["pos_std_ned_m"], ev / nav["vel_std_ned_mps"]]))
+    return np.array(z)
+
+
+def spec_start(spec):
+    return next(generate(spec))[1].t_ns
+
+
+def test_ekf_seeded_simulation_is_consistent():
+    z = np.vstack([_consistency_run(seed) for seed in (1, 2, 3)])
+    rms = np.sqrt(np.mean(z ** 2, axis=0))
+    assert len(z) > 1000
+    assert np.all(rms < 1.5), rms      # not over-confident
+    assert np.all(rms[:2] > 0.2), rms  # and not sigma inflated beyond use
+
+
+# --------------------------------------------------------------------------- aid gates
+@pytest.fixture
+def walking_engine():
+    """An engine aligned and converged on a constant-velocity walk with GPS and compass."""
+    spec = SynthSpec(v_ned_mps=(1.2, 0.0, 0.0), duration_s=40.0, accel_sigma=0.05, gyro_sigma=0.003,
+                     gps_sigma_m=2.0, compass_sigma_deg=1.0, seed=7)
+    engine = FusionEngine(FusionConfig(pedestrian=False, stationary_accel_std_mps2=0.0))
+    for kind, msg in generate(spec):
+        if kind != "truth":
+            engine.push(kind, msg)
+    engine.finish()
+    engine.drain()
+    return engine
+
+
+def _gate_pair(engine, aid, good, bad, obs=(0.0,)):
+    P = engine.ekf.P.copy()
+    ok = engine.apply(aid, engine.t_ns, good, observation=list(obs), fuse=False)
+    engine.ekf.P = P
+    rej = engine.apply(aid, engine.t_ns, bad, observation=list(obs), fuse=False)
+    assert not ok.rejected, (aid.name, ok.test_ratio)
+    assert rej.rejected, (aid.name, rej.test_ratio)
+
+
+def test_gps_position_gate(walking_engine):
+    e = walking_engine
+    sig = np.array([2.0, 2.0, 3.0])
+    rng = np.random.default_rng(3)
+    _gate_pair(e, e.aid_gps_pos, e.aid_gps_pos.matrices(rng.normal(0, 2.0, 3), sig),
+               e.aid_gps_pos.matrices(np.array([35.0, -20.0, 0.0]), sig))
+
+
+def test_gps_velocity_gate(walking_engine):
+    e = walking_engine
+    v = e.ins.v_n()
+    _gate_pair(e, e.aid_gps_vel, e.aid_gps_vel.matrices(v, 1.25, 0.02), e.aid_gps_vel.matrices(v, 4.0, 1.5))
+
+
+def test_heading_gate(walking_engine):
+    e = walking_engine
+    C = e.ins.C_nb()
+    yaw = math.atan2(C[1, 0], C[0, 0])
+    _gate_pair(e, e.aid_heading, e.aid_heading.matrices(C, yaw + math.radians(2)),
+               e.aid_heading.matrices(C, yaw + math.radians(60)))
+
+
+def test_zupt_and_zaru_gates(walking_engine):
+    e = walking_engine
+    _gate_pair(e, e.aid_zupt, e.aid_zupt.matrices(e.ins.v_n() - np.array([1.2, 0, 0]) + 0.01),
+               e.aid_zupt.matrices(e.ins.v_n()))
+    bg = np.array(e.ins.bg)
+    w = np.zeros(3)
+    _gate_pair(e, e.aid_zaru, e.aid_zaru.matrices(bg + 0.002, bg, w), e.aid_zaru.matrices(bg + 0.3, bg, w))
+
+
+def test_pedestrian_gates(walking_engine):
+    e = walking_engine
+    C = e.ins.C_nb()
+    yaw = math.atan2(C[1, 0], C[0, 0])
+    v = e.ins.v_n()
+    _gate_pair(e, e.aid_nhc, e.aid_nhc.matrices(yaw, v + [0, 0.05, 0.02], C),
+               e.aid_nhc.matrices(yaw, v + [0, 1.5, 0.0], C))
+    speed = float(np.hypot(v[0], v[1]))
+    _gate_pair(e, e.aid_step, e.aid_step.matrices(yaw, v, C, speed / 1.9 + 0.02, 1.9),
+               e.aid_step.matrices(yaw, v, C, 1.5, 1.9))
+    _gate_pair(e, e.aid_height, e.aid_height.matrices(e.ins.h, e.ins.h + 0.5, 1.0),
+               e.aid_height.matrices(e.ins.h, e.ins.h + 30.0, 1.0))
+
+
+def test_gps_blunder_rejected_then_reacquired(walking_engine):
+    e = walking_engine
+    ins = e.ins
+    base = e.counters["aid_gps_pos_rejected"]
+    r_n, r_e = earth.radii(ins.lat)
+
+    def fix(t_ns, north_off):
+        return NS(t_ns=t_ns, fix=1, lat_deg=math.degrees(ins.lat + north_off / (r_n + ins.h)),
+                  lon_deg=math.degrees(ins.lon), alt_msl_m=ins.h, geoid_sep_m=0.0, hdop=1.0,
+                  pos_std_m=[2.0, 2.0, 3.0], speed_mps=None, course_deg=None)
+
+    t = e.t_ns
+    e.on_gps(fix(t + 1, 60.0))
+    assert e.counters["aid_gps_pos_rejected"] == base + 1
+    # a steady offset that persists is the filter's error, not a blunder: re-acquired
+    for k in range(2, 2 + e.cfg.gps_reacquire_n + 1):
+        e.on_gps(fix(t + k, 60.0))
+    assert e.counters["gps_reacquired"] >= 1
+
+
+def test_bad_and_out_of_order_input_is_counted_not_fatal():
+    engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0)))
+    t0 = 1_700_000_000_000_000_000
+    g = earth.gravity(math.radians(52.0), 0.0)
+    for k in range(300):
+        engine.push("imu", NS(t_ns=t0 + k * 10_000_000, accel_mps2=[0.0, 0.0, -g], gyro_radps=[0.0, 0.0, 0.0]))
+    engine.push("imu", NS(t_ns=t0 + 299 * 10_000_000, accel_mps2=[0.0, 0.0, -g], gyro_radps=[0.0] * 3))  # dup
+    engine.push("imu", NS(t_ns=t0, accel_mps2=[0.0, 0.0, -g], gyro_radps=[0.0] * 3))                     # late
+    engine.push("imu", NS(t_ns=t0 + 301 * 10_000_000, accel_mps2=[1e6, 0.0, -g], gyro_radps=[0.0] * 3))  # absurd
+    engine.push("imu", NS(t_ns=t0 + 302 * 10_000_000, accel_mps2=[math.nan, 0.0, -g], gyro_radps=[0.0] * 3))
+    for k in range(303, 800):
+        engine.push("imu", NS(t_ns=t0 + k * 10_000_000, accel_mps2=[0.0, 0.0, -g], gyro_radps=[0.0] * 3))
+    engine.finish()
+    c = engine.counters
+    assert c["imu_out_of_order"] == 1 and c["imu_late"] == 1 and c["imu_absurd"] == 2
+    assert engine.latest_nav["mode"] == "stationary"
+
+
+def test_state_layout_named_blocks():
+    assert S.N == 16
+    assert (S.pos, S.vel, S.att, S.ba, S.bg) == (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15))
+    assert S.index("vel", 2) == 5
