@@ -4,7 +4,7 @@ The question (docs/bus.md, "Why msgspec"): is one declaration with msgspec
 at least as fast as the usual msgpack.unpackb plus a hand-written validator
 that gives errors as good? Both produce and check the same bytes.
 
-    python -m bench.codec
+    python -m bench.codec [--quick]
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ def main(argv=None) -> int:
     msg = _sample()
     wire = bs.encode(msg)
     plain = bs.to_dict(msg)
-    n = 100_000
+    n = 20_000 if "--quick" in (argv or []) else 100_000
     results = {
         "msgspec_encode": _rate(lambda: bs.encode(msg), n),
         "msgpack_encode_dict": _rate(lambda: msgpack.packb(plain), n),

@@ -1,0 +1,155 @@
+"""Start and stop the whole CIM + station stack on simulated devices, as separate processes.
+
+Used by ``make demo`` (tools/demo.py) and by the CPU benchmark. Every process
+runs in its own process group with its output in a log file; ``close()``
+sends SIGTERM, waits, then SIGKILLs what is left.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+PYTHON = sys.executable
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@dataclass
+class Child:
+    name: str
+    popen: subprocess.Popen
+    log: Path
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def tail(self, n: int = 5) -> str:
+        try:
+            return "\n".join(self.log.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+@dataclass
+class Stack:
+    """The processes of one run, with their logs in ``workdir/logs``."""
+
+    workdir: Path
+    children: list[Child] = field(default_factory=list)
+    endpoint: str = ""
+
+    def __post_init__(self):
+        (self.workdir / "logs").mkdir(parents=True, exist_ok=True)
+
+    def start(self, name: str, module: str, *args: str, bus: bool = True) -> Child:
+        log = self.workdir / "logs" / f"{name}.log"
+        argv = [PYTHON, "-m", module, *args]
+        if bus:
+            argv += ["--connect", self.endpoint]
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        with open(log, "wb") as out:
+            popen = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
+                                     start_new_session=True)
+        child = Child(name, popen, log)
+        self.children.append(child)
+        return child
+
+    def router(self) -> Child:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        child = self.start("router", "services.router", "--listen", self.endpoint, bus=False)
+        self.wait_log(child, "listening on", 20)
+        return child
+
+    def wait_log(self, child: Child, needle: str, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if needle in child.log.read_text(errors="replace"):
+                return
+            if not child.alive():
+                raise RuntimeError(f"{child.name} exited ({child.popen.returncode}): {child.tail()}")
+            time.sleep(0.05)
+        raise RuntimeError(f"{child.name} did not print {needle!r} within {timeout} s: {child.tail()}")
+
+    def wait_file(self, path: Path, timeout: float, owner: Child) -> dict:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if path.exists() and path.stat().st_size:
+                try:
+                    return json.loads(path.read_text())
+                except json.JSONDecodeError:
+                    pass
+            if not owner.alive():
+                raise RuntimeError(f"{owner.name} exited ({owner.popen.returncode}): {owner.tail()}")
+            time.sleep(0.05)
+        raise RuntimeError(f"{path} did not appear within {timeout} s")
+
+    def stop(self, child: Child, timeout: float = 15.0) -> int | None:
+        if child.alive():
+            os.killpg(child.popen.pid, signal.SIGTERM)
+            try:
+                child.popen.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(child.popen.pid, signal.SIGKILL)
+                child.popen.wait(timeout=5)
+        return child.popen.returncode
+
+    def close(self) -> None:
+        for child in reversed(self.children):
+            try:
+                self.stop(child)
+            except ProcessLookupError:
+                pass
+
+    def cpu_seconds(self) -> dict[str, float]:
+        """User + system CPU seconds of each live child so far (from /proc)."""
+        tick = os.sysconf("SC_CLK_TCK")
+        out = {}
+        for child in self.children:
+            try:
+                fields = Path(f"/proc/{child.popen.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                out[child.name] = (int(fields[11]) + int(fields[12])) / tick
+            except (OSError, IndexError):
+                pass
+        return out
+
+
+def start_system(stack: Stack, *, scenario: str, seed: int, mcap: Path, duration_s: float | None = None,
+                 bft_snapshot: Path | None = None, publish_truth: bool = True) -> dict[str, Child]:
+    """Router, device simulator on ptys, three readers, fusion (fused and ins), recorder, bft.
+
+    Returns the children by name; the simulator ("device-sim") ends by itself
+    when the scenario (or ``duration_s``) is over.
+    """
+    kids: dict[str, Child] = {"router": stack.router()}
+    kids["recorder"] = stack.start("recorder", "services.recorder", "-o", str(mcap), "--foxglove")
+    bft_args = ["--table-period", "5"] + (["--snapshot", str(bft_snapshot)] if bft_snapshot else [])
+    kids["bft"] = stack.start("bft", "services.bft", *bft_args)
+    kids["fusion"] = stack.start("fusion", "services.fusion", "--aiding", "full")
+    kids["fusion-ins"] = stack.start("fusion-ins", "services.fusion", "--aiding", "ins")
+    time.sleep(1.0)  # let subscribers declare before the first sample (the recorder must see everything)
+    ports_file = stack.workdir / "ports.json"
+    ports_file.unlink(missing_ok=True)
+    sim_args = ["--scenario", scenario, "--seed", str(seed), "--ports-file", str(ports_file)]
+    if duration_s:
+        sim_args += ["--duration", str(duration_s)]
+    if publish_truth:
+        sim_args += ["--publish-truth"]
+    kids["device-sim"] = stack.start("device-sim", "simulator", *sim_args, bus=publish_truth)
+    ports = stack.wait_file(ports_file, 30, kids["device-sim"])
+    kids["imu-reader"] = stack.start("imu-reader", "services.imu_reader", "--port", ports["imu"])
+    kids["compass-reader"] = stack.start("compass-reader", "services.compass_reader", "--port", ports["compass"])
+    kids["gps-reader"] = stack.start("gps-reader", "services.gps_reader", "--port", ports["gps"])
+    return kids
