@@ -1,0 +1,208 @@
+"""The one serial read loop shared by the device readers.
+
+A reader service is a pure parser plus this loop::
+
+    with ReaderService("imu-reader", bus, rates=("frames_ok",)) as svc:
+        port = PortConfig(url, baud, device="imu")
+        read_loop(svc, port, on_data=lambda data, t_rx_ns: ...)
+
+The loop opens the port with ``serial.serial_for_url`` (so ``/dev/ttyUSB0``,
+``/dev/pts/N``, ``socket://host:port`` and ``rfc2217://...`` all work),
+reads whatever bytes are waiting, stamps them with the host clock
+(``t_rx_ns``, taken right after the read returns, i.e. when the chunk's last
+byte was read), publishes them as a :class:`~bus_schema.messages.RawChunk`
+(unless ``raw`` is off) and hands them to the parser. When the port is
+missing, disappears or errors, it is reopened with exponential backoff;
+every successful reopen after a loss counts one ``reconnects``. Nothing
+raised by the port or by the parser leaves the loop: a parser bug is counted
+(``parser_errors``) and logged, and the loop goes on with the next bytes.
+
+Health status is "degraded" while the port is not open (Bluetooth serial
+ports come and go), "ok" otherwise.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import serial
+
+from bus_schema import keys
+from bus_schema.messages import RawChunk
+
+from .bus import ConfigError
+from .service import Service
+
+log = logging.getLogger("d2s2.reader")
+
+BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit
+STANDARD_BAUDS = (300, 600, 1200, 2400, 4800, 9600, 14400, 19200, 28800, 38400, 57600, 115200, 230400,
+                  460800, 500000, 921600, 1000000)
+
+
+def byte_time_ns(baud: int) -> int:
+    """Transmission time of one byte at ``baud`` (8N1), ns."""
+    return round(BITS_PER_BYTE * 1e9 / baud)
+
+
+@dataclass(frozen=True)
+class PortConfig:
+    """A device port.
+
+    Attributes
+    ----------
+    url : str
+        Anything ``serial.serial_for_url`` accepts.
+    baud : int
+        Line rate, bit/s.
+    device : str
+        ``imu`` | ``compass`` | ``gps``: names the raw key.
+    raw : bool
+        Publish the bytes read as RawChunk on ``raw/{device}``.
+    read_timeout_s : float
+        How long one read waits for the first byte; bounds the reaction to a stop.
+    backoff_min_s, backoff_max_s : float
+        First and largest wait between reopen attempts (doubling in between).
+    """
+
+    url: str
+    baud: int
+    device: str
+    raw: bool = True
+    read_timeout_s: float = 0.05
+    backoff_min_s: float = 0.1
+    backoff_max_s: float = 2.0
+
+
+def check_port(url: str, baud: int) -> None:
+    """Reject a port configuration that can never work (exit 2), but not a path that may appear later.
+
+    Raises
+    ------
+    ConfigError
+        For an empty or malformed URL, an unknown URL scheme, or a bad baud rate.
+    """
+    if not url or not url.strip():
+        raise ConfigError("--port must not be empty")
+    if baud <= 0 or baud > 4_000_000:
+        raise ConfigError(f"--baud {baud}: must be a positive line rate up to 4000000")
+    if "://" in url:
+        try:
+            # do_not_open: only the URL is parsed and the scheme's handler found.
+            port = serial.serial_for_url(url, baudrate=baud, do_not_open=True)
+            if url.startswith("socket://"):
+                port.from_url(url)
+        except (ValueError, serial.SerialException) as exc:
+            raise ConfigError(f"--port {url}: {exc}") from None
+
+
+class ReaderService(Service):
+    """:class:`Service` whose Health ``rates_hz`` also carries rates measured by the reader.
+
+    ``extra_rates`` returns e.g. ``{"sample_rate_hz": 100.02}`` from the IMU
+    clock model: the device's real rate, as opposed to counter rates that
+    follow the arrival of bytes.
+    """
+
+    def __init__(self, *args, extra_rates: Callable[[], dict[str, float]] | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.extra_rates = extra_rates
+        self.port_open = False
+        self.port_detail = "starting"
+        self.status_fn = self._status
+
+    def _status(self) -> tuple[str, str]:
+        return ("ok", self.port_detail) if self.port_open else ("degraded", self.port_detail)
+
+    def _rates_now(self, counters: dict[str, int]) -> dict[str, float]:
+        rates = super()._rates_now(counters)
+        if self.extra_rates is not None:
+            try:
+                rates.update({k: float(v) for k, v in self.extra_rates().items() if v is not None})
+            except Exception:  # a rate estimate must never stop Health
+                log.exception("extra rates failed")
+        return rates
+
+
+def read_loop(svc: ReaderService, port: PortConfig, on_data: Callable[[bytes, int], None],
+              on_open: Callable[[serial.SerialBase], None] | None = None,
+              on_idle: Callable[[int], None] | None = None) -> None:
+    """Read ``port`` until ``svc`` is stopping, feeding ``on_data(data, t_rx_ns)``.
+
+    Parameters
+    ----------
+    svc : ReaderService
+        Counters: ``bytes``, ``reconnects`` (successful reopens after a loss),
+        ``open_failures``, ``port_errors``, ``parser_errors``.
+    port : PortConfig
+    on_data : callable
+        Called with each chunk and its host receive time, ns since the epoch.
+    on_open : callable, optional
+        Called with the freshly opened port (gpsd mode sends its ``?WATCH`` here).
+    on_idle : callable, optional
+        Called with the host time when a read returned nothing (flush timeouts).
+    """
+    raw_pub = svc.publisher(keys.raw(svc.prefix, svc.unit, port.device), RawChunk) if port.raw else None
+    backoff = port.backoff_min_s
+    was_open = False
+    while not svc.stopping:
+        try:
+            ser = serial.serial_for_url(port.url, baudrate=port.baud, timeout=port.read_timeout_s)
+            if on_open is not None:
+                on_open(ser)
+        except (OSError, serial.SerialException, ValueError) as exc:
+            svc.counters.inc("open_failures")
+            svc.port_detail = f"cannot open {port.url}: {exc}"[:200]
+            log.info("%s; retrying in %.1f s", svc.port_detail, backoff)
+            if svc.sleep(backoff):
+                break
+            backoff = min(backoff * 2, port.backoff_max_s)
+            continue
+        if was_open:
+            svc.counters.inc("reconnects")
+        was_open = True
+        backoff = port.backoff_min_s
+        svc.port_open, svc.port_detail = True, f"reading {port.url}"
+        try:
+            _pump(svc, ser, port, raw_pub, on_data, on_idle)
+        except (OSError, serial.SerialException) as exc:
+            svc.counters.inc("port_errors")
+            svc.port_detail = f"lost {port.url}: {exc}"[:200]
+            log.warning("%s", svc.port_detail)
+        finally:
+            svc.port_open = False
+            try:
+                ser.close()
+            except (OSError, serial.SerialException):
+                pass
+        if not svc.stopping and svc.sleep(backoff):
+            break
+
+
+def _pump(svc: ReaderService, ser, port: PortConfig, raw_pub, on_data, on_idle) -> None:
+    while not svc.stopping:
+        data = ser.read(1)
+        if data:
+            waiting = ser.in_waiting
+            if waiting:
+                data += ser.read(waiting)
+        t_rx_ns = time.time_ns()
+        if not data:
+            if on_idle is not None:
+                _guard(svc, on_idle, t_rx_ns)
+            continue
+        svc.counters.inc("bytes", len(data))
+        if raw_pub is not None:
+            raw_pub.put(t_ns=t_rx_ns, t_rx_ns=t_rx_ns, device=port.device, data=bytes(data))
+        _guard(svc, on_data, data, t_rx_ns)
+
+
+def _guard(svc: ReaderService, fn, *args) -> None:
+    try:
+        fn(*args)
+    except Exception:  # never raise out of the read loop: count, log, go on
+        svc.counters.inc("parser_errors")
+        log.exception("parser failed; bytes skipped")

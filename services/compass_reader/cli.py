@@ -1,0 +1,83 @@
+"""``compass-reader``: OceanServer OS5000 on a serial port -> ``sensor/compass`` (CompassSample) and ``raw/compass``.
+
+Inputs: ``$C...*cc`` sentences. Outputs: ``{prefix}/{unit}/sensor/compass``
+(CompassSample; ``t_ns`` is ``t_rx_ns`` minus the sentence's transmission
+time at ``--baud``, 10 bits per byte), ``{prefix}/{unit}/raw/compass``
+(RawChunk), ``health/compass-reader`` (frames_ok, frames_bad and
+frames_bad_<reason>, bytes, reconnects; rates_hz: frames_ok) and the
+liveliness token ``alive/compass-reader``. Units and axes: see
+services/compass_reader/parser.py and docs/devices.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+from bus_schema import keys
+from bus_schema.messages import CompassSample
+from services.common import add_bus_arguments, bus_config_from_args, cli
+from services.common.bus import BusConfig
+from services.common.reader import PortConfig, ReaderService, byte_time_ns, check_port, read_loop
+
+from .parser import CompassParser, to_fields
+
+NAME = "compass-reader"
+
+
+@dataclass(frozen=True)
+class CompassConfig:
+    bus: BusConfig
+    port: PortConfig
+    mag_units: str
+    true_north: bool
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog=NAME, description=__doc__.splitlines()[0])
+    parser.add_argument("--port", required=True, metavar="URL",
+                        help="serial port, anything serial_for_url accepts (/dev/ttyUSB0, /dev/pts/N, socket://h:p)")
+    parser.add_argument("--baud", type=int, default=19200, help="line rate (default 19200)")
+    parser.add_argument("--mag-units", choices=("mG", "none"), default="mG",
+                        help="what the compass's Mx/My/Mz are: milligauss after the user's field calibration "
+                             "(default), or unknown (publish mag_ut nil)")
+    parser.add_argument("--true-north", action="store_true",
+                        help="the compass has the local declination entered: its heading is true")
+    parser.add_argument("--no-raw", action="store_true", help="do not publish raw/compass")
+    add_bus_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def config_from_args(args: argparse.Namespace) -> CompassConfig:
+    bus = bus_config_from_args(args)
+    check_port(args.port, args.baud)
+    return CompassConfig(bus, PortConfig(args.port, args.baud, "compass", raw=not args.no_raw),
+                         args.mag_units, args.true_north)
+
+
+def run(config: CompassConfig) -> int:
+    byte_ns = byte_time_ns(config.port.baud)
+    parser = CompassParser(byte_ns)
+    with ReaderService(NAME, config.bus, rates=("frames_ok",)) as svc:
+        pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "compass"), CompassSample)
+        reported: dict[str, int] = {}
+
+        def on_data(data: bytes, t_rx_ns: int) -> None:
+            for sentence in parser.feed(data, t_rx_ns):
+                pub.put(t_ns=sentence.t_rx_ns - sentence.size * byte_ns, t_rx_ns=sentence.t_rx_ns,
+                        **to_fields(sentence.values, mag_units=config.mag_units, true_north=config.true_north))
+                svc.counters.inc("frames_ok")
+            for reason, n in parser.bad.items():
+                new = n - reported.get(reason, 0)
+                if new:
+                    svc.counters.inc("frames_bad", new)
+                    svc.counters.inc(f"frames_bad_{reason}", new)
+                    reported[reason] = n
+
+        read_loop(svc, config.port, on_data)
+    return 0
+
+
+@cli
+def main(argv: list[str] | None = None) -> int:
+    return run(config_from_args(parse_args(argv)))

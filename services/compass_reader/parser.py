@@ -1,0 +1,193 @@
+"""Incremental parser of OceanServer OS5000 ``$C`` sentences (pure: bytes in, sentences out, no I/O).
+
+Format (OS5000 manual, "Format Type 0x01: $C format")::
+
+    $C<hdg>P<pitch>R<roll>T<temp>Mx<mx>My<my>Mz<mz>Ax<ax>Ay<ay>Az<az>*cc CR LF
+
+Every value has its tag in front of it, so any subset may be present; an
+absent value is None. ``cc`` is the hex XOR of the characters between ``$``
+and ``*``. Tags the reader does not use (``D`` depth, vector lengths, ...)
+are accepted and ignored.
+
+Units and axes (the device's, converted by :func:`to_fields`):
+
+- ``C`` heading, degrees, magnetic (corrected for declination only if one was
+  entered into the compass: then the reader is run with ``--true-north``);
+  ``P``, ``R`` pitch and roll in degrees; ``T`` board temperature, deg C.
+- ``A`` acceleration in g, as specific force in the compass's x forward,
+  y left, z up axes: the manual's example (``P2.5 R-14.0 Ax0.045 Ay-0.245
+  Az0.977``) reads +1 g on z when level, ``Ax = +sin(pitch)`` and
+  ``Ay = sin(roll)``, which only that convention satisfies. The bus wants
+  specific force in x forward, y right, z down, so
+  ``accel_mps2 = [Ax, -Ay, -Az] * 9.80665``.
+- ``M`` field strength "calibrated to milligauss by the user setting the
+  local horizontal field strength before a full calibration" (manual).
+  1 mG = 0.1 uT, so ``mag_ut = [Mx, -My, -Mz] * 0.1`` (same axes as A). An
+  uncalibrated compass reports other numbers (the manual's own example,
+  Mx107977.90 My-79422.00, would be 13 mT): the reader cannot tell, so a unit
+  known to be uncalibrated is run with ``--mag-units none`` and publishes nil.
+
+Bad input is counted in ``bad`` by reason (``checksum``, ``no_checksum``,
+``parse``: not ``$C`` tag/number pairs, ``framing``: bytes outside any
+sentence or a sentence cut by the next ``$``, ``range``: a heading outside
+0..360 or pitch/roll outside +-180) and skipped; the parser never raises.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections import Counter
+from dataclasses import dataclass
+
+STANDARD_GRAVITY_MPS2 = 9.80665
+UT_PER_MILLIGAUSS = 0.1
+MAX_SENTENCE = 200
+
+_TOKEN = re.compile(rb"([A-Za-z]{1,2})([-+]?(?:\d+\.?\d*|\.\d+))")
+_NUMBER = re.compile(rb"[-+]?(?:\d+\.?\d*|\.\d+)")
+_KNOWN = {b"P": "pitch", b"R": "roll", b"T": "temp", b"Mx": "mx", b"My": "my", b"Mz": "mz",
+          b"Ax": "ax", b"Ay": "ay", b"Az": "az"}
+
+
+@dataclass(frozen=True)
+class CompassSentence:
+    """One valid sentence: the device's values as sent (None where absent)."""
+
+    values: dict[str, float]
+    t_rx_ns: int
+    size: int  # bytes on the wire, $ to LF
+
+
+def checksum(body: bytes) -> int:
+    value = 0
+    for byte in body:
+        value ^= byte
+    return value
+
+
+def parse_body(body: bytes) -> dict[str, float] | str:
+    """Values of the characters between ``$`` and ``*``, or the reason they are bad.
+
+    ``C`` is the sentence's name; the heading, when enabled, follows it
+    directly (``$C212.4P...``), otherwise the first tag does (``$CP2.5R...``).
+    """
+    if not body.startswith(b"C"):
+        return "parse"
+    values: dict[str, float] = {}
+    pos = 1
+    heading = _NUMBER.match(body, pos)
+    if heading:
+        values["heading"] = float(heading.group(0))
+        pos = heading.end()
+    while pos < len(body):
+        match = _TOKEN.match(body, pos)
+        if not match:
+            return "parse"
+        tag = match.group(1)
+        if tag in _KNOWN:
+            values[_KNOWN[tag]] = float(match.group(2))
+        pos = match.end()
+    if not values:
+        return "parse"
+    if not all(math.isfinite(v) for v in values.values()):
+        return "range"
+    heading_deg = values.get("heading")
+    if heading_deg is not None and not 0.0 <= heading_deg <= 360.0:
+        return "range"
+    for name in ("pitch", "roll"):
+        if name in values and abs(values[name]) > 180.0:
+            return "range"
+    return values
+
+
+class CompassParser:
+    """Splits a byte stream into OS5000 sentences and validates them."""
+
+    def __init__(self, byte_ns: int = 0):
+        self.byte_ns = byte_ns
+        self.buf = bytearray()
+        self.bad: Counter[str] = Counter()
+        self.ok = 0
+        self._in_garbage = False
+
+    def _garbage(self) -> None:
+        if not self._in_garbage:
+            self.bad["framing"] += 1
+            self._in_garbage = True
+
+    def feed(self, data: bytes, t_rx_ns: int = 0, final: bool = False) -> list[CompassSentence]:
+        self.buf += data
+        b = self.buf
+        out: list[CompassSentence] = []
+        p = 0
+        while True:
+            start = b.find(b"$", p)
+            if start < 0:
+                if b[p:].strip(b"\r\n \t\x00"):
+                    self._garbage()
+                p = len(b)
+                break
+            if b[p:start].strip(b"\r\n \t\x00"):
+                self._garbage()
+            p = start
+            end = b.find(b"\n", p)
+            nxt = b.find(b"$", p + 1, end if end >= 0 else len(b))
+            if nxt >= 0:  # cut by the next sentence
+                self._garbage()
+                p = nxt
+                continue
+            if end < 0:
+                if len(b) - p > MAX_SENTENCE or final:
+                    self._garbage()
+                    p = len(b) if final else p + 1
+                    continue
+                break
+            line = bytes(b[p:end]).rstrip(b"\r")
+            self._in_garbage = False
+            reason = self._check(line)
+            if isinstance(reason, str):
+                self.bad[reason] += 1
+            else:
+                self.ok += 1
+                out.append(CompassSentence(reason, t_rx_ns - (len(b) - end - 1) * self.byte_ns, end + 1 - p))
+            p = end + 1
+        del b[:p]
+        return out
+
+    @staticmethod
+    def _check(line: bytes) -> dict[str, float] | str:
+        star = line.rfind(b"*")
+        if star < 0:
+            return "no_checksum"
+        body, cc = line[1:star], line[star + 1:]
+        try:
+            given = int(cc, 16) if len(cc) == 2 else None
+        except ValueError:
+            given = None
+        if given is None or given != checksum(body):
+            return "checksum"
+        return parse_body(body)
+
+
+def to_fields(values: dict[str, float], *, mag_units: str = "mG", true_north: bool = False) -> dict:
+    """CompassSample fields from a sentence's values (device axes and units -> bus, see module doc)."""
+
+    def vec(x: str, y: str, z: str, scale: float):
+        if x in values and y in values and z in values:
+            return [values[x] * scale, -values[y] * scale, -values[z] * scale]
+        return None
+
+    mag = vec("mx", "my", "mz", UT_PER_MILLIGAUSS) if mag_units == "mG" else None
+    return dict(heading_deg=values.get("heading"), true_north=true_north, pitch_deg=values.get("pitch"),
+                roll_deg=values.get("roll"), temp_c=values.get("temp"), mag_ut=mag,
+                accel_mps2=vec("ax", "ay", "az", STANDARD_GRAVITY_MPS2))
+
+
+def encode(values: dict[str, float]) -> bytes:
+    """One sentence from values (tests and tools): the inverse of :class:`CompassParser`."""
+    order = (("heading", "", 1), ("pitch", "P", 1), ("roll", "R", 1), ("temp", "T", 1), ("mx", "Mx", 2),
+             ("my", "My", 2), ("mz", "Mz", 2), ("ax", "Ax", 3), ("ay", "Ay", 3), ("az", "Az", 3))
+    body = "".join(f"{tag}{values[name]:.{digits}f}" for name, tag, digits in order if name in values)
+    raw = ("C" + body).encode()
+    return b"$" + raw + b"*" + f"{checksum(raw):02X}".encode() + b"\r\n"

@@ -1,0 +1,117 @@
+"""``gps-reader``: an NMEA-0183 receiver on a serial port, or a gpsd -> ``sensor/gps`` (GpsFix) and ``raw/gps``.
+
+Inputs: NMEA sentences (``--port``), or gpsd's JSON TPV/SKY/GST reports
+(``--gpsd HOST:PORT``). Outputs: ``{prefix}/{unit}/sensor/gps`` (GpsFix,
+one per receiver epoch; ``t_ns`` is the receiver's UTC fix time mapped to
+the host clock), ``{prefix}/{unit}/raw/gps`` (RawChunk, serial mode only:
+gpsd's JSON is not the device's byte stream), ``health/gps-reader``
+(frames_ok, frames_bad and frames_bad_<reason>, sentences_ignored, fixes,
+bytes, reconnects; rates_hz: frames_ok, fixes) and the liveliness token
+``alive/gps-reader``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+from bus_schema import keys
+from bus_schema.messages import GpsFix
+from services.common import ConfigError, add_bus_arguments, bus_config_from_args, cli
+from services.common.bus import BusConfig
+from services.common.reader import PortConfig, ReaderService, byte_time_ns, check_port, read_loop
+
+from .gpsd import WATCH, GpsdDecoder
+from .nmea import NmeaDecoder
+from .timing import GpsClock
+
+NAME = "gps-reader"
+QUIET_FLUSH_NS = 1_500_000_000  # an epoch with no new sentence for this long is complete
+
+
+@dataclass(frozen=True)
+class GpsConfig:
+    bus: BusConfig
+    port: PortConfig
+    gpsd: bool
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog=NAME, description=__doc__.splitlines()[0])
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--port", metavar="URL",
+                        help="serial port, anything serial_for_url accepts (/dev/ttyUSB0, /dev/pts/N, socket://h:p)")
+    source.add_argument("--gpsd", metavar="HOST:PORT", help="take fixes from a running gpsd (JSON TPV)")
+    parser.add_argument("--baud", type=int, default=4800, help="line rate of --port (default 4800)")
+    parser.add_argument("--no-raw", action="store_true", help="do not publish raw/gps")
+    add_bus_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def config_from_args(args: argparse.Namespace) -> GpsConfig:
+    bus = bus_config_from_args(args)
+    if args.gpsd is not None:
+        host, sep, port = args.gpsd.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ConfigError(f"--gpsd {args.gpsd!r}: expected HOST:PORT, e.g. localhost:2947")
+        url = f"socket://{host}:{int(port)}"
+        return GpsConfig(bus, PortConfig(url, 115200, "gps", raw=False), gpsd=True)
+    check_port(args.port, args.baud)
+    return GpsConfig(bus, PortConfig(args.port, args.baud, "gps", raw=not args.no_raw), gpsd=False)
+
+
+def run(config: GpsConfig) -> int:
+    byte_ns = 0 if config.gpsd else byte_time_ns(config.port.baud)
+    clock = GpsClock()
+    nmea = NmeaDecoder(byte_ns)
+    gpsd = GpsdDecoder()
+    with ReaderService(NAME, config.bus, rates=("frames_ok", "fixes")) as svc:
+        pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "gps"), GpsFix)
+        reported: dict[str, int] = {}
+
+        def publish_nmea(fixes) -> None:
+            for fix in fixes:
+                t_ns = clock.update(fix.t_utc_ns, fix.t_rx_first_ns, fix.tx_first_ns)
+                pub.put(t_ns=t_ns, t_rx_ns=fix.t_rx_last_ns, t_utc_ns=fix.t_utc_ns, **fix.fields)
+                svc.counters.inc("fixes")
+
+        def count(decoder) -> None:
+            svc.counters.set("frames_ok", decoder.ok)
+            svc.counters.set("sentences_ignored", sum(decoder.ignored.values()))
+            for reason, n in decoder.bad.items():
+                new = n - reported.get(reason, 0)
+                if new:
+                    svc.counters.inc("frames_bad", new)
+                    svc.counters.inc(f"frames_bad_{reason}", new)
+                    reported[reason] = n
+
+        def on_nmea(data: bytes, t_rx_ns: int) -> None:
+            publish_nmea(nmea.feed(data, t_rx_ns))
+            count(nmea.parser)
+
+        def on_idle(now_ns: int) -> None:
+            open_epoch = nmea.assembler.epoch.sentences
+            if open_epoch and now_ns - open_epoch[-1].t_rx_ns > QUIET_FLUSH_NS:
+                publish_nmea(nmea.flush())
+
+        def on_gpsd(data: bytes, t_rx_ns: int) -> None:
+            for fix in gpsd.feed(data, t_rx_ns):
+                t_ns = clock.update(fix.t_utc_ns, fix.t_rx_ns)
+                pub.put(t_ns=t_ns, t_rx_ns=fix.t_rx_ns, t_utc_ns=fix.t_utc_ns, **fix.fields)
+                svc.counters.inc("fixes")
+            count(gpsd)
+
+        def on_open_gpsd(port) -> None:
+            gpsd.buf.clear()
+            port.write(WATCH)
+
+        if config.gpsd:
+            read_loop(svc, config.port, on_gpsd, on_open=on_open_gpsd)
+        else:
+            read_loop(svc, config.port, on_nmea, on_idle=on_idle)
+    return 0
+
+
+@cli
+def main(argv: list[str] | None = None) -> int:
+    return run(config_from_args(parse_args(argv)))

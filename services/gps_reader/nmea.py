@@ -1,0 +1,381 @@
+"""NMEA-0183 to GpsFix: sentence splitting and checking, and the epoch assembler (pure, no I/O).
+
+:class:`NmeaParser` splits a byte stream into ``$...*hh`` sentences, checks
+the checksum itself (so that "no checksum" and "bad checksum" are counted
+apart) and parses the sentence types a fix is built from with pynmeagps:
+GGA, RMC, GLL, VTG, GSA, GST, ZDA, from any talker (GP, GN, GL, GA, BD,
+GB, ...). Other valid sentences (GSV, proprietary ``$P...``) are counted in
+``ignored`` and skipped. Bad ones are counted in ``bad`` by reason:
+``no_checksum``, ``checksum``, ``parse`` (pynmeagps cannot make sense of
+it), ``framing`` (bytes outside any sentence, a sentence cut by the next
+``$`` or longer than NMEA allows). Nothing raises.
+
+:class:`EpochAssembler` groups the sentences of one fix time into one fix.
+Time-bearing sentences (GGA, RMC, GLL, GST, ZDA) carry the epoch's UTC
+time of day; VTG and GSA carry none and belong to the epoch they arrive in.
+An epoch ends when a sentence with another time arrives, or when the
+sentence type that ended the two previous epochs arrives (the receiver's
+cycle, learnt, so a fix is published as soon as it is complete instead of
+one cycle late). Every field the receiver did not give is None:
+
+- ``fix``: GGA quality; without GGA, RMC/GLL mode (A 1, D 2, E 6, R 4,
+  F 5, N 0) or status (V 0); 0 when nothing says.
+- ``lat_deg``/``lon_deg``: GGA when its quality is not 0, else RMC or GLL
+  when their status is A. A sentence that says its position is invalid
+  has not given one.
+- ``alt_msl_m``, ``geoid_sep_m``, ``num_sats``: GGA. ``hdop``: GGA, else GSA.
+- ``speed_mps``, ``course_deg`` (true): RMC, else VTG.
+- ``pos_std_m``: GST [std lat, std lon, std alt] = [N, E, D] in metres.
+- ``t_utc_ns``: the epoch's time of day on the date from RMC or ZDA of the
+  same epoch, else the last date seen (rolled over at midnight), else None:
+  a time of day without a date is not a time.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+from pynmeagps import NMEAReader, VALCKSUM
+
+KNOT_MPS = 1852.0 / 3600.0
+MAX_SENTENCE = 120  # NMEA says 82 characters; receivers exceed it, nothing sane exceeds this
+USED = frozenset({"GGA", "RMC", "GLL", "VTG", "GSA", "GST", "ZDA"})
+TIMED = frozenset({"GGA", "RMC", "GLL", "GST", "ZDA"})
+MODE_FIX = {"A": 1, "D": 2, "E": 6, "R": 4, "F": 5, "N": 0, "M": 0, "S": 0}
+
+
+@dataclass(frozen=True)
+class Sentence:
+    """One valid sentence of a used type."""
+
+    talker: str
+    kind: str  # GGA, RMC, ...
+    msg: object  # pynmeagps NMEAMessage
+    t_rx_ns: int
+    size: int
+    index: int  # position in the stream of valid used sentences, 0, 1, ...
+
+    @property
+    def name(self) -> str:
+        return self.talker + self.kind
+
+
+def nmea_checksum(body: bytes) -> int:
+    value = 0
+    for byte in body:
+        value ^= byte
+    return value
+
+
+def _value(msg, name: str):
+    """A field of a pynmeagps message, None when empty or absent or not finite."""
+    value = getattr(msg, name, "")
+    if value == "" or value is None:
+        return None
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+# Fields pynmeagps turns into "" when it cannot read them, by position after the address.
+# A field that was sent but could not be read makes the sentence a parse error, not a nil.
+_STRICT = {"GGA": {"time": 0, "lat": 1, "lon": 3}, "RMC": {"time": 0, "lat": 2, "lon": 4, "date": 8},
+           "GLL": {"lat": 0, "lon": 2, "time": 4}, "GST": {"time": 0}, "ZDA": {"time": 0}}
+
+
+class NmeaParser:
+    """Byte stream -> checked, parsed sentences of the used types."""
+
+    def __init__(self, byte_ns: int = 0):
+        self.byte_ns = byte_ns
+        self.buf = bytearray()
+        self.bad: Counter[str] = Counter()
+        self.ignored: Counter[str] = Counter()
+        self.ok = 0
+        self._in_garbage = False
+        self._index = 0
+
+    def _garbage(self) -> None:
+        if not self._in_garbage:
+            self.bad["framing"] += 1
+            self._in_garbage = True
+
+    def feed(self, data: bytes, t_rx_ns: int = 0, final: bool = False) -> list[Sentence]:
+        self.buf += data
+        b = self.buf
+        out: list[Sentence] = []
+        p = 0
+        while True:
+            start = b.find(b"$", p)
+            if start < 0:
+                if b[p:].strip(b"\r\n \t\x00"):
+                    self._garbage()
+                p = len(b)
+                break
+            if b[p:start].strip(b"\r\n \t\x00"):
+                self._garbage()
+            p = start
+            end = b.find(b"\n", p)
+            nxt = b.find(b"$", p + 1, end if end >= 0 else len(b))
+            if nxt >= 0:
+                self._garbage()
+                p = nxt
+                continue
+            if end < 0:
+                if len(b) - p > MAX_SENTENCE:
+                    self._garbage()
+                    p += 1
+                    continue
+                if final and b[p:].strip():
+                    line = bytes(b[p:]).rstrip(b"\r\n")
+                    self._line(line, t_rx_ns, len(line), out)
+                    p = len(b)
+                break
+            line = bytes(b[p:end]).rstrip(b"\r")
+            if len(line) > MAX_SENTENCE:
+                self._garbage()
+            else:
+                self._line(line, t_rx_ns - (len(b) - end - 1) * self.byte_ns, end + 1 - p, out)
+            p = end + 1
+        del b[:p]
+        return out
+
+    @staticmethod
+    def _lost_field(kind: str, body: bytes, msg) -> bool:
+        raw = body.split(b",")[1:]
+        for name, pos in _STRICT.get(kind, {}).items():
+            if pos < len(raw) and raw[pos].strip() and getattr(msg, name, "") == "":
+                return True
+        return False
+
+    def _line(self, line: bytes, t_rx_ns: int, size: int, out: list[Sentence]) -> None:
+        self._in_garbage = False
+        star = line.rfind(b"*")
+        if star < 0:
+            self.bad["no_checksum"] += 1
+            return
+        body, cc = line[1:star], line[star + 1:].strip()
+        try:
+            good = len(cc) == 2 and int(cc, 16) == nmea_checksum(body)
+        except ValueError:
+            good = False
+        if not good:
+            self.bad["checksum"] += 1
+            return
+        address = body.split(b",", 1)[0]
+        if address[:1] == b"P" or len(address) != 5:
+            self.ignored[address.decode(errors="replace")[:8]] += 1
+            return
+        kind = address[2:].decode(errors="replace")
+        if kind not in USED:
+            self.ignored[kind] += 1
+            return
+        try:
+            msg = NMEAReader.parse(line + b"\r\n", validate=VALCKSUM)
+        except Exception:  # pynmeagps raises several error types (and builtins) on malformed fields
+            msg = None
+        if msg is None or getattr(msg, "msgID", None) != kind or self._lost_field(kind, body, msg):
+            self.bad["parse"] += 1
+            return
+        self.ok += 1
+        out.append(Sentence(address[:2].decode(), kind, msg, t_rx_ns, size, self._index))
+        self._index += 1
+
+
+@dataclass
+class Epoch:
+    """The sentences of one fix time, as they arrive."""
+
+    tod: dt.time | None = None
+    sentences: list[Sentence] = field(default_factory=list)
+
+    def kinds(self) -> set[str]:
+        return {s.kind for s in self.sentences}
+
+    def first(self, kind: str) -> Sentence | None:
+        for s in self.sentences:
+            if s.kind == kind:
+                return s
+        return None
+
+
+@dataclass(frozen=True)
+class Fix:
+    """An assembled fix: GpsFix fields (without bus header and times) plus provenance."""
+
+    fields: dict
+    tod: dt.time | None
+    date: dt.date | None
+    t_utc_ns: int | None
+    t_rx_first_ns: int
+    tx_first_ns: int
+    t_rx_last_ns: int
+    indices: tuple[int, ...]
+
+
+def _tod_of(s: Sentence) -> dt.time | None:
+    value = _value(s.msg, "time")
+    return value if isinstance(value, dt.time) else None
+
+
+class EpochAssembler:
+    """Sentences -> fixes, one per epoch (see the module doc)."""
+
+    def __init__(self, byte_ns: int = 0):
+        self.byte_ns = byte_ns
+        self.epoch = Epoch()
+        self.last_date: dt.date | None = None
+        self.last_tod: dt.time | None = None
+        self._ends: list[str] = []  # last kind of the epochs closed by a time change
+        self.range_errors = 0
+
+    @property
+    def end_kind(self) -> str | None:
+        return self._ends[-1] if len(self._ends) >= 2 and self._ends[-1] == self._ends[-2] else None
+
+    def push(self, s: Sentence) -> list[Fix]:
+        out: list[Fix] = []
+        tod = _tod_of(s) if s.kind in TIMED else None
+        ep = self.epoch
+        if ep.sentences:
+            new_time = tod is not None and ep.tod is not None and tod != ep.tod
+            repeated = s.kind in TIMED and s.kind in ep.kinds()
+            if new_time or repeated:
+                if new_time:
+                    self._ends = (self._ends + [ep.sentences[-1].kind])[-2:]
+                out.extend(self._close())
+        ep = self.epoch
+        if tod is not None and ep.tod is None:
+            ep.tod = tod
+        ep.sentences.append(s)
+        if s.kind == self.end_kind:
+            out.extend(self._close())
+        return out
+
+    def flush(self) -> list[Fix]:
+        """Close the open epoch (end of stream, or the receiver went quiet)."""
+        return self._close()
+
+    def _close(self) -> list[Fix]:
+        ep, self.epoch = self.epoch, Epoch()
+        if not ep.sentences:
+            return []
+        return [self._build(ep)]
+
+    def _date_of(self, ep: Epoch) -> dt.date | None:
+        rmc, zda = ep.first("RMC"), ep.first("ZDA")
+        date = None
+        if rmc is not None and isinstance(_value(rmc.msg, "date"), dt.date):
+            date = rmc.msg.date
+        elif zda is not None:
+            try:
+                date = dt.date(int(zda.msg.year), int(zda.msg.month), int(zda.msg.day))
+            except (TypeError, ValueError, AttributeError):
+                date = None
+        if date is None and self.last_date is not None and ep.tod is not None:
+            date = self.last_date
+            if self.last_tod is not None and _seconds(ep.tod) < _seconds(self.last_tod) - 43200:
+                date = date + dt.timedelta(days=1)  # midnight passed since the last dated epoch
+        if date is not None and ep.tod is not None:
+            self.last_date, self.last_tod = date, ep.tod
+        return date
+
+    def _build(self, ep: Epoch) -> Fix:
+        gga, rmc, gll = ep.first("GGA"), ep.first("RMC"), ep.first("GLL")
+        vtg, gsa, gst = ep.first("VTG"), ep.first("GSA"), ep.first("GST")
+        f: dict = dict(fix=0, lat_deg=None, lon_deg=None, alt_msl_m=None, geoid_sep_m=None, num_sats=None,
+                       hdop=None, speed_mps=None, course_deg=None, pos_std_m=None)
+        quality = _value(gga.msg, "quality") if gga else None
+        if quality is not None:
+            f["fix"] = int(quality) if 0 <= int(quality) <= 9 else 0
+        else:
+            for s in (rmc, gll):
+                if s is None:
+                    continue
+                mode = _value(s.msg, "posMode")
+                if _value(s.msg, "status") == "V":
+                    f["fix"] = 0
+                elif mode in MODE_FIX:
+                    f["fix"] = MODE_FIX[mode]
+                elif _value(s.msg, "status") == "A":
+                    f["fix"] = 1
+                break
+        for s, valid in ((gga, bool(quality)), (rmc, rmc is not None and _value(rmc.msg, "status") == "A"),
+                         (gll, gll is not None and _value(gll.msg, "status") == "A")):
+            if s is None or not valid:
+                continue
+            lat, lon = _value(s.msg, "lat"), _value(s.msg, "lon")
+            if isinstance(lat, float) and isinstance(lon, float):
+                if abs(lat) <= 90.0 and abs(lon) <= 180.0:
+                    f["lat_deg"], f["lon_deg"] = lat, lon
+                else:
+                    self.range_errors += 1
+                break
+        if gga is not None:
+            f["alt_msl_m"] = _float(_value(gga.msg, "alt"))
+            f["geoid_sep_m"] = _float(_value(gga.msg, "sep"))
+            sats = _value(gga.msg, "numSV")
+            f["num_sats"] = int(sats) if isinstance(sats, int) and sats >= 0 else None
+            f["hdop"] = _float(_value(gga.msg, "HDOP"))
+        if f["hdop"] is None and gsa is not None:
+            f["hdop"] = _float(_value(gsa.msg, "HDOP"))
+        if rmc is not None and _float(_value(rmc.msg, "spd")) is not None:
+            f["speed_mps"] = _float(_value(rmc.msg, "spd")) * KNOT_MPS
+        elif vtg is not None:
+            kmh, kn = _float(_value(vtg.msg, "sogk")), _float(_value(vtg.msg, "sogn"))
+            f["speed_mps"] = kmh / 3.6 if kmh is not None else (kn * KNOT_MPS if kn is not None else None)
+        course = _float(_value(rmc.msg, "cog")) if rmc is not None else None
+        if course is None and vtg is not None:
+            course = _float(_value(vtg.msg, "cogt"))
+        f["course_deg"] = course
+        if gst is not None:
+            std = [_float(_value(gst.msg, n)) for n in ("stdLat", "stdLong", "stdAlt")]
+            f["pos_std_m"] = std if all(v is not None and v >= 0 for v in std) else None
+        if f["speed_mps"] is not None and f["speed_mps"] < 0:
+            f["speed_mps"] = None
+        seen: list[str] = []
+        for s in ep.sentences:
+            if s.name not in seen:
+                seen.append(s.name)
+        f["sentences"] = seen
+        date = self._date_of(ep)
+        t_utc_ns = None
+        if date is not None and ep.tod is not None:
+            stamp = dt.datetime.combine(date, ep.tod.replace(tzinfo=None), tzinfo=dt.timezone.utc)
+            t_utc_ns = int(stamp.timestamp()) * 1_000_000_000 + ep.tod.microsecond * 1000
+        first = ep.sentences[0]
+        return Fix(f, ep.tod, date, t_utc_ns, first.t_rx_ns, first.size * self.byte_ns, ep.sentences[-1].t_rx_ns,
+                   tuple(s.index for s in ep.sentences))
+
+
+def _seconds(t: dt.time) -> float:
+    return t.hour * 3600 + t.minute * 60 + t.second + t.microsecond * 1e-6
+
+
+def _float(value) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+class NmeaDecoder:
+    """Bytes -> fixes: :class:`NmeaParser` and :class:`EpochAssembler` together."""
+
+    def __init__(self, byte_ns: int = 0):
+        self.parser = NmeaParser(byte_ns)
+        self.assembler = EpochAssembler(byte_ns)
+
+    def feed(self, data: bytes, t_rx_ns: int = 0, final: bool = False) -> list[Fix]:
+        out: list[Fix] = []
+        for s in self.parser.feed(data, t_rx_ns, final=final):
+            out.extend(self.assembler.push(s))
+        if final:
+            out.extend(self.assembler.flush())
+        return out
+
+    def flush(self) -> list[Fix]:
+        return self.assembler.flush()

@@ -1,0 +1,125 @@
+"""``imu-reader``: SparkFun IMU 6DOF v4 on a serial port -> ``sensor/imu`` (ImuSample) and ``raw/imu``.
+
+Inputs: the device's byte stream (binary or ASCII frames). Outputs:
+``{prefix}/{unit}/sensor/imu`` (ImuSample, SI, body frame x forward, y right,
+z down, ``t_ns`` from the counter clock model), ``{prefix}/{unit}/raw/imu``
+(RawChunk, the bytes as read), ``health/imu-reader`` (frames_ok, frames_bad
+and frames_bad_<reason>, bytes, reconnects, dropped, duplicates,
+clock_resets; rates_hz: frames_ok and sample_rate_hz, the device's measured
+rate) and the liveliness token ``alive/imu-reader``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, replace
+
+from bus_schema import keys
+from bus_schema.messages import ImuSample
+from services.common import ConfigError, add_bus_arguments, bus_config_from_args, cli
+from services.common.bus import BusConfig
+from services.common.reader import PortConfig, ReaderService, byte_time_ns, check_port, read_loop
+
+from .calibration import CHANNELS, Calibration, CalibrationError
+from .clock import CounterClock
+from .parser import ImuFrame, make_parser
+
+NAME = "imu-reader"
+GROUPS = ("mag", "accel", "gyro")
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    bus: BusConfig
+    port: PortConfig
+    fmt: str
+    calibration: Calibration
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog=NAME, description=__doc__.splitlines()[0])
+    parser.add_argument("--port", required=True, metavar="URL",
+                        help="serial port, anything serial_for_url accepts (/dev/ttyUSB0, /dev/pts/N, socket://h:p)")
+    parser.add_argument("--baud", type=int, default=115200, help="line rate (default 115200)")
+    parser.add_argument("--format", choices=("binary", "ascii"), default="binary", help="frame format (default binary)")
+    parser.add_argument("--calibration", metavar="FILE.json",
+                        help="calibration file (zero levels, accel range, axis mapping, active channels); "
+                             "default: the thesis's values")
+    parser.add_argument("--channels", metavar="GROUPS",
+                        help="active channel groups, comma-separated from mag,accel,gyro "
+                             "(overrides the calibration's 'active'; accel and gyro are required)")
+    parser.add_argument("--no-raw", action="store_true", help="do not publish raw/imu")
+    add_bus_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def config_from_args(args: argparse.Namespace) -> ImuConfig:
+    bus = bus_config_from_args(args)
+    check_port(args.port, args.baud)
+    try:
+        cal = Calibration.load(args.calibration) if args.calibration else Calibration()
+        if args.channels:
+            groups = [g.strip() for g in args.channels.split(",") if g.strip()]
+            unknown = [g for g in groups if g not in GROUPS]
+            if unknown:
+                raise ConfigError(f"--channels: unknown group(s) {unknown} (known: {list(GROUPS)})")
+            cal = replace(cal, active=tuple(c for c in CHANNELS if c.split("_")[0] in groups))
+    except CalibrationError as exc:
+        raise ConfigError(str(exc)) from None
+    if not (cal.has("accel") and cal.has("gyro")):
+        raise ConfigError("accel and gyro channels must be active (ImuSample carries both)")
+    return ImuConfig(bus, PortConfig(args.port, args.baud, "imu", raw=not args.no_raw), args.format, cal)
+
+
+class ImuConverter:
+    """Frame counts (active channels, frame order) -> ImuSample fields."""
+
+    def __init__(self, cal: Calibration):
+        self.cal = cal
+        self.index = {name: i for i, name in enumerate(cal.active)}
+
+    def _group(self, values, group: str):
+        return [values[self.index[f"{group}_{a}"]] for a in "xyz"]
+
+    def fields(self, frame: ImuFrame) -> dict:
+        v = frame.values
+        mag = self.cal.mag_ut(self._group(v, "mag")).tolist() if self.cal.has("mag") else None
+        return dict(count=frame.count, accel_mps2=self.cal.accel_mps2(self._group(v, "accel")).tolist(),
+                    gyro_radps=self.cal.gyro_radps(self._group(v, "gyro")).tolist(), mag_ut=mag,
+                    raw=list(v), temp_c=None)
+
+
+def run(config: ImuConfig) -> int:
+    clock = CounterClock()
+    parser = make_parser(config.fmt, len(config.calibration.active), byte_time_ns(config.port.baud))
+    convert = ImuConverter(config.calibration)
+    byte_ns = byte_time_ns(config.port.baud)
+    with ReaderService(NAME, config.bus, rates=("frames_ok",),
+                       extra_rates=lambda: {"sample_rate_hz": clock.rate_hz}) as svc:
+        pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "imu"), ImuSample)
+        reported = dict(parser.bad)
+
+        def on_data(data: bytes, t_rx_ns: int) -> None:
+            for frame in parser.feed(data, t_rx_ns):
+                stamp = clock.update(frame.count, frame.t_rx_ns, frame.size * byte_ns)
+                if stamp is None:
+                    continue
+                pub.put(t_ns=stamp.t_ns, t_rx_ns=frame.t_rx_ns, **convert.fields(frame))
+                svc.counters.inc("frames_ok")
+            for reason, n in parser.bad.items():
+                new = n - reported.get(reason, 0)
+                if new:
+                    svc.counters.inc("frames_bad", new)
+                    svc.counters.inc(f"frames_bad_{reason}", new)
+                    reported[reason] = n
+            svc.counters.set("dropped", clock.dropped)
+            svc.counters.set("duplicates", clock.duplicates)
+            svc.counters.set("clock_resets", clock.resets)
+
+        read_loop(svc, config.port, on_data)
+    return 0
+
+
+@cli
+def main(argv: list[str] | None = None) -> int:
+    return run(config_from_args(parse_args(argv)))

@@ -1,0 +1,376 @@
+"""The three readers as real processes: real pseudo-terminals (pyserial opens them), a real router.
+
+The test writes device bytes into the pty master and collects what the
+reader publishes through a Zenoh session of its own connected to the
+router.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import threading
+import time
+import tty
+from pathlib import Path
+
+import pytest
+
+from bus_schema import codec, keys
+from bus_schema.messages import CompassSample, GpsFix, Health, ImuSample, RawChunk
+from services.common.bus import BusConfig, open_session
+from services.compass_reader.parser import encode as encode_compass
+from services.gps_reader.corpus import receiver_lines
+from services.imu_reader.calibration import Calibration
+from services.imu_reader.parser import encode_ascii, encode_binary
+from support import SHARED, wait_for
+
+GPSD_DIR = SHARED / "data" / "gpsd"
+
+
+class Pty:
+    """A pseudo-terminal: the test writes to the master; a reader opens ``path`` (the slave)."""
+
+    def __init__(self):
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)  # what pyserial will set anyway; no line discipline in between
+        self.path = os.ttyname(self.slave)
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            n = os.write(self.master, view)
+            view = view[n:]
+
+    def close(self) -> None:
+        for fd in (self.master, self.slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+class Bus:
+    """A Zenoh session of the test's own, collecting everything a unit publishes."""
+
+    def __init__(self, endpoint: str, prefix: str = "d2s2", unit: str = "unit1"):
+        self.session = open_session(BusConfig(connect=(endpoint,), prefix=prefix, unit=unit))
+        self.lock = threading.Lock()
+        self.items: list[tuple[str, object]] = []
+        self.sub = self.session.declare_subscriber(keys.unit_all(prefix, unit), self._on)
+
+    def _on(self, sample) -> None:
+        key = str(sample.key_expr)
+        cls = keys.message_type(key)
+        if cls is None:
+            return
+        msg = codec.decode(cls, sample.payload.to_bytes())
+        with self.lock:
+            self.items.append((key, msg))
+
+    def of(self, cls) -> list:
+        with self.lock:
+            return [m for _, m in self.items if isinstance(m, cls)]
+
+    def health(self, service: str) -> Health | None:
+        found = [h for h in self.of(Health) if h.service == service]
+        return found[-1] if found else None
+
+    def wait_health(self, service: str, predicate, timeout: float = 15.0) -> Health:
+        def check():
+            h = self.health(service)
+            return h if h is not None and predicate(h) else None
+        return wait_for(check, timeout, what=f"health of {service}")
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+@pytest.fixture
+def bus(router):
+    b = Bus(router)
+    yield b
+    b.close()
+
+
+@pytest.fixture
+def pty():
+    p = Pty()
+    yield p
+    p.close()
+
+
+def paced(pty: Pty, frames: list[bytes], rate_hz: float = 100.0) -> None:
+    """Write frames at the device's rate, as a real IMU would (the clock model measures it)."""
+    start = time.monotonic()
+    for i, frame in enumerate(frames):
+        delay = start + i / rate_hz - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        pty.write(frame)
+
+
+def _reader(procs, module: str, *args: str, router: str):
+    return procs.module(module, *args, "--connect", router)
+
+
+def _counts(cal: Calibration, i: int) -> list[int]:
+    """Deterministic channel counts that include bytes equal to 'A' (0x41) and 'Z' (0x5A)."""
+    base = [0x41, 0x15A, 0x241, 0x35A, 512, 1023, 0, 0x141 + (i % 7), 600 + (i % 50)]
+    return [base[k] for k, name in enumerate(("mag_x", "mag_y", "mag_z", "accel_x", "accel_y", "accel_z",
+                                               "gyro_x", "gyro_y", "gyro_z")) if name in cal.active]
+
+
+@pytest.mark.parametrize("fmt", ["binary", "ascii"])
+def test_imu_reader_publishes_converted_samples(procs, router, bus, pty, fmt):
+    cal = Calibration()
+    reader = _reader(procs, "services.imu_reader", "--port", pty.path, "--format", fmt, router=router)
+    bus.wait_health("imu-reader", lambda h: h.status == "ok")
+    encode = encode_binary if fmt == "binary" else encode_ascii
+    frames = [encode(65530 + i, _counts(cal, i)) for i in range(40) if i != 20]  # one dropped, wraps at 65536
+    pieces = [b"\x00garbageZA" + frames[0]] + frames[1:10] + [b"AZ\xff" + frames[10]] + frames[11:]
+    stream = b"".join(pieces)
+    paced(pty, pieces)
+    wait_for(lambda: len(bus.of(ImuSample)) >= 39, 10, what="39 IMU samples")
+    samples = bus.of(ImuSample)
+    assert [s.count for s in samples] == [(65530 + i) % 65536 for i in range(40) if i != 20]
+    for s in samples:
+        i = (s.count - 65530) % 65536
+        counts = _counts(cal, i)
+        assert s.raw == counts
+        assert s.accel_mps2 == pytest.approx(cal.accel_mps2(counts[3:6]).tolist())
+        assert s.gyro_radps == pytest.approx(cal.gyro_radps(counts[6:9]).tolist())
+        assert s.mag_ut == pytest.approx(cal.mag_ut(counts[0:3]).tolist())
+        assert s.temp_c is None
+        assert s.t_ns <= s.t_rx_ns
+    raw = b"".join(c.data for c in bus.of(RawChunk) if c.device == "imu")
+    assert raw == stream
+    health = bus.wait_health("imu-reader", lambda h: h.counters.get("frames_ok", 0) >= 39)
+    assert health.counters["dropped"] == 1
+    assert health.counters["frames_bad"] >= 1
+    assert health.counters["bytes"] == len(stream)
+    reader.signal(15)
+    assert reader.wait(10) == 0
+
+
+def test_imu_reader_with_channels_disabled(procs, router, bus, pty, tmp_path):
+    cal_file = tmp_path / "cal.json"
+    cal_file.write_text(json.dumps({"active": ["accel_x", "accel_y", "accel_z", "gyro_x", "gyro_y", "gyro_z"],
+                                    "accel_range_g": 6}))
+    cal = Calibration.load(cal_file)
+    reader = _reader(procs, "services.imu_reader", "--port", pty.path, "--calibration", str(cal_file),
+                     "--no-raw", router=router)
+    bus.wait_health("imu-reader", lambda h: h.status == "ok")
+    pty.write(b"".join(encode_binary(i, [0x5A, 0x41, 800, 510, 520, 530]) for i in range(20)))
+    wait_for(lambda: len(bus.of(ImuSample)) >= 20, 10, what="20 IMU samples")
+    s = bus.of(ImuSample)[5]
+    assert s.mag_ut is None and s.raw == [0x5A, 0x41, 800, 510, 520, 530]
+    assert s.accel_mps2 == pytest.approx(cal.accel_mps2([0x5A, 0x41, 800]).tolist())
+    assert not bus.of(RawChunk)
+    reader.signal(2)
+    assert reader.wait(10) == 0
+
+
+def test_compass_reader(procs, router, bus, pty):
+    reader = _reader(procs, "services.compass_reader", "--port", pty.path, router=router)
+    bus.wait_health("compass-reader", lambda h: h.status == "ok")
+    example = b"$C212.4P2.5R-14.0T28.4Mx107977.90My-79422.00Mz173.27Ax0.045Ay-0.245Az0.977*3A\r\n"
+    partial = encode_compass({"heading": 10.0, "roll": 1.5})
+    bad = example.replace(b"*3A", b"*3B")
+    pty.write(example + b"$C1*zz\r\n" + partial + bad + b"$C10.0P1.0" + example)
+    wait_for(lambda: len(bus.of(CompassSample)) >= 3, 10, what="3 compass samples")
+    first, second, third = bus.of(CompassSample)
+    assert first.heading_deg == 212.4 and first.pitch_deg == 2.5 and first.roll_deg == -14.0
+    assert first.temp_c == 28.4 and first.true_north is False
+    assert first.accel_mps2 == pytest.approx([0.045 * 9.80665, 0.245 * 9.80665, -0.977 * 9.80665])
+    assert first.mag_ut == pytest.approx([10797.79, 7942.2, -17.327])
+    # 79 bytes at 19200 baud, 10 bits per byte
+    assert first.t_rx_ns - first.t_ns == 79 * round(10e9 / 19200)
+    assert second.heading_deg == 10.0 and second.roll_deg == 1.5
+    assert second.pitch_deg is None and second.mag_ut is None and second.accel_mps2 is None
+    health = bus.wait_health("compass-reader", lambda h: h.counters.get("frames_ok", 0) >= 3)
+    assert health.counters["frames_bad_checksum"] == 2
+    assert health.counters["frames_bad_framing"] == 1
+    reader.stop()
+    assert reader.popen.returncode == 0
+
+
+def test_gps_reader_through_pty_agrees_with_gpsd(procs, router, bus, pty):
+    """A real capture through a pty into a real gps-reader; fixes agree with gpsd's TPVs."""
+    log = GPSD_DIR / "mt3339.log"
+    reader = _reader(procs, "services.gps_reader", "--port", pty.path, router=router)
+    bus.wait_health("gps-reader", lambda h: h.status == "ok")
+    lines = receiver_lines(log)
+    pty.write(b"".join(lines))
+    expected = [json.loads(l) for l in Path(str(log) + ".chk").read_text().splitlines() if l.startswith("{")]
+    tpv = [r for r in expected if r.get("class") == "TPV" and r.get("mode", 0) >= 2]
+    wait_for(lambda: len(bus.of(GpsFix)) >= 30, 15, what="30 fixes")
+    fixes = bus.of(GpsFix)
+    for r in tpv:
+        assert any(abs(f.lat_deg - r["lat"]) <= 1e-6 and abs(f.lon_deg - r["lon"]) <= 1e-6 for f in fixes)
+    first = fixes[0]
+    assert first.fix == 2 and first.num_sats == 10 and first.hdop == 0.98 and first.alt_msl_m == 1127.7
+    assert first.geoid_sep_m == -19.6 and first.pos_std_m is None
+    assert first.speed_mps == pytest.approx(0.03 * 1852 / 3600) and first.course_deg == 225.97
+    assert first.t_utc_ns == 1428956800 * 10**9 and first.sentences == ["GPGGA", "GPGSA", "GPRMC", "GPZDA"]
+    reader.stop()
+    assert reader.popen.returncode == 0
+
+
+def test_gps_reader_counts_bad_sentences(procs, router, bus, pty):
+    reader = _reader(procs, "services.gps_reader", "--port", pty.path, "--baud", "9600", router=router)
+    bus.wait_health("gps-reader", lambda h: h.status == "ok")
+    good = b"$GPGGA,202640.000,4404.1306,N,12118.8515,W,2,10,0.98,1127.7,M,-19.6,M,0000,0000*6C\r\n"
+    pty.write(b"$GPGGA,202639.000,4404.1306,N,12118.8515,W,2,10,0.98,1127.7,M,-19.6,M,0000,0000\r\n"
+              + good.replace(b"*6C", b"*6D") + b"$GPGGA,12a519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*"
+              + b"%02X" % _xor(b"GPGGA,12a519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,") + b"\r\n"
+              + good)
+    wait_for(lambda: bus.of(GpsFix), 10, what="a fix")  # published after 1.5 s without sentences
+    fix, = bus.of(GpsFix)
+    assert fix.lat_deg == pytest.approx(44.0688433333) and fix.t_utc_ns is None  # no date was ever sent
+    assert fix.speed_mps is None and fix.course_deg is None and fix.pos_std_m is None
+    health = bus.wait_health("gps-reader", lambda h: h.counters.get("frames_bad", 0) >= 3)
+    assert health.counters["frames_bad_no_checksum"] == 1
+    assert health.counters["frames_bad_checksum"] == 1
+    assert health.counters["frames_bad_parse"] == 1
+    reader.stop()
+
+
+def _xor(body: bytes) -> int:
+    value = 0
+    for b in body:
+        value ^= b
+    return value
+
+
+class FakeGpsd:
+    """A small TCP server speaking gpsd's JSON: waits for ?WATCH, then sends a capture's .chk reports."""
+
+    def __init__(self, lines: list[str]):
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.lines = lines
+        self.watch = threading.Event()
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        self.sock.settimeout(20)
+        try:
+            conn, _ = self.sock.accept()
+        except OSError:
+            return
+        with conn:
+            conn.sendall(b'{"class":"VERSION","release":"3.20","proto_major":3,"proto_minor":14}\n')
+            conn.settimeout(20)
+            data = b""
+            while b"?WATCH" not in data:
+                chunk = conn.recv(1024)
+                if not chunk:
+                    return
+                data += chunk
+            self.watch.set()
+            conn.sendall(b"not json\n")
+            for line in self.lines:
+                conn.sendall(line.encode() + b"\n")
+            time.sleep(5)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_gps_reader_gpsd_mode(procs, router, bus):
+    chk = GPSD_DIR / "haicom-305N.log.chk"
+    reports = [l for l in chk.read_text().splitlines() if l.startswith("{")]
+    server = FakeGpsd(reports)
+    try:
+        reader = _reader(procs, "services.gps_reader", "--gpsd", f"127.0.0.1:{server.port}", router=router)
+        tpv = [json.loads(l) for l in reports if '"TPV"' in l]
+        wait_for(lambda: len(bus.of(GpsFix)) >= len(tpv), 15, what="one fix per TPV")
+        assert server.watch.is_set()
+        fixes = bus.of(GpsFix)
+        for r, f in zip(tpv, fixes):
+            if r.get("mode", 0) >= 2:
+                assert f.fix >= 1 and abs(f.lat_deg - r["lat"]) <= 1e-6 and abs(f.lon_deg - r["lon"]) <= 1e-6
+            else:
+                assert f.fix == 0 and f.lat_deg is None and f.lon_deg is None
+        assert not bus.of(RawChunk)
+        health = bus.wait_health("gps-reader", lambda h: h.counters.get("fixes", 0) >= len(tpv))
+        assert health.counters["frames_bad_parse"] == 1
+        reader.stop()
+        assert reader.popen.returncode == 0
+    finally:
+        server.close()
+
+
+def test_missing_port_keeps_retrying_then_reads(procs, router, bus, tmp_path):
+    """A port that does not exist at start is not a configuration error: degraded, then it appears."""
+    link = tmp_path / "ttyCOMPASS"
+    reader = _reader(procs, "services.compass_reader", "--port", str(link), router=router)
+    h = bus.wait_health("compass-reader", lambda h: h.counters.get("open_failures", 0) >= 2)
+    assert h.status == "degraded"
+    dev = Pty()
+    try:
+        os.symlink(dev.path, link)
+        bus.wait_health("compass-reader", lambda h: h.status == "ok")
+        dev.write(encode_compass({"heading": 1.0}))
+        wait_for(lambda: bus.of(CompassSample), 10, what="a compass sample")
+        assert bus.health("compass-reader").counters.get("reconnects", 0) == 0
+    finally:
+        reader.stop()
+        dev.close()
+
+
+def test_pty_closed_and_reopened_reconnects_once_and_loses_nothing(procs, router, bus, tmp_path):
+    link = tmp_path / "ttyIMU"
+    first = Pty()
+    os.symlink(first.path, link)
+    reader = _reader(procs, "services.imu_reader", "--port", str(link), router=router)
+    cal = Calibration()
+    try:
+        bus.wait_health("imu-reader", lambda h: h.status == "ok")
+        t_first = time.monotonic()
+        paced(pty=first, frames=[encode_binary(i, _counts(cal, i)) for i in range(50)])
+        wait_for(lambda: len(bus.of(ImuSample)) >= 50, 10, what="50 samples before the close")
+        first.close()  # the device disappears (cable pulled, Bluetooth dropped)
+        bus.wait_health("imu-reader", lambda h: h.status == "degraded")
+        time.sleep(2.0)
+        second = Pty()
+        tmp = tmp_path / "ttyIMU.new"
+        os.symlink(second.path, tmp)
+        os.replace(tmp, link)  # the device comes back, maybe under another /dev/pts number
+        try:
+            h = bus.wait_health("imu-reader", lambda h: h.status == "ok" and h.counters.get("reconnects", 0) >= 1)
+            # the device kept counting while it was away
+            resume = round((time.monotonic() - t_first) * 100.0)
+            paced(second, [encode_binary(i, _counts(cal, i)) for i in range(resume, resume + 100)])
+            wait_for(lambda: len(bus.of(ImuSample)) >= 150, 10, what="100 samples after the reopen")
+            time.sleep(0.3)
+            counts = [s.count for s in bus.of(ImuSample)]
+            assert counts == list(range(50)) + list(range(resume, resume + 100))
+            h = bus.wait_health("imu-reader", lambda h: h.counters.get("frames_ok", 0) >= 150)
+            assert h.counters["reconnects"] == 1
+            assert h.counters["dropped"] == resume - 50
+            assert h.counters.get("clock_resets", 0) == 0
+        finally:
+            second.close()
+    finally:
+        reader.stop()
+        first.close()
+
+
+@pytest.mark.parametrize("args", [
+    ["services.imu_reader", "--port", "nope://x"],
+    ["services.imu_reader", "--port", "/dev/null", "--baud", "-1"],
+    ["services.imu_reader", "--port", "/dev/null", "--channels", "mag"],
+    ["services.compass_reader", "--port", ""],
+    ["services.gps_reader", "--gpsd", "nohostport"],
+    ["services.gps_reader"],
+])
+def test_bad_configuration_exits_2_with_one_line(procs, args):
+    proc = procs.module(*args)
+    assert proc.wait(20) == 2
+    lines = [l for l in proc.stderr_lines if l.strip()]
+    assert lines and "error" in lines[-1]
