@@ -40,15 +40,19 @@ class Aid:
 
 @dataclass
 class GpsPosition(Aid):
-    """GPS position in local NED: ``z = r_hat(t_fix) - r_gps``.
+    """GPS position in local NED: ``z = r_hat(t_fix) + b_hat - r_gps``.
 
-    ``sigma_ned_m`` comes from GST when the receiver gives it, else from HDOP
-    times the user-equivalent range error and the fix quality.
+    ``b_hat`` is the estimated time-correlated GPS error (state block ``gps``).
+    The receiver's one-sigma (``sigma_ned_m``, from GST when given, else from
+    HDOP times the user-equivalent range error and the fix quality) is split
+    into that correlated part (``correlated_fraction`` of the variance) and
+    white noise (the rest, ``R``).
     """
 
     uere_m: float = 3.0
     vertical_factor: float = 1.8
     min_sigma_m: float = 0.5
+    correlated_fraction: float = 0.85
 
     QUALITY = {1: 1.0, 2: 0.6, 3: 1.0, 4: 0.05, 5: 0.3, 6: 6.0}
 
@@ -62,10 +66,12 @@ class GpsPosition(Aid):
         return np.array([s_h, s_h, s_h * self.vertical_factor])
 
     def matrices(self, dpos_ned_m: np.ndarray, sigma_ned_m: np.ndarray):
-        """``dpos_ned_m``: predicted minus GPS position, NED, m (3,)."""
+        """``dpos_ned_m``: predicted (with the bias) minus GPS position, NED, m (3,)."""
         H = np.zeros((3, S.N))
         H[:, S.pos] = np.eye(3)
-        return np.asarray(dpos_ned_m, float), H, np.diag(sigma_ned_m ** 2)
+        H[:, S.gps] = np.eye(3)
+        white = (1.0 - self.correlated_fraction) * sigma_ned_m ** 2
+        return np.asarray(dpos_ned_m, float), H, np.diag(white)
 
 
 @dataclass

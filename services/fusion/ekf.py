@@ -12,6 +12,7 @@ Continuous error model (estimate minus truth, ``C = C_nb``)::
     d(att)/dt = -omega_in_n x att + C bg
     d(ba)/dt  = -ba / tau_a + w_ba      d(bg)/dt = -bg / tau_g + w_bg
     d(step)/dt = w_step
+    d(gps)/dt  = -gps / tau_gps + w_gps          (GPS bias, Gauss-Markov)
 
 Propagation uses ``Phi = I + F T + (F T)^2 / 2`` over an interval ``T`` of
 several IMU samples, with ``f_n`` the mean specific force over the interval.
@@ -71,7 +72,7 @@ class ErrorStateEKF:
     noise : dict
         ``accel_psd`` (m/s^2)^2/Hz, ``gyro_psd`` (rad/s)^2/Hz, ``ba_psd``,
         ``bg_psd`` (bias random walks), ``tau_ba_s``, ``tau_bg_s`` (bias
-        correlation times), ``step_psd`` m^2/s.
+        correlation times), ``step_psd`` m^2/s, ``tau_gps_s`` (GPS error correlation time).
     """
 
     def __init__(self, P0: np.ndarray, noise: dict):
@@ -90,6 +91,8 @@ class ErrorStateEKF:
         self._F[S.pos, S.vel] = np.eye(3)
         self._F[S.ba, S.ba] = -np.eye(3) / noise["tau_ba_s"]
         self._F[S.bg, S.bg] = -np.eye(3) / noise["tau_bg_s"]
+        self._F[S.gps, S.gps] = -np.eye(3) / noise["tau_gps_s"]
+        self.gps_sigma = np.array([3.0, 3.0, 5.0])   # current GPS bias sigma (from the receiver's reports)
 
     def propagate(self, T: float, f_n: np.ndarray, C_nb: np.ndarray, omega_in_n: np.ndarray,
                   coriolis_n: np.ndarray, extra_q: np.ndarray | None = None) -> None:
@@ -106,6 +109,7 @@ class ErrorStateEKF:
         Phi = self._I + FT + 0.5 * (FT @ FT)
         P = Phi @ self.P @ Phi.T
         q = self._qc * T
+        q[S.gps] = 2.0 * self.gps_sigma ** 2 / self.noise["tau_gps_s"] * T
         if extra_q is not None:
             q = q + extra_q * T
         P[np.diag_indices_from(P)] += q

@@ -64,6 +64,7 @@ class FusionConfig:
     sigma_step0_m: float = 0.15
     # aids
     gps_gate: float = 0.999
+    tau_gps_s: float = 60.0                       # correlation time of the GPS error
     gps_uere_m: float = 3.0
     gps_reacquire_n: int = 10                     # consecutive rejections before re-acquisition
     gps_reacquire_spread_m: float = 8.0           # max spread of those innovations
@@ -127,6 +128,8 @@ class FusionEngine:
         self.ins: Strapdown | None = None
         self.ekf: ErrorStateEKF | None = None
         self.step_len = cfg.step_len0_m
+        self.gps_bias = [0.0, 0.0, 0.0]       # estimated GPS error, NED, m
+        self._pos_from_gps = cfg.initial_position is None
         self.t_ns: int | None = None          # time of the INS state (last IMU sample)
         self._last_imu_t: int | None = None
         self._n_in_block = 0
@@ -276,7 +279,16 @@ class FusionEngine:
         P0[S.step] = cfg.sigma_step0_m ** 2
         self.ekf = ErrorStateEKF(P0, dict(accel_psd=cfg.accel_psd, gyro_psd=cfg.gyro_psd, ba_psd=cfg.ba_psd,
                                           bg_psd=cfg.bg_psd, tau_ba_s=cfg.tau_ba_s, tau_bg_s=cfg.tau_bg_s,
-                                          step_psd=cfg.step_psd))
+                                          step_psd=cfg.step_psd, tau_gps_s=cfg.tau_gps_s))
+        # the start position is a GPS fix: its error is the GPS bias (correlated), plus white noise
+        frac = self.aid_gps_pos.correlated_fraction
+        sig_b = np.array([sig_pos, sig_pos, 2.0 * sig_pos]) * math.sqrt(frac)
+        P = self.ekf.P
+        for i in range(3):
+            P[S.gps.start + i, S.gps.start + i] = sig_b[i] ** 2
+            if self._pos_from_gps:
+                P[S.pos.start + i, S.gps.start + i] = P[S.gps.start + i, S.pos.start + i] = -sig_b[i] ** 2
+        self.ekf.gps_sigma = sig_b
         self.t_ns = t
         self._h_ref, self._h_ref_t = h, t
         self._block_start_t = t
@@ -348,6 +360,9 @@ class FusionEngine:
             dx = res.dx
             self.ins.correct(dx[S.pos], dx[S.vel], dx[S.att], dx[S.ba], dx[S.bg])
             self.step_len -= float(dx[S.step.start])
+            gb = self.gps_bias
+            for i in range(3):
+                gb[i] -= float(dx[S.gps.start + i])
             self._last_fused[aid.name] = t_ns
         self.counters[f"aid_{aid.name}_{'fused' if res.fused else 'rejected' if res.rejected else 'skipped'}"] += 1
         self.outputs.append(("aid", aid.name, dict(
@@ -382,9 +397,11 @@ class FusionEngine:
         ins = self.ins
         dt_ex = (t - self.t_ns) * 1e-9         # measurement applied at its own time
         rn_h, re_h = ins.r_n + ins.h, ins.r_e + ins.h
-        d = np.array([(ins.lat - lat) * rn_h + ins.vn * dt_ex,
-                      (ins.lon - lon) * re_h * ins.cos_lat + ins.ve * dt_ex,
-                      -(ins.h - (h if h is not None else ins.h)) + ins.vd * dt_ex])
+        gb = self.gps_bias
+        d = np.array([(ins.lat - lat) * rn_h + ins.vn * dt_ex + gb[0],
+                      (ins.lon - lon) * re_h * ins.cos_lat + ins.ve * dt_ex + gb[1],
+                      -(ins.h - (h if h is not None else ins.h)) + ins.vd * dt_ex + gb[2]])
+        self.ekf.gps_sigma = sigma * math.sqrt(self.aid_gps_pos.correlated_fraction)
         z, H, R = self.aid_gps_pos.matrices(d, sigma)
         obs = [msg.lat_deg, msg.lon_deg, h if h is not None else ins.h]
         if h is None:

@@ -10,7 +10,10 @@ Error conventions (all "estimate minus truth"):
 - ``att``  (3) attitude error ``phi`` (NED, rad) with ``C_nb_hat = (I - [phi x]) C_nb``;
 - ``ba``   (3) accelerometer bias error, body, m/s^2;
 - ``bg``   (3) gyro bias error, body, rad/s;
-- ``step`` (1) step-length error, m (learnt while GPS is good, used by the step-speed aid).
+- ``step`` (1) step-length error, m (learnt while GPS is good, used by the step-speed aid);
+- ``gps``  (3) error of the estimated GPS position bias, NED, m: the receiver's error is
+  strongly time-correlated (multipath, atmosphere: first-order Gauss-Markov, tens of
+  seconds), so fusing fixes as white noise would make the filter over-confident.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ class StateLayout:
         ("ba", 3),
         ("bg", 3),
         ("step", 1),
+        ("gps", 3),
     )
 
     def __init__(self):

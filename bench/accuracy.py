@@ -1,0 +1,258 @@
+"""Accuracy benchmark: simulator scenarios x seeds through ``fusion offline``, against the truth.
+
+For every scenario (test1..test4 by default) and seed: write the simulator's
+batch file, run the offline engine (``--aiding full`` and ``--aiding ins``)
+into an MCAP, read the nav messages back and compare them with the truth:
+
+- ``gps_rms_m`` / ``gps_max_m``: horizontal error of the raw GPS fixes (fix > 0);
+- ``ins_rms_m`` / ``ins_max_m``, ``fused_rms_m`` / ``fused_max_m``: horizontal error of
+  nav/ins and nav/fused (every NavState after initialisation, truth interpolated);
+- ``outage_end``: for every GPS-absent window, the fused error at its end, in m and
+  as % of the distance walked during the window;
+- ``blunder_max_m``: max fused (and GPS) error inside the blunder windows;
+- ``in_2sigma``: fraction of (time, axis) with |error| <= 2 sigma on north and east
+  (0.954 for a consistent Gaussian filter); ``in_2drms``: fraction with
+  horizontal error <= 2 sqrt(sigma_N^2 + sigma_E^2);
+- ``median_sigma_h_m``: median of sqrt(sigma_N^2 + sigma_E^2) while GPS is good;
+- ``nees_rms``: RMS of error/sigma per axis N, E, D (1 for a consistent filter).
+
+Run ``python -m bench.accuracy`` (all, 5 seeds) or ``--seeds 1 --quick``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bus_schema import codec, keys
+from bus_schema.mcap import iter_records, read_metadata
+from bus_schema.messages import GpsFix, NavState, Truth
+
+OUT = Path(__file__).resolve().parent / "out"
+SCENARIOS = ("test1", "test2", "test3", "test4")
+
+
+def _truth(path):
+    rows = []
+    gps = []
+    for rec in iter_records(path):
+        k = keys.parse(rec.topic)
+        if k.kind == "truth":
+            m = codec.decode(Truth, rec.data)
+            rows.append((m.t_ns, m.lat_deg, m.lon_deg, m.h_m, m.dist_m, m.gps == "good", m.blunder))
+        elif k.kind == "sensor" and k.name == "gps":
+            m = codec.decode(GpsFix, rec.data)
+            if m.fix and m.lat_deg is not None:
+                gps.append((m.t_ns, m.lat_deg, m.lon_deg))
+    return np.array(rows, dtype=float), np.array(gps, dtype=float)
+
+
+def _nav(path, source):
+    rows = []
+    for rec in iter_records(path):
+        k = keys.parse(rec.topic)
+        if k.kind == "nav" and k.name == source:
+            m = codec.decode(NavState, rec.data)
+            if m.mode == "initializing" or m.lat_deg is None:
+                continue
+            rows.append((m.t_ns, m.lat_deg, m.lon_deg, m.h_m, *m.pos_std_ned_m))
+    return np.array(rows, dtype=float)
+
+
+def _interp_truth(truth, t):
+    out = [np.interp(t, truth[:, 0], truth[:, i]) for i in (1, 2, 3, 4)]
+    return out
+
+
+def _ne(lat, lon, lat0, lon0):
+    from services.fusion.earth import local_ne_m
+    return local_ne_m(lat, lon, lat0, lon0)
+
+
+def evaluate(batch: Path, out_dir: Path, declination: float | None = None) -> dict:
+    from services.fusion.engine import FusionConfig
+    from services.fusion.offline import run_offline, scenario_declination_deg
+
+    truth, gps = _truth(batch)
+    meta = read_metadata(batch).get("scenario", [{}])[0]
+    dec = scenario_declination_deg(batch) if declination is None else declination
+    lat0, lon0 = truth[0, 1], truth[0, 2]
+    res: dict = {"file": batch.name}
+    # GPS only
+    if len(gps):
+        tl, tn, _, _ = _interp_truth(truth, gps[:, 0])
+        n, e = _ne(gps[:, 1], gps[:, 2], lat0, lon0)
+        tn_n, tn_e = _ne(tl, tn, lat0, lon0)
+        eh = np.hypot(n - tn_n, e - tn_e)
+        res["gps_rms_m"], res["gps_max_m"] = float(np.sqrt(np.mean(eh ** 2))), float(eh.max())
+    else:
+        res["gps_rms_m"] = res["gps_max_m"] = None
+    timing = {}
+    for aiding in ("full", "ins"):
+        out = out_dir / f"{batch.stem}-{aiding}.mcap"
+        t0 = time.perf_counter()
+        r = run_offline(batch, out, FusionConfig(aiding=aiding, declination_deg=dec or 0.0))
+        timing[aiding] = (r.imu_samples, time.perf_counter() - t0)
+        nav = _nav(out, "fused" if aiding == "full" else "ins")
+        tl, tn, th, td = _interp_truth(truth, nav[:, 0])
+        n, e = _ne(nav[:, 1], nav[:, 2], lat0, lon0)
+        tn_n, tn_e = _ne(tl, tn, lat0, lon0)
+        en, ee, ed = n - tn_n, e - tn_e, -(nav[:, 3] - th)
+        eh = np.hypot(en, ee)
+        pre = "fused" if aiding == "full" else "ins"
+        res[f"{pre}_rms_m"], res[f"{pre}_max_m"] = float(np.sqrt(np.mean(eh ** 2))), float(eh.max())
+        sn, se, sd = nav[:, 4], nav[:, 5], nav[:, 6]
+        res[f"{pre}_in_2sigma"] = float(np.mean(np.concatenate([np.abs(en) <= 2 * sn, np.abs(ee) <= 2 * se])))
+        res[f"{pre}_in_2drms"] = float(np.mean(eh <= 2 * np.hypot(sn, se)))
+        res[f"{pre}_nees_rms"] = [float(np.sqrt(np.mean((x / s) ** 2))) for x, s in ((en, sn), (ee, se), (ed, sd))]
+        good = np.interp(nav[:, 0], truth[:, 0], truth[:, 5]) > 0.5
+        res[f"{pre}_median_sigma_h_good_m"] = float(np.median(np.hypot(sn, se)[good])) if good.any() else None
+        # outages and blunders
+        if aiding == "full":
+            outages = []
+            for w in json.loads(meta.get("gps_windows", "[]")):
+                if w["condition"] != "absent":
+                    continue
+                a, b = w["start_ns"], w["end_ns"]
+                idx = np.flatnonzero((nav[:, 0] >= a) & (nav[:, 0] <= b))
+                if len(idx) < 10:
+                    continue
+                j = idx[-1]
+                walked = float(np.interp(b, truth[:, 0], truth[:, 4]) - np.interp(a, truth[:, 0], truth[:, 4]))
+                outages.append({"start_s": (a - truth[0, 0]) / 1e9, "duration_s": (b - a) / 1e9,
+                                "walked_m": walked, "end_error_m": float(eh[j]),
+                                "end_error_pct": float(100 * eh[j] / walked) if walked > 1 else None,
+                                "max_error_m": float(eh[idx].max())})
+            res["outages"] = outages
+            blunders = json.loads(meta.get("blunders", "[]"))
+            bmax = 0.0
+            gmax = 0.0
+            for bl in blunders:
+                idx = (nav[:, 0] >= bl["start_ns"]) & (nav[:, 0] <= bl["end_ns"] + 2e9)
+                if idx.any():
+                    bmax = max(bmax, float(eh[idx].max()))
+                if len(gps):
+                    gi = (gps[:, 0] >= bl["start_ns"]) & (gps[:, 0] <= bl["end_ns"])
+                    if gi.any():
+                        tl2, tn2, _, _ = _interp_truth(truth, gps[gi, 0])
+                        n2, e2 = _ne(gps[gi, 1], gps[gi, 2], lat0, lon0)
+                        t2n, t2e = _ne(tl2, tn2, lat0, lon0)
+                        gmax = max(gmax, float(np.hypot(n2 - t2n, e2 - t2e).max()))
+            res["blunders"] = len(blunders)
+            res["blunder_fused_max_m"] = bmax if blunders else None
+            res["blunder_gps_max_m"] = gmax if blunders else None
+        res["walked_m"] = float(truth[-1, 4])
+    res["samples_per_s"] = {k: v[0] / v[1] for k, v in timing.items()}
+    return res
+
+
+def _fmt(v, nd=1):
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def print_table(results: list[dict]) -> None:
+    head = ("file", "walk m", "GPS rms/max", "INS rms/max", "fused rms/max", "blunder F/G max", "outage end m (%)",
+            "in2s", "medsig", "nees N/E/D")
+    print(" | ".join(head))
+    for r in results:
+        outs = ", ".join(f"{o['end_error_m']:.1f} ({_fmt(o['end_error_pct'])}%)" for o in r.get("outages", [])) or "-"
+        print(" | ".join([
+            r["file"], _fmt(r["walked_m"], 0),
+            f"{_fmt(r['gps_rms_m'])}/{_fmt(r['gps_max_m'])}",
+            f"{_fmt(r['ins_rms_m'])}/{_fmt(r['ins_max_m'])}",
+            f"{_fmt(r['fused_rms_m'])}/{_fmt(r['fused_max_m'])}",
+            f"{_fmt(r.get('blunder_fused_max_m'))}/{_fmt(r.get('blunder_gps_max_m'))}",
+            outs, _fmt(r["fused_in_2sigma"], 3), _fmt(r["fused_median_sigma_h_good_m"], 2),
+            "/".join(_fmt(x, 2) for x in r["fused_nees_rms"])]))
+
+
+def summarize(results: list[dict]) -> dict:
+    by: dict = {}
+    for r in results:
+        by.setdefault(r["file"].rsplit("-s", 1)[0], []).append(r)
+    summary = {}
+    for name, rs in by.items():
+        def mean(key):
+            vals = [r[key] for r in rs if r.get(key) is not None]
+            return float(np.mean(vals)) if vals else None
+
+        def mx(key):
+            vals = [r[key] for r in rs if r.get(key) is not None]
+            return float(np.max(vals)) if vals else None
+        outs = [o for r in rs for o in r.get("outages", [])]
+        summary[name] = {
+            "runs": len(rs), "gps_rms_m": mean("gps_rms_m"), "gps_max_m": mx("gps_max_m"),
+            "ins_rms_m": mean("ins_rms_m"), "ins_max_m": mx("ins_max_m"),
+            "fused_rms_m": mean("fused_rms_m"), "fused_max_m": mx("fused_max_m"),
+            "blunder_fused_max_m": mx("blunder_fused_max_m"), "blunder_gps_max_m": mx("blunder_gps_max_m"),
+            "outage_end_m_mean": float(np.mean([o["end_error_m"] for o in outs])) if outs else None,
+            "outage_end_m_max": float(np.max([o["end_error_m"] for o in outs])) if outs else None,
+            "outage_end_pct_mean": float(np.mean([o["end_error_pct"] for o in outs if o["end_error_pct"]])) if outs else None,
+            "outage_end_pct_max": float(np.max([o["end_error_pct"] for o in outs if o["end_error_pct"]])) if outs else None,
+            "fused_in_2sigma": mean("fused_in_2sigma"), "fused_in_2drms": mean("fused_in_2drms"),
+            "fused_median_sigma_h_good_m": mean("fused_median_sigma_h_good_m"),
+            "fused_nees_rms_max": [float(np.max([r["fused_nees_rms"][i] for r in rs])) for i in range(3)],
+            "fused_nees_rms_min": [float(np.min([r["fused_nees_rms"][i] for r in rs])) for i in range(3)],
+        }
+    return summary
+
+
+def print_summary(summary: dict) -> None:
+    print("\nscenario | runs | GPS rms/max | INS rms/max | fused rms/max | fused/GPS rms | blunder fused/GPS max | "
+          "outage end m mean/max | % mean/max | in 2-sigma | 2DRMS | med sigma_h good | nees N/E/D range")
+    for name, s in summary.items():
+        ratio = s["fused_rms_m"] / s["gps_rms_m"] if s["gps_rms_m"] else None
+        print(" | ".join([name, str(s["runs"]), f"{_fmt(s['gps_rms_m'])}/{_fmt(s['gps_max_m'])}",
+                          f"{_fmt(s['ins_rms_m'])}/{_fmt(s['ins_max_m'])}",
+                          f"{_fmt(s['fused_rms_m'])}/{_fmt(s['fused_max_m'])}", _fmt(ratio, 2),
+                          f"{_fmt(s['blunder_fused_max_m'])}/{_fmt(s['blunder_gps_max_m'])}",
+                          f"{_fmt(s['outage_end_m_mean'])}/{_fmt(s['outage_end_m_max'])}",
+                          f"{_fmt(s['outage_end_pct_mean'])}/{_fmt(s['outage_end_pct_max'])}",
+                          _fmt(s["fused_in_2sigma"], 3), _fmt(s["fused_in_2drms"], 3),
+                          _fmt(s["fused_median_sigma_h_good_m"], 2),
+                          "/".join(f"{a:.2f}-{b:.2f}" for a, b in zip(s["fused_nees_rms_min"], s["fused_nees_rms_max"]))]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.accuracy", description=__doc__.splitlines()[0])
+    parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
+    parser.add_argument("--seeds", type=int, default=5, help="seeds 1..N (default 5)")
+    parser.add_argument("--quick", action="store_true", help="first 240 s of each scenario only")
+    parser.add_argument("--out", type=Path, default=OUT)
+    args = parser.parse_args(argv)
+    from simulator.batch import write_batch
+
+    work = args.out / "accuracy"
+    work.mkdir(parents=True, exist_ok=True)
+    results = []
+    for name in args.scenarios:
+        for seed in range(1, args.seeds + 1):
+            try:
+                batch = write_batch(name, seed, work / "in", duration_s=240.0 if args.quick else None)
+            except Exception as exc:  # a scenario the simulator does not ship (yet)
+                print(f"{name} seed {seed}: cannot simulate: {exc}", file=sys.stderr)
+                break
+            results.append(evaluate(batch, work))
+            print_table(results[-1:])
+    summary = summarize(results)
+    print()
+    print_table(results)
+    print_summary(summary)
+    out = args.out / ("accuracy-quick.json" if args.quick else "accuracy.json")
+    out.write_text(json.dumps({"runs": results, "summary": summary}, indent=1))
+    print(f"\nwrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
