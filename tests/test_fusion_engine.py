@@ -127,7 +127,10 @@ def test_gps_position_gate(walking_engine):
     e = walking_engine
     sig = np.array([2.0, 2.0, 3.0])
     rng = np.random.default_rng(3)
-    _gate_pair(e, e.aid_gps_pos, e.aid_gps_pos.matrices(rng.normal(0, 2.0, 3), sig),
+    _, H, R = e.aid_gps_pos.matrices(np.zeros(3), sig)
+    # normal noise: what the filter expects of the next fix (its innovation covariance)
+    noise = rng.normal(0, 1.0, 3) * np.sqrt(np.diag(H @ e.ekf.P @ H.T + R))
+    _gate_pair(e, e.aid_gps_pos, e.aid_gps_pos.matrices(noise, sig),
                e.aid_gps_pos.matrices(np.array([35.0, -20.0, 0.0]), sig))
 
 
@@ -207,6 +210,7 @@ def test_bad_and_out_of_order_input_is_counted_not_fatal():
 
 
 def test_state_layout_named_blocks():
-    assert S.N == 16
+    assert S.N == 19
+    assert (S.step, S.gps) == (slice(15, 16), slice(16, 19))
     assert (S.pos, S.vel, S.att, S.ba, S.bg) == (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15))
     assert S.index("vel", 2) == 5
