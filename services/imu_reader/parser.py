@@ -15,7 +15,10 @@ digit.
 Data bytes of a binary frame can equal ``A`` or ``Z``, so a frame is only
 accepted when it validates: the length is right, the trailer is ``Z``, every
 channel value is in the 10-bit ADC range 0..1023 and, when the parser is in
-step with the stream, the counter continues the previous one. After garbage
+step with the stream, the counter continues the previous one (a frame whose
+counter jumps while the next frame continues the stream had its counter
+corrupted: it is dropped as ``counter``, so a flipped bit never looks like a
+device restart to the clock model). After garbage
 the parser resynchronises on the next ``A`` that starts a valid frame; when
 two valid candidates overlap, the one whose counter continues the stream (or
 that is itself followed by a continuing frame) wins.
@@ -168,6 +171,18 @@ class BinaryParser(_Base):
                 continue
             count, values = cand
             if not self._continues(count):
+                if self.last_count is not None:
+                    # In step, but the counter jumps: if the next frame continues the
+                    # stream as if this one had the right count, its counter was corrupted.
+                    after = self._candidate(p + n)
+                    if after is None and not final:
+                        break
+                    if isinstance(after, tuple) and after[0] == (self.last_count + 2) % COUNT_MOD:
+                        self.bad["counter"] += 1
+                        self.last_count = (self.last_count + 1) % COUNT_MOD
+                        self._in_garbage = True
+                        p += n
+                        continue
                 verdict = self._wins(p, count, final)
                 if verdict is None:
                     break
@@ -207,7 +222,7 @@ class AsciiParser(_Base):
             z = b.find(b"Z", p + 1, p + ASCII_MAX_LEN)
             nxt_a = b.find(b"A", p + 1, z if z >= 0 else p + ASCII_MAX_LEN)
             if nxt_a >= 0:  # a new frame starts before this one ended: this one was cut
-                self._garbage()
+                self._bad_frame("framing")
                 p = nxt_a
                 continue
             if z < 0:

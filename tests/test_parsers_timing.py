@@ -1,0 +1,106 @@
+"""Time models of the readers (pure): the IMU counter clock, the GPS UTC offset, transmission times."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.common.reader import byte_time_ns
+from services.gps_reader.timing import GpsClock
+from services.imu_reader.clock import CounterClock
+
+T0 = 1_767_225_600_000_000_000
+
+
+def simulate(rate_hz: float, n: int, seed: int, start_count: int = 65000, drop_every: int = 0,
+             spike_p: float = 0.02):
+    """A device at ``rate_hz`` (its own crystal) seen through a jittery serial link."""
+    rng = np.random.default_rng(seed)
+    period = 1e9 / rate_hz
+    k = np.arange(n)
+    keep = np.ones(n, bool)
+    if drop_every:
+        keep[drop_every::drop_every] = False
+    t_true = T0 + k * period
+    delay = 1e6 + rng.exponential(1.5e6, n) + (rng.random(n) < spike_p) * rng.uniform(5e6, 40e6, n)
+    t_rx = (t_true + delay).astype(np.int64)
+    counts = (start_count + k) % 65536
+    return counts[keep], t_rx[keep], t_true[keep], int((~keep).sum())
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_counter_clock_removes_serial_jitter(seed):
+    counts, t_rx, t_true, n_dropped = simulate(100.37, 6000, seed, drop_every=997)
+    clock = CounterClock()
+    stamps = [clock.update(int(c), int(t)) for c, t in zip(counts, t_rx)]
+    t_ns = np.array([s.t_ns for s in stamps], float)
+    err = (t_ns - t_true)[1000:]  # after the first 10 s
+    rx_err = (t_rx - t_true)[1000:]
+    # the constant part (the link's minimum delay) cannot be known; the jitter can be removed
+    assert np.ptp(err - np.median(err)) < 1e6
+    assert np.std(rx_err) > 3 * np.std(err)
+    assert clock.rate_hz == pytest.approx(100.37, rel=1e-4)
+    assert clock.dropped == n_dropped and clock.resets == 0
+    assert stamps[-1].n - stamps[0].n == 5999  # unwrapped across 65536 (started at 65000)
+    assert all(s.fitted for s in stamps[20:])
+
+
+def test_counter_clock_long_silence_with_hidden_wraps_and_restart():
+    counts, t_rx, _, _ = simulate(100.0, 3000, 4, spike_p=0.0)
+    clock = CounterClock()
+    for c, t in zip(counts, t_rx):
+        clock.update(int(c), int(t))
+    # 20 minutes of silence (120 000 samples, almost two wraps), then the device continues
+    gap = 120_000
+    later = clock.update(int((counts[-1] + gap) % 65536), int(t_rx[-1] + gap * 1e7))
+    assert later.dropped == gap - 1 and clock.resets == 0
+    # the device restarts: its counter starts again at 0
+    clock.update(0, int(t_rx[-1] + (gap + 5) * 1e7))
+    assert clock.resets == 1
+
+
+def test_counter_clock_survives_stall_then_burst():
+    counts, t_rx, _, _ = simulate(100.0, 3000, 5, spike_p=0.0)
+    t_rx = t_rx.copy()
+    # a 1.2 s Bluetooth stall: frames 2000..2119 arrive in a burst at 2 ms spacing after it
+    stall_end = t_rx[2000] + 1_200_000_000
+    t_rx[2000:2120] = np.maximum(t_rx[2000:2120], stall_end + np.arange(120) * 2_000_000)
+    clock = CounterClock()
+    stamps = [clock.update(int(c), int(t)) for c, t in zip(counts, t_rx)]
+    assert clock.resets == 0
+    steps = np.diff([s.t_ns for s in stamps[1500:]])
+    assert np.ptp(steps) < 1e6  # t_ns kept the device's own spacing through the burst
+
+
+def test_counter_clock_duplicates():
+    clock = CounterClock()
+    assert clock.update(5, T0) is not None
+    assert clock.update(5, T0 + 1000) is None
+    assert clock.duplicates == 1
+
+
+def test_gps_clock_tracks_minimum_latency():
+    rng = np.random.default_rng(7)
+    clock = GpsClock()
+    offset = 123_456_789  # host clock minus GPS clock
+    out = []
+    for k in range(100):
+        t_utc = T0 + k * 1_000_000_000
+        latency = 80_000_000 + int(rng.exponential(30e6))
+        out.append(clock.update(t_utc, t_utc + offset + latency, 0) - t_utc)
+    assert np.ptp(out[30:]) < 5e6  # no serial or processing jitter left
+    assert min(out[30:]) >= offset + 80_000_000
+    assert clock.update(None, T0 + 5, 2) == T0 + 3  # no UTC time: t_rx minus transmission time
+
+
+def test_gps_clock_follows_a_host_clock_step():
+    clock = GpsClock()
+    for k in range(40):
+        clock.update(T0 + k * 10**9, T0 + k * 10**9 + 10**8)
+    for k in range(40, 50):
+        last = clock.update(T0 + k * 10**9, T0 + k * 10**9 + 10**8 + 60 * 10**9)  # host stepped 60 s ahead
+    assert clock.resets == 1 and last == T0 + 49 * 10**9 + 10**8 + 60 * 10**9
+
+
+def test_byte_time():
+    assert byte_time_ns(19200) == 520833 and byte_time_ns(4800) == 2083333 and byte_time_ns(115200) == 86806
