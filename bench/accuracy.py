@@ -94,10 +94,18 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None) -> di
     else:
         res["gps_rms_m"] = res["gps_max_m"] = None
     timing = {}
+    # an indoors-only start has no GPS fix to align on: give the known start, as an operator would
+    windows = json.loads(meta.get("gps_windows", "[]"))
+    initial = None
+    if not any(w["condition"] != "absent" and w["start_ns"] <= truth[0, 0] + 1e9 for w in windows):
+        st = json.loads(meta["start"])
+        initial = (st["lat_deg"], st["lon_deg"], st["h_m"])
+    res["initial_position"] = initial is not None
     for aiding in ("full", "ins"):
         out = out_dir / f"{batch.stem}-{aiding}.mcap"
         t0 = time.perf_counter()
-        r = run_offline(batch, out, FusionConfig(aiding=aiding, declination_deg=dec or 0.0))
+        r = run_offline(batch, out, FusionConfig(aiding=aiding, declination_deg=dec or 0.0,
+                                                 initial_position=initial))
         timing[aiding] = (r.imu_samples, time.perf_counter() - t0)
         nav = _nav(out, "fused" if aiding == "full" else "ins")
         tl, tn, th, td = _interp_truth(truth, nav[:, 0])

@@ -27,9 +27,10 @@ class StationaryDetector:
         self.blocks: deque = deque(maxlen=blocks)
         self._n = 0
         self._sa = self._saa = self._sw = 0.0
-        self._sg = [0.0, 0.0, 0.0]
+        self._sg = [0.0] * 6
         self.stationary = False
         self.mean_gyro = (0.0, 0.0, 0.0)
+        self.std_gyro = (0.0, 0.0, 0.0)
         self.mean_accel_norm = 0.0
 
     def add(self, fx, fy, fz, wx, wy, wz, bgx, bgy, bgz) -> None:
@@ -40,6 +41,7 @@ class StationaryDetector:
         self._sw += ux * ux + uy * uy + uz * uz
         sg = self._sg
         sg[0] += wx; sg[1] += wy; sg[2] += wz
+        sg[3] += wx * wx; sg[4] += wy * wy; sg[5] += wz * wz
         self._n += 1
 
     def end_block(self) -> bool:
@@ -48,15 +50,18 @@ class StationaryDetector:
             self.blocks.append((self._n, self._sa, self._saa, self._sw, tuple(self._sg)))
         self._n = 0
         self._sa = self._saa = self._sw = 0.0
-        self._sg = [0.0, 0.0, 0.0]
+        self._sg = [0.0] * 6
         if len(self.blocks) < self.blocks.maxlen:
             self.stationary = False
             return False
         n = sa = saa = sw = 0.0
-        gx = gy = gz = 0.0
+        g = [0.0] * 6
         for bn, bsa, bsaa, bsw, bsg in self.blocks:
             n += bn; sa += bsa; saa += bsaa; sw += bsw
-            gx += bsg[0]; gy += bsg[1]; gz += bsg[2]
+            for i in range(6):
+                g[i] += bsg[i]
+        gx, gy, gz = g[0], g[1], g[2]
+        self.std_gyro = tuple(math.sqrt(max(g[3 + i] / n - (g[i] / n) ** 2, 0.0)) for i in range(3))
         mean = sa / n
         var = max(saa / n - mean * mean, 0.0)
         self.mean_accel_norm = mean
@@ -114,8 +119,12 @@ class StepDetector:
         return False
 
     def walking(self, t_ns: int) -> bool:
-        return self.last_step_ns is not None and t_ns - self.last_step_ns < self.max_interval_ns * 1.5 \
-            and len(self.intervals) > 0
+        """A step in the last ``1.5 * max_interval_s``."""
+        return self.last_step_ns is not None and t_ns - self.last_step_ns < self.max_interval_ns * 1.5
+
+    def idle_s(self, t_ns: int) -> float:
+        """Seconds since the last step (infinite before the first)."""
+        return math.inf if self.last_step_ns is None else (t_ns - self.last_step_ns) * 1e-9
 
     @property
     def frequency_hz(self) -> float:

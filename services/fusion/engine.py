@@ -58,7 +58,7 @@ class FusionConfig:
     tau_bg_s: float = 1200.0
     step_psd: float = 1e-6
     sigma_ba0: float = 0.3
-    sigma_bg0: float = 0.5 * DEG
+    sigma_bg0: float = 0.7 * DEG                  # rest mean is off by up to half a count
     sigma_att0: tuple[float, float, float] = (2 * DEG, 2 * DEG, 10 * DEG)
     step_len0_m: float = 0.7
     sigma_step0_m: float = 0.15
@@ -72,12 +72,15 @@ class FusionConfig:
     compass_sigma_deg: float = 3.0
     compass_gate: float = 0.999
     compass_min_interval_s: float = 0.2
+    compass_spread_deg: float = 6.0               # innovation spread that means "disturbed"
+    compass_reacquire_n: int = 10                 # consecutive clean-field rejections before re-acquisition
     mag_ref_ut: float | None = None               # reference field strength; learnt when None
     mag_dip_deg: float | None = None              # reference dip; learnt when None
     mag_norm_tol: float = 0.08                    # relative
     mag_dip_tol_deg: float = 4.0
     zupt_sigma_mps: float = 0.02
     zaru_sigma_radps: float = 0.003
+    gyro_lsb_radps: float = 3.3 / 1023 / 0.002 * DEG   # one ADC count of the IDG300 (~1.6 deg/s)
     nhc_lateral_sigma_mps: float = 0.12
     nhc_vertical_sigma_mps: float = 0.08
     step_sigma_mps: float = 0.12
@@ -119,7 +122,9 @@ class FusionEngine:
         self.aid_zaru = A.ZeroRate("zaru", 0.9999, sigma_radps=cfg.zaru_sigma_radps)
         self.aid_nhc = A.PedestrianConstraint("nhc", 0.999, lateral_sigma_mps=cfg.nhc_lateral_sigma_mps,
                                               vertical_sigma_mps=cfg.nhc_vertical_sigma_mps)
-        self.aid_step = A.StepSpeed("step", 0.999, sigma_mps=cfg.step_sigma_mps)
+        # steps are the forward-speed reference indoors: a gate that locks out lets the
+        # free-inertial velocity run away, so it is reported but never refused
+        self.aid_step = A.StepSpeed("step", None, sigma_mps=cfg.step_sigma_mps)
         self.aid_height = A.HeightHold("height", 0.999, sigma0_m=cfg.height_sigma0_m,
                                        drift_m2ps=cfg.height_drift_m2ps)
         self.stationary = StationaryDetector(cfg.stationary_accel_std_mps2, cfg.stationary_gyro_rms_radps)
@@ -151,6 +156,7 @@ class FusionEngine:
         self._last_compass_t: int | None = None
         self._last_compass_fuse_t = -(1 << 62)
         self._compass_hist: deque = deque(maxlen=10)
+        self._compass_rejects = 0
         self._mag_samples: list = []
         self._mag_ref = (cfg.mag_ref_ut, cfg.mag_dip_deg)
         self._step_sum = [0.0, 0.0, 0.0, 0]
@@ -318,23 +324,30 @@ class FusionEngine:
         if stationary:
             self.apply(self.aid_zupt, t, self.aid_zupt.matrices(ins.v_n()), observation=[0.0, 0.0, 0.0])
             if self.full:
+                # A 10-bit gyro at rest reads one count (1.6 deg/s) unless noise dithers it: the
+                # mean of an undithered axis is off by up to half a count, so it is no zero-rate
+                # measurement. Axes whose readings move are used; the others get the
+                # quantisation variance.
                 omega_ie_b = ins.C_nb().T @ np.array([ins.wie_n, 0.0, ins.wie_d])
                 mg = np.array(self.stationary.mean_gyro)
-                self.apply(self.aid_zaru, t, self.aid_zaru.matrices(mg, np.array(ins.bg), omega_ie_b),
-                           observation=list(mg))
+                z, H, R = self.aid_zaru.matrices(mg, np.array(ins.bg), omega_ie_b)
+                for i, sd in enumerate(self.stationary.std_gyro):
+                    if sd < self.cfg.gyro_lsb_radps * 0.3:
+                        R[i, i] += self.cfg.gyro_lsb_radps ** 2 / 12.0
+                self.apply(self.aid_zaru, t, (z, H, R), observation=list(mg))
         if not (self.full and self.cfg.pedestrian):
             return
         if self._pending_step is not None:
             v_mean = np.array(self._pending_step)
             self._pending_step = None
-            if not stationary and self.steps.walking(t):
+            if not stationary and self.steps.intervals:
                 C = ins.C_nb()
                 yaw = math.atan2(C[1, 0], C[0, 0])
                 self.apply(self.aid_nhc, t, self.aid_nhc.matrices(yaw, v_mean, C), observation=[0.0, 0.0])
                 f = self.steps.frequency_hz
                 self.apply(self.aid_step, t, self.aid_step.matrices(yaw, v_mean, C, self.step_len, f),
                            observation=[self.step_len * f])
-        elif not stationary and not self.steps.walking(t) and t - self._last_nostep_t >= 500_000_000:
+        elif not stationary and self.steps.idle_s(t) > 2.0 and t - self._last_nostep_t >= 500_000_000:
             # not stepping and not quiet: standing and fidgeting, not travelling
             self._last_nostep_t = t
             C = ins.C_nb()
@@ -471,15 +484,40 @@ class FusionEngine:
         C = self.ins.C_nb()
         field_ok = self._field_ok(msg.mag_ut, C)
         zHR = self.aid_heading.matrices(C, yaw_obs)
-        hist = self._compass_hist
-        persistently_bad = len(hist) == hist.maxlen and sum(hist) >= hist.maxlen // 2
-        res = self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg],
-                         fuse=field_ok and not persistently_bad)
-        hist.append(1 if res.test_ratio > 1.0 else 0)
+        innov = float(zHR[0][0])
         if not field_ok:
+            # field strength or dip off the reference: a disturbed field (steel, indoors)
+            self._compass_hist.clear()
+            self._compass_rejects = 0
             self.counters["compass_field_rejected"] += 1
-        elif persistently_bad:
+            self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], fuse=False)
+            return
+        hist = self._compass_hist
+        hist.append(innov)
+        spread = float(np.std(hist)) if len(hist) >= 5 else 0.0
+        if spread > self.cfg.compass_spread_deg * DEG:
+            # innovations jump around: a disturbance the field check did not see
             self.counters["compass_inconsistent"] += 1
+            self._compass_rejects = 0
+            self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], fuse=False)
+            return
+        res = self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg])
+        if res.fused:
+            self._compass_rejects = 0
+            return
+        self._compass_rejects += 1
+        if self._compass_rejects >= self.cfg.compass_reacquire_n and len(hist) == hist.maxlen:
+            # a clean field and a steady offset: the filter's heading drifted, not the compass
+            mean = float(np.mean(hist))
+            k = S.att.start + 2
+            P = self.ekf.P
+            P[k, :] = 0.0
+            P[:, k] = 0.0
+            P[k, k] = mean ** 2 + (self.cfg.compass_sigma_deg * DEG) ** 2
+            self.counters["compass_reacquired"] += 1
+            self._compass_rejects = 0
+            self.apply(self.aid_heading, t, self.aid_heading.matrices(C, yaw_obs), observation=[msg.heading_deg],
+                       gate=False)
 
     def _field_ok(self, mag_ut, C_nb: np.ndarray) -> bool:
         """Field strength and dip against the reference (learnt over the first samples)."""
