@@ -1,0 +1,146 @@
+"""End to end with the simulator: device-sim on ptys feeds the three real readers through a real router.
+
+The values are checked against the simulator's own model of the same run:
+``simulate(scenario, seed)`` with the start time device-sim printed gives
+the exact counts, sentences and epochs it wrote.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+
+from bus_schema.messages import CompassSample, GpsFix, ImuSample, RawChunk
+from services.imu_reader.calibration import STANDARD_GRAVITY_MPS2, Calibration
+from support import PYTHON, wait_for
+from test_readers import Bus
+
+simulator = pytest.importorskip("simulator.devices")
+from simulator import scenario as scenario_mod  # noqa: E402
+
+SCENARIO, SEED, DURATION_S = "demo", 3, 12.0
+
+
+def _jitter(t: np.ndarray, ideal: np.ndarray) -> tuple[float, float]:
+    """(std, peak-to-peak) of t - ideal after removing its mean, in ms."""
+    d = (t - ideal).astype(float)
+    d -= d.mean()
+    return float(np.std(d) / 1e6), float(np.ptp(d) / 1e6)
+
+
+def test_simulated_devices_end_to_end(procs, router, tmp_path):
+    bus = Bus(router)
+    try:
+        _run(procs, router, bus, tmp_path)
+    finally:
+        bus.close()
+
+
+def _run(procs, router, bus, tmp_path):
+    ports_file = tmp_path / "ports.json"
+    sim = procs.start([PYTHON, "-m", "simulator", "--scenario", SCENARIO, "--seed", str(SEED),
+                       "--ports-file", str(ports_file), "--duration", str(DURATION_S), "--connect", router])
+    wait_for(ports_file.exists, 20, what="the ports file")
+    ports = json.loads(ports_file.read_text())
+    sc = scenario_mod.load(SCENARIO)
+    readers = [
+        procs.module("services.imu_reader", "--port", ports["imu"], "--baud", str(sc.imu.baud),
+                     "--format", sc.imu.format, "--connect", router),
+        procs.module("services.compass_reader", "--port", ports["compass"], "--baud", str(sc.compass.baud),
+                     "--connect", router),
+        procs.module("services.gps_reader", "--port", ports["gps"], "--baud", str(sc.gps.baud), "--connect", router),
+    ]
+    line = sim.wait_line("streaming", timeout=20)
+    start_ns = int(re.search(r"from t_ns (\d+)", line).group(1))
+    assert sim.wait(DURATION_S + 30) == 0
+    wait_for(lambda: bus.of(GpsFix) and bus.of(GpsFix)[-1].t_utc_ns >= start_ns + int((DURATION_S - 2) * 1e9),
+             10, what="the last GPS fixes")
+    health = {name: bus.wait_health(name, lambda h: h.counters.get("frames_ok", 0) > 0)
+              for name in ("imu-reader", "compass-reader", "gps-reader")}
+    for r in readers:
+        r.stop()
+        assert r.popen.returncode == 0
+
+    model = simulator.simulate(dataclasses.replace(sc, start_ns=start_ns), SEED, DURATION_S)
+    report = {}
+
+    # ---------------------------------------------------------------- IMU
+    imu = model.imu
+    sent = np.flatnonzero(imu.sent)
+    by_count = {int(imu.count[i]): i for i in sent}
+    cal = Calibration(accel_range_g=sc.imu.accel_range_g, active=sc.imu.active)
+    samples = bus.of(ImuSample)
+    assert len(samples) > 0.8 * sent.size  # the readers start while the simulator already streams
+    idx = np.array([by_count[s.count] for s in samples])
+    active = imu.active_idx
+    for s, i in zip(samples[::37], idx[::37]):
+        counts = imu.counts[i][active].tolist()
+        assert s.raw == counts
+        assert s.accel_mps2 == pytest.approx(cal.accel_mps2(imu.counts[i][3:6]).tolist())
+        assert s.gyro_radps == pytest.approx(cal.gyro_radps(imu.counts[i][6:9]).tolist())
+        assert s.mag_ut == pytest.approx(cal.mag_ut(imu.counts[i][0:3]).tolist())
+    assert [s.count for s in samples] == [int(imu.count[i]) for i in sent[sent >= idx[0]]][:len(samples)]
+    t_true = start_ns + imu.t_s[idx] * 1e9
+    t_ns = np.array([s.t_ns for s in samples])
+    t_rx = np.array([s.t_rx_ns for s in samples])
+    warm = samples.__len__() // 5  # the clock model needs a second or two of frames
+    std_ns, ptp_ns = _jitter(t_ns[warm:], t_true[warm:])
+    std_rx, ptp_rx = _jitter(t_rx[warm:], t_true[warm:])
+    true_rate = sc.imu.rate_hz * (1 + sc.imu.clock_ppm * 1e-6)
+    rate = health["imu-reader"].rates_hz["sample_rate_hz"]
+    report["imu"] = dict(samples=len(samples), rate_hz=rate, true_rate_hz=true_rate, t_ns_jitter_ms=(std_ns, ptp_ns),
+                         t_rx_jitter_ms=(std_rx, ptp_rx), dropped=health["imu-reader"].counters.get("dropped", 0))
+    assert ptp_ns < 1.0
+    assert abs(rate - true_rate) / true_rate < 0.01
+    measured = (len(samples) - 1 + 0.0) / ((t_ns[-1] - t_ns[0]) / 1e9)
+    assert abs(measured - true_rate) / true_rate < 0.01
+
+    # ---------------------------------------------------------------- compass
+    comp = model.compass
+    got = bus.of(CompassSample)
+    sim_rx = start_ns + comp.t_rx_s * 1e9
+    assert len(got) > 0.8 * comp.t_s.size
+    for c in got:
+        k = int(np.argmin(np.abs(sim_rx - c.t_rx_ns)))
+        assert c.heading_deg == pytest.approx(float(comp.heading_deg[k]))
+        assert c.pitch_deg == pytest.approx(float(comp.pitch_deg[k])) and c.roll_deg == pytest.approx(float(comp.roll_deg[k]))
+        fx, fy, fz = comp.accel_g[k]
+        assert c.accel_mps2 == pytest.approx([fx * STANDARD_GRAVITY_MPS2, -fy * STANDARD_GRAVITY_MPS2,
+                                              -fz * STANDARD_GRAVITY_MPS2])
+        mx, my, mz = comp.mag_mg[k]
+        assert c.mag_ut == pytest.approx([mx * 0.1, -my * 0.1, -mz * 0.1])
+    t_c = np.array([c.t_ns for c in got], float)
+    compass_rate = (len(got) - 1) / ((t_c[-1] - t_c[0]) / 1e9)
+    report["compass"] = dict(samples=len(got), rate_hz=compass_rate, true_rate_hz=sc.compass.rate_hz)
+    assert abs(compass_rate - sc.compass.rate_hz) / sc.compass.rate_hz < 0.01
+
+    # ---------------------------------------------------------------- GPS
+    epochs = {ep.t_utc_ns: ep for ep in model.gps}
+    fixes = bus.of(GpsFix)
+    assert len(fixes) >= len(model.gps) - 3
+    for f in fixes:
+        ep = epochs[f.t_utc_ns]
+        if ep.fix is None:
+            assert f.fix == 0 and f.lat_deg is None
+            continue
+        assert f.fix == 1
+        assert abs(f.lat_deg - ep.fix["lat_deg"]) < 1e-6 and abs(f.lon_deg - ep.fix["lon_deg"]) < 1e-6
+        assert f.speed_mps == pytest.approx(ep.fix["speed_mps"], abs=0.01)
+        assert f.num_sats == ep.fix["num_sats"]
+        assert (f.pos_std_m is not None) == sc.gps.gst
+    t_g = np.array([f.t_ns for f in fixes], float)
+    gps_rate = (len(fixes) - 1) / ((t_g[-1] - t_g[0]) / 1e9)
+    offsets = np.array([f.t_ns - f.t_utc_ns for f in fixes], float) / 1e6
+    report["gps"] = dict(fixes=len(fixes), rate_hz=gps_rate, true_rate_hz=sc.gps.rate_hz,
+                         t_ns_minus_utc_ms=(float(offsets.min()), float(offsets.max())))
+    assert abs(gps_rate - sc.gps.rate_hz) / sc.gps.rate_hz < 0.01
+    assert not math.isnan(gps_rate)
+
+    raw = b"".join(c.data for c in bus.of(RawChunk) if c.device == "gps")
+    assert raw.count(b"$") >= 4 * len(fixes)
+    print("\nend-to-end:", json.dumps(report, indent=1))
