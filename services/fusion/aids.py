@@ -162,6 +162,10 @@ class PedestrianConstraint(Aid):
 
     def matrices(self, yaw: float, v_mean_n: np.ndarray, C_nb: np.ndarray):
         _, lat, _, h_lat = _horizontal_frame_rows(yaw, v_mean_n, C_nb)
+        # The walking direction is not the chest's heading to better than a few degrees, and a
+        # lateral velocity error comes from the accelerometers at least as often as from the
+        # heading: the constraint corrects velocity only, heading is left to gyro and compass.
+        h_lat[S.att] = 0.0
         h_vert = np.zeros(S.N)
         h_vert[S.vel.start + 2] = 1.0
         H = np.vstack([h_lat, h_vert])

@@ -123,8 +123,9 @@ class FusionEngine:
         self.aid_nhc = A.PedestrianConstraint("nhc", 0.999, lateral_sigma_mps=cfg.nhc_lateral_sigma_mps,
                                               vertical_sigma_mps=cfg.nhc_vertical_sigma_mps)
         # steps are the forward-speed reference indoors: a gate that locks out lets the
-        # free-inertial velocity run away, so it is reported but never refused
-        self.aid_step = A.StepSpeed("step", None, sigma_mps=cfg.step_sigma_mps)
+        # free-inertial velocity run away, so a run of rejections re-acquires (see _step_update)
+        self.aid_step = A.StepSpeed("step", 0.9999, sigma_mps=cfg.step_sigma_mps)
+        self._step_rejects = 0
         self.aid_height = A.HeightHold("height", 0.999, sigma0_m=cfg.height_sigma0_m,
                                        drift_m2ps=cfg.height_drift_m2ps)
         self.stationary = StationaryDetector(cfg.stationary_accel_std_mps2, cfg.stationary_gyro_rms_radps)
@@ -345,22 +346,36 @@ class FusionEngine:
                 yaw = math.atan2(C[1, 0], C[0, 0])
                 self.apply(self.aid_nhc, t, self.aid_nhc.matrices(yaw, v_mean, C), observation=[0.0, 0.0])
                 f = self.steps.frequency_hz
-                self.apply(self.aid_step, t, self.aid_step.matrices(yaw, v_mean, C, self.step_len, f),
-                           observation=[self.step_len * f])
+                self._step_update(t, self.aid_step.matrices(yaw, v_mean, C, self.step_len, f), self.step_len * f)
         elif not stationary and self.steps.idle_s(t) > 2.0 and t - self._last_nostep_t >= 500_000_000:
             # not stepping and not quiet: standing and fidgeting, not travelling
             self._last_nostep_t = t
             C = ins.C_nb()
             yaw = math.atan2(C[1, 0], C[0, 0])
             v_now = ins.v_n()
-            self.apply(self.aid_step, t, self.aid_step.matrices(yaw, v_now, C, self.step_len, 0.0),
-                       observation=[0.0])
+            self._step_update(t, self.aid_step.matrices(yaw, v_now, C, self.step_len, 0.0), 0.0)
         gps_recent = self._last_gps_pos_fused_t is not None and t - self._last_gps_pos_fused_t < 2_000_000_000
         if not gps_recent and t - self._last_height_t >= 1_000_000_000:
             self._last_height_t = t
             age = (t - self._h_ref_t) * 1e-9
             self.apply(self.aid_height, t, self.aid_height.matrices(ins.h, self._h_ref, age),
                        observation=[self._h_ref])
+
+    def _step_update(self, t: int, zHR, speed: float) -> None:
+        """Step speed, gated; after 3 rejections in a row the velocity is re-acquired from the steps."""
+        res = self.apply(self.aid_step, t, zHR, observation=[speed])
+        if res.fused:
+            self._step_rejects = 0
+            return
+        self._step_rejects += 1
+        if self._step_rejects >= 3:
+            self._step_rejects = 0
+            z = float(zHR[0][0])
+            P = self.ekf.P
+            for k in (S.vel.start, S.vel.start + 1):
+                P[k, k] += z * z
+            self.counters["step_reacquired"] += 1
+            self.apply(self.aid_step, t, zHR, observation=[speed], gate=False)
 
     def apply(self, aid: A.Aid, t_ns: int, zHR, observation, fuse: bool = True, gate: bool = True):
         """Gate, fuse, feed back and report one measurement ``(z, H, R)``; returns the Correction."""
