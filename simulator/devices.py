@@ -311,10 +311,13 @@ def simulate_compass(sc: Scenario, traj: Trajectory, seed: int, duration_s: floa
     hs, ps, rs, ts = [], [], [], []
     ms, acs = [], []
     for i in range(t.size):
-        h = round(float(heading[i]), 1) % 360.0
-        p, r, tc = round(math.degrees(pitch_c[i]), 1), round(math.degrees(roll_c[i]), 1), round(float(temp[i]), 1)
-        m = [round(float(v), 2) for v in mag_mg[i]]
-        a = [round(float(v), 3) for v in accel_g[i]]
+        # "+ 0.0" turns a rounded -0.0 into 0.0: the compass does not print "-0.0"
+        h = round(float(heading[i]), 1) % 360.0 + 0.0
+        p = round(math.degrees(pitch_c[i]), 1) + 0.0
+        r = round(math.degrees(roll_c[i]), 1) + 0.0
+        tc = round(float(temp[i]), 1) + 0.0
+        m = [round(float(v), 2) + 0.0 for v in mag_mg[i]]
+        a = [round(float(v), 3) + 0.0 for v in accel_g[i]]
         sentences.append(emitters.os5000_sentence(h, p, r, tc, m, a))
         hs.append(h), ps.append(p), rs.append(r), ts.append(tc), ms.append(m), acs.append(a)
     nbytes = np.array([len(s) for s in sentences])

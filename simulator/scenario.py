@@ -117,8 +117,8 @@ class ImuSettings:
 class CompassSettings:
     rate_hz: float = 10.0
     baud: int = 19200
-    heading_sigma_deg: float = 0.5
-    tilt_sigma_deg: float = 0.2
+    heading_sigma_deg: float = 0.4   # plus tilt noise through the dip: ~0.5 deg total at rest
+    tilt_sigma_deg: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -384,8 +384,8 @@ def parse(data: dict, source: str = "") -> Scenario:
     compass = CompassSettings(
         rate_hz=cp.get("rate_hz", float, 10.0, lo=0.1, hi=40.0),
         baud=cp.get("baud", int, 19200, choices=(4800, 9600, 19200, 38400, 57600, 115200)),
-        heading_sigma_deg=cp.get("heading_sigma_deg", float, 0.5, lo=0.0, hi=10.0),
-        tilt_sigma_deg=cp.get("tilt_sigma_deg", float, 0.2, lo=0.0, hi=10.0),
+        heading_sigma_deg=cp.get("heading_sigma_deg", float, 0.4, lo=0.0, hi=10.0),
+        tilt_sigma_deg=cp.get("tilt_sigma_deg", float, 0.1, lo=0.0, hi=10.0),
     )
     cp.done()
     if 80 * compass.rate_hz > compass.baud / 10.0:

@@ -1,0 +1,112 @@
+"""device-sim in real time as a real process: ptys, a ports file, paced frames, clean exits."""
+
+import json
+import signal
+import struct
+import time
+
+import pytest
+import serial
+from pynmeagps import NMEAReader
+
+from simulator.emitters import xor_checksum
+from support import PYTHON, wait_for
+
+SIM = [PYTHON, "-m", "simulator"]
+
+
+def _imu_frames(data: bytes) -> list[int]:
+    """Counters of the valid 22-byte binary frames, resynchronising on A ... Z with continuous counters."""
+    counters, i = [], 0
+    while i + 22 <= len(data):
+        if data[i] == ord("A") and data[i + 21] == ord("Z"):
+            count = struct.unpack(">H", data[i + 1:i + 3])[0]
+            values = struct.unpack(">9H", data[i + 3:i + 21])
+            if max(values) <= 1023 and (not counters or count == (counters[-1] + 1) % 65536):
+                counters.append(count)
+                i += 22
+                continue
+            if not counters:
+                counters.append(count)
+                i += 22
+                continue
+        i += 1
+    return counters
+
+
+def test_ptys_stream_valid_frames_at_the_scenario_rates(procs, tmp_path):
+    ports_file = tmp_path / "ports.json"
+    sim = procs.start([*SIM, "--scenario", "demo", "--seed", "2", "--ports-file", str(ports_file),
+                       "--duration", "30"])
+    for dev in ("imu", "compass", "gps"):
+        sim.wait_line(f"device-sim: {dev} on /dev/pts/", timeout=20)
+    ports = json.loads(ports_file.read_text())
+    assert set(ports) == {"imu", "compass", "gps"} and all(p.startswith("/dev/pts/") for p in ports.values())
+    lines = {d: serial.serial_for_url(p, baudrate=b, timeout=0.05)
+             for (d, p), b in zip(ports.items(), (115200, 19200, 4800))}
+    try:
+        sim.wait_line("device-sim: streaming", timeout=20)
+        got = {d: bytearray() for d in lines}
+        deadline = time.monotonic() + 30
+        first = None
+        while time.monotonic() < deadline:
+            for d, line in lines.items():
+                got[d] += line.read(4096)
+            if first is None and got["imu"]:
+                first = time.monotonic()
+                got = {d: bytearray(v) for d, v in got.items()}
+            if first is not None and time.monotonic() - first > 6.0:
+                break
+        span = time.monotonic() - first
+    finally:
+        for line in lines.values():
+            line.close()
+    counters = _imu_frames(bytes(got["imu"]))
+    assert len(counters) >= 0.9 * 100 * span and len(counters) <= 1.1 * 100 * span + 5
+    compass = [s for s in bytes(got["compass"]).split(b"\r\n") if s.startswith(b"$C") and b"*" in s]
+    assert len(compass) == pytest.approx(10 * span, rel=0.2)
+    for s in compass:
+        body, cc = s[1:].split(b"*")
+        assert xor_checksum(body) == cc.decode()
+    nmea = [s + b"\r\n" for s in bytes(got["gps"]).split(b"\r\n") if s.startswith(b"$GP")]
+    ids = [NMEAReader.parse(s, validate=1).msgID for s in nmea]
+    assert ids.count("GGA") == pytest.approx(span, abs=2) and "RMC" in ids and "GST" in ids
+    sim.signal(signal.SIGTERM)
+    assert sim.wait(timeout=15) == 0
+    assert "device-sim: done (stopped)" in sim.output
+
+
+def test_unread_ports_never_block_and_the_run_ends_by_itself(procs, tmp_path):
+    ports_file = tmp_path / "ports.json"
+    sim = procs.start([*SIM, "--scenario", "test3", "--ports-file", str(ports_file), "--duration", "4"])
+    wait_for(ports_file.exists, 20, what="ports file")
+    assert sim.wait(timeout=30) == 0
+    done = [line for line in sim.stdout_lines if "device-sim: done (scenario over)" in line]
+    assert done and "dropped" in done[0]
+
+
+def test_sigint_ends_cleanly(procs, tmp_path):
+    ports_file = tmp_path / "ports.json"
+    sim = procs.start([*SIM, "--scenario", "test1", "--ports-file", str(ports_file)])
+    sim.wait_line("device-sim: streaming", timeout=20)
+    sim.signal(signal.SIGINT)
+    assert sim.wait(timeout=15) == 0
+
+
+@pytest.mark.parametrize("args, reason", [
+    (["--scenario", "nope", "--batch", "x"], "unknown scenario 'nope'"),
+    (["--scenario", "demo"], "one of the arguments --ports-file --batch is required"),
+    (["--scenario", "demo", "--batch", "x", "--duration", "-1"], "--duration must be > 0"),
+    (["--scenario", "demo", "--ports-file", "/nonexistent/dir/p.json"], "no such directory"),
+    (["--scenario", "demo", "--ports-file", "p.json", "--raw"], "--raw needs --batch"),
+])
+def test_bad_options_exit_2_with_one_line(procs, args, reason):
+    proc = procs.start([*SIM, *args])
+    assert proc.wait(timeout=30) == 2
+    assert len(proc.stderr_lines) == 1 and reason in proc.stderr_lines[0]
+
+
+def test_batch_cli_writes_the_file(procs, tmp_path):
+    proc = procs.start([*SIM, "--scenario", "demo", "--seed", "4", "--batch", str(tmp_path), "--duration", "5"])
+    assert proc.wait(timeout=60) == 0
+    assert (tmp_path / "demo-s4.mcap").stat().st_size > 10000

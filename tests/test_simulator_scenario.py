@@ -1,0 +1,73 @@
+"""Scenario files: the shipped ones load; bad files give a one-line reason naming the field."""
+
+import copy
+import json
+
+import pytest
+
+from simulator import scenario
+from simulator.scenario import ScenarioError
+
+
+def test_shipped_scenarios_load_with_the_documented_shape():
+    assert set(scenario.names()) >= {"test1", "test2", "test3", "test4", "demo"}
+    t1, t2, t3, t4, demo = (scenario.load(n) for n in ("test1", "test2", "test3", "test4", "demo"))
+    assert 180 <= t1.duration_s <= 240 and t1.segments == t2.segments
+    assert {w.kind for w in t1.gps.windows} >= {"degraded"}
+    assert {w.kind for w in t2.gps.windows} == {"good"}
+    assert 280 <= t3.duration_s <= 330 and t3.gps.windows == () and t3.magnetic.disturbances
+    assert t3.gps_condition(100.0) == "absent"
+    assert t4.gps_condition(60.0) == "good" and t4.gps_condition(200.0) == "absent"
+    assert 80 <= demo.duration_s <= 100 and demo.gps_condition(20) == "good" and demo.gps_condition(70) == "absent"
+    for sc in (t1, t2, t3, t4, demo):
+        assert sc.imu.rate_hz == 100 and sc.compass.rate_hz == 10 and sc.gps.rate_hz == 1
+
+
+def _demo_data():
+    from importlib import resources
+    return json.loads((resources.files("simulator") / "scenarios" / "demo.json").read_text())
+
+
+@pytest.mark.parametrize("mutate, needle", [
+    (lambda d: d["walk"][1].update(speed_mps=-1), "walk[1].speed_mps: must be >= 0"),
+    (lambda d: d["walk"][0].update(type="run"), "walk[0].type: must be one of"),
+    (lambda d: d["walk"].clear(), "walk: needs at least one segment"),
+    (lambda d: d.update(start=5), "start: must be a JSON object"),
+    (lambda d: d["start"].pop("lat_deg"), "start.lat_deg: missing"),
+    (lambda d: d["imu"].update(format="hex"), "imu.format: must be one of"),
+    (lambda d: d["imu"].update(rate_hz=300, baud=9600), "do not fit in 9600 baud"),
+    (lambda d: d["gps"]["windows"].append({"start_s": 10, "end_s": 20, "condition": "good"}), "windows overlap"),
+    (lambda d: d["gps"]["windows"][0].update(end_s=-3), "gps.windows[0].end_s"),
+    (lambda d: d.update(colour="red"), "unknown key(s) ['colour']"),
+    (lambda d: d["magnetic"].update(declination_deg="east"), "magnetic.declination_deg: must be a number"),
+    (lambda d: d["imu"].update(active=["mag_x", "mag_y", "mag_z"]), "imu.active"),
+])
+def test_bad_scenarios_name_the_field(tmp_path, mutate, needle):
+    data = copy.deepcopy(_demo_data())
+    mutate(data)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(ScenarioError) as err:
+        scenario.load(str(path))
+    message = str(err.value)
+    assert needle in message and "\n" not in message
+    assert message.startswith("bad.json: ")
+
+
+def test_unknown_name_and_bad_json(tmp_path):
+    with pytest.raises(ScenarioError, match="unknown scenario 'nope' .shipped: demo"):
+        scenario.load("nope")
+    path = tmp_path / "broken.json"
+    path.write_text('{"name": ')
+    with pytest.raises(ScenarioError, match="broken.json: bad JSON at line 1"):
+        scenario.load(str(path))
+    with pytest.raises(ScenarioError, match="No such file"):
+        scenario.load(str(tmp_path / "missing.json"))
+
+
+def test_start_time_and_defaults():
+    sc = scenario.parse({"name": "x", "start": {"lat_deg": 10, "lon_deg": 20, "utc": "2020-02-03T04:05:06.5Z"},
+                         "walk": [{"type": "walk", "duration_s": 5}]})
+    assert sc.start_ns == 1580702706_500000000
+    assert sc.segments[0].speed_mps == 1.3 and sc.duration_s == 5
+    assert sc.gps_condition(1.0) == "absent"
