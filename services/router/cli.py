@@ -43,7 +43,9 @@ def build_config(args: argparse.Namespace) -> zenoh.Config:
     if args.config and not os.path.isfile(args.config):
         raise ConfigError(f"--config {args.config}: no such file")
     base = zenoh_config(BusConfig(connect=(), zenoh_config=args.config), mode="router")
-    listen = _endpoints(base, "listen/endpoints") + list(args.listen)
+    # Without a file, zenoh's built-in router default (tcp/[::]:7447) is not "the config's":
+    # taking it would make every router also bind 7447 on all interfaces.
+    listen = (_endpoints(base, "listen/endpoints") if args.config else []) + list(args.listen)
     connect = _endpoints(base, "connect/endpoints") + list(args.connect)
     return zenoh_config(BusConfig(connect=tuple(dict.fromkeys(connect)), zenoh_config=args.config), mode="router",
                         listen=tuple(dict.fromkeys(listen or [DEFAULT_LISTEN])))
