@@ -61,12 +61,18 @@ def _ns(sc, t_s) -> np.ndarray:
 def gps_fix_fields(sentences: list[bytes]) -> dict:
     """GpsFix fields from one epoch's NMEA sentences, as a reader parsing them would fill them.
 
-    Fields no sentence gave are None. ``t_utc_ns`` needs RMC's date.
+    Fields no sentence gave are None. ``t_utc_ns`` needs RMC's date. The rules are
+    gps_reader's (docs/devices.md): position from GGA when its quality is not
+    0, hdop from GGA else GSA, speed and course from RMC else VTG, ``sentences``
+    the talker-and-type names in arrival order.
     """
-    parsed = {}
+    parsed, names = {}, []
     for raw in sentences:
         msg = NMEAReader.parse(raw)
-        parsed[msg.msgID] = msg
+        parsed.setdefault(msg.msgID, msg)
+        name = msg.talker + msg.msgID
+        if name not in names:
+            names.append(name)
 
     def num(msg, name):
         value = getattr(msg, name, "") if msg is not None else ""
@@ -101,9 +107,10 @@ def gps_fix_fields(sentences: list[bytes]) -> dict:
         "alt_msl_m": None if not fix or num(gga, "alt") is None else float(gga.alt),
         "geoid_sep_m": None if not fix or num(gga, "sep") is None else float(gga.sep),
         "num_sats": None if num_sats is None else int(num_sats),
-        "hdop": None if num(gga, "HDOP") is None else float(gga.HDOP),
+        "hdop": (float(gga.HDOP) if num(gga, "HDOP") is not None
+                 else float(parsed["GSA"].HDOP) if num(parsed.get("GSA"), "HDOP") is not None else None),
         "speed_mps": speed_mps, "course_deg": None if course is None else float(course),
-        "pos_std_m": pos_std, "sentences": [m for m in ("GGA", "RMC", "GSA", "VTG", "GST") if m in parsed],
+        "pos_std_m": pos_std, "sentences": names,
     }
 
 

@@ -1,0 +1,76 @@
+"""The batch messages are what the readers' own parsers make of the simulated bytes.
+
+Batch mode does not emit-then-parse (for speed); this test feeds the same
+simulation's bytes through imu_reader's, compass_reader's and gps_reader's
+pure parsers and checks the values agree field by field.
+"""
+
+import numpy as np
+import pytest
+
+from services.compass_reader.parser import CompassParser, to_fields
+from services.gps_reader.nmea import EpochAssembler, NmeaParser
+from services.imu_reader.cli import ImuConverter
+from services.imu_reader.parser import make_parser
+from simulator import batch, devices, scenario
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return devices.simulate(scenario.load("test4"), 8, duration_s=130.0)  # good GPS, then the door, then none
+
+
+@pytest.fixture(scope="module")
+def published(sim):
+    out = {"imu": [], "compass": [], "gps": []}
+    for topic, msg in batch.messages(sim):
+        kind = topic.rsplit("/", 1)[-1]
+        if kind in out:
+            out[kind].append(msg)
+    return out
+
+
+def test_imu_reader_parses_the_same_samples(sim, published):
+    parser = make_parser("binary", len(sim.imu.calibration.active))
+    conv = ImuConverter(sim.imu.calibration)
+    frames = []
+    for chunk in sim.imu.frames():
+        frames.extend(parser.feed(chunk))
+    frames.extend(parser.feed(b"", final=True))
+    assert len(frames) == len(published["imu"])
+    for frame, msg in zip(frames[::7], published["imu"][::7]):
+        fields = conv.fields(frame)
+        assert fields["count"] == msg.count and fields["raw"] == msg.raw
+        assert fields["accel_mps2"] == msg.accel_mps2 and fields["gyro_radps"] == msg.gyro_radps
+        assert fields["mag_ut"] == msg.mag_ut
+
+
+def test_compass_reader_parses_the_same_values(sim, published):
+    parser = CompassParser()
+    got = []
+    for s in sim.compass.sentences:
+        got.extend(parser.feed(s))
+    assert len(got) == len(published["compass"])
+    for sentence, msg in zip(got, published["compass"]):
+        fields = to_fields(sentence.values)
+        for name in ("heading_deg", "pitch_deg", "roll_deg", "temp_c", "true_north"):
+            assert fields[name] == getattr(msg, name)
+        assert fields["mag_ut"] == pytest.approx(msg.mag_ut, abs=1e-12)
+        assert fields["accel_mps2"] == pytest.approx(msg.accel_mps2, abs=1e-12)
+
+
+def test_gps_reader_assembles_the_same_fixes(sim, published):
+    parser, assembler = NmeaParser(), EpochAssembler()
+    fixes = []
+    for ep in sim.gps:
+        for s in ep.sentences:
+            for sentence in parser.feed(s):
+                fixes.extend(assembler.push(sentence))
+    fixes.extend(assembler.flush())
+    assert len(fixes) == len(published["gps"])
+    assert {m.fix for m in published["gps"]} == {0, 1}
+    for fix, msg in zip(fixes, published["gps"]):
+        assert fix.t_utc_ns == msg.t_utc_ns
+        for name, value in fix.fields.items():
+            assert getattr(msg, name) == (pytest.approx(value, abs=1e-12) if isinstance(value, float) else value), name
+    assert np.isfinite([m.lat_deg for m in published["gps"] if m.fix]).all()
