@@ -99,8 +99,9 @@ class FusionEngine:
     ``v``/``unit``/``src``/``seq``. ``counters`` counts what was skipped.
     """
 
-    def __init__(self, config: FusionConfig | None = None):
+    def __init__(self, config: FusionConfig | None = None, *, auto_release: bool = True):
         self.cfg = cfg = config or FusionConfig()
+        self.auto_release = auto_release
         if cfg.aiding not in ("full", "ins"):
             raise ValueError(f"aiding must be full or ins, not {cfg.aiding!r}")
         self.full = cfg.aiding == "full"
@@ -177,11 +178,16 @@ class FusionEngine:
         heapq.heappush(self._heap, (t, RANK[kind], self._arrival, kind, msg))
         if t > self._newest_t:
             self._newest_t = t
-            self._release(t - self.cfg.reorder_ns)
+            if self.auto_release:
+                self._release(t - self.cfg.reorder_ns)
 
     def finish(self) -> None:
         """Process everything still buffered (end of a recording, or an idle live input)."""
         self._release(self._newest_t)
+
+    def release(self, upto_t: int) -> None:
+        """Process every buffered message with ``t_ns <= upto_t`` (the live service's watermark)."""
+        self._release(upto_t)
 
     def _release(self, upto_t: int) -> None:
         heap = self._heap

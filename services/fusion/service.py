@@ -6,10 +6,15 @@ arrival order across devices is kept), feeds the same
 outputs: NavState on ``nav/fused`` (or ``nav/ins``), AidReports on
 ``nav/aid/{aid}``. ``nav/last`` is a queryable replying the latest NavState.
 
-When no message has arrived for ``idle_flush_s`` of wall time (end of a
-replay, sensors unplugged) the reorder buffer is flushed; that is the only
-use of the wall clock, and it does not change the outputs for an input whose
-streams are each in order.
+Zenoh keeps each publisher's order but not the order across keys (a replay at
+full speed can deliver a second of GPS before the IMU samples of that
+second), so messages are released to the engine up to a *watermark*: the
+oldest of the newest ``t_ns`` of every live stream. Every message is then
+processed in the same ``(t_ns, kind)`` order as ``fusion offline`` gives it,
+so the outputs are identical. The wall clock is used only to decide that a
+stream is silent (no message for ``stale_s``: unplugged, or no GPS
+receiver) and to flush the buffer when nothing at all arrives for
+``idle_flush_s`` (end of a replay).
 """
 
 from __future__ import annotations
@@ -37,6 +42,44 @@ class LiveConfig:
     bus: BusConfig
     fusion: FusionConfig
     idle_flush_s: float = 0.5
+    stale_s: float = 1.0
+    startup_hold_s: float = 2.0
+
+
+class Watermark:
+    """Oldest newest-``t_ns`` over the streams that are alive (wall clock decides "alive")."""
+
+    def __init__(self, stale_s: float, startup_hold_s: float, streams=("imu", "compass", "gps")):
+        self.stale_s = stale_s
+        self.startup_hold_s = startup_hold_s
+        self.streams = streams
+        self.latest: dict[str, int] = {}
+        self.seen_wall: dict[str, float] = {}
+        self.first_wall: float | None = None
+
+    def update(self, kind: str, t_ns: int, now: float) -> None:
+        if self.first_wall is None:
+            self.first_wall = now
+        if t_ns > self.latest.get(kind, -(1 << 62)):
+            self.latest[kind] = t_ns
+        self.seen_wall[kind] = now
+
+    def value(self, now: float) -> int | None:
+        """Release bound, or None to hold (a stream is expected but not heard yet)."""
+        if self.first_wall is None:
+            return None
+        starting = now - self.first_wall < self.startup_hold_s
+        bound = None
+        for kind in self.streams:
+            if kind not in self.latest:
+                if starting:
+                    return None
+                continue
+            if now - self.seen_wall[kind] > self.stale_s:
+                continue
+            t = self.latest[kind]
+            bound = t if bound is None else min(bound, t)
+        return bound
 
 
 def service_name(aiding: str) -> str:
@@ -44,7 +87,8 @@ def service_name(aiding: str) -> str:
 
 
 def run(config: LiveConfig) -> int:
-    engine = FusionEngine(config.fusion)
+    engine = FusionEngine(config.fusion, auto_release=False)
+    mark = Watermark(config.stale_s, config.startup_hold_s)
     name = service_name(config.fusion.aiding)
     inbox: queue.Queue = queue.Queue()
     with Service(name, config.bus, rates=("messages_in", "nav_out")) as svc:
@@ -97,24 +141,32 @@ def run(config: LiveConfig) -> int:
         print(f"{name}: running on {keys.unit_all(prefix, unit)}", flush=True)
         while not svc.stopping:
             try:
-                item = inbox.get(timeout=0.1)
+                item = inbox.get(timeout=0.05)
             except queue.Empty:
-                if not flushed and time.monotonic() - last_rx > config.idle_flush_s:
+                now = time.monotonic()
+                if not flushed and now - last_rx > config.idle_flush_s:
                     engine.finish()
                     flushed = True
                     publish_outputs()
+                else:
+                    bound = mark.value(now)     # a stream may have gone silent
+                    if bound is not None:
+                        engine.release(bound)
+                        publish_outputs()
                 continue
-            last_rx = time.monotonic()
+            now = last_rx = time.monotonic()
             flushed = False
             try:
                 kind = keys.parse(item.key).name
+                mark.update(kind, item.msg.t_ns, now)
                 engine.push(kind, item.msg)
+                bound = mark.value(now)
+                if bound is not None:
+                    engine.release(bound)
             except Exception:  # a bug on one odd message must not stop navigation
                 svc.counters.inc("engine_errors")
                 log.exception("engine failed on a message from %s", item.key)
-            if inbox.empty():
-                publish_outputs()
-            elif len(engine.outputs) > 50:
+            if inbox.empty() or len(engine.outputs) > 50:
                 publish_outputs()
         engine.finish()
         publish_outputs()

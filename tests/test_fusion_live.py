@@ -1,0 +1,157 @@
+"""Live fusion as a real process behind a real router: replay == offline, bad input survives."""
+
+import math
+import threading
+import time
+
+import pytest
+import zenoh
+
+from bus_schema import codec, keys
+from bus_schema.mcap import iter_records
+from bus_schema.messages import ImuSample, NavState
+from services.common.bus import BusConfig, open_session
+from services.common.service import Publisher
+from services.fusion.engine import FusionConfig
+from services.fusion.offline import run_offline
+from support import PYTHON, wait_for
+
+pytestmark = pytest.mark.timeout(120)
+
+
+class Collector:
+    def __init__(self, session, key):
+        self.items = []
+        self.lock = threading.Lock()
+        self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample):
+        msg = codec.decode(NavState, sample.payload.to_bytes())
+        with self.lock:
+            self.items.append(msg)
+
+    def count(self):
+        with self.lock:
+            return len(self.items)
+
+
+def _settled(collector, quiet_s=1.5, timeout=60.0):
+    """Wait until messages stop arriving (and at least one came)."""
+    last = [-1, time.monotonic()]
+
+    def quiet():
+        n = collector.count()
+        if n != last[0]:
+            last[0], last[1] = n, time.monotonic()
+            return False
+        return n > 0 and time.monotonic() - last[1] > quiet_s
+
+    wait_for(quiet, timeout, interval=0.1, what="nav messages to settle")
+
+
+def _fields(msg: NavState) -> dict:
+    d = codec.to_dict(msg)
+    d.pop("src")
+    d.pop("seq")
+    return d
+
+
+def _assert_close(a, b, path=""):
+    if isinstance(a, float) or isinstance(b, float):
+        assert a == pytest.approx(b, abs=1e-9, rel=0), path
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_close(x, y, f"{path}[{i}]")
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            _assert_close(a[k], b[k], f"{path}.{k}")
+    else:
+        assert a == b, path
+
+
+def _replay(session, path):
+    """Publish a recording's sensor messages in t_ns order as fast as possible (bytes as recorded).
+
+    ``recorder replay --speed max`` does the same; publishing here keeps this test about fusion.
+    """
+    pubs = {}
+    for rec in iter_records(path):
+        key = keys.parse(rec.topic)
+        if key.kind != "sensor":
+            continue
+        pub = pubs.get(rec.topic)
+        if pub is None:
+            pub = pubs[rec.topic] = Publisher(session, rec.topic, keys.SENSOR_TYPES[key.name], unit=key.unit,
+                                              src="test-replay")
+        pub.put_bytes(rec.data)
+    for pub in pubs.values():
+        pub.close()
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    from simulator.batch import write_batch
+    return write_batch("demo", 3, tmp_path_factory.mktemp("rec"), duration_s=60.0)
+
+
+def test_live_from_replay_equals_offline(procs, router, recording, tmp_path):
+    offline_out = tmp_path / "offline.mcap"
+    run_offline(recording, offline_out, FusionConfig())
+    expected = [codec.decode(NavState, r.data) for r in iter_records(offline_out)
+                if keys.parse(r.topic).kind == "nav"]
+
+    fusion = procs.start([PYTHON, "-m", "services.fusion", "--connect", router])
+    fusion.wait_line("running on", timeout=30)
+    with open_session(BusConfig(connect=(router,))) as session:
+        col = Collector(session, keys.nav("d2s2", "unit1", "fused"))
+        time.sleep(1.0)   # subscriptions propagate through the router
+        _replay(session, recording)
+        _settled(col)
+        live = list(col.items)
+        # nav/last answers with the latest NavState
+        replies = list(session.get(keys.nav_last("d2s2", "unit1"), timeout=5.0))
+        assert replies and replies[0].ok is not None
+        last = codec.decode(NavState, replies[0].ok.payload.to_bytes())
+        assert last.t_ns == live[-1].t_ns
+    assert len(live) == len(expected), (len(live), len(expected))
+    assert any(m.mode == "gps" for m in live) and any(m.mode == "dead_reckoning" for m in live)
+    for a, b in zip(live, expected):
+        _assert_close(_fields(a), _fields(b))
+
+
+def test_live_survives_malformed_and_out_of_order(procs, router):
+    fusion = procs.start([PYTHON, "-m", "services.fusion", "--connect", router, "--initial-position", "52,5,0"])
+    fusion.wait_line("running on", timeout=30)
+    g = 9.81
+    with open_session(BusConfig(connect=(router,))) as session:
+        col = Collector(session, keys.nav("d2s2", "unit1", "fused"))
+        health = []
+        hsub = session.declare_subscriber(keys.health("d2s2", "unit1", "fusion"),
+                                          lambda s: health.append(s.payload.to_bytes()))
+        time.sleep(1.0)
+        imu_key = keys.sensor("d2s2", "unit1", "imu")
+        pub = Publisher(session, imu_key, ImuSample, unit="unit1", src="test")
+        raw = session.declare_publisher(imu_key)
+        t0 = 1_767_268_800_000_000_000
+        for k in range(600):
+            fields = dict(t_ns=t0 + k * 10_000_000, t_rx_ns=t0 + k * 10_000_000, count=k, accel_mps2=[0.0, 0.0, -g],
+                          gyro_radps=[0.0, 0.0, 0.0], mag_ut=None, raw=None, temp_c=None)
+            pub.put(**fields)
+            if k % 50 == 7:
+                raw.put(b"\x93garbage")                                   # not a message
+                raw.put(b"\x80")                                          # an empty map
+                pub.put(**dict(fields, t_ns=t0 + (k - 40) * 10_000_000))  # far out of order
+                pub.put(**dict(fields, accel_mps2=[1e9, 0.0, 0.0]))       # absurd, duplicate time
+        _settled(col, quiet_s=1.5)
+        assert fusion.popen.poll() is None, fusion.output
+        wait_for(lambda: len(health) >= 2, 10, what="health")
+        from bus_schema.messages import Health
+        h = codec.decode(Health, health[-1])
+        c = h.counters
+        assert c.get("bad_messages", 0) >= 20, c
+        assert c.get("imu_late", 0) + c.get("imu_out_of_order", 0) >= 10, c
+        assert col.items[-1].mode in ("stationary", "dead_reckoning")
+        hsub.undeclare()
+    assert fusion.stop(timeout=10) == 0
