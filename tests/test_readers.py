@@ -374,3 +374,49 @@ def test_bad_configuration_exits_2_with_one_line(procs, args):
     assert proc.wait(20) == 2
     lines = [l for l in proc.stderr_lines if l.strip()]
     assert lines and "error" in lines[-1]
+
+
+class TcpDevice:
+    """A device behind a TCP serial server (``socket://``), which the test can stop and restart on its port."""
+
+    def __init__(self, port: int = 0):
+        self.server = socket.socket()
+        self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.server.bind(("127.0.0.1", port))
+        self.server.listen(1)
+        self.server.settimeout(20)
+        self.port = self.server.getsockname()[1]
+        self.conn = None
+
+    def accept(self) -> None:
+        self.conn, _ = self.server.accept()
+
+    def write(self, data: bytes) -> None:
+        self.conn.sendall(data)
+
+    def close(self) -> None:
+        for s in (self.conn, self.server):
+            if s is not None:
+                s.close()
+
+
+def test_socket_port_server_restart_reconnects_once(procs, router, bus):
+    dev = TcpDevice()
+    reader = _reader(procs, "services.compass_reader", "--port", f"socket://127.0.0.1:{dev.port}", router=router)
+    try:
+        dev.accept()
+        dev.write(b"".join(encode_compass({"heading": float(k)}) for k in range(5)))
+        wait_for(lambda: len(bus.of(CompassSample)) >= 5, 10, what="5 sentences")
+        dev.close()  # the serial server goes away...
+        time.sleep(2.0)
+        dev = TcpDevice(dev.port)  # ...and comes back on the same port
+        dev.accept()
+        dev.write(b"".join(encode_compass({"heading": float(k)}) for k in range(5, 20)))
+        wait_for(lambda: len(bus.of(CompassSample)) >= 20, 10, what="15 more sentences")
+        assert [c.heading_deg for c in bus.of(CompassSample)] == [float(k) for k in range(20)]
+        h = bus.wait_health("compass-reader", lambda h: h.counters.get("frames_ok", 0) >= 20)
+        assert h.counters["reconnects"] == 1
+    finally:
+        reader.stop()
+        dev.close()
+    assert reader.popen.returncode == 0
