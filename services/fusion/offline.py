@@ -13,10 +13,72 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Optional
+
+import msgspec
+from mcap.reader import make_reader
 
 from bus_schema import codec, keys
-from bus_schema.mcap import BusMcapWriter, iter_records, read_metadata, topics
-from bus_schema.messages import AidReport, NavState
+from bus_schema.mcap import MESSAGE_ENCODING, BusMcapWriter, read_metadata, topics
+from bus_schema.messages import MESSAGE_TYPES, AidReport, ImuSample, NavState
+
+_Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
+
+
+class _ImuFast(msgspec.Struct, kw_only=True):
+    """ImuSample's fields for the offline hot path: the same type checks, without the
+    per-field Python finiteness pass (done below on the few fields that can hold floats)."""
+
+    v: int
+    unit: str
+    src: str
+    seq: Annotated[int, msgspec.Meta(ge=0)]
+    t_ns: int
+    t_rx_ns: int
+    count: Annotated[int, msgspec.Meta(ge=0, le=65535)]
+    accel_mps2: _Vec3
+    gyro_radps: _Vec3
+    mag_ut: Optional[_Vec3]
+    raw: Optional[list[int]]
+    temp_c: Optional[float]
+
+
+_imu_fast = msgspec.msgpack.Decoder(_ImuFast)
+_isfinite = math.isfinite
+
+
+def _decode_imu(data: bytes):
+    """Decode an ImuSample as strictly as :func:`bus_schema.codec.decode`, faster."""
+    try:
+        m = _imu_fast.decode(data)
+    except (msgspec.ValidationError, msgspec.DecodeError):
+        return codec.decode(ImuSample, data)        # raises the MessageError that names the field
+    a, g = m.accel_mps2, m.gyro_radps
+    ok = (m.v == 1 and _isfinite(a[0]) and _isfinite(a[1]) and _isfinite(a[2])
+          and _isfinite(g[0]) and _isfinite(g[1]) and _isfinite(g[2])
+          and (m.temp_c is None or _isfinite(m.temp_c))
+          and (m.mag_ut is None or all(_isfinite(x) for x in m.mag_ut)))
+    if not ok:
+        return codec.decode(ImuSample, data)
+    return m
+
+
+def _sorted_records(path, wanted: dict[str, str]):
+    """(log_time, topic, data) of the wanted topics, sorted by log time (then file order).
+
+    Reading in file order and sorting once is much faster than the MCAP
+    library's log-time merge; acceptance follows :func:`bus_schema.mcap.iter_records`
+    (msgpack channels; a foreign schema name is fine when the key says the type).
+    """
+    out = []
+    with open(path, "rb") as stream:
+        reader = make_reader(stream)
+        for schema, channel, message in reader.iter_messages(topics=list(wanted), log_time_order=False):
+            if channel.message_encoding != MESSAGE_ENCODING:
+                continue
+            out.append((message.log_time, len(out), channel.topic, message.data))
+    out.sort()
+    return out
 
 from .engine import FusionConfig, FusionEngine
 
@@ -115,10 +177,10 @@ def run_offline(in_path, out_path, config: FusionConfig, *, unit: str | None = N
                     result.aid_reports += 1
 
         count = 0
-        for rec in iter_records(in_path, topics=list(devs.values())):
-            topic = rec.topic
+        imu_topic = devs["imu"]
+        for _, _, topic, data in _sorted_records(in_path, kind_of):
             try:
-                msg = decode(cls_of[topic], rec.data)
+                msg = _decode_imu(data) if topic == imu_topic else decode(cls_of[topic], data)
             except MessageError:
                 result.bad_messages += 1
                 continue
