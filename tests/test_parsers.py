@@ -290,3 +290,10 @@ def test_random_garbage_between_corpus_lines_keeps_every_sentence():
         noisy += bytes(rng.choice(b"AZ*,\x00\xff\r\n#abc") for _ in range(rng.randint(0, 8))) + b"\n" + line
     dirty = NmeaParser()
     assert len(dirty.feed(bytes(noisy), 0, final=True)) == n_clean
+
+
+def test_absurd_position_is_dropped_and_counted():
+    dec = NmeaDecoder()
+    (fix,) = dec.feed(sentence("GPGGA,101500.00,9500.0000,N,00514.5800,E,1,09,0.9,48.2,M,43.1,M,,"), 0, final=True)
+    assert fix.fields["lat_deg"] is None and fix.fields["lon_deg"] is None
+    assert dec.assembler.range_errors == 1

@@ -75,10 +75,10 @@ def run(config: GpsConfig) -> int:
                 pub.put(t_ns=t_ns, t_rx_ns=fix.t_rx_last_ns, t_utc_ns=fix.t_utc_ns, **fix.fields)
                 svc.counters.inc("fixes")
 
-        def count(decoder) -> None:
+        def count(decoder, extra: dict[str, int] | None = None) -> None:
             svc.counters.set("frames_ok", decoder.ok)
             svc.counters.set("sentences_ignored", sum(decoder.ignored.values()))
-            for reason, n in decoder.bad.items():
+            for reason, n in {**decoder.bad, **(extra or {})}.items():
                 new = n - reported.get(reason, 0)
                 if new:
                     svc.counters.inc("frames_bad", new)
@@ -87,7 +87,8 @@ def run(config: GpsConfig) -> int:
 
         def on_nmea(data: bytes, t_rx_ns: int) -> None:
             publish_nmea(nmea.feed(data, t_rx_ns))
-            count(nmea.parser)
+            # a position outside +-90 / +-180 deg is dropped from its fix and counted
+            count(nmea.parser, {"range": nmea.assembler.range_errors} if nmea.assembler.range_errors else None)
 
         def on_idle(now_ns: int) -> None:
             open_epoch = nmea.assembler.epoch.sentences
