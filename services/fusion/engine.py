@@ -66,7 +66,7 @@ class FusionConfig:
     gps_gate: float = 0.999
     tau_gps_s: float = 60.0                       # correlation time of the GPS error
     gps_uere_m: float = 3.0
-    gps_reacquire_n: int = 10                     # consecutive rejections before re-acquisition
+    gps_reacquire_n: int = 20                     # consecutive rejections (s at 1 Hz) before re-acquisition: longer than a multipath blunder
     gps_reacquire_spread_m: float = 8.0           # max spread of those innovations
     gps_mode_s: float = 2.5
     compass_sigma_deg: float = 3.0
