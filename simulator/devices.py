@@ -168,9 +168,11 @@ def disturbance_n(scenario: Scenario, t_s: np.ndarray, dist_m: np.ndarray, seed:
         ramp = np.clip(np.minimum(t_s - w.start_s, w.end_s - t_s), 0.0, 1.0)
         k = 2 * math.pi / w.wavelength_m
         s = dist_m
+        # horizontal part at most ~1.25 * strength: below the ~19 uT horizontal Earth field for the
+        # shipped strengths, so the heading is off by tens of degrees, not turned around
         d = w.strength_ut * np.stack([
-            0.6 * math.cos(p[3]) + np.sin(k * s + p[0]),
-            0.6 * math.sin(p[3]) + np.cos(0.7 * k * s + p[1]),
+            0.4 * math.cos(p[3]) + 0.6 * np.sin(k * s + p[0]),
+            0.4 * math.sin(p[3]) + 0.6 * np.cos(0.7 * k * s + p[1]),
             0.5 * np.sin(1.3 * k * s + p[2]),
         ], axis=-1)
         out += ramp[:, None] * d

@@ -5,6 +5,7 @@ import signal
 import struct
 import time
 
+import numpy as np
 import pytest
 import serial
 from pynmeagps import NMEAReader
@@ -110,3 +111,23 @@ def test_batch_cli_writes_the_file(procs, tmp_path):
     proc = procs.start([*SIM, "--scenario", "demo", "--seed", "4", "--batch", str(tmp_path), "--duration", "5"])
     assert proc.wait(timeout=60) == 0
     assert (tmp_path / "demo-s4.mcap").stat().st_size > 10000
+
+
+def test_publish_truth_through_a_real_router(procs, router, tmp_path):
+    from bus_schema import codec, keys
+    from bus_schema.messages import Truth
+    from services.common import BusConfig, open_session
+
+    received = []
+    with open_session(BusConfig(connect=(router,))) as session:
+        sub = session.declare_subscriber(keys.truth("d2s2", "unit1"),
+                                         lambda s: received.append(codec.decode(Truth, s.payload.to_bytes())))
+        sim = procs.start([*SIM, "--scenario", "demo", "--ports-file", str(tmp_path / "p.json"), "--duration", "3",
+                           "--publish-truth", "--connect", router])
+        assert sim.wait(timeout=40) == 0
+        wait_for(lambda: len(received) >= 25, 10, what="truth messages")
+        sub.undeclare()
+    assert [m.seq for m in received] == list(range(len(received)))
+    assert all(m.gps == "good" and m.src.startswith("device-sim") for m in received)
+    step = np.diff([m.t_ns for m in received])
+    assert set(step.tolist()) == {100_000_000}
