@@ -102,3 +102,14 @@ def test_truth_arrays_and_distance():
     assert yaw[int(120 * 10)] == pytest.approx(180.0, abs=4.0)
     assert min(yaw[-1], 360.0 - yaw[-1]) < 4.0
     assert math.isclose(arr["h_m"][0], sc.h_m)
+
+
+def test_stairs_climb_and_descend():
+    sc = scenario.load("test3")
+    traj = truth.Trajectory(sc)
+    t_end = np.cumsum([s.duration_s for s in sc.segments])
+    kinds = [s.kind for s in sc.segments]
+    up, down = [i for i, k in enumerate(kinds) if k == "stairs"]
+    top = traj.state([t_end[up] + 20.0]).h_m[0]  # walking on the upper floor
+    assert top == pytest.approx(sc.h_m + sc.segments[up].rise_m, abs=0.3)
+    assert traj.state([sc.duration_s]).h_m[0] == pytest.approx(sc.h_m, abs=0.05)

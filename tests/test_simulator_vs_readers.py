@@ -74,3 +74,28 @@ def test_gps_reader_assembles_the_same_fixes(sim, published):
         for name, value in fix.fields.items():
             assert getattr(msg, name) == (pytest.approx(value, abs=1e-12) if isinstance(value, float) else value), name
     assert np.isfinite([m.lat_deg for m in published["gps"] if m.fix]).all()
+
+
+def test_ascii_frames_with_drops_and_partial_channels():
+    import dataclasses
+    sc = scenario.load("demo")
+    active = ("accel_x", "accel_y", "accel_z", "gyro_x", "gyro_y", "gyro_z")
+    sc = dataclasses.replace(sc, imu=dataclasses.replace(sc.imu, format="ascii", drop_rate=0.03, active=active))
+    sim = devices.simulate(sc, 5, duration_s=20.0)
+    frames = sim.imu.frames()
+    assert all(f.startswith(b"A ") and f.endswith(b" Z\r\n") and len(f.split()) == 2 + 6 + 1 for f in frames)
+    parser = make_parser("ascii", 6)
+    got = []
+    for chunk in frames:
+        got.extend(parser.feed(chunk))
+    got.extend(parser.feed(b"", final=True))
+    msgs = [m for t, m in batch.messages(sim) if t.endswith("sensor/imu")]
+    assert len(got) == len(msgs) == int(sim.imu.sent.sum())
+    assert [f.count for f in got] == [m.count for m in msgs]
+    assert all(m.mag_ut is None and len(m.raw) == 6 for m in msgs)
+    gaps = np.diff([m.count for m in msgs]) % 65536
+    assert (gaps > 1).sum() == pytest.approx(0.03 * len(msgs), abs=15)
+    conv = ImuConverter(sim.imu.calibration)
+    for frame, msg in zip(got[::11], msgs[::11]):
+        fields = conv.fields(frame)
+        assert fields["accel_mps2"] == msg.accel_mps2 and fields["gyro_radps"] == msg.gyro_radps
