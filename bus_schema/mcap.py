@@ -89,6 +89,43 @@ class BusMcapWriter:
         self.count += 1
         self.bytes += len(data)
 
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        """Register a schema as it is (recover copies foreign schemas); not looked up by name."""
+        return self._writer.register_schema(name=name, encoding=encoding, data=bytes(data))
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
+                         metadata: dict[str, str] | None = None) -> int:
+        """Register a channel as it is; ``schema_id`` 0 means no schema.
+
+        Unlike :meth:`channel_id`, several channels may share a topic (the
+        recorder keeps undecodable messages on a second channel of their key).
+        The first msgpack channel of a topic becomes the one :meth:`write_bytes`
+        uses.
+        """
+        cid = self._writer.register_channel(topic=topic, message_encoding=message_encoding,
+                                            schema_id=int(schema_id), metadata=dict(metadata or {}))
+        if message_encoding == MESSAGE_ENCODING:
+            self._channels.setdefault(topic, cid)
+        return cid
+
+    def write_channel(self, channel_id: int, data: bytes, *, log_time_ns: int, publish_time_ns: int,
+                      sequence: int = 0) -> None:
+        """Write one message on a channel id from :meth:`register_channel` or :meth:`channel_id`."""
+        self._writer.add_message(channel_id=channel_id, log_time=int(log_time_ns), publish_time=int(publish_time_ns),
+                                 data=bytes(data), sequence=int(sequence) & 0xFFFFFFFF)
+        self.count += 1
+        self.bytes += len(data)
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, *, log_time_ns: int = 0,
+                       create_time_ns: int = 0) -> None:
+        self._writer.add_attachment(create_time=int(create_time_ns), log_time=int(log_time_ns), name=name,
+                                    media_type=media_type, data=bytes(data))
+
+    @property
+    def size_bytes(self) -> int:
+        """Bytes written to the stream so far (the chunk in progress is not counted)."""
+        return self._stream.tell()
+
     def write(self, topic: str, msg: Message, *, publish_time_ns: int | None = None) -> None:
         """Encode and write a message; log_time is its ``t_ns``, sequence its ``seq``."""
         self.write_bytes(topic, codec.encode(msg), log_time_ns=msg.t_ns, publish_time_ns=publish_time_ns,

@@ -1,0 +1,204 @@
+"""GPX 1.1 from bus messages: pure logic, no I/O, no Zenoh.
+
+Tracks, one per source:
+
+- ``gps``: ``sensor/gps`` fixes with ``fix > 0`` and a position;
+- ``ins``: ``nav/ins`` (fusion with ``--aiding ins``, the thesis's INS track);
+- ``fused``: ``nav/fused``.
+
+A track's segment is broken at a gap longer than ``gap_s`` between points
+and, for nav tracks, when the filter goes back to ``initializing`` (its
+points while initializing carry no meaningful position and are left out).
+Every point has a time (the message's ``t_ns``) and an elevation when the
+source gives one (never a made-up 0); speed
+(m/s) and course (degrees from true north) go in a Garmin
+TrackPointExtension v2 (namespace prefix ``gpxtpx``), which GPX 1.1 allows
+under ``<extensions>`` (processContents="lax").
+
+Elevations: GPS points use ``alt_msl_m``; nav points use ``h_m``
+(ellipsoidal) minus the latest geoid separation the GPS reported, so the
+three tracks share the same vertical datum (mean sea level) when the
+receiver gives ``geoid_sep_m``; otherwise ellipsoidal height is written and
+the metadata says so.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+
+import gpxpy
+import gpxpy.gpx
+
+from bus_schema.messages import GpsFix, Message, NavState
+
+TPX_NS = "http://www.garmin.com/xmlschemas/TrackPointExtension/v2"
+TPX_XSD = "https://www8.garmin.com/xmlschemas/TrackPointExtensionv2.xsd"
+TRACK_NAMES = ("gps", "ins", "fused")
+DEFAULT_GAP_S = 5.0
+
+
+@dataclass(frozen=True)
+class Point:
+    t_ns: int
+    lat_deg: float
+    lon_deg: float
+    ele_m: float | None
+    speed_mps: float | None
+    course_deg: float | None
+
+
+@dataclass
+class Track:
+    """Points of one source, split into segments."""
+
+    name: str
+    gap_s: float = DEFAULT_GAP_S
+    segments: list[list[Point]] = field(default_factory=list)
+    _break: bool = True
+
+    def add(self, point: Point) -> None:
+        last = self.segments[-1][-1] if self.segments and self.segments[-1] else None
+        if self._break or last is None or (point.t_ns - last.t_ns) / 1e9 > self.gap_s or point.t_ns < last.t_ns:
+            if not self.segments or self.segments[-1]:
+                self.segments.append([])
+            self._break = False
+        self.segments[-1].append(point)
+
+    def break_segment(self) -> None:
+        self._break = True
+
+    @property
+    def points(self) -> int:
+        return sum(len(s) for s in self.segments)
+
+    @property
+    def nonempty_segments(self) -> list[list[Point]]:
+        return [s for s in self.segments if s]
+
+
+def nav_speed_course(vel_ned_mps) -> tuple[float, float]:
+    """Horizontal speed (m/s) and course over ground (deg, [0, 360)) of a NED velocity."""
+    v_n, v_e = vel_ned_mps[0], vel_ned_mps[1]
+    return math.hypot(v_n, v_e), math.degrees(math.atan2(v_e, v_n)) % 360.0
+
+
+class TrackSet:
+    """Builds the three tracks from messages fed in ``t_ns`` order (file or live bus)."""
+
+    def __init__(self, gap_s: float = DEFAULT_GAP_S):
+        self.tracks = {name: Track(name, gap_s) for name in TRACK_NAMES}
+        self.units: set[str] = set()
+        self.geoid_sep_m: float | None = None
+        self.nav_seen = False
+        self.gps_messages = 0
+        self.first_t_ns: int | None = None
+        self.last_t_ns: int | None = None
+        self._mode: dict[str, str] = {}
+
+    def add(self, msg: Message) -> bool:
+        """Add one message; returns True if it made a point."""
+        if isinstance(msg, GpsFix):
+            self.gps_messages += 1
+            return self._add_gps(msg)
+        if isinstance(msg, NavState):
+            self.nav_seen = True
+            return self._add_nav(msg)
+        return False
+
+    def _stamp(self, msg: Message) -> None:
+        self.units.add(msg.unit)
+        self.first_t_ns = msg.t_ns if self.first_t_ns is None else min(self.first_t_ns, msg.t_ns)
+        self.last_t_ns = msg.t_ns if self.last_t_ns is None else max(self.last_t_ns, msg.t_ns)
+
+    def _add_gps(self, fix: GpsFix) -> bool:
+        if fix.geoid_sep_m is not None:
+            self.geoid_sep_m = fix.geoid_sep_m
+        if fix.fix <= 0 or fix.lat_deg is None or fix.lon_deg is None:
+            return False
+        self._stamp(fix)
+        self.tracks["gps"].add(Point(fix.t_ns, fix.lat_deg, fix.lon_deg, fix.alt_msl_m, fix.speed_mps,
+                                     fix.course_deg))
+        return True
+
+    def _add_nav(self, nav: NavState) -> bool:
+        track = self.tracks[nav.source]
+        previous = self._mode.get(nav.source)
+        self._mode[nav.source] = nav.mode
+        if nav.mode == "initializing":
+            if previous != "initializing":
+                track.break_segment()
+            return False
+        if nav.lat_deg is None or nav.lon_deg is None:
+            return False
+        self._stamp(nav)
+        ele = None
+        if nav.h_m is not None:
+            ele = nav.h_m - self.geoid_sep_m if self.geoid_sep_m is not None else nav.h_m
+        speed, course = nav_speed_course(nav.vel_ned_mps)
+        track.add(Point(nav.t_ns, nav.lat_deg, nav.lon_deg, ele, speed, course))
+        return True
+
+    @property
+    def points(self) -> int:
+        return sum(t.points for t in self.tracks.values())
+
+
+def _time(t_ns: int) -> dt.datetime:
+    return dt.datetime.fromtimestamp(t_ns // 1_000_000_000, tz=dt.timezone.utc).replace(
+        microsecond=(t_ns % 1_000_000_000) // 1000)
+
+
+def _tpx(point: Point) -> ET.Element | None:
+    if point.speed_mps is None and point.course_deg is None:
+        return None
+    ext = ET.Element(f"{{{TPX_NS}}}TrackPointExtension")
+    # Order is fixed by the TrackPointExtension v2 schema: ... speed, course, bearing.
+    if point.speed_mps is not None:
+        ET.SubElement(ext, f"{{{TPX_NS}}}speed").text = f"{max(point.speed_mps, 0.0):.3f}"
+    if point.course_deg is not None:
+        ET.SubElement(ext, f"{{{TPX_NS}}}course").text = f"{point.course_deg % 360.0:.2f}"
+    return ext
+
+
+def build_gpx(tracks: TrackSet, *, unit: str | None = None, source: str = "") -> gpxpy.gpx.GPX:
+    """The GPX document: metadata (unit, source, time span), then the non-empty tracks gps, ins, fused."""
+    unit = unit or ",".join(sorted(tracks.units)) or "unknown"
+    gpx = gpxpy.gpx.GPX()
+    gpx.creator = "d2s2-nav gpx-exporter"
+    gpx.nsmap["gpxtpx"] = TPX_NS
+    gpx.schema_locations = ["http://www.topografix.com/GPX/1/1", "http://www.topografix.com/GPX/1/1/gpx.xsd",
+                            TPX_NS, TPX_XSD]
+    gpx.name = f"d2s2 {unit}"
+    datum = "mean sea level" if tracks.geoid_sep_m is not None else "ellipsoidal height for nav tracks"
+    gpx.description = (f"unit {unit}; tracks gps (fixes with fix>0), ins (nav/ins), fused (nav/fused); "
+                       f"elevation {datum}; speed m/s and course deg (true) in gpxtpx:TrackPointExtension"
+                       + (f"; source {source}" if source else ""))
+    gpx.keywords = f"d2s2, unit={unit}"
+    if tracks.first_t_ns is not None:
+        gpx.time = _time(tracks.first_t_ns)
+    for name in TRACK_NAMES:
+        track = tracks.tracks[name]
+        segments = track.nonempty_segments
+        if not segments:
+            continue
+        trk = gpxpy.gpx.GPXTrack(name=name)
+        trk.description = f"{name} track of {unit}, {track.points} points in {len(segments)} segments"
+        for segment in segments:
+            seg = gpxpy.gpx.GPXTrackSegment()
+            for p in segment:
+                pt = gpxpy.gpx.GPXTrackPoint(latitude=p.lat_deg, longitude=p.lon_deg,
+                                             elevation=p.ele_m, time=_time(p.t_ns))
+                ext = _tpx(p)
+                if ext is not None:
+                    pt.extensions.append(ext)
+                seg.points.append(pt)
+            trk.segments.append(seg)
+        gpx.tracks.append(trk)
+    return gpx
+
+
+def to_xml(gpx: gpxpy.gpx.GPX) -> str:
+    return gpx.to_xml(version="1.1")

@@ -1,0 +1,250 @@
+"""``gpx-exporter``: GPX 1.1 (tracks gps, ins, fused) from a recording or live from the bus.
+
+::
+
+    gpx-exporter IN.mcap -o OUT.gpx [--plot OUT.png] [--unit U] [--gap-s S]    (--unit: which unit of the file)
+    gpx-exporter --live -o OUT.gpx [--interval-s S] [bus options]
+
+Live mode follows ``sensor/gps``, ``nav/fused`` and ``nav/ins`` of the unit
+and keeps a valid GPX on disk: it is rewritten atomically (temporary file,
+then ``os.replace``) every ``--interval-s`` while something new arrived, and
+once more on SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import os
+import queue
+import time
+from pathlib import Path
+
+from bus_schema import codec, keys
+from bus_schema.messages import Truth
+from services.common import ConfigError, add_bus_arguments, bus_config_from_args, cli
+
+from .build import DEFAULT_GAP_S, TrackSet, build_gpx, to_xml
+
+SERVICE = "gpx-exporter"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="gpx-exporter", description=__doc__.splitlines()[0])
+    parser.add_argument("input", nargs="*", metavar="IN.mcap",
+                        help="recording(s) to export, merged in t_ns order (not with --live)")
+    parser.add_argument("-o", "--output", required=True, metavar="OUT.gpx")
+    parser.add_argument("--plot", metavar="OUT.png", help="also draw the tracks (file mode)")
+    parser.add_argument("--live", action="store_true", help="follow the bus instead of reading a file")
+    parser.add_argument("--interval-s", type=float, default=2.0, metavar="S",
+                        help="live: rewrite the GPX at most this often (default 2)")
+    parser.add_argument("--gap-s", type=float, default=DEFAULT_GAP_S, metavar="S",
+                        help=f"break a track segment at a gap longer than this (default {DEFAULT_GAP_S})")
+    add_bus_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` so a reader of ``path`` sees the old or the new file, never half of one."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w", encoding="utf-8") as out:
+        out.write(text)
+        out.flush()
+        os.fsync(out.fileno())
+    os.replace(tmp, path)
+
+
+# -- file mode --------------------------------------------------------------------------------------------------
+
+class InputError(ConfigError):
+    """Input the exporter cannot use; one line, exit 2."""
+
+
+def _wanted(topic: str) -> tuple[str, str] | None:
+    """(unit, what) for the topics the exporter reads, else None."""
+    try:
+        parsed = keys.parse(topic)
+    except ValueError:
+        return None
+    if parsed.kind == "sensor" and parsed.name == "gps":
+        return parsed.unit, "gps"
+    if parsed.kind == "nav" and parsed.name in ("fused", "ins"):
+        return parsed.unit, parsed.name
+    if parsed.kind == "truth":
+        return parsed.unit, "truth"
+    return None
+
+
+def _channels(path: Path) -> list[str]:
+    """Topics of a recording, with one-line errors for a file that is not a usable MCAP."""
+    from mcap.reader import make_reader
+
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    if not path.is_file():
+        raise InputError(f"{path}: not a file")
+    if path.stat().st_size == 0:
+        raise InputError(f"{path}: empty file")
+    with open(path, "rb") as stream:
+        if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise InputError(f"{path}: not an MCAP file (no MCAP magic at the start)")
+    try:
+        with open(path, "rb") as stream:
+            summary = make_reader(stream).get_summary()
+    except Exception as exc:  # struct errors, truncated records: not a usable file
+        raise InputError(f"{path}: damaged MCAP file ({type(exc).__name__}: {exc}); "
+                         "`recorder recover` salvages an unfinished recording") from None
+    if summary is None:
+        raise InputError(f"{path}: MCAP file without a summary (unfinished recording?); "
+                         "run `recorder recover` on it first")
+    return [channel.topic for channel in summary.channels.values()]
+
+
+def load(paths: list[Path], *, unit: str | None, gap_s: float):
+    """Read one or more recordings (e.g. device-sim's and fusion offline's outputs) merged in t_ns order.
+
+    Returns (TrackSet, truth points, unit, count of undecodable messages skipped).
+    """
+    from bus_schema.mcap import iter_records
+
+    from .plot import TruthPoint
+
+    by_unit: dict[str, dict[str, list[tuple[Path, str]]]] = {}
+    for path in paths:
+        for topic in _channels(path):
+            what = _wanted(topic)
+            if what is not None:
+                by_unit.setdefault(what[0], {}).setdefault(what[1], []).append((path, topic))
+    names = ", ".join(str(p) for p in paths)
+    units = sorted(u for u, kinds in by_unit.items() if set(kinds) & {"gps", "fused", "ins"})
+    if unit is None:
+        if not units:
+            raise InputError(f"{names}: no sensor/gps, nav/fused or nav/ins channel in the recording")
+        if len(units) > 1:
+            raise InputError(f"{names}: several units ({', '.join(units)}); choose one with --unit")
+        unit = units[0]
+    elif unit not in by_unit:
+        raise InputError(f"{names}: no channel of unit {unit!r} (units: {', '.join(units) or 'none'})")
+    per_file: dict[Path, list[str]] = {}
+    for items in by_unit[unit].values():
+        for path, topic in items:
+            per_file.setdefault(path, []).append(topic)
+    tracks = TrackSet(gap_s=gap_s)
+    truth: list[TruthPoint] = []
+    bad = 0
+    streams = [iter_records(path, topics=topics, log_time_order=True) for path, topics in per_file.items()]
+    try:
+        for record in heapq.merge(*streams, key=lambda r: r.log_time_ns):
+            try:
+                msg = record.decode()
+            except codec.MessageError:
+                bad += 1
+                continue
+            if isinstance(msg, Truth):
+                truth.append(TruthPoint(msg.t_ns, msg.lat_deg, msg.lon_deg, msg.gps))
+            else:
+                tracks.add(msg)
+    except Exception as exc:
+        raise InputError(f"{names}: damaged MCAP data ({type(exc).__name__}: {exc})") from None
+    return tracks, truth, unit, bad
+
+
+def export_file(args: argparse.Namespace) -> int:
+    paths = [Path(p) for p in args.input]
+    names = ", ".join(str(p) for p in paths)
+    out = Path(args.output)
+    _check_output(out)
+    if args.plot:
+        _check_output(Path(args.plot))
+    tracks, truth, unit, bad = load(paths, unit=args.unit, gap_s=args.gap_s)
+    if tracks.points == 0:
+        raise InputError(f"{names}: no positions to export for unit {unit} "
+                         f"({tracks.gps_messages} GPS messages, none with a fix)")
+    gpx = build_gpx(tracks, unit=unit, source=" + ".join(p.name for p in paths))
+    write_atomic(out, to_xml(gpx))
+    parts = []
+    for name, track in tracks.tracks.items():
+        segs = track.nonempty_segments
+        if segs:
+            parts.append(f"{name}: {track.points} points in {len(segs)} segments")
+    print(f"gpx-exporter: wrote {out} for {unit}: " + "; ".join(parts))
+    if not tracks.nav_seen:
+        print(f"gpx-exporter: {names} has no nav/fused or nav/ins channel: gps track only")
+    if bad:
+        print(f"gpx-exporter: skipped {bad} undecodable messages")
+    if args.plot:
+        from .plot import plot
+
+        info = plot(tracks, Path(args.plot), truth=truth, unit=unit)
+        print(f"gpx-exporter: wrote {args.plot}: {info['outages']} GPS outages ({info['outage_source']}) "
+              f"{info['outage_s']} s")
+    return 0
+
+
+def _check_output(out: Path) -> None:
+    if not out.parent.exists():
+        raise ConfigError(f"{out}: directory {out.parent} does not exist")
+    if out.is_dir():
+        raise ConfigError(f"{out}: is a directory")
+
+
+# -- live mode --------------------------------------------------------------------------------------------------
+
+def run_live(args: argparse.Namespace) -> int:
+    from services.common import Service
+
+    bus = bus_config_from_args(args)
+    out = Path(args.output)
+    _check_output(out)
+    if args.interval_s <= 0:
+        raise ConfigError(f"--interval-s must be positive, got {args.interval_s}")
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    tracks = TrackSet(gap_s=args.gap_s)
+    with Service(SERVICE, bus, rates=("messages_in",)) as svc:
+        for key in (keys.sensor(svc.prefix, svc.unit, "gps"), keys.nav(svc.prefix, svc.unit, "fused"),
+                    keys.nav(svc.prefix, svc.unit, "ins")):
+            svc.subscriber(key, callback=inbox.put)
+        write_atomic(out, to_xml(build_gpx(tracks, unit=svc.unit, source="live")))
+        svc.counters.set("writes", 1)
+        print(f"gpx-exporter: following {keys.unit_all(svc.prefix, svc.unit)} into {out}", flush=True)
+        last_write = time.monotonic()
+        changed = False
+        while not svc.stopping:
+            try:
+                item = inbox.get(timeout=0.2)
+                changed |= tracks.add(item.msg)
+                while True:
+                    changed |= tracks.add(inbox.get_nowait().msg)
+            except queue.Empty:
+                pass
+            if changed and time.monotonic() - last_write >= args.interval_s:
+                write_atomic(out, to_xml(build_gpx(tracks, unit=svc.unit, source="live")))
+                svc.counters.inc("writes")
+                svc.counters.set("points", tracks.points)
+                last_write = time.monotonic()
+                changed = False
+        while True:
+            try:
+                tracks.add(inbox.get_nowait().msg)
+            except queue.Empty:
+                break
+        write_atomic(out, to_xml(build_gpx(tracks, unit=svc.unit, source="live")))
+    print(f"gpx-exporter: wrote {out}: {tracks.points} points", flush=True)
+    return 0
+
+
+@cli
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.live:
+        if args.input:
+            raise ConfigError("--live takes no input file")
+        if args.plot:
+            raise ConfigError("--plot is for file mode (draw it from the recording afterwards)")
+        return run_live(args)
+    if not args.input:
+        raise ConfigError("an input IN.mcap is needed (or --live)")
+    return export_file(args)
+
+

@@ -1,0 +1,126 @@
+"""``recorder``: the live shell around :class:`~services.recorder.sink.RecordingSink`.
+
+Zenoh delivery threads put every sample, as raw bytes, on one unbounded
+queue (nothing is dropped; a reliable, blocking publisher is slowed down by
+the router if the recorder ever falls behind). The main thread is the only
+writer: it drains the queue into the sink and ticks it so chunks are flushed
+at least every ``flush_s`` and segments rotate on time.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from bus_schema import keys
+from services.common import BusConfig, Received, Service
+
+from .sink import RecordingSink, SinkConfig
+
+SERVICE = "recorder"
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    bus: BusConfig
+    sink: SinkConfig
+    keyexprs: tuple[str, ...] = ()
+    options: dict = field(default_factory=dict)
+
+
+def _covers_health(keyexprs: tuple[str, ...], prefix: str) -> bool:
+    probe = zenoh.KeyExpr(keys.team(prefix, "health/*"))
+    return any(zenoh.KeyExpr(k).includes(probe) for k in keyexprs)
+
+
+def run(config: RecorderConfig) -> int:
+    work: queue.SimpleQueue[tuple[bool, Received]] = queue.SimpleQueue()
+    with Service(SERVICE, config.bus, rates=("messages_in", "recorded")) as svc:
+        sink = RecordingSink(config.sink)
+        svc.status_fn = lambda: _status(sink, work)
+        for keyexpr in config.keyexprs:
+            svc.subscriber(keyexpr, decode=False, callback=lambda item: work.put((True, item)))
+        if not _covers_health(config.keyexprs, svc.prefix):
+            # Health is how readers describe their device; watch it without recording it.
+            svc.subscriber(keys.team(svc.prefix, "health/*"), decode=False,
+                           callback=lambda item: work.put((False, item)))
+        print(f"recorder: recording {', '.join(config.keyexprs)} to {sink.current_file}", flush=True)
+        try:
+            _loop(svc, sink, work)
+        finally:
+            reason = "stopped"
+            # What already arrived is written before the file is finished.
+            _drain(sink, work, deadline=time.monotonic() + 5.0)
+            _publish_counters(svc, sink, work)
+            sink.close(reason)
+        print(f"recorder: wrote {sink.recorded} messages ({sink.bad_messages} undecodable, {sink.loss.lost} lost "
+              f"upstream) to {', '.join(str(p) for p in sink.files)}", flush=True)
+    return 0
+
+
+def _loop(svc: Service, sink: RecordingSink, work: queue.SimpleQueue) -> None:
+    last_counters = 0.0
+    tick_s = min(0.1, sink.config.flush_s / 2)
+    while not svc.stopping:
+        deadline = time.monotonic() + tick_s
+        while True:
+            timeout = deadline - time.monotonic()
+            if timeout <= 0:
+                break
+            try:
+                record, item = work.get(timeout=timeout)
+            except queue.Empty:
+                break
+            _add(sink, record, item)
+        sink.tick()
+        now = time.monotonic()
+        if now - last_counters >= 0.5:
+            _publish_counters(svc, sink, work)
+            last_counters = now
+
+
+def _add(sink: RecordingSink, record: bool, item: Received) -> None:
+    if record:
+        sink.add(item.key, item.data, item.t_recv_ns)
+    else:
+        sink.note_health(item.key, item.data)
+
+
+def _drain(sink: RecordingSink, work: queue.SimpleQueue, deadline: float) -> None:
+    while time.monotonic() < deadline:
+        try:
+            record, item = work.get(timeout=0.2)
+        except queue.Empty:
+            return
+        _add(sink, record, item)
+
+
+def _publish_counters(svc: Service, sink: RecordingSink, work: queue.SimpleQueue) -> None:
+    c = svc.counters
+    c.set("recorded", sink.recorded)
+    c.set("bad_messages", sink.bad_messages + c["handler_errors"])
+    c.set("lost", sink.loss.lost)
+    c.set("duplicates", sink.loss.duplicates)
+    c.set("reordered", sink.loss.reordered)
+    c.set("files", len(sink.files))
+    c.set("queue_depth", work.qsize())
+    c.set("publishers", len(sink.loss.publishers))
+
+
+def _status(sink: RecordingSink, work: queue.SimpleQueue) -> tuple[str, str]:
+    depth = work.qsize()
+    status = "degraded" if depth > 10_000 else "ok"
+    return status, f"file={sink.current_file} queue={depth}"
+
+
+def default_output(unit: str) -> Path:
+    return Path(f"d2s2-{unit}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.mcap")
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)

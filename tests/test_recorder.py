@@ -1,0 +1,315 @@
+"""Recorder: pure sink and recovery, then the real thing (router, recorder, publishers as processes)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from bus_schema import codec, keys
+from bus_schema.mcap import iter_records, read_metadata, topics
+from bus_schema.messages import Health, ImuSample, RawChunk
+from services.recorder import foxglove, loadgen
+from services.recorder.recover import NotMcapError, recover
+from services.recorder.sink import INVALID_ENCODING, RecordingSink, SinkConfig
+from support import PYTHON, wait_for
+
+UNIT = "unit1"
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+def _imu(seq: int, src: str = "imu-reader-aaaaaa", t_ns: int | None = None) -> bytes:
+    t = t_ns if t_ns is not None else 1_700_000_000_000_000_000 + seq * 10_000_000
+    return codec.encode(ImuSample(v=1, unit=UNIT, src=src, seq=seq, t_ns=t, t_rx_ns=t, count=seq % 65536,
+                                  accel_mps2=[0.0, 0.0, -9.8], gyro_radps=[0.0, 0.0, 0.0], mag_ut=None,
+                                  raw=None, temp_c=None))
+
+
+def _all_messages(path) -> list:
+    with open(path, "rb") as stream:
+        reader = make_reader(stream)
+        return [(ch.topic, ch.message_encoding, m.data, m.log_time, m.sequence)
+                for _, ch, m in reader.iter_messages(log_time_order=False)]
+
+
+# -- pure ----------------------------------------------------------------------------------------------------------
+
+def test_sink_accounts_gaps_keeps_bad_bytes_and_describes_devices(tmp_path):
+    clock = FakeClock()
+    sink = RecordingSink(SinkConfig(path=tmp_path / "a.mcap", fsync=False, foxglove=True), clock=clock)
+    key = keys.sensor("d2s2", UNIT, "imu")
+    for seq in (0, 1, 2, 5, 5, 6, 4):  # gap of 2 (3, 4), a duplicate, then 4 arrives late
+        sink.add(key, _imu(seq), time.time_ns())
+    sink.add(key, b"\x93garbage", time.time_ns())
+    sink.add("d2s2/unit1/not/a/bus/key", b"x", time.time_ns())
+    health = Health(v=1, unit=UNIT, src="imu-reader-aaaaaa", seq=0, t_ns=1_700_000_000_500_000_000,
+                    service="imu-reader", status="ok", detail="reading /dev/pts/7 baud=115200 format=binary",
+                    counters={}, rates_hz={"frames_ok": 100.0})
+    sink.add(keys.health("d2s2", UNIT, "imu-reader"), codec.encode(health), time.time_ns())
+    nav = loadgen.build_messages(loadgen.walk(UNIT, 1_700_000_000_000_000_000,
+                                              loadgen.WalkConfig(duration_s=3, raw=False)), UNIT, "fusion-bbbbbb")
+    nav_count = 0
+    for k, msg in nav:
+        if keys.parse(k).kind == "nav":
+            sink.add(k, codec.encode(msg), time.time_ns())
+            nav_count += msg.source == "fused" and msg.lat_deg is not None
+    assert sink.loss.lost == 1 and sink.loss.duplicates == 1 and sink.loss.reordered == 1
+    assert sink.bad_messages == 2
+    sink.close()
+
+    msgs = _all_messages(tmp_path / "a.mcap")
+    imu = [m for m in msgs if m[0] == key and m[1] == "msgpack"]
+    assert [m[4] for m in imu] == [0, 1, 2, 5, 6, 4]  # sequence = seq; the duplicate is not written twice
+    bad = [m for m in msgs if m[1] == INVALID_ENCODING]
+    assert sorted(m[2] for m in bad) == sorted([b"\x93garbage", b"x"])  # bytes as received
+    fox = [m for m in msgs if m[1] == "json"]
+    assert len(fox) == nav_count > 0
+    fix = json.loads(fox[0][2])
+    assert set(fix) >= {"timestamp", "latitude", "longitude", "altitude", "position_covariance"}
+    assert topics(tmp_path / "a.mcap")[foxglove.topic(keys.nav("d2s2", UNIT, "fused"))] == "foxglove.LocationFix"
+    # Readers of bus messages never see the invalid channel.
+    assert all(r.decode() for r in iter_records(tmp_path / "a.mcap"))
+    meta = read_metadata(tmp_path / "a.mcap")
+    device = meta["device"][0]
+    assert (device["device"], device["port"], device["baud"], device["format"], device["service"]) == \
+        ("imu", "/dev/pts/7", "115200", "binary", "imu-reader")
+    summary = meta["summary"][0]
+    assert summary["lost_total"] == "1" and summary["bad_messages"] == "2"
+    assert json.loads(summary["messages_per_topic"])[key] == 6
+    assert meta["session"][0]["schema_version"] == "1"
+
+
+def test_sink_rotates_by_size_and_time_and_flushes(tmp_path):
+    clock = FakeClock()
+    sink = RecordingSink(SinkConfig(path=tmp_path / "r.mcap", rotate_bytes=20_000, rotate_s=30.0, fsync=False,
+                                    chunk_size=1 << 20), clock=clock)
+    key = keys.sensor("d2s2", UNIT, "imu")
+    size_before = (tmp_path / "r-000.mcap").stat().st_size
+    for seq in range(3000):
+        sink.add(key, _imu(seq), time.time_ns())
+        clock.t += 0.01
+        sink.tick()
+        if seq == 60:  # 0.6 s in: the first chunk is on disk
+            assert (tmp_path / "r-000.mcap").stat().st_size > size_before
+    sink.close()
+    assert len(sink.files) >= 3
+    assert [f.name for f in sink.files[:2]] == ["r-000.mcap", "r-001.mcap"]
+    seqs = []
+    for path in sink.files:
+        meta = read_metadata(path)
+        assert len(meta["session"]) == 1 and len(meta["summary"]) == 1
+        seqs += [r.sequence for r in iter_records(path)]
+    assert seqs == list(range(3000))
+
+
+def test_recover_salvages_every_complete_chunk_of_a_cut_file(tmp_path):
+    clock = FakeClock()
+    path = tmp_path / "whole.mcap"
+    sink = RecordingSink(SinkConfig(path=path, fsync=False), clock=clock)
+    key = keys.sensor("d2s2", UNIT, "imu")
+    flushed_at = []  # (file size after a flush, messages written by then)
+    for seq in range(2000):
+        sink.add(key, _imu(seq), time.time_ns())
+        clock.t += 0.01
+        before = sink._writer.size_bytes
+        sink.tick()
+        if sink._writer.size_bytes != before:
+            flushed_at.append((sink._writer.size_bytes, seq + 1))
+    sink.close()
+    data = path.read_bytes()
+    for size, expected in flushed_at[::7] + [(flushed_at[-1][0] + 5, flushed_at[-1][1])]:
+        cut = tmp_path / "cut.mcap"
+        cut.write_bytes(data[:size])
+        report = recover(cut, tmp_path / "fixed.mcap")
+        got = [r.sequence for r in iter_records(tmp_path / "fixed.mcap")]
+        assert got == list(range(expected)), size
+        assert report.messages == expected and not report.complete
+        assert report.bytes_dropped == (5 if size > flushed_at[-1][0] else 0)
+    report = recover(path, tmp_path / "again.mcap")
+    assert report.complete and report.messages == 2000 and report.bytes_dropped == 0
+    assert read_metadata(tmp_path / "again.mcap")["session"]
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
+    with pytest.raises(NotMcapError):
+        recover(tmp_path / "junk.mcap", tmp_path / "out.mcap")
+
+
+def test_recover_and_replay_cli_give_one_line_errors(tmp_path, procs):
+    (tmp_path / "junk.mcap").write_bytes(b"\x00" * 100)
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    for args in (["recover", str(tmp_path / "junk.mcap"), "-o", str(tmp_path / "o.mcap")],
+                 ["recover", str(tmp_path / "missing.mcap"), "-o", str(tmp_path / "o.mcap")],
+                 ["replay", str(tmp_path / "empty.mcap")],
+                 ["replay", str(tmp_path / "junk.mcap"), "--speed", "max"],
+                 ["--rotate-mb", "-1"]):
+        proc = procs.module("services.recorder", *args)
+        assert proc.wait(timeout=20) == 2
+        err = [line for line in proc.stderr_lines if line.strip()]
+        assert len(err) == 1 and err[0].startswith("recorder: error:"), proc.output
+        assert "Traceback" not in proc.output
+
+
+# -- real processes ------------------------------------------------------------------------------------------------
+
+def _recorder(procs, router, out: Path, *extra: str):
+    proc = procs.module("services.recorder", "-o", str(out), "--connect", router, *extra)
+    proc.wait_line("recorder: recording", timeout=20)
+    return proc
+
+
+def _loadgen(procs, router, *args: str):
+    return procs.module("services.recorder.loadgen", "--connect", router, "--wait-for", "recorder", *args)
+
+
+def _published(proc) -> dict:
+    line = proc.wait_line('"published"', timeout=60)
+    return json.loads(line)
+
+
+def _stop(proc) -> None:
+    proc.signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) == 0, proc.output
+
+
+def test_records_a_walk_across_rotated_files(procs, router, tmp_path):
+    rec = _recorder(procs, router, tmp_path / "walk.mcap", "--rotate-mb", "0.1")
+    gen = _loadgen(procs, router, "--mode", "walk", "--duration-s", "60")
+    report = _published(gen)
+    assert gen.wait(timeout=20) == 0
+    _stop(rec)
+    files = sorted(tmp_path.glob("walk-*.mcap"))
+    assert len(files) >= 2
+    counts: Counter = Counter()
+    for path in files:
+        last = None
+        for record in iter_records(path):
+            msg = record.decode()  # every message decodes with bus_schema
+            assert record.log_time_ns == msg.t_ns and record.sequence == msg.seq
+            assert last is None or record.log_time_ns >= last  # log_time order
+            last = record.log_time_ns
+            if msg.src == report["src"] and keys.parse(record.topic).kind != "health":
+                counts[record.topic] += 1
+        meta = read_metadata(path)
+        assert meta["session"][0]["software"] == "d2s2-nav"
+        assert meta["summary"][0]["lost_total"] == "0"
+    assert dict(counts) == report["published"]
+    devices = {d["device"] for path in files for d in read_metadata(path).get("device", [])}
+    assert devices == {"imu", "compass", "gps"}
+
+
+def test_burst_of_20000_messages_is_recorded_whole(procs, router, tmp_path):
+    rec = _recorder(procs, router, tmp_path / "burst.mcap")
+    gen = _loadgen(procs, router, "--mode", "burst", "--count", "20000")
+    report = _published(gen)
+    assert gen.wait(timeout=20) == 0
+    _stop(rec)
+    key = keys.sensor("d2s2", UNIT, "imu")
+    seqs = [r.sequence for r in iter_records(tmp_path / "burst.mcap", topics=[key])
+            if r.decode().src == report["src"]]
+    assert sorted(seqs) == list(range(20000))
+    assert read_metadata(tmp_path / "burst.mcap")["summary"][0]["lost_total"] == "0"
+
+
+def test_sigkill_then_recover_keeps_all_but_the_last_second(procs, router, tmp_path):
+    broken = tmp_path / "killed.mcap"
+    rec = _recorder(procs, router, broken)
+    gen = _loadgen(procs, router, "--mode", "burst", "--count", "100000", "--rate", "2000", "--progress", "500")
+    wait_for(lambda: sum('"progress"' in line for line in gen.stdout_lines) >= 6, 30, what="3000 messages out")
+    t_kill_ns = time.time_ns()
+    os.killpg(rec.pid, signal.SIGKILL)
+    rec.wait(timeout=10)
+    gen.stop()
+    fixed = tmp_path / "fixed.mcap"
+    proc = procs.module("services.recorder", "recover", str(broken), "-o", str(fixed))
+    assert proc.wait(timeout=30) == 0, proc.output
+    assert any("salvaged" in line for line in proc.stdout_lines)
+    assert any("dropped at the tail" in line for line in proc.stdout_lines)
+    with open(fixed, "rb") as stream:
+        assert make_reader(stream).get_summary() is not None  # a finished, indexed file
+    key = keys.sensor("d2s2", UNIT, "imu")
+    records = list(iter_records(fixed, topics=[key]))
+    seqs = sorted(r.sequence for r in records)
+    assert seqs == list(range(len(seqs)))  # nothing missing in what was kept
+    last_kept_ns = max(r.log_time_ns for r in records)
+    assert last_kept_ns >= t_kill_ns - 1_000_000_000, (t_kill_ns - last_kept_ns) / 1e9
+
+
+def _simulated_run(tmp_path, raw: bool, duration_s: float) -> Path:
+    from simulator.batch import write_batch
+
+    return write_batch("demo", 3, tmp_path / "sim", duration_s=duration_s, raw=raw)
+
+
+def _bus_messages(path, unit: str | None = None) -> Counter:
+    out: Counter = Counter()
+    for r in iter_records(path):
+        parsed = keys.parse(r.topic)
+        if parsed.kind == "health" or (unit and parsed.unit != unit):
+            continue
+        out[(r.topic, r.data, r.log_time_ns, r.sequence)] += 1
+    return out
+
+
+def test_replay_at_max_speed_into_a_recorder_gives_the_same_messages(procs, router, tmp_path):
+    original = _simulated_run(tmp_path, raw=True, duration_s=30)
+    rec = _recorder(procs, router, tmp_path / "again.mcap")
+    replay = procs.module("services.recorder", "replay", str(original), "--speed", "max", "--connect", router)
+    assert replay.wait(timeout=60) == 0, replay.output
+    replay2 = procs.module("services.recorder", "replay", str(original), "--speed", "max", "--unit", "unit9",
+                           "--topics", "d2s2/*/sensor/**", "--connect", router)
+    assert replay2.wait(timeout=60) == 0, replay2.output
+    _stop(rec)
+    want = _bus_messages(original)
+    assert sum(want.values()) > 5000
+    assert _bus_messages(tmp_path / "again.mcap", unit="unit1") == want
+    moved = [r for r in iter_records(tmp_path / "again.mcap") if keys.parse(r.topic).unit == "unit9"]
+    sensors = [r for r in iter_records(original) if keys.parse(r.topic).kind == "sensor"]
+    assert len(moved) == len(sensors)
+    assert {r.decode().unit for r in moved} == {"unit9"}
+    assert sorted((r.topic.replace("unit9", "unit1"), r.log_time_ns) for r in moved) == \
+        sorted((r.topic, r.log_time_ns) for r in sensors)
+
+
+def test_raw_to_pty_writes_the_recorded_bytes(procs, router, tmp_path):
+    import serial
+
+    original = _simulated_run(tmp_path, raw=True, duration_s=10)
+    expected: dict[str, bytearray] = {}
+    for r in iter_records(original):
+        if keys.parse(r.topic).kind == "raw":
+            chunk = r.decode()
+            assert isinstance(chunk, RawChunk)
+            expected.setdefault(chunk.device, bytearray()).extend(chunk.data)
+    ports_file = tmp_path / "ports.json"
+    replay = procs.module("services.recorder", "replay", str(original), "--raw-to-pty", "--speed", "max",
+                          "--ports-file", str(ports_file), "--start-delay", "0.5", "--connect", router)
+    wait_for(ports_file.exists, 20, what="ports file")
+    ports = json.loads(ports_file.read_text())
+    assert set(ports) == set(expected) == {"imu", "compass", "gps"}
+    got = {}
+    handles = {d: serial.serial_for_url(p, baudrate=115200, timeout=0.05) for d, p in ports.items()}
+    try:
+        deadline = time.monotonic() + 30
+        got = {d: bytearray() for d in ports}
+        while time.monotonic() < deadline and any(len(got[d]) < len(expected[d]) for d in ports):
+            for d, h in handles.items():
+                got[d] += h.read(65536)
+    finally:
+        for h in handles.values():
+            h.close()
+    for device in ports:
+        assert got[device] == expected[device], device
+    assert replay.wait(timeout=30) == 0, replay.output
+    assert any("raw chunks to 3 pseudo-terminals" in line for line in replay.stdout_lines)
