@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .devices import Simulation, simulate
+from .devices import Simulation, simulate, simulate_gps
 from .scenario import Scenario
 
 DEVICES = ("imu", "compass", "gps")
@@ -175,8 +175,15 @@ def run(sc: Scenario, seed: int, ports_file: Path, *, duration_s: float | None, 
         for dev, p in ptys.items():
             log(f"device-sim: {dev} on {p.path} ({p.baud} baud)")
         start_ns = start_on_whole_second(lead_s)
-        sc = dataclasses.replace(sc, start_ns=start_ns)
-        sim = simulate(sc, seed, duration_s)
+        sim = simulate(dataclasses.replace(sc, start_ns=start_ns), seed, duration_s)
+        if time.time_ns() > start_ns - 300_000_000:
+            # a slow machine took longer than the lead: start on a later second; only the GPS
+            # sentences carry the absolute time (whole-second starts give the same epochs)
+            start_ns = start_on_whole_second(0.5)
+            sc2 = dataclasses.replace(sc, start_ns=start_ns)
+            sim.scenario = sc2
+            sim.gps, sim.blunders = simulate_gps(sc2, sim.trajectory, seed, sim.duration_s)
+        sc = sim.scenario
         plan = schedule(sim, 10.0 if truth_publisher is not None else None)
         st = sim.trajectory.state(plan.truth_t_s) if plan.truth_t_s.size else None
         mono0 = time.monotonic() + (start_ns - time.time_ns()) / 1e9
