@@ -1,0 +1,178 @@
+"""gpx-exporter: pure track building, files from a simulated run (validated with xmllint), errors, live mode."""
+
+from __future__ import annotations
+
+import shutil
+import signal
+import subprocess
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+from bus_schema.mcap import BusMcapWriter
+from bus_schema.messages import GpsFix, NavState
+from services.gpx_exporter.build import TPX_NS, TrackSet, build_gpx, nav_speed_course, to_xml
+from services.recorder import loadgen
+from support import SHARED, wait_for
+
+XSD = SHARED / "schemas" / "gpx-1.1.xsd"
+GPX_NS = "{http://www.topografix.com/GPX/1/1}"
+T0 = 1_797_000_000_000_000_000
+
+
+def xmllint_ok(path: Path) -> tuple[bool, str]:
+    if shutil.which("xmllint") is None:
+        pytest.fail("xmllint is missing (apt-get install libxml2-utils; .ci/run installs it)")
+    proc = subprocess.run(["xmllint", "--noout", "--schema", str(XSD), str(path)], capture_output=True, text=True,
+                          timeout=30)
+    return proc.returncode == 0, proc.stderr
+
+
+def tracks_of(path: Path) -> dict[str, list[int]]:
+    """Track name -> points per segment."""
+    root = ET.parse(path).getroot()
+    return {trk.find(f"{GPX_NS}name").text: [len(seg.findall(f"{GPX_NS}trkpt")) for seg in trk.findall(f"{GPX_NS}trkseg")]
+            for trk in root.findall(f"{GPX_NS}trk")}
+
+
+def _gps(seq: int, t_s: float, fix: int = 1) -> GpsFix:
+    return GpsFix(v=1, unit="unit1", src="gps-reader-1", seq=seq, t_ns=T0 + int(t_s * 1e9), t_rx_ns=T0, t_utc_ns=None,
+                  fix=fix, lat_deg=52.0 + seq * 1e-5 if fix else None, lon_deg=5.0 if fix else None, alt_msl_m=3.0,
+                  geoid_sep_m=44.0, num_sats=7, hdop=1.0, speed_mps=1.3, course_deg=10.0, pos_std_m=None,
+                  sentences=["GGA"])
+
+
+def _nav(seq: int, t_s: float, mode: str, source: str = "fused") -> NavState:
+    init = mode == "initializing"
+    return NavState(v=1, unit="unit1", src="fusion-1", seq=seq, t_ns=T0 + int(t_s * 1e9), source=source, mode=mode,
+                    aiding=[], lat_deg=None if init else 52.0, lon_deg=None if init else 5.0, h_m=50.0,
+                    vel_ned_mps=[0.0, 1.0, 0.0], roll_deg=0.0, pitch_deg=0.0, yaw_deg=90.0,
+                    pos_std_ned_m=[1.0, 1.0, 1.0], vel_std_ned_mps=[0.1] * 3, att_std_deg=[1.0] * 3,
+                    gyro_bias_radps=[0.0] * 3, accel_bias_mps2=[0.0] * 3, dist_m=0.0)
+
+
+def test_segments_break_at_gaps_and_at_reinitialisation(tmp_path):
+    tracks = TrackSet(gap_s=5.0)
+    for i, t in enumerate([0, 1, 2, 3, 10, 11, 12]):  # 7 s gap after t=3
+        tracks.add(_gps(i, t))
+    tracks.add(_gps(7, 13, fix=0))  # no fix: not a point
+    modes = ["initializing", "gps", "gps", "gps", "initializing", "initializing", "dead_reckoning", "gps"]
+    for i, mode in enumerate(modes):
+        tracks.add(_nav(i, i * 0.1, mode))
+    segs = {name: [len(s) for s in t.nonempty_segments] for name, t in tracks.tracks.items()}
+    assert segs == {"gps": [4, 3], "ins": [], "fused": [3, 2]}
+    assert nav_speed_course([0.0, 1.0, 0.0]) == pytest.approx((1.0, 90.0))
+    assert nav_speed_course([-1.0, -1.0e-9, 0.0])[1] == pytest.approx(180.0)
+    out = tmp_path / "t.gpx"
+    out.write_text(to_xml(build_gpx(tracks, unit="unit1")))
+    ok, err = xmllint_ok(out)
+    assert ok, err
+    root = ET.parse(out).getroot()
+    assert tracks_of(out) == {"gps": [4, 3], "fused": [3, 2]}
+    assert "unit1" in root.find(f"{GPX_NS}metadata/{GPX_NS}name").text
+    points = root.findall(f".//{GPX_NS}trkpt")
+    assert all(p.find(f"{GPX_NS}time") is not None and p.find(f"{GPX_NS}ele") is not None for p in points)
+    ext = points[-1].find(f"{GPX_NS}extensions/{{{TPX_NS}}}TrackPointExtension")
+    assert float(ext.find(f"{{{TPX_NS}}}speed").text) == pytest.approx(1.0)
+    assert float(ext.find(f"{{{TPX_NS}}}course").text) == pytest.approx(90.0)
+    # nav elevation is brought to the GPS's mean-sea-level datum: h 50 - geoid separation 44
+    assert float(points[-1].find(f"{GPX_NS}ele").text) == pytest.approx(6.0)
+
+
+@pytest.fixture(scope="module")
+def simulated_run(tmp_path_factory):
+    """A simulated walk with its fused and INS-only nav from ``fusion offline`` (real processes)."""
+    from simulator.batch import write_batch
+    from support import PYTHON
+
+    out = tmp_path_factory.mktemp("gpxsim")
+    sim = write_batch("demo", 2, out, duration_s=75)
+    files = [sim]
+    for aiding in ("full", "ins"):
+        nav = out / f"{aiding}.mcap"
+        subprocess.run([PYTHON, "-m", "services.fusion", "offline", str(sim), "-o", str(nav), "--aiding", aiding],
+                       check=True, capture_output=True, timeout=120)
+        files.append(nav)
+    return files
+
+
+def _export(procs, *args: str):
+    proc = procs.module("services.gpx_exporter", *args)
+    code = proc.wait(timeout=60)
+    return code, proc
+
+
+def test_gpx_of_a_simulated_run_validates_and_has_three_tracks(procs, simulated_run, tmp_path):
+    gpx, png = tmp_path / "run.gpx", tmp_path / "run.png"
+    code, proc = _export(procs, *map(str, simulated_run), "-o", str(gpx), "--plot", str(png))
+    assert code == 0, proc.output
+    ok, err = xmllint_ok(gpx)
+    assert ok, err
+    tracks = tracks_of(gpx)
+    assert list(tracks) == ["gps", "ins", "fused"]
+    assert all(sum(n) > 10 for n in tracks.values())
+    assert png.stat().st_size > 20_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert any("GPS outages (truth" in line for line in proc.stdout_lines), proc.output
+
+
+def test_recording_without_nav_gives_the_gps_track_and_says_so(procs, simulated_run, tmp_path):
+    gpx = tmp_path / "gps.gpx"
+    code, proc = _export(procs, str(simulated_run[0]), "-o", str(gpx), "--plot", str(tmp_path / "gps.png"))
+    assert code == 0, proc.output
+    assert xmllint_ok(gpx)[0]
+    assert list(tracks_of(gpx)) == ["gps"]
+    assert any("gps track only" in line for line in proc.stdout_lines)
+
+
+def test_outages_from_gps_gaps_without_truth(procs, tmp_path):
+    path = tmp_path / "walk.mcap"
+    loadgen.write_walk(path, config=loadgen.WalkConfig(duration_s=50, truth=False, raw=False))
+    gpx = tmp_path / "walk.gpx"
+    code, proc = _export(procs, str(path), "-o", str(gpx), "--plot", str(tmp_path / "walk.png"))
+    assert code == 0, proc.output
+    assert tracks_of(gpx)["gps"] == [20, 15]  # the 15 s outage splits the GPS track
+    assert any("1 GPS outages (gap in GPS fixes)" in line for line in proc.stdout_lines), proc.output
+
+
+def test_malformed_or_empty_input_gives_one_line_errors(procs, simulated_run, tmp_path):
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    (tmp_path / "junk.mcap").write_bytes(b"GPX? no." * 100)
+    data = simulated_run[0].read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: len(data) // 2])
+    with BusMcapWriter(tmp_path / "nothing.mcap"):
+        pass
+    cases = ["empty.mcap", "junk.mcap", "cut.mcap", "nothing.mcap", "missing.mcap"]
+    for name in cases:
+        code, proc = _export(procs, str(tmp_path / name), "-o", str(tmp_path / "x.gpx"))
+        err = [line for line in proc.stderr_lines if line.strip()]
+        assert code == 2 and len(err) == 1 and err[0].startswith("gpx-exporter: error:"), (name, proc.output)
+        assert "Traceback" not in proc.output
+    assert not (tmp_path / "x.gpx").exists()
+
+
+def test_live_mode_keeps_a_valid_gpx_on_disk(procs, router, tmp_path):
+    gpx = tmp_path / "live.gpx"
+    live = procs.module("services.gpx_exporter", "--live", "-o", str(gpx), "--interval-s", "0.5",
+                        "--connect", router)
+    live.wait_line("following", timeout=20)
+    assert xmllint_ok(gpx)[0]  # valid from the start, before any point
+    gen = procs.module("services.recorder.loadgen", "--connect", router, "--mode", "walk", "--duration-s", "40",
+                       "--speedup", "20", "--no-raw", "--wait-for", "gpx-exporter")
+    checks = 0
+    deadline = time.monotonic() + 30
+    while gen.popen.poll() is None and time.monotonic() < deadline:
+        ok, err = xmllint_ok(gpx)  # whenever we look, the file is whole and valid
+        assert ok, err
+        checks += 1
+        time.sleep(0.2)
+    assert gen.wait(timeout=20) == 0, gen.output
+    wait_for(lambda: sum(sum(n) for n in tracks_of(gpx).values()) > 0, 10, what="points in the live GPX")
+    live.signal(signal.SIGTERM)
+    assert live.wait(timeout=20) == 0, live.output
+    assert xmllint_ok(gpx)[0]
+    tracks = tracks_of(gpx)
+    assert set(tracks) == {"gps", "ins", "fused"}
+    assert tracks["gps"] == [20, 5]  # 40 fixes, 15 s outage from t=20
+    assert checks >= 3
