@@ -158,15 +158,13 @@ def test_zupt_and_zaru_gates(walking_engine):
 
 
 def test_pedestrian_gates(walking_engine):
+    from services.fusion.aids import heading_frame
     e = walking_engine
-    C = e.ins.C_nb()
-    yaw = math.atan2(C[1, 0], C[0, 0])
-    v = e.ins.v_n()
-    _gate_pair(e, e.aid_nhc, e.aid_nhc.matrices(yaw, v + [0, 0.05, 0.02], C),
-               e.aid_nhc.matrices(yaw, v + [0, 1.5, 0.0], C))
-    speed = float(np.hypot(v[0], v[1]))
-    _gate_pair(e, e.aid_step, e.aid_step.matrices(yaw, v, C, speed / 1.9 + 0.02, 1.9),
-               e.aid_step.matrices(yaw, v, C, 1.5, 1.9))
+    c, s, fwd, lat = heading_frame(e.ins.C_nb(), e.ins.v_n())
+    _gate_pair(e, e.aid_nhc, e.aid_nhc.matrices(lat + 0.05, 0.02, c, s, 0.0, fwd),
+               e.aid_nhc.matrices(lat + 1.5, 0.0, c, s, 0.0, fwd))
+    _gate_pair(e, e.aid_step, e.aid_step.matrices(fwd, c, s, fwd + 0.05, 0.3),
+               e.aid_step.matrices(fwd, c, s, fwd + 1.5, 0.3))
     _gate_pair(e, e.aid_height, e.aid_height.matrices(e.ins.h, e.ins.h + 0.5, 1.0),
                e.aid_height.matrices(e.ins.h, e.ins.h + 30.0, 1.0))
 

@@ -132,58 +132,60 @@ class ZeroRate(Aid):
         return z, H, np.eye(3) * self.sigma_radps ** 2
 
 
-def _horizontal_frame_rows(yaw: float, v_n: np.ndarray, C_nb: np.ndarray):
-    """Forward/lateral horizontal velocity and their H rows (vel and att parts)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    fwd = c * v_n[0] + s * v_n[1]
-    lat = -s * v_n[0] + c * v_n[1]
-    yr = yaw_row(C_nb)
-    h_fwd = np.zeros(S.N)
-    h_fwd[S.vel.start] = c
-    h_fwd[S.vel.start + 1] = s
-    h_fwd[S.att] = lat * yr          # d(fwd)/d(yaw) = lat
-    h_lat = np.zeros(S.N)
-    h_lat[S.vel.start] = -s
-    h_lat[S.vel.start + 1] = c
-    h_lat[S.att] = -fwd * yr         # d(lat)/d(yaw) = -fwd
-    return fwd, lat, h_fwd, h_lat
+def heading_frame(C_nb: np.ndarray, v_n) -> tuple[float, float, float, float]:
+    """(cos, sin) of the chest heading and the forward / lateral horizontal velocity."""
+    c, s = float(C_nb[0, 0]), float(C_nb[1, 0])
+    n = math.hypot(c, s) or 1.0
+    c, s = c / n, s / n
+    return c, s, c * v_n[0] + s * v_n[1], -s * v_n[0] + c * v_n[1]
 
 
 @dataclass
 class PedestrianConstraint(Aid):
     """Chest-worn walker: little lateral and vertical velocity, averaged over a step.
 
-    Velocities are the mean over the last step (the gait sway and bounce
-    average out); the walking direction is taken as the chest's heading.
+    The velocities are means over the last step, each sample resolved in the
+    chest's heading at that sample (the gait sway and bounce average out, and
+    a turn does not leak the forward speed into "lateral"). The walking
+    direction lags the chest in a turn, so the lateral variance grows with the
+    heading change over the step. Corrects velocity only: a lateral velocity
+    error comes from the accelerometers at least as often as from the heading,
+    which is left to the gyros and the compass.
     """
 
     lateral_sigma_mps: float = 0.12
     vertical_sigma_mps: float = 0.08
 
-    def matrices(self, yaw: float, v_mean_n: np.ndarray, C_nb: np.ndarray):
-        _, lat, _, h_lat = _horizontal_frame_rows(yaw, v_mean_n, C_nb)
-        # The walking direction is not the chest's heading to better than a few degrees, and a
-        # lateral velocity error comes from the accelerometers at least as often as from the
-        # heading: the constraint corrects velocity only, heading is left to gyro and compass.
-        h_lat[S.att] = 0.0
-        h_vert = np.zeros(S.N)
-        h_vert[S.vel.start + 2] = 1.0
-        H = np.vstack([h_lat, h_vert])
-        z = np.array([lat, v_mean_n[2]])
-        return z, H, np.diag([self.lateral_sigma_mps ** 2, self.vertical_sigma_mps ** 2])
+    def matrices(self, lat_mean: float, vd_mean: float, cos_mean: float, sin_mean: float, turn_rad: float,
+                 speed_mps: float):
+        H = np.zeros((2, S.N))
+        H[0, S.vel.start] = -sin_mean
+        H[0, S.vel.start + 1] = cos_mean
+        H[1, S.vel.start + 2] = 1.0
+        lat_var = self.lateral_sigma_mps ** 2 + (0.5 * turn_rad * speed_mps) ** 2
+        return np.array([lat_mean, vd_mean]), H, np.diag([lat_var, self.vertical_sigma_mps ** 2])
 
 
 @dataclass
 class StepSpeed(Aid):
-    """Forward speed from the step rate: ``v_fwd = L * f_step`` (L the learnt step length)."""
+    """Forward speed from the steps: ``v_fwd = L * f_step`` with ``L = K sqrt(h)``.
+
+    ``h`` is the chest's vertical excursion over the step (from the bounce of
+    the specific force), ``K`` the walker's step-length coefficient (state
+    block ``step``; inverted-pendulum model of the body's centre of mass,
+    Zijlstra & Hof 2003: ``L = 2 sqrt(2 l h)`` times an empirical 1.25).
+    ``K`` is learnt while GPS is good and frozen otherwise. ``fwd_mean`` is
+    the forward velocity averaged over the step like the constraint's.
+    """
 
     sigma_mps: float = 0.1
 
-    def matrices(self, yaw: float, v_mean_n: np.ndarray, C_nb: np.ndarray, step_len_m: float, f_step_hz: float):
-        fwd, _, h_fwd, _ = _horizontal_frame_rows(yaw, v_mean_n, C_nb)
-        h = h_fwd.copy()
-        h[S.step] = -f_step_hz
-        return np.array([fwd - step_len_m * f_step_hz]), h[None, :], np.array([[self.sigma_mps ** 2]])
+    def matrices(self, fwd_mean: float, cos_mean: float, sin_mean: float, speed_mps: float, dspeed_dk: float):
+        H = np.zeros((1, S.N))
+        H[0, S.vel.start] = cos_mean
+        H[0, S.vel.start + 1] = sin_mean
+        H[0, S.step] = -dspeed_dk
+        return np.array([fwd_mean - speed_mps]), H, np.array([[self.sigma_mps ** 2]])
 
 
 @dataclass

@@ -84,6 +84,7 @@ class StepDetector:
         self.threshold = threshold_mps2
         self.min_interval_ns = int(min_interval_s * 1e9)
         self.max_interval_ns = int(max_interval_s * 1e9)
+        self.cutoff_hz = cutoff_hz
         self._alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz / rate_hz)
         self._lp = g_mps2
         self._above = False
@@ -93,12 +94,18 @@ class StepDetector:
         self.intervals: deque = deque(maxlen=4)
         self.steps = 0
         self.new_step = False
+        self._lo = self._hi = g_mps2
+        self.last_app = 0.0      # peak-to-peak of the filtered |f_b| over the last step, m/s^2
 
     def add(self, t_ns: int, fx: float, fy: float, fz: float) -> bool:
         """Feed one sample; True when a step has just been completed."""
         a = math.sqrt(fx * fx + fy * fy + fz * fz)
         lp = self._lp + self._alpha * (a - self._lp)
         self._lp = lp
+        if lp > self._hi:
+            self._hi = lp
+        elif lp < self._lo:
+            self._lo = lp
         if lp > self.g + self.threshold:
             if not self._above or lp > self._peak:
                 self._peak, self._peak_t = lp, t_ns
@@ -115,6 +122,8 @@ class StepDetector:
                     self.intervals.clear()
                 self.last_step_ns = t
                 self.steps += 1
+                self.last_app = self._hi - self._lo
+                self._hi = self._lo = lp
                 return True
         return False
 
@@ -125,6 +134,16 @@ class StepDetector:
     def idle_s(self, t_ns: int) -> float:
         """Seconds since the last step (infinite before the first)."""
         return math.inf if self.last_step_ns is None else (t_ns - self.last_step_ns) * 1e-9
+
+    def excursion_m(self) -> float:
+        """Vertical excursion of the chest over the last step, m (sinusoidal bounce at the step rate)."""
+        f = self.frequency_hz
+        if f <= 0.0:
+            return 0.0
+        w = 2.0 * math.pi * f
+        # the low-pass attenuates the bounce: undo its gain at the step rate
+        gain = 1.0 / math.sqrt(1.0 + (f / self.cutoff_hz) ** 2)
+        return self.last_app / gain / (w * w)
 
     @property
     def frequency_hz(self) -> float:

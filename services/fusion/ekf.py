@@ -118,11 +118,14 @@ class ErrorStateEKF:
         self.P = 0.5 * (P + P.T)
 
     def correct(self, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float | None,
-                fuse: bool = True) -> Correction:
+                fuse: bool = True, frozen: slice | None = None) -> Correction:
         """Gate and fuse ``z = H dx + v``, ``v ~ N(0, R)``.
 
         ``gate`` is the chi-square threshold (None: no gate). The test ratio is
         ``z' S^-1 z / gate`` (reject when > 1), as PX4 EKF2 reports it.
+        ``frozen`` states are "considered" (Schmidt-Kalman): their uncertainty
+        enters the innovation covariance but they are not corrected (zero gain
+        rows; the Joseph form keeps ``P`` right for any gain).
         Returns the :class:`Correction`; its ``dx`` is the error estimate to feed back.
         """
         P = self.P
@@ -138,6 +141,8 @@ class ErrorStateEKF:
         if rejected or not fuse:
             return Correction(z, np.diag(Sm).copy(), ratio, rejected, False, None)
         K = PHt @ Sinv
+        if frozen is not None:
+            K[frozen, :] = 0.0
         dx = K @ z
         IKH = self._I - K @ H
         P = IKH @ P @ IKH.T + K @ R @ K.T   # Joseph form: stays symmetric positive

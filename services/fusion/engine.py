@@ -60,8 +60,9 @@ class FusionConfig:
     sigma_ba0: float = 0.3
     sigma_bg0: float = 0.7 * DEG                  # rest mean is off by up to half a count
     sigma_att0: tuple[float, float, float] = (2 * DEG, 2 * DEG, 10 * DEG)
-    step_len0_m: float = 0.7
-    sigma_step0_m: float = 0.15
+    step_k0: float = 3.45                         # L = K sqrt(h): 2 sqrt(2 * 0.95 m) * 1.25 (Zijlstra & Hof)
+    sigma_step_k0: float = 0.5
+    step_freeze_s: float = 5.0                    # K learnt only with a GPS position this recent
     # aids
     gps_gate: float = 0.999
     tau_gps_s: float = 60.0                       # correlation time of the GPS error
@@ -134,7 +135,7 @@ class FusionEngine:
         # state
         self.ins: Strapdown | None = None
         self.ekf: ErrorStateEKF | None = None
-        self.step_len = cfg.step_len0_m
+        self.step_k = cfg.step_k0
         self.gps_bias = [0.0, 0.0, 0.0]       # estimated GPS error, NED, m
         self._pos_from_gps = cfg.initial_position is None
         self.t_ns: int | None = None          # time of the INS state (last IMU sample)
@@ -161,7 +162,8 @@ class FusionEngine:
         self._compass_rejects = 0
         self._mag_samples: list = []
         self._mag_ref = (cfg.mag_ref_ut, cfg.mag_dip_deg)
-        self._step_sum = [0.0, 0.0, 0.0, 0]
+        self._step_sum = [0.0] * 6           # fwd, lat, vd, cos, sin, n over the current step
+        self._step_start_cs = None
         self._pending_step: tuple | None = None
         self._last_nostep_t = 0
         self.dist_m = 0.0
@@ -231,14 +233,29 @@ class FusionEngine:
         self.t_ns = t
         bg = ins.bg
         self.stationary.add(fx, fy, fz, wx, wy, wz, bg[0], bg[1], bg[2])
-        ss = self._step_sum
-        ss[0] += ins.vn; ss[1] += ins.ve; ss[2] += ins.vd; ss[3] += 1
-        if self.full and self.steps.add(t, fx, fy, fz):
-            n = ss[3]
-            if n:
-                self._pending_step = (ss[0] / n, ss[1] / n, ss[2] / n)
-            ss[0] = ss[1] = ss[2] = 0.0
-            ss[3] = 0
+        if self.full:
+            # chest heading (C11, C21) and the velocity resolved in it, summed over the step
+            qa, qb, qc, qd = ins.qa, ins.qb, ins.qc, ins.qd
+            c = qa * qa + qb * qb - qc * qc - qd * qd
+            s_ = 2.0 * (qb * qc + qa * qd)
+            inv = 1.0 / math.sqrt(c * c + s_ * s_)
+            c *= inv; s_ *= inv
+            vn, ve = ins.vn, ins.ve
+            ss = self._step_sum
+            ss[0] += c * vn + s_ * ve; ss[1] += c * ve - s_ * vn; ss[2] += ins.vd
+            ss[3] += c; ss[4] += s_; ss[5] += 1.0
+            if self._step_start_cs is None:
+                self._step_start_cs = (c, s_)
+            if self.steps.add(t, fx, fy, fz):
+                n = ss[5]
+                c0, s0 = self._step_start_cs
+                turn = abs(math.atan2(c0 * s_ - s0 * c, c0 * c + s0 * s_))
+                mc, ms = ss[3] / n, ss[4] / n
+                nm = math.hypot(mc, ms) or 1.0
+                self._pending_step = (ss[0] / n, ss[1] / n, ss[2] / n, mc / nm, ms / nm, turn)
+                for i in range(6):
+                    ss[i] = 0.0
+                self._step_start_cs = (c, s_)
         self._n_in_block += 1
         if self._n_in_block >= self.cfg.cov_every:
             self._n_in_block = 0
@@ -289,7 +306,7 @@ class FusionEngine:
         P0[S.att] = att0 ** 2
         P0[S.ba] = cfg.sigma_ba0 ** 2
         P0[S.bg] = cfg.sigma_bg0 ** 2
-        P0[S.step] = cfg.sigma_step0_m ** 2
+        P0[S.step] = cfg.sigma_step_k0 ** 2
         self.ekf = ErrorStateEKF(P0, dict(accel_psd=cfg.accel_psd, gyro_psd=cfg.gyro_psd, ba_psd=cfg.ba_psd,
                                           bg_psd=cfg.bg_psd, tau_ba_s=cfg.tau_ba_s, tau_bg_s=cfg.tau_bg_s,
                                           step_psd=cfg.step_psd, tau_gps_s=cfg.tau_gps_s))
@@ -345,21 +362,20 @@ class FusionEngine:
         if not (self.full and self.cfg.pedestrian):
             return
         if self._pending_step is not None:
-            v_mean = np.array(self._pending_step)
+            fwd, lat, vd, mc, ms, turn = self._pending_step
             self._pending_step = None
             if not stationary and self.steps.intervals:
-                C = ins.C_nb()
-                yaw = math.atan2(C[1, 0], C[0, 0])
-                self.apply(self.aid_nhc, t, self.aid_nhc.matrices(yaw, v_mean, C), observation=[0.0, 0.0])
                 f = self.steps.frequency_hz
-                self._step_update(t, self.aid_step.matrices(yaw, v_mean, C, self.step_len, f), self.step_len * f)
+                root_h = math.sqrt(min(max(self.steps.excursion_m(), 0.002), 0.25))
+                speed = self.step_k * root_h * f
+                self.apply(self.aid_nhc, t, self.aid_nhc.matrices(lat, vd, mc, ms, turn, speed),
+                           observation=[0.0, 0.0])
+                self._step_update(t, self.aid_step.matrices(fwd, mc, ms, speed, root_h * f), speed)
         elif not stationary and self.steps.idle_s(t) > 2.0 and t - self._last_nostep_t >= 500_000_000:
             # not stepping and not quiet: standing and fidgeting, not travelling
             self._last_nostep_t = t
-            C = ins.C_nb()
-            yaw = math.atan2(C[1, 0], C[0, 0])
-            v_now = ins.v_n()
-            self._step_update(t, self.aid_step.matrices(yaw, v_now, C, self.step_len, 0.0), 0.0)
+            c, s_, fwd, _ = A.heading_frame(ins.C_nb(), ins.v_n())
+            self._step_update(t, self.aid_step.matrices(fwd, c, s_, 0.0, 0.0), 0.0)
         gps_recent = self._last_gps_pos_fused_t is not None and t - self._last_gps_pos_fused_t < 2_000_000_000
         if not gps_recent and t - self._last_height_t >= 1_000_000_000:
             self._last_height_t = t
@@ -389,11 +405,15 @@ class FusionEngine:
             return None
         z, H, R = zHR
         thr = chi2_threshold(aid.gate_prob, len(z)) if (gate and aid.gate_prob is not None) else None
-        res = self.ekf.correct(z, H, R, thr, fuse=fuse)
+        # the step-length coefficient is learnt only against GPS: without it the INS velocity
+        # would teach it its own errors (Schmidt "consider" state: kept in P, not updated)
+        gps_t = self._last_gps_pos_fused_t
+        frozen = S.step if (gps_t is None or t_ns - gps_t > self.cfg.step_freeze_s * 1e9) else None
+        res = self.ekf.correct(z, H, R, thr, fuse=fuse, frozen=frozen)
         if res.fused:
             dx = res.dx
             self.ins.correct(dx[S.pos], dx[S.vel], dx[S.att], dx[S.ba], dx[S.bg])
-            self.step_len -= float(dx[S.step.start])
+            self.step_k -= float(dx[S.step.start])
             gb = self.gps_bias
             for i in range(3):
                 gb[i] -= float(dx[S.gps.start + i])

@@ -36,6 +36,7 @@ class SynthSpec:
     accel_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gyro_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gps_sigma_m: float | None = None        # None: no GPS
+    gps_tau_s: float = 60.0                 # GPS error: first-order Gauss-Markov, like a real receiver
     compass_sigma_deg: float | None = None  # None: no compass
     compass_hz: float = 10.0
     seed: int = 0
@@ -74,6 +75,8 @@ def generate(spec: SynthSpec):
     gps_every = int(round(spec.imu_hz))
     lat, lon, h = math.radians(spec.lat_deg), math.radians(spec.lon_deg), spec.h_m
     seq = 0
+    gps_err = rng.normal(0, 1.0, 3) * (spec.gps_sigma_m or 0.0)
+    phi = math.exp(-1.0 / spec.gps_tau_s)
     for k in range(n_imu):
         t_s = k / spec.imu_hz
         t_ns = T0_NS + k * step_ns
@@ -95,7 +98,8 @@ def generate(spec: SynthSpec):
         if spec.gps_sigma_m is not None and k % gps_every == 50:
             tl, tn, th = truth_at(spec, t_s + 1e-9)
             r_n, r_e = earth.radii(tl)
-            e = rng.normal(0, spec.gps_sigma_m, 3)
+            gps_err = phi * gps_err + math.sqrt(1 - phi * phi) * rng.normal(0, spec.gps_sigma_m, 3)
+            e = gps_err
             speed = float(math.hypot(v_n[0], v_n[1]))
             course = float(math.degrees(math.atan2(v_n[1], v_n[0])) % 360.0)
             yield "gps", GpsFix(v=1, unit="unit1", src="synth", seq=k // gps_every, t_ns=t_ns + 2, t_rx_ns=t_ns,
