@@ -294,7 +294,7 @@ def test_raw_to_pty_writes_the_recorded_bytes(procs, router, tmp_path):
             expected.setdefault(chunk.device, bytearray()).extend(chunk.data)
     ports_file = tmp_path / "ports.json"
     replay = procs.module("services.recorder", "replay", str(original), "--raw-to-pty", "--speed", "max",
-                          "--ports-file", str(ports_file), "--start-delay", "0.5", "--connect", router)
+                          "--ports-file", str(ports_file), "--connect", router)
     wait_for(ports_file.exists, 20, what="ports file")
     ports = json.loads(ports_file.read_text())
     assert set(ports) == set(expected) == {"imu", "compass", "gps"}
@@ -313,3 +313,47 @@ def test_raw_to_pty_writes_the_recorded_bytes(procs, router, tmp_path):
         assert got[device] == expected[device], device
     assert replay.wait(timeout=30) == 0, replay.output
     assert any("raw chunks to 3 pseudo-terminals" in line for line in replay.stdout_lines)
+
+
+def test_raw_to_pty_through_the_readers_reproduces_the_sensor_messages(procs, router, tmp_path):
+    """Recorded raw bytes -> pseudo-terminals -> the real readers -> the same sensor values as recorded."""
+    original = _simulated_run(tmp_path, raw=True, duration_s=20)
+    rec = _recorder(procs, router, tmp_path / "rerun.mcap", "--keys", "d2s2/*/sensor/**")
+    ports_file = tmp_path / "ports.json"
+    replay = procs.module("services.recorder", "replay", str(original), "--raw-to-pty", "--speed", "10",
+                          "--ports-file", str(ports_file), "--connect", router)
+    wait_for(ports_file.exists, 20, what="ports file")
+    ports = json.loads(ports_file.read_text())
+    bauds = {"imu": "115200", "compass": "19200", "gps": "4800"}
+    readers = [procs.module(f"services.{device}_reader", "--port", port, "--baud", bauds[device], "--connect", router)
+               for device, port in ports.items()]
+    assert replay.wait(timeout=60) == 0, replay.output
+    time.sleep(1.0)  # the readers publish the last frames
+    for reader in readers:
+        reader.stop()
+    _stop(rec)
+
+    def values(path):
+        out = {"imu": [], "compass": [], "gps": []}
+        for r in iter_records(path):
+            parsed = keys.parse(r.topic)
+            if parsed.kind != "sensor":
+                continue
+            m = r.decode()
+            if parsed.name == "imu":
+                out["imu"].append((m.seq, (m.count, tuple(m.raw or ()), tuple(round(a, 6) for a in m.accel_mps2),
+                                           tuple(round(g, 6) for g in m.gyro_radps))))
+            elif parsed.name == "compass":
+                out["compass"].append((m.seq, (m.heading_deg, m.pitch_deg, m.roll_deg, m.temp_c)))
+            else:
+                out["gps"].append((m.seq, (m.fix, m.lat_deg, m.lon_deg, m.alt_msl_m, m.num_sats, m.hdop)))
+        return {k: [v for _, v in sorted(items)] for k, items in out.items()}
+
+    want, got = values(original), values(tmp_path / "rerun.mcap")
+    for device in ("imu", "compass", "gps"):
+        assert len(want[device]) > 10
+        assert got[device] == want[device], device
+    # The recorder learnt each reader's port from its Health although it recorded only sensor keys.
+    devices = {d["device"]: d for d in read_metadata(tmp_path / "rerun.mcap")["device"]}
+    assert {d: devices[d]["port"] for d in ports} == ports
+    assert {devices[d]["service"] for d in ports} == {"imu-reader", "compass-reader", "gps-reader"}

@@ -68,9 +68,11 @@ def _replay_parser() -> argparse.ArgumentParser:
                         help="write raw/{device} chunks to pseudo-terminals for the readers (paths printed)")
     parser.add_argument("--ports-file", metavar="FILE.json",
                         help='with --raw-to-pty: write {"imu": "/dev/pts/N", ...} here once the terminals are open')
-    parser.add_argument("--start-delay", type=float, default=None, metavar="S",
-                        help="wait S seconds before the first message (default 0; 2 with --raw-to-pty, so readers "
-                             "can open the terminals)")
+    parser.add_argument("--wait-readers", type=float, default=30.0, metavar="S",
+                        help="with --raw-to-pty: wait up to S seconds for a reader to open every terminal before "
+                             "the first byte (default 30)")
+    parser.add_argument("--start-delay", type=float, default=0.0, metavar="S",
+                        help="wait S more seconds before the first message (default 0)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (it is off when not a TTY)")
     return parser
 
@@ -170,10 +172,12 @@ def replay_main(argv: list[str]) -> int:
         raise ConfigError("--ports-file needs --raw-to-pty")
     if args.raw_to_pty and args.new_unit:
         raise ConfigError("--unit and --raw-to-pty do not go together (the readers publish under their own unit)")
-    start_delay = args.start_delay if args.start_delay is not None else (2.0 if args.raw_to_pty else 0.0)
+    if args.start_delay < 0 or args.wait_readers < 0:
+        raise ConfigError("--start-delay and --wait-readers must not be negative")
     config = ReplayConfig(path=path, bus=bus, speed=speed, topics=tuple(args.topics), unit=args.new_unit,
                           raw_to_pty=args.raw_to_pty, ports_file=Path(args.ports_file) if args.ports_file else None,
-                          start_delay_s=start_delay, progress=not args.no_progress)
+                          start_delay_s=args.start_delay,
+                          wait_readers_s=args.wait_readers, progress=not args.no_progress)
     try:
         return run(config)
     except ValueError as exc:

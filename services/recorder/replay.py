@@ -50,6 +50,7 @@ class ReplayConfig:
     raw_to_pty: bool = False
     ports_file: Path | None = None
     start_delay_s: float = 0.0
+    wait_readers_s: float = 30.0
     progress: bool = True
     hold_s: float = 1.0
 
@@ -99,17 +100,29 @@ def rewrite_unit(record: Record, unit: str) -> tuple[str, bytes]:
 
 
 class PtyOut:
-    """A pseudo-terminal that receives one device's recorded bytes."""
+    """A pseudo-terminal that receives one device's recorded bytes.
+
+    The slave side is left closed so that the master shows POLLHUP until a
+    reader opens the terminal: :meth:`wait_open` uses that to start only once
+    the reader is there (pyserial flushes the input on open, so bytes written
+    earlier would be lost to it).
+    """
 
     def __init__(self, device: str):
         self.device = device
-        self.master, self.slave = os.openpty()
-        # Raw mode on the slave side: no echo, no CR/LF translation; a reader
-        # opening it with pyserial sets the same.
-        tty.setraw(self.slave, termios.TCSANOW)
-        self.path = os.ttyname(self.slave)
+        self.master, slave = os.openpty()
+        # Raw mode: no echo, no CR/LF translation (a reader with pyserial sets the same).
+        tty.setraw(slave, termios.TCSANOW)
+        self.path = os.ttyname(slave)
+        os.close(slave)
         flags = fcntl.fcntl(self.master, fcntl.F_GETFL)
         fcntl.fcntl(self.master, fcntl.F_SETFL, flags | os.O_NONBLOCK)
+        self._poll = select.poll()
+        self._poll.register(self.master, select.POLLOUT | select.POLLHUP)
+
+    def is_open(self) -> bool:
+        """True while some process has the terminal open."""
+        return not any(ev & select.POLLHUP for _, ev in self._poll.poll(0))
 
     def write(self, data: bytes, stop) -> None:
         view = memoryview(data)
@@ -118,25 +131,43 @@ class PtyOut:
                 n = os.write(self.master, view)
                 view = view[n:]
             except BlockingIOError:
-                # Nobody is reading yet: wait for room instead of dropping bytes.
+                # The reader is behind: wait for room instead of dropping bytes.
                 select.select([], [self.master], [], 0.1)
             except OSError as exc:
-                if exc.errno == errno.EIO:
-                    select.select([], [], [], 0.05)
-                else:
+                if exc.errno != errno.EIO:
                     raise
+                select.select([], [], [], 0.05)
 
     def pending(self) -> int:
-        """Bytes written but not yet read from the slave side."""
-        buf = fcntl.ioctl(self.slave, termios.FIONREAD, b"\0\0\0\0")
+        """Bytes written but not yet read by the reader."""
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError:
+            return 0
+        try:
+            buf = fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0")
+        finally:
+            os.close(fd)
         return int.from_bytes(buf, sys.byteorder)
 
     def close(self) -> None:
-        for fd in (self.master, self.slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+        try:
+            os.close(self.master)
+        except OSError:
+            pass
+
+
+def wait_readers(ptys: dict[str, "PtyOut"], timeout_s: float, stop) -> list[str]:
+    """Wait until every terminal has been opened; returns the devices still unopened at the timeout."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop():
+        missing = [d for d, out in ptys.items() if not out.is_open()]
+        if not missing:
+            # The reader's open() flushes the input after the terminal shows as open.
+            time.sleep(0.3)
+            return []
+        time.sleep(0.05)
+    return [d for d, out in ptys.items() if not out.is_open()]
 
 
 def _progress(total: int, enabled: bool):
@@ -200,6 +231,11 @@ def _replay(svc: Service, config: ReplayConfig, publish: list[str], ptys: dict[s
             wanted: list[str]) -> None:
     pubs = {}
     publish_set = set(publish)
+    if ptys:
+        missing = wait_readers(ptys, config.wait_readers_s, svc.stop.is_set)
+        if missing:
+            print(f"recorder replay: no reader opened {', '.join(missing)} after {config.wait_readers_s:.0f} s; "
+                  "writing anyway", file=sys.stderr, flush=True)
     if config.start_delay_s > 0:
         svc.sleep(config.start_delay_s)
     bar = _progress(_message_count(config.path, set(wanted)), config.progress)
