@@ -405,7 +405,7 @@ def simulate_gps(sc: Scenario, traj: Trajectory, seed: int, duration_s: float) -
 def simulate(sc: Scenario, seed: int, duration_s: float | None = None) -> Simulation:
     """All three devices' output for ``sc`` with random seed ``seed``, for ``duration_s`` (default: all)."""
     duration = sc.duration_s if duration_s is None else min(float(duration_s), sc.duration_s)
-    traj = Trajectory(sc)
+    traj = Trajectory(sc, duration)
     imu = simulate_imu(sc, traj, seed, duration)
     compass = simulate_compass(sc, traj, seed, duration)
     gps, blunders = simulate_gps(sc, traj, seed, duration)

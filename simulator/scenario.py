@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -22,6 +23,7 @@ GPS_CONDITIONS = ("good", "degraded", "absent")
 SEGMENT_TYPES = ("walk", "stop", "stairs", "turn")
 IMU_FORMATS = ("binary", "ascii")
 DEFAULT_UTC = "2026-01-01T12:00:00Z"
+MAX_DURATION_S = 6 * 3600.0
 
 
 class ScenarioError(ValueError):
@@ -185,8 +187,8 @@ class _Obj:
         value = self.data[key]
         where = self._where(key)
         if kind is float:
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ScenarioError(f"{where}: must be a number, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ScenarioError(f"{where}: must be a finite number, got {value!r}")
             value = float(value)
         elif kind is int:
             if isinstance(value, bool) or not isinstance(value, int):
@@ -194,12 +196,17 @@ class _Obj:
         elif kind is bool:
             if not isinstance(value, bool):
                 raise ScenarioError(f"{where}: must be true or false, got {value!r}")
+        elif kind == "names":
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                raise ScenarioError(f"{where}: must be a list of names, got {value!r}")
+            value = tuple(value)
         elif kind is str:
             if not isinstance(value, str):
                 raise ScenarioError(f"{where}: must be a string, got {value!r}")
         elif kind == "pair":
             if (not isinstance(value, list) or len(value) != 2
-                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                               for v in value)
                     or value[0] > value[1]):
                 raise ScenarioError(f"{where}: must be [low, high] numbers with low <= high, got {value!r}")
             value = (float(value[0]), float(value[1]))
@@ -297,7 +304,7 @@ def parse(data: dict, source: str = "") -> Scenario:
     segments = []
     for seg in top.items("walk", required=True):
         kind = seg.get("type", str, choices=SEGMENT_TYPES)
-        duration = seg.get("duration_s", float, lo=0.0, lo_open=True)
+        duration = seg.get("duration_s", float, lo=0.0, lo_open=True, hi=MAX_DURATION_S)
         speed = seg.get("speed_mps", float, 1.3 if kind in ("walk",) else (0.5 if kind == "stairs" else 0.0),
                         lo=0.0, hi=3.0)
         if kind in ("stop", "turn") and speed != 0.0:
@@ -309,6 +316,8 @@ def parse(data: dict, source: str = "") -> Scenario:
     if not segments:
         raise ScenarioError("walk: needs at least one segment")
     walk_s = sum(s.duration_s for s in segments)
+    if walk_s > MAX_DURATION_S:
+        raise ScenarioError(f"walk: {walk_s:g} s in all, more than {MAX_DURATION_S:g} s")
     duration = top.get("duration_s", float, walk_s, lo=0.0, lo_open=True)
     duration = min(duration, walk_s)
 
@@ -364,7 +373,7 @@ def parse(data: dict, source: str = "") -> Scenario:
         clock_ppm=im.get("clock_ppm", float, di.clock_ppm, lo=-5000.0, hi=5000.0),
         drop_rate=im.get("drop_rate", float, di.drop_rate, lo=0.0, hi=0.5),
         counter_start=im.get("counter_start", int, di.counter_start, lo=0, hi=65535),
-        active=tuple(im.get("active", list, list(di.active))),
+        active=im.get("active", "names", di.active),
         errors=im.get("errors", bool, True),
     )
     im.done()

@@ -172,11 +172,13 @@ class Trajectory:
     ----------
     scenario : Scenario
         The walk, gait and start.
+    duration_s : float, optional
+        Only the first ``duration_s`` seconds (default: the whole scenario).
     """
 
-    def __init__(self, scenario: Scenario):
+    def __init__(self, scenario: Scenario, duration_s: float | None = None):
         self.scenario = scenario
-        self.duration_s = scenario.duration_s
+        self.duration_s = scenario.duration_s if duration_s is None else min(float(duration_s), scenario.duration_s)
         gait = scenario.gait
         starts, lengths, speeds, turns, climbs = [], [], [], [], []
         t = 0.0

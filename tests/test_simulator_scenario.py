@@ -3,9 +3,10 @@
 import copy
 import json
 
+import numpy as np
 import pytest
 
-from simulator import scenario
+from simulator import devices, scenario
 from simulator.scenario import ScenarioError
 
 
@@ -39,8 +40,10 @@ def _demo_data():
     (lambda d: d["gps"]["windows"].append({"start_s": 10, "end_s": 20, "condition": "good"}), "windows overlap"),
     (lambda d: d["gps"]["windows"][0].update(end_s=-3), "gps.windows[0].end_s"),
     (lambda d: d.update(colour="red"), "unknown key(s) ['colour']"),
-    (lambda d: d["magnetic"].update(declination_deg="east"), "magnetic.declination_deg: must be a number"),
+    (lambda d: d["magnetic"].update(declination_deg="east"), "magnetic.declination_deg: must be a finite number"),
     (lambda d: d["imu"].update(active=["mag_x", "mag_y", "mag_z"]), "imu.active"),
+    (lambda d: d["imu"].update(active=5), "imu.active: must be a list of names"),
+    (lambda d: d["walk"][1].update(duration_s=1e9), "walk[1].duration_s: must be <= 21600"),
 ])
 def test_bad_scenarios_name_the_field(tmp_path, mutate, needle):
     data = copy.deepcopy(_demo_data())
@@ -71,3 +74,56 @@ def test_start_time_and_defaults():
     assert sc.start_ns == 1580702706_500000000
     assert sc.segments[0].speed_mps == 1.3 and sc.duration_s == 5
     assert sc.gps_condition(1.0) == "absent"
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_json = st.recursive(st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=False) | st.text(max_size=5),
+                     lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4),
+                     max_leaves=20)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(["walk", "start", "gps", "imu", "magnetic", "compass", "gait", "temperature", "duration_s",
+                        "name"]), _json)
+def test_any_value_in_any_section_is_accepted_or_a_scenario_error(section, value):
+    data = copy.deepcopy(_demo_data())
+    data[section] = value
+    try:
+        sc = scenario.parse(data)
+    except ScenarioError as exc:
+        assert "\n" not in str(exc)
+    else:
+        assert sc.duration_s > 0
+
+
+def _leaf_paths(node, path=()):
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _leaf_paths(v, path + (k,))
+    elif isinstance(node, list) and node:
+        for i, v in enumerate(node):
+            yield from _leaf_paths(v, path + (i,))
+    else:
+        yield path
+
+
+_LEAVES = sorted(_leaf_paths(_demo_data()), key=str)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.sampled_from(_LEAVES), _json)
+def test_any_value_in_any_field_is_accepted_or_a_scenario_error(path, value):
+    data = copy.deepcopy(_demo_data())
+    node = data
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    try:
+        sc = scenario.parse(data)
+    except ScenarioError as exc:
+        assert "\n" not in str(exc)
+    else:  # an accepted scenario runs
+        sim = devices.simulate(sc, 1, duration_s=1.0)
+        assert sim.imu.t_s.size > 0 and np.isfinite(sim.imu.f_b).all()
