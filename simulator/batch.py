@@ -37,7 +37,7 @@ from bus_schema.messages import CompassSample, GpsFix, ImuSample, RawChunk, Trut
 from services.imu_reader.calibration import STANDARD_GRAVITY_MPS2
 
 from . import scenario as scenario_mod
-from .devices import Simulation, SiTables, simulate
+from .devices import Simulation, SiTables, disturbance_n, simulate
 from .emitters import MPS_PER_KNOT
 
 TRUTH_HZ = 10.0
@@ -231,7 +231,6 @@ def messages(sim: Simulation, *, raw: bool = False, prefix: str = "d2s2", unit: 
     blunder_at = np.zeros(t_truth.size, bool)
     for bl in sim.blunders:
         blunder_at |= (t_truth >= bl.start_s) & (t_truth < bl.end_s)
-    from .devices import disturbance_n
     _, disturbed = disturbance_n(sc, t_truth, st.dist_m, sim.seed)
     tt = _ns(sc, t_truth)
     roll, pitch, yaw = np.degrees(st.roll_rad), np.degrees(st.pitch_rad), st.yaw_deg

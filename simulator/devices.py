@@ -35,7 +35,7 @@ from services.imu_reader.calibration import CHANNELS, STANDARD_GRAVITY_MPS2, Cal
 
 from . import emitters
 from .scenario import Scenario
-from .truth import Trajectory, gravity
+from .truth import Trajectory
 
 BITS_PER_BYTE = 10  # 8N1
 T_CAL_C = 20.0      # temperature at which the calibration file was made
@@ -413,4 +413,4 @@ def simulate(sc: Scenario, seed: int, duration_s: float | None = None) -> Simula
 
 
 __all__ = ["simulate", "Simulation", "ImuStream", "CompassStream", "GpsEpoch", "Blunder", "ImuErrorFigures",
-           "SiTables", "counts_from_si", "temperature_c", "earth_field_n", "disturbance_n", "gravity"]
+           "SiTables", "counts_from_si", "temperature_c", "earth_field_n", "disturbance_n"]

@@ -90,3 +90,20 @@ def test_deterministic(tmp_path):
     data = lambda p: [r.data for r in iter_records(p)]  # noqa: E731
     assert data(a) == data(b)
     assert data(a) != data(c)
+
+
+def test_without_gst_the_fix_has_no_std_and_other_prefix_unit(tmp_path):
+    from importlib import resources
+    data = json.loads((resources.files("simulator") / "scenarios" / "demo.json").read_text())
+    data["name"] = "nogst"
+    data["gps"]["gst"] = False
+    data["gps"]["talker"] = "GN"
+    path = tmp_path / "nogst.json"
+    path.write_text(json.dumps(data))
+    out = write_batch(str(path), 1, tmp_path, duration_s=10, prefix="team/a", unit="u7")
+    assert out.name == "nogst-s1.mcap"
+    fixes = [r.decode() for r in iter_records(out, topics=["team/a/u7/sensor/gps"])]
+    assert len(fixes) == 11 and all(f.unit == "u7" for f in fixes)
+    assert all(f.pos_std_m is None and f.sentences == ["GNGGA", "GNRMC", "GNGSA", "GNVTG"] for f in fixes)
+    assert set(topics(out)) == {"team/a/u7/sensor/imu", "team/a/u7/sensor/compass", "team/a/u7/sensor/gps",
+                                "team/a/u7/truth"}
