@@ -127,3 +127,12 @@ def test_any_value_in_any_field_is_accepted_or_a_scenario_error(path, value):
     else:  # an accepted scenario runs
         sim = devices.simulate(sc, 1, duration_s=1.0)
         assert sim.imu.t_s.size > 0 and np.isfinite(sim.imu.f_b).all()
+
+
+def test_the_documented_example_is_a_valid_scenario():
+    import re
+    from support import ROOT
+    text = (ROOT / "docs" / "simulator.md").read_text()
+    block = re.search(r"```json\n(.*?)```", text, re.S).group(1).replace('"description": "...",', "")
+    sc = scenario.parse(json.loads(block))
+    assert sc.duration_s == 60 and [s.kind for s in sc.segments] == ["stop", "walk", "walk", "stairs", "turn"]
