@@ -9,6 +9,8 @@ attitude and attitude rate are known in closed form at any time:
 - gait of a chest-worn unit, scaled by ``u / reference_speed``: vertical bob at
   the step frequency, lateral sway at the stride frequency (half the step
   frequency), forward surge, and small torso pitch / roll / yaw oscillations;
+  the cadence rises linearly with speed (``step_hz`` at the reference speed),
+  so the gait phase is a function of time and distance walked;
 - position: ``lat, lon, h`` integrate ``v_n`` on WGS-84
   (``dlat/dt = v_N / (R_N + h)``, ``dlon/dt = v_E / ((R_E + h) cos lat)``,
   ``dh/dt = -v_D``) on a 200 Hz grid (trapezoid, whose error telescopes to
@@ -125,13 +127,20 @@ class _Steps:
         return y, dy, ddy
 
 
-def _osc(a, da, dda, amp: float, k: float, omega: float, phase: float, t: np.ndarray):
-    """``g = a(t) * amp * sin(k * omega * t + phase)`` and its two derivatives."""
-    arg = k * omega * t + phase
-    s = amp * np.sin(arg)
-    ds = amp * k * omega * np.cos(arg)
-    dds = -amp * (k * omega) ** 2 * np.sin(arg)
+def _osc(a, da, dda, amp: float, k: float, th, dth, ddth, phase: float):
+    """``g = a(t) * amp * sin(k * th(t) + phase)`` and its two derivatives."""
+    arg = k * th + phase
+    sin, cos = np.sin(arg), np.cos(arg)
+    s = amp * sin
+    ds = amp * k * dth * cos
+    dds = amp * (k * ddth * cos - (k * dth) ** 2 * sin)
     return a * s, da * s + a * ds, dda * s + 2.0 * da * ds + a * dds
+
+
+# cadence rises about linearly with walking speed (1.66 Hz at 1.0 m/s, 1.9 Hz at 1.4 m/s, 1.96 Hz at 1.5 m/s
+# for step_hz 1.9): f = step_hz * (CADENCE_BASE + CADENCE_SLOPE * u / reference_speed)
+CADENCE_BASE = 0.55
+CADENCE_SLOPE = 0.45
 
 
 @dataclass(frozen=True)
@@ -193,22 +202,29 @@ class Trajectory:
         self._u = _Steps(0.0, starts, ramps, np.diff(speeds, prepend=0.0))
         self._psi = _Steps(math.radians(scenario.heading_deg), starts, lengths, turns)
         self._w = _Steps(0.0, starts, ramps, np.diff(climbs, prepend=0.0))
-        self._omega = math.pi * gait.step_hz  # stride phase rate; the step is twice that
         self._gait = gait
         self._build_grid()
 
     # ------------------------------------------------------------------ kinematics (closed form)
-    def _kinematics(self, t: np.ndarray):
+    def _kinematics(self, t: np.ndarray, dist: np.ndarray | None = None):
         g = self._gait
         t = np.asarray(t, float)
         u, du, ddu = self._u(t)
+        if dist is None:
+            dist = self._hermite("dist", t)
+        # stride phase (the step phase is twice it): cadence follows speed, so its integral is
+        # pi * step_hz * (base * t + slope * distance / reference_speed)
+        c = math.pi * g.step_hz
+        th = c * (CADENCE_BASE * t + CADENCE_SLOPE * dist / g.reference_speed_mps)
+        dth = c * (CADENCE_BASE + CADENCE_SLOPE * u / g.reference_speed_mps)
+        ddth = c * CADENCE_SLOPE * du / g.reference_speed_mps
+        ph = (th, dth, ddth)
         psi, dpsi, ddpsi = self._psi(t)
         w, dw, _ = self._w(t)
         a, da, dda = u / g.reference_speed_mps, du / g.reference_speed_mps, ddu / g.reference_speed_mps
-        om = self._omega
-        ox, dox, ddox = _osc(a, da, dda, g.surge_m, 2.0, om, 0.7, t)
-        oy, doy, ddoy = _osc(a, da, dda, g.sway_m, 1.0, om, 0.0, t)
-        oz, doz, ddoz = _osc(a, da, dda, g.bob_m, 2.0, om, -math.pi / 2, t)
+        ox, dox, ddox = _osc(a, da, dda, g.surge_m, 2.0, *ph, 0.7)
+        oy, doy, ddoy = _osc(a, da, dda, g.sway_m, 1.0, *ph, 0.0)
+        oz, doz, ddoz = _osc(a, da, dda, g.bob_m, 2.0, *ph, -math.pi / 2)
         c, s = np.cos(psi), np.sin(psi)
 
         def rot(x, y):  # R(psi) [x, y]
@@ -226,10 +242,10 @@ class Trajectory:
             du * s + u * dpsi * c + ddpsi * je - dpsi ** 2 * pe + 2.0 * dpsi * jve + ae_o,
             dw + ddoz,
         ], axis=-1)
-        roll, droll, _ = _osc(a, da, dda, math.radians(g.roll_deg), 1.0, om, 0.4, t)
-        pitch, dpitch, _ = _osc(a, da, dda, math.radians(g.pitch_deg), 2.0, om, 1.1, t)
+        roll, droll, _ = _osc(a, da, dda, math.radians(g.roll_deg), 1.0, *ph, 0.4)
+        pitch, dpitch, _ = _osc(a, da, dda, math.radians(g.pitch_deg), 2.0, *ph, 1.1)
         pitch = pitch + math.radians(g.mount_pitch_deg)
-        yaw_o, dyaw_o, _ = _osc(a, da, dda, math.radians(g.yaw_deg), 1.0, om, 0.2, t)
+        yaw_o, dyaw_o, _ = _osc(a, da, dda, math.radians(g.yaw_deg), 1.0, *ph, 0.2)
         yaw, dyaw = psi + yaw_o, dpsi + dyaw_o
         sr, cr = np.sin(roll), np.cos(roll)
         sp, cp = np.sin(pitch), np.cos(pitch)
@@ -243,8 +259,6 @@ class Trajectory:
         sc = self.scenario
         n = int(math.ceil(self.duration_s * GRID_HZ)) + 2
         tg = np.arange(n) / GRID_HZ
-        k = self._kinematics(tg)
-        v = k["v_n"]
         dt = 1.0 / GRID_HZ
 
         def cumtrapz(y):
@@ -252,6 +266,12 @@ class Trajectory:
             out[0] = 0.0
             np.cumsum(0.5 * dt * (y[1:] + y[:-1]), out=out[1:])
             return out
+
+        u = self._u(tg)[0]
+        self._grid_t = tg
+        self._grid = {"dist": (cumtrapz(u), u)}
+        k = self._kinematics(tg, self._grid["dist"][0])
+        v = k["v_n"]
 
         h = sc.h_m - cumtrapz(v[:, 2])
         lat = np.full(n, math.radians(sc.lat_deg))
@@ -263,9 +283,7 @@ class Trajectory:
         dlat = v[:, 0] / (r_n + h)
         dlon = v[:, 1] / ((r_e + h) * np.cos(lat))
         lon = math.radians(sc.lon_deg) + cumtrapz(dlon)
-        self._grid_t = tg
-        self._grid = {"lat": (lat, dlat), "lon": (lon, dlon), "h": (h, -v[:, 2]),
-                      "dist": (cumtrapz(k["u"]), k["u"])}
+        self._grid.update({"lat": (lat, dlat), "lon": (lon, dlon), "h": (h, -v[:, 2])})
 
     def _hermite(self, name: str, t: np.ndarray) -> np.ndarray:
         y, dy = self._grid[name]

@@ -113,3 +113,14 @@ def test_stairs_climb_and_descend():
     top = traj.state([t_end[up] + 20.0]).h_m[0]  # walking on the upper floor
     assert top == pytest.approx(sc.h_m + sc.segments[up].rise_m, abs=0.3)
     assert traj.state([sc.duration_s]).h_m[0] == pytest.approx(sc.h_m, abs=0.05)
+
+
+def test_cadence_follows_speed():
+    sc = scenario.load("test3")  # 1.1 m/s corridors
+    traj = truth.Trajectory(sc)
+    t = 25.0 + np.arange(2400) * DT  # inside the first 30 s walk at 1.1 m/s (after its ramp)
+    fz = traj.ideal_imu(t)[0][:, 2]
+    freqs = np.fft.rfftfreq(t.size, DT)
+    peak = freqs[np.argmax(np.abs(np.fft.rfft(fz - fz.mean())))]
+    assert peak == pytest.approx(1.9 * (truth.CADENCE_BASE + truth.CADENCE_SLOPE * 1.1 / 1.4), abs=0.05)
+    assert 1.6 < peak < 1.8  # about 0.65 m steps at 1.1 m/s
