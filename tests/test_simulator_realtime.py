@@ -62,6 +62,10 @@ def test_ptys_stream_valid_frames_at_the_scenario_rates(procs, tmp_path):
     finally:
         for line in lines.values():
             line.close()
+    # byte for byte what the model emits for this seed (the IMU's bytes do not depend on the start time)
+    from simulator import devices, scenario
+    expected = b"".join(devices.simulate(scenario.load("demo"), 2, 30.0).imu.frames())
+    assert len(got["imu"]) > 1000 and bytes(got["imu"]) == expected[:len(got["imu"])]
     counters = _imu_frames(bytes(got["imu"]))
     assert len(counters) >= 0.9 * 100 * span and len(counters) <= 1.1 * 100 * span + 5
     compass = [s for s in bytes(got["compass"]).split(b"\r\n") if s.startswith(b"$C") and b"*" in s]
