@@ -214,8 +214,14 @@ def test_burst_of_20000_messages_is_recorded_whole(procs, router, tmp_path):
     gen = _loadgen(procs, router, "--mode", "burst", "--count", "20000")
     report = _published(gen)
     assert gen.wait(timeout=20) == 0
-    _stop(rec)
     key = keys.sensor("d2s2", UNIT, "imu")
+
+    def all_arrived():  # peek at the live file through recover (it is flushed every 0.5 s)
+        recover(tmp_path / "burst.mcap", tmp_path / "peek.mcap")
+        return sum(1 for _ in iter_records(tmp_path / "peek.mcap", topics=[key])) >= 20000
+
+    wait_for(all_arrived, 20, interval=0.5, what="20000 messages in the file")
+    _stop(rec)
     seqs = [r.sequence for r in iter_records(tmp_path / "burst.mcap", topics=[key])
             if r.decode().src == report["src"]]
     assert sorted(seqs) == list(range(20000))
@@ -328,7 +334,13 @@ def test_raw_to_pty_through_the_readers_reproduces_the_sensor_messages(procs, ro
     readers = [procs.module(f"services.{device}_reader", "--port", port, "--baud", bauds[device], "--connect", router)
                for device, port in ports.items()]
     assert replay.wait(timeout=60) == 0, replay.output
-    time.sleep(1.0)  # the readers publish the last frames
+    want_counts = Counter(r.topic for r in iter_records(original) if keys.parse(r.topic).kind == "sensor")
+
+    def all_arrived():  # read the live recording through recover: it is flushed every 0.5 s
+        recover(tmp_path / "rerun.mcap", tmp_path / "peek.mcap")
+        return Counter(r.topic for r in iter_records(tmp_path / "peek.mcap")) == want_counts
+
+    wait_for(all_arrived, 20, interval=0.5, what="the readers' last messages in the recording")
     for reader in readers:
         reader.stop()
     _stop(rec)
