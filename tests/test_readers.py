@@ -405,12 +405,14 @@ def test_socket_port_server_restart_reconnects_once(procs, router, bus):
     reader = _reader(procs, "services.compass_reader", "--port", f"socket://127.0.0.1:{dev.port}", router=router)
     try:
         dev.accept()
+        bus.wait_health("compass-reader", lambda h: h.status == "ok")  # pyserial flushes input when it opens
         dev.write(b"".join(encode_compass({"heading": float(k)}) for k in range(5)))
         wait_for(lambda: len(bus.of(CompassSample)) >= 5, 10, what="5 sentences")
         dev.close()  # the serial server goes away...
         time.sleep(2.0)
         dev = TcpDevice(dev.port)  # ...and comes back on the same port
         dev.accept()
+        bus.wait_health("compass-reader", lambda h: h.counters.get("reconnects", 0) >= 1)
         dev.write(b"".join(encode_compass({"heading": float(k)}) for k in range(5, 20)))
         wait_for(lambda: len(bus.of(CompassSample)) >= 20, 10, what="15 more sentences")
         assert [c.heading_deg for c in bus.of(CompassSample)] == [float(k) for k in range(20)]

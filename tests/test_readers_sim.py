@@ -105,8 +105,12 @@ def _run(procs, router, bus, tmp_path):
     got = bus.of(CompassSample)
     sim_rx = start_ns + comp.t_rx_s * 1e9
     assert len(got) > 0.8 * comp.t_s.size
-    for c in got:
-        k = int(np.argmin(np.abs(sim_rx - c.t_rx_ns)))
+    # the first sample: the sentence with its values nearest in time; then they follow one by one
+    same = [k for k in range(comp.t_s.size) if comp.heading_deg[k] == got[0].heading_deg
+            and comp.pitch_deg[k] == got[0].pitch_deg and comp.roll_deg[k] == got[0].roll_deg]
+    k0 = min(same, key=lambda k: abs(sim_rx[k] - got[0].t_rx_ns))
+    for i, c in enumerate(got):
+        k = k0 + i
         assert c.heading_deg == pytest.approx(float(comp.heading_deg[k]))
         assert c.pitch_deg == pytest.approx(float(comp.pitch_deg[k])) and c.roll_deg == pytest.approx(float(comp.roll_deg[k]))
         fx, fy, fz = comp.accel_g[k]

@@ -13,7 +13,8 @@ reads whatever bytes are waiting, stamps them with the host clock
 byte was read), publishes them as a :class:`~bus_schema.messages.RawChunk`
 (unless ``raw`` is off) and hands them to the parser. When the port is
 missing, disappears or errors, it is reopened with exponential backoff;
-every successful reopen after a loss counts one ``reconnects``. Nothing
+every reopen after a loss counts one ``reconnects`` once the port proves
+alive (bytes arrive, or it stays open a second without error). Nothing
 raised by the port or by the parser leaves the loop: a parser bug is counted
 (``parser_errors``) and logged, and the loop goes on with the next bytes.
 
@@ -24,6 +25,7 @@ ports come and go), "ok" otherwise.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -38,6 +40,7 @@ from .service import Service
 
 log = logging.getLogger("d2s2.reader")
 
+RECONNECT_PROOF_S = 1.0
 BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit
 STANDARD_BAUDS = (300, 600, 1200, 2400, 4800, 9600, 14400, 19200, 28800, 38400, 57600, 115200, 230400,
                   460800, 500000, 921600, 1000000)
@@ -161,14 +164,12 @@ def read_loop(svc: ReaderService, port: PortConfig, on_data: Callable[[bytes, in
                 break
             backoff = min(backoff * 2, port.backoff_max_s)
             continue
-        if was_open:
-            svc.counters.inc("reconnects")
-        was_open = True
         backoff = port.backoff_min_s
-        svc.port_open, svc.port_detail = True, f"reading {port.url}"
+        svc.port_open, svc.port_detail = True, f"reading {_describe(port.url)}"
         try:
-            _pump(svc, ser, port, raw_pub, on_data, on_idle)
+            _pump(svc, ser, port, raw_pub, on_data, on_idle, reconnecting=was_open)
         except (OSError, serial.SerialException) as exc:
+            was_open = True
             svc.counters.inc("port_errors")
             svc.port_detail = f"lost {port.url}: {exc}"[:200]
             log.warning("%s", svc.port_detail)
@@ -182,13 +183,27 @@ def read_loop(svc: ReaderService, port: PortConfig, on_data: Callable[[bytes, in
             break
 
 
-def _pump(svc: ReaderService, ser, port: PortConfig, raw_pub, on_data, on_idle) -> None:
+def _describe(url: str) -> str:
+    """The URL, and for a local path the device it resolves to (a udev or test symlink)."""
+    if "://" in url:
+        return url
+    real = os.path.realpath(url)
+    return url if real == url else f"{url} -> {real}"
+
+
+def _pump(svc: ReaderService, ser, port: PortConfig, raw_pub, on_data, on_idle, reconnecting: bool) -> None:
+    # A reopen counts as a reconnect once the port proves alive (bytes, or a second without
+    # error): a dying pty or USB node can still open and fail at the first read.
+    opened = time.monotonic()
     while not svc.stopping:
         data = ser.read(1)
         if data:
             waiting = ser.in_waiting
             if waiting:
                 data += ser.read(waiting)
+        if reconnecting and (data or time.monotonic() - opened > RECONNECT_PROOF_S):
+            svc.counters.inc("reconnects")
+            reconnecting = False
         t_rx_ns = time.time_ns()
         if not data:
             if on_idle is not None:
