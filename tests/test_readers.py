@@ -151,6 +151,11 @@ def test_imu_reader_publishes_converted_samples(procs, router, bus, pty, fmt):
     assert health.counters["dropped"] == 1
     assert health.counters["frames_bad"] >= 1
     assert health.counters["bytes"] == len(stream)
+    # the device described for the recorder's "device" record
+    tokens = dict(w.split("=", 1) for w in health.detail.split() if "=" in w)
+    assert tokens == {"model": "sparkfun-imu-6dof-v4", "port": pty.path, "baud": "115200", "format": fmt,
+                      "calibration": "default", "channels": "mag,accel,gyro", "accel_range_g": "1.5"}
+    assert health.detail.startswith(f"reading {pty.path}")
     reader.signal(15)
     assert reader.wait(10) == 0
 
@@ -310,7 +315,7 @@ def test_missing_port_keeps_retrying_then_reads(procs, router, bus, tmp_path):
     link = tmp_path / "ttyCOMPASS"
     reader = _reader(procs, "services.compass_reader", "--port", str(link), router=router)
     h = bus.wait_health("compass-reader", lambda h: h.counters.get("open_failures", 0) >= 2)
-    assert h.status == "degraded"
+    assert h.status == "degraded" and h.detail.startswith(f"cannot open {link}") and f"port={link}" in h.detail
     dev = Pty()
     try:
         os.symlink(dev.path, link)

@@ -102,23 +102,38 @@ def check_port(url: str, baud: int) -> None:
             raise ConfigError(f"--port {url}: {exc}") from None
 
 
+def device_tokens(device: dict[str, object]) -> str:
+    """``name=value`` words describing the device, appended to Health ``detail``.
+
+    The recorder reads them into its "device" metadata record (port, baud,
+    format, calibration, channels, gpsd, model); values never hold spaces.
+    """
+    return " ".join(f"{name}={str(value).replace(' ', '%20')}" for name, value in device.items()
+                    if value is not None and str(value) != "")
+
+
 class ReaderService(Service):
     """:class:`Service` whose Health ``rates_hz`` also carries rates measured by the reader.
 
     ``extra_rates`` returns e.g. ``{"sample_rate_hz": 100.02}`` from the IMU
     clock model: the device's real rate, as opposed to counter rates that
-    follow the arrival of bytes.
+    follow the arrival of bytes. ``device`` describes the device in Health
+    ``detail`` (see :func:`device_tokens`). Status is "degraded" while the
+    port is not open.
     """
 
-    def __init__(self, *args, extra_rates: Callable[[], dict[str, float]] | None = None, **kwargs):
+    def __init__(self, *args, extra_rates: Callable[[], dict[str, float]] | None = None,
+                 device: dict[str, object] | None = None, **kwargs):
         super().__init__(*args, **kwargs)
         self.extra_rates = extra_rates
         self.port_open = False
         self.port_detail = "starting"
+        self.device_tokens = device_tokens(device or {})
         self.status_fn = self._status
 
     def _status(self) -> tuple[str, str]:
-        return ("ok", self.port_detail) if self.port_open else ("degraded", self.port_detail)
+        detail = f"{self.port_detail} {self.device_tokens}".strip()
+        return ("ok", detail) if self.port_open else ("degraded", detail)
 
     def _rates_now(self, counters: dict[str, int]) -> dict[str, float]:
         rates = super()._rates_now(counters)

@@ -58,7 +58,9 @@ def config_from_args(args: argparse.Namespace) -> CompassConfig:
 def run(config: CompassConfig) -> int:
     byte_ns = byte_time_ns(config.port.baud)
     parser = CompassParser(byte_ns)
-    with ReaderService(NAME, config.bus, rates=("frames_ok",)) as svc:
+    device = dict(model="oceanserver-os5000", port=config.port.url, baud=config.port.baud,
+                  mag_units=config.mag_units, true_north=str(config.true_north).lower())
+    with ReaderService(NAME, config.bus, rates=("frames_ok",), device=device) as svc:
         pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "compass"), CompassSample)
         reported: dict[str, int] = {}
 

@@ -65,7 +65,11 @@ def run(config: GpsConfig) -> int:
     clock = GpsClock()
     nmea = NmeaDecoder(byte_ns)
     gpsd = GpsdDecoder()
-    with ReaderService(NAME, config.bus, rates=("frames_ok", "fixes")) as svc:
+    if config.gpsd:
+        device = dict(model="gpsd", gpsd=config.port.url.removeprefix("socket://"))
+    else:
+        device = dict(model="nmea-0183", port=config.port.url, baud=config.port.baud)
+    with ReaderService(NAME, config.bus, rates=("frames_ok", "fixes"), device=device) as svc:
         pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "gps"), GpsFix)
         reported: dict[str, int] = {}
 

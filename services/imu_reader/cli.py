@@ -34,6 +34,7 @@ class ImuConfig:
     port: PortConfig
     fmt: str
     calibration: Calibration
+    calibration_file: str | None = None
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -68,7 +69,8 @@ def config_from_args(args: argparse.Namespace) -> ImuConfig:
         raise ConfigError(str(exc)) from None
     if not (cal.has("accel") and cal.has("gyro")):
         raise ConfigError("accel and gyro channels must be active (ImuSample carries both)")
-    return ImuConfig(bus, PortConfig(args.port, args.baud, "imu", raw=not args.no_raw), args.format, cal)
+    return ImuConfig(bus, PortConfig(args.port, args.baud, "imu", raw=not args.no_raw), args.format, cal,
+                     args.calibration)
 
 
 class ImuConverter:
@@ -94,7 +96,11 @@ def run(config: ImuConfig) -> int:
     parser = make_parser(config.fmt, len(config.calibration.active), byte_time_ns(config.port.baud))
     convert = ImuConverter(config.calibration)
     byte_ns = byte_time_ns(config.port.baud)
-    with ReaderService(NAME, config.bus, rates=("frames_ok",),
+    cal = config.calibration
+    device = dict(model="sparkfun-imu-6dof-v4", port=config.port.url, baud=config.port.baud, format=config.fmt,
+                  calibration=config.calibration_file or "default",
+                  channels=",".join(g for g in GROUPS if cal.has(g)), accel_range_g=cal.accel_range_g)
+    with ReaderService(NAME, config.bus, rates=("frames_ok",), device=device,
                        extra_rates=lambda: {"sample_rate_hz": clock.rate_hz}) as svc:
         pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "imu"), ImuSample)
         reported = dict(parser.bad)
