@@ -60,10 +60,8 @@ def decode_lines(lines: list[bytes]) -> tuple[NmeaDecoder, list[Fix], dict[int, 
     fixes: list[Fix] = []
     last_index_at_line: dict[int, int] = {}
     for number, line in enumerate(lines):
-        before = dec.parser._index
         fixes.extend(dec.feed(line, 0))
-        last_index_at_line[number] = dec.parser._index - 1 if dec.parser._index > before or number == 0 \
-            else last_index_at_line[number - 1]
+        last_index_at_line[number] = dec.parser.ok - 1  # sentence indices count the used sentences
     fixes.extend(dec.flush())
     return dec, fixes, last_index_at_line
 
