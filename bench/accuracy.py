@@ -75,7 +75,7 @@ def _ne(lat, lon, lat0, lon0):
     return local_ne_m(lat, lon, lat0, lon0)
 
 
-def evaluate(batch: Path, out_dir: Path, declination: float | None = None) -> dict:
+def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overrides: dict | None = None) -> dict:
     from services.fusion.engine import FusionConfig
     from services.fusion.offline import run_offline, scenario_declination_deg
 
@@ -105,7 +105,7 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None) -> di
         out = out_dir / f"{batch.stem}-{aiding}.mcap"
         t0 = time.perf_counter()
         r = run_offline(batch, out, FusionConfig(aiding=aiding, declination_deg=dec or 0.0,
-                                                 initial_position=initial))
+                                                 initial_position=initial, **(overrides or {})))
         timing[aiding] = (r.imu_samples, time.perf_counter() - t0)
         nav = _nav(out, "fused" if aiding == "full" else "ins")
         tl, tn, th, td = _interp_truth(truth, nav[:, 0])
@@ -237,7 +237,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=5, help="seeds 1..N (default 5)")
     parser.add_argument("--quick", action="store_true", help="first 240 s of each scenario only")
     parser.add_argument("--out", type=Path, default=OUT)
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="override a FusionConfig value (tuning experiments)")
     args = parser.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        name, _, value = item.partition("=")
+        overrides[name] = json.loads(value)
     from simulator.batch import write_batch
 
     work = args.out / "accuracy"
@@ -250,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
             except Exception as exc:  # a scenario the simulator does not ship (yet)
                 print(f"{name} seed {seed}: cannot simulate: {exc}", file=sys.stderr)
                 break
-            results.append(evaluate(batch, work))
+            results.append(evaluate(batch, work, overrides=overrides))
             print_table(results[-1:])
     summary = summarize(results)
     print()

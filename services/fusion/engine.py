@@ -53,15 +53,18 @@ class FusionConfig:
     accel_psd: float = 4e-3                       # (m/s^2)^2/Hz
     gyro_psd: float = 2e-5                        # (rad/s)^2/Hz
     ba_psd: float = 1e-6
-    bg_psd: float = 1e-9
+    bg_psd: float = 1e-8                          # tracks the gyro bias' temperature drift
     tau_ba_s: float = 600.0
     tau_bg_s: float = 1200.0
     step_psd: float = 1e-6
     sigma_ba0: float = 0.3
     sigma_bg0: float = 0.7 * DEG                  # rest mean is off by up to half a count
     sigma_att0: tuple[float, float, float] = (2 * DEG, 2 * DEG, 10 * DEG)
-    step_k0: float = 3.45                         # L = K sqrt(h): 2 sqrt(2 * 0.95 m) * 1.25 (Zijlstra & Hof)
-    sigma_step_k0: float = 0.5
+    # step length L = K h^p from the chest's vertical excursion h per step: p = 1/2 is the
+    # inverted pendulum (Zijlstra & Hof 2003), K = 2 sqrt(2 * 0.95 m) * 1.25 = 3.45
+    step_exponent: float = 0.5
+    step_k0: float = 3.45
+    sigma_step_k0: float = 0.35                   # 10 %
     step_freeze_s: float = 5.0                    # K learnt only with a GPS position this recent
     # aids
     gps_gate: float = 0.999
@@ -83,13 +86,14 @@ class FusionConfig:
     zaru_sigma_radps: float = 0.003
     gyro_lsb_radps: float = 3.3 / 1023 / 0.002 * DEG   # one ADC count of the IDG300 (~1.6 deg/s)
     nhc_lateral_sigma_mps: float = 0.12
-    nhc_vertical_sigma_mps: float = 0.08
+    nhc_vertical_sigma_mps: float = 0.15          # stairs: 0.2-0.3 m/s up or down
     step_sigma_mps: float = 0.12
+    nostep_sigma_mps: float = 0.25                # horizontal speed when no step for 2 s (not travelling)
     height_sigma0_m: float = 1.0
-    height_drift_m2ps: float = 0.02
-    stationary_accel_std_mps2: float = 0.35
+    height_drift_m2ps: float = 0.1
+    stationary_accel_std_mps2: float = 0.12       # slow walking (stairs) bobs more than this
     stationary_gyro_rms_radps: float = 0.08
-    step_threshold_mps2: float = 1.0
+    step_threshold_mps2: float = 0.35
 
 
 class FusionEngine:
@@ -128,6 +132,7 @@ class FusionEngine:
         # free-inertial velocity run away, so a run of rejections re-acquires (see _step_update)
         self.aid_step = A.StepSpeed("step", 0.9999, sigma_mps=cfg.step_sigma_mps)
         self._step_rejects = 0
+        self.aid_nostep = A.ZeroVelocity("nostep", 0.999, sigma_mps=cfg.nostep_sigma_mps)
         self.aid_height = A.HeightHold("height", 0.999, sigma0_m=cfg.height_sigma0_m,
                                        drift_m2ps=cfg.height_drift_m2ps)
         self.stationary = StationaryDetector(cfg.stationary_accel_std_mps2, cfg.stationary_gyro_rms_radps)
@@ -366,16 +371,16 @@ class FusionEngine:
             self._pending_step = None
             if not stationary and self.steps.intervals:
                 f = self.steps.frequency_hz
-                root_h = math.sqrt(min(max(self.steps.excursion_m(), 0.002), 0.25))
+                root_h = min(max(self.steps.excursion_m(), 0.002), 0.25) ** self.cfg.step_exponent
                 speed = self.step_k * root_h * f
                 self.apply(self.aid_nhc, t, self.aid_nhc.matrices(lat, vd, mc, ms, turn, speed),
                            observation=[0.0, 0.0])
                 self._step_update(t, self.aid_step.matrices(fwd, mc, ms, speed, root_h * f), speed)
         elif not stationary and self.steps.idle_s(t) > 2.0 and t - self._last_nostep_t >= 500_000_000:
-            # not stepping and not quiet: standing and fidgeting, not travelling
+            # not stepping and not quiet (standing, fidgeting, turning on the spot): not travelling
             self._last_nostep_t = t
-            c, s_, fwd, _ = A.heading_frame(ins.C_nb(), ins.v_n())
-            self._step_update(t, self.aid_step.matrices(fwd, c, s_, 0.0, 0.0), 0.0)
+            z, H, R = self.aid_nostep.matrices(ins.v_n())
+            self.apply(self.aid_nostep, t, (z[:2], H[:2], R[:2, :2]), observation=[0.0, 0.0])
         gps_recent = self._last_gps_pos_fused_t is not None and t - self._last_gps_pos_fused_t < 2_000_000_000
         if not gps_recent and t - self._last_height_t >= 1_000_000_000:
             self._last_height_t = t
