@@ -13,7 +13,7 @@ import pytest
 from mcap.reader import make_reader
 
 from bus_schema import codec, keys
-from bus_schema.mcap import iter_records, read_metadata, topics
+from bus_schema.mcap import BusMcapWriter, iter_records, read_metadata, topics
 from bus_schema.messages import Health, ImuSample, RawChunk
 from services.recorder import foxglove, loadgen
 from services.recorder.recover import NotMcapError, recover
@@ -184,7 +184,7 @@ def _stop(proc) -> None:
 
 
 def test_records_a_walk_across_rotated_files(procs, router, tmp_path):
-    rec = _recorder(procs, router, tmp_path / "walk.mcap", "--rotate-mb", "0.1")
+    rec = _recorder(procs, router, tmp_path / "walk.mcap", "--rotate-mb", "0.1", "--foxglove")
     gen = _loadgen(procs, router, "--mode", "walk", "--duration-s", "60")
     report = _published(gen)
     assert gen.wait(timeout=20) == 0
@@ -207,6 +207,40 @@ def test_records_a_walk_across_rotated_files(procs, router, tmp_path):
     assert dict(counts) == report["published"]
     devices = {d["device"] for path in files for d in read_metadata(path).get("device", [])}
     assert devices == {"imu", "compass", "gps"}
+    fused = keys.nav("d2s2", UNIT, "fused")
+    with_position = sum(1 for path in files for r in iter_records(path, topics=[fused]) if r.decode().lat_deg)
+    fixes = [m for path in files for m in _all_messages(path) if m[0] == foxglove.topic(fused)]
+    assert len(fixes) == with_position > 0 and all(m[1] == "json" for m in fixes)
+
+
+def test_seq_gaps_are_reported_in_health_and_summary(procs, router, tmp_path):
+    from services.common import BusConfig, open_session
+    from services.common.service import Counters, Subscriber
+
+    key = keys.sensor("d2s2", UNIT, "imu")
+    source = tmp_path / "gappy.mcap"
+    with BusMcapWriter(source) as writer:
+        for seq in [s for s in range(200) if not 50 <= s < 60]:  # 10 lost upstream
+            msg = codec.decode(ImuSample, _imu(seq))
+            writer.write(key, msg)
+    session = open_session(BusConfig(connect=(router,)))
+    health: list[dict] = []
+    try:
+        Subscriber(session, keys.health("d2s2", UNIT, "recorder"), Counters(),
+                   callback=lambda item: health.append(item.msg.counters))
+        rec = _recorder(procs, router, tmp_path / "out.mcap")
+        replay = procs.module("services.recorder", "replay", str(source), "--speed", "max", "--connect", router)
+        assert replay.wait(timeout=30) == 0, replay.output
+        wait_for(lambda: health and health[-1].get("lost") == 10 and health[-1].get("recorded", 0) >= 190, 15,
+                 what="Health counting the 10 lost messages")
+        _stop(rec)
+    finally:
+        session.close()
+    summary = read_metadata(tmp_path / "out.mcap")["summary"][0]
+    assert summary["lost_total"] == "10"
+    pubs = [p for p in json.loads(summary["publishers"]) if p["key"] == key]
+    assert pubs == [{"key": key, "src": "imu-reader-aaaaaa", "first_seq": 0, "last_seq": 199, "received": 190,
+                     "lost": 10, "reordered": 0, "duplicates": 0}]
 
 
 def test_burst_of_20000_messages_is_recorded_whole(procs, router, tmp_path):
