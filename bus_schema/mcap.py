@@ -211,5 +211,9 @@ def topics(path) -> dict[str, str]:
         summary = make_reader(stream).get_summary()
     if summary is None:
         return {}
-    return {ch.topic: (summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "")
-            for ch in summary.channels.values()}
+    out: dict[str, str] = {}
+    # A topic can have a second, non-msgpack channel (the recorder keeps undecodable
+    # payloads there): the msgpack channel's schema is the one that names the type.
+    for ch in sorted(summary.channels.values(), key=lambda c: c.message_encoding != MESSAGE_ENCODING):
+        out.setdefault(ch.topic, summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "")
+    return out

@@ -80,6 +80,7 @@ def test_sink_accounts_gaps_keeps_bad_bytes_and_describes_devices(tmp_path):
     fix = json.loads(fox[0][2])
     assert set(fix) >= {"timestamp", "latitude", "longitude", "altitude", "position_covariance"}
     assert topics(tmp_path / "a.mcap")[foxglove.topic(keys.nav("d2s2", UNIT, "fused"))] == "foxglove.LocationFix"
+    assert topics(tmp_path / "a.mcap")[key] == "ImuSample"  # not the schema-less invalid channel of the same key
     # Readers of bus messages never see the invalid channel.
     assert all(r.decode() for r in iter_records(tmp_path / "a.mcap"))
     meta = read_metadata(tmp_path / "a.mcap")
