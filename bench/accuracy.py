@@ -13,7 +13,8 @@ into an MCAP, read the nav messages back and compare them with the truth:
 - ``in_2sigma``: fraction of (time, axis) with |error| <= 2 sigma on north and east
   (0.954 for a consistent Gaussian filter); ``in_2drms``: fraction with
   horizontal error <= 2 sqrt(sigma_N^2 + sigma_E^2);
-- ``median_sigma_h_m``: median of sqrt(sigma_N^2 + sigma_E^2) while GPS is good;
+- ``median_sigma_h_m``: median of sqrt(sigma_N^2 + sigma_E^2) (DRMS) while GPS is good, and
+  ``median_sigma_axis_m`` the same divided by sqrt(2) (per-axis);
 - ``nees_rms``: RMS of error/sigma per axis N, E, D (1 for a consistent filter).
 
 Run ``python -m bench.accuracy`` (all, 5 seeds) or ``--seeds 1 --quick``.
@@ -121,6 +122,8 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
         res[f"{pre}_nees_rms"] = [float(np.sqrt(np.mean((x / s) ** 2))) for x, s in ((en, sn), (ee, se), (ed, sd))]
         good = np.interp(nav[:, 0], truth[:, 0], truth[:, 5]) > 0.5
         res[f"{pre}_median_sigma_h_good_m"] = float(np.median(np.hypot(sn, se)[good])) if good.any() else None
+        res[f"{pre}_median_sigma_axis_good_m"] = (float(np.median(np.hypot(sn, se)[good] / math.sqrt(2.0)))
+                                                  if good.any() else None)
         # outages and blunders
         if aiding == "full":
             outages = []
@@ -209,6 +212,7 @@ def summarize(results: list[dict]) -> dict:
             "outage_end_pct_max": float(np.max([o["end_error_pct"] for o in outs if o["end_error_pct"]])) if outs else None,
             "fused_in_2sigma": mean("fused_in_2sigma"), "fused_in_2drms": mean("fused_in_2drms"),
             "fused_median_sigma_h_good_m": mean("fused_median_sigma_h_good_m"),
+            "fused_median_sigma_axis_good_m": mean("fused_median_sigma_axis_good_m"),
             "fused_nees_rms_max": [float(np.max([r["fused_nees_rms"][i] for r in rs])) for i in range(3)],
             "fused_nees_rms_min": [float(np.min([r["fused_nees_rms"][i] for r in rs])) for i in range(3)],
         }

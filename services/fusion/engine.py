@@ -43,6 +43,7 @@ class FusionConfig:
     pedestrian: bool = True                       # step speed, chest-worn constraints, height hold
     rate_hz: float = 10.0                         # NavState output rate, on a grid of IMU time
     initial_position: tuple[float, float, float] | None = None   # lat_deg, lon_deg, h_m
+    initial_position_sigma_m: float = 3.0         # one-sigma of --initial-position, each axis
     declination_deg: float = 0.0                  # true = magnetic + declination
     cov_every: int = 10                           # IMU samples per covariance step
     reorder_ns: int = 300_000_000                 # reorder buffer, sample time
@@ -53,7 +54,7 @@ class FusionConfig:
     accel_psd: float = 4e-3                       # (m/s^2)^2/Hz
     gyro_psd: float = 2e-5                        # (rad/s)^2/Hz
     ba_psd: float = 1e-6
-    bg_psd: float = 1e-8                          # tracks the gyro bias' temperature drift
+    bg_psd: float = 3e-8                          # tracks the gyro bias' temperature drift
     tau_ba_s: float = 600.0
     tau_bg_s: float = 1200.0
     step_psd: float = 1e-6
@@ -64,7 +65,7 @@ class FusionConfig:
     # inverted pendulum (Zijlstra & Hof 2003), K = 2 sqrt(2 * 0.95 m) * 1.25 = 3.45
     step_exponent: float = 0.5
     step_k0: float = 3.45
-    sigma_step_k0: float = 0.35                   # 10 %
+    sigma_step_k0: float = 0.52                   # 15 %: an unknown walker
     step_freeze_s: float = 5.0                    # K learnt only with a GPS position this recent
     # aids
     gps_gate: float = 0.999
@@ -152,7 +153,7 @@ class FusionEngine:
         self._pos_candidate: tuple[float, float, float, float] | None = None   # lat, lon, h, sigma
         if cfg.initial_position is not None:
             lat, lon, h = cfg.initial_position
-            self._pos_candidate = (lat * DEG, lon * DEG, float(h), 5.0)
+            self._pos_candidate = (lat * DEG, lon * DEG, float(h), cfg.initial_position_sigma_m)
         self._yaw_candidate: float | None = None
         self._last_fused: dict[str, int] = {}
         self._gps_rejects: list = []
@@ -303,7 +304,7 @@ class FusionEngine:
         self.ins = ins
         P0 = np.zeros(S.N)
         P0[S.pos] = sig_pos ** 2
-        P0[S.pos.start + 2] = (2.0 * sig_pos) ** 2
+        P0[S.pos.start + 2] = (2.0 * sig_pos if self._pos_from_gps else sig_pos) ** 2
         P0[S.vel] = 0.3 ** 2
         att0 = np.array(cfg.sigma_att0)
         if self._yaw_candidate is None:
@@ -326,6 +327,7 @@ class FusionEngine:
         self.ekf.gps_sigma = sig_b
         self.t_ns = t
         self._h_ref, self._h_ref_t = h, t
+        self._h_ref_var = float(P0[S.pos.start + 2])
         self._block_start_t = t
         self.counters["aligned"] += 1
 
@@ -385,8 +387,15 @@ class FusionEngine:
         if not gps_recent and t - self._last_height_t >= 1_000_000_000:
             self._last_height_t = t
             age = (t - self._h_ref_t) * 1e-9
-            self.apply(self.aid_height, t, self.aid_height.matrices(ins.h, self._h_ref, age),
-                       observation=[self._h_ref])
+            z, H, R = self.aid_height.matrices(ins.h, self._h_ref, age)
+            # the reference height is the filter's own estimate then: its variance comes along,
+            # so the hold keeps the height from wandering without making it look better known
+            # (and the hold is fused only while the height is less certain than that: a
+            # common reference error fused again and again would otherwise look like news)
+            R = R + self._h_ref_var
+            k = S.pos.start + 2
+            if self.ekf.P[k, k] > R[0, 0]:
+                self.apply(self.aid_height, t, (z, H, R), observation=[self._h_ref])
 
     def _step_update(self, t: int, zHR, speed: float) -> None:
         """Step speed, gated; after 3 rejections in a row the velocity is re-acquired from the steps."""
@@ -471,6 +480,7 @@ class FusionEngine:
             self._gps_rejects.clear()
             self._last_gps_pos_fused_t = t
             self._h_ref, self._h_ref_t = ins.h, t
+            self._h_ref_var = float(self.ekf.P[S.pos.start + 2, S.pos.start + 2])
         else:
             self._gps_rejects.append(d[:2].copy())
             self._maybe_reacquire(t, z, H, R, obs)
