@@ -339,13 +339,14 @@ def test_pty_closed_and_reopened_reconnects_once_and_loses_nothing(procs, router
         t_first = time.monotonic()
         paced(pty=first, frames=[encode_binary(i, _counts(cal, i)) for i in range(50)])
         wait_for(lambda: len(bus.of(ImuSample)) >= 50, 10, what="50 samples before the close")
-        first.close()  # the device disappears (cable pulled, Bluetooth dropped)
+        # The device disappears (cable pulled, Bluetooth dropped) and udev removes its link. Keeping the
+        # link would point it at a /dev/pts number the kernel may give to another process's pty meanwhile.
+        link.unlink()
+        first.close()
         bus.wait_health("imu-reader", lambda h: h.status == "degraded")
         time.sleep(2.0)
         second = Pty()
-        tmp = tmp_path / "ttyIMU.new"
-        os.symlink(second.path, tmp)
-        os.replace(tmp, link)  # the device comes back, maybe under another /dev/pts number
+        os.symlink(second.path, link)  # the device comes back, maybe under another /dev/pts number
         try:
             h = bus.wait_health("imu-reader", lambda h: h.status == "ok" and h.counters.get("reconnects", 0) >= 1)
             # the device kept counting while it was away
