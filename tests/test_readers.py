@@ -374,12 +374,14 @@ def test_pty_closed_and_reopened_reconnects_once_and_loses_nothing(procs, router
     ["services.compass_reader", "--port", ""],
     ["services.gps_reader", "--gpsd", "nohostport"],
     ["services.gps_reader"],
+    ["services.imu_reader", "--port", "/dev/null", "--format", "hex"],
+    ["services.imu_reader", "--port", "/dev/null", "--calibration", "/nonexistent.json"],
 ])
 def test_bad_configuration_exits_2_with_one_line(procs, args):
     proc = procs.module(*args)
     assert proc.wait(20) == 2
     lines = [l for l in proc.stderr_lines if l.strip()]
-    assert lines and "error" in lines[-1]
+    assert len(lines) == 1 and "error" in lines[0]
 
 
 class TcpDevice:

@@ -24,6 +24,7 @@ ports come and go), "ok" otherwise.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import os
 import time
@@ -44,6 +45,13 @@ RECONNECT_PROOF_S = 1.0
 BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit
 STANDARD_BAUDS = (300, 600, 1200, 2400, 4800, 9600, 14400, 19200, 28800, 38400, 57600, 115200, 230400,
                   460800, 500000, 921600, 1000000)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line and exit 2 (through ``services.common.cli``)."""
+
+    def error(self, message):
+        raise ConfigError(message)
 
 
 def byte_time_ns(baud: int) -> int:

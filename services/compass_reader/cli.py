@@ -18,7 +18,7 @@ from bus_schema import keys
 from bus_schema.messages import CompassSample
 from services.common import add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
-from services.common.reader import PortConfig, ReaderService, byte_time_ns, check_port, read_loop
+from services.common.reader import ArgumentParser, PortConfig, ReaderService, byte_time_ns, check_port, read_loop
 
 from .parser import CompassParser, to_fields
 
@@ -34,7 +34,7 @@ class CompassConfig:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog=NAME, description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog=NAME, description=__doc__.splitlines()[0])
     parser.add_argument("--port", required=True, metavar="URL",
                         help="serial port, anything serial_for_url accepts (/dev/ttyUSB0, /dev/pts/N, socket://h:p)")
     parser.add_argument("--baud", type=int, default=19200, help="line rate (default 19200)")

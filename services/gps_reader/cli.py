@@ -19,7 +19,7 @@ from bus_schema import keys
 from bus_schema.messages import GpsFix
 from services.common import ConfigError, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
-from services.common.reader import PortConfig, ReaderService, byte_time_ns, check_port, read_loop
+from services.common.reader import ArgumentParser, PortConfig, ReaderService, byte_time_ns, check_port, read_loop
 
 from .gpsd import WATCH, GpsdDecoder
 from .nmea import NmeaDecoder
@@ -37,7 +37,7 @@ class GpsConfig:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog=NAME, description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog=NAME, description=__doc__.splitlines()[0])
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--port", metavar="URL",
                         help="serial port, anything serial_for_url accepts (/dev/ttyUSB0, /dev/pts/N, socket://h:p)")
