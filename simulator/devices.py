@@ -360,7 +360,8 @@ def simulate_gps(sc: Scenario, traj: Trajectory, seed: int, duration_s: float) -
     unit = rng.normal(0.0, 1.0, 3)          # unit-variance Gauss-Markov state per axis (N, E, D)
     hdop = num = None
     epochs = []
-    all_svs = [2, 5, 7, 9, 12, 13, 15, 18, 20, 21, 25, 26, 29, 31]
+    # the satellites in view, in the order they drop out as conditions worsen
+    sky = rng.permutation([2, 5, 7, 9, 12, 13, 15, 18, 20, 21, 25, 26, 29, 31]).tolist()
     for i, ti in enumerate(t):
         cond = sc.gps_condition(float(ti))
         model = g.good if cond == "good" else g.degraded
@@ -388,7 +389,7 @@ def simulate_gps(sc: Scenario, traj: Trajectory, seed: int, duration_s: float) -
             fix = {"lat_deg": lat, "lon_deg": lon, "alt_msl_m": h - g.geoid_sep_m, "geoid_sep_m": g.geoid_sep_m,
                    "num_sats": num, "hdop": hdop, "pdop": hdop * 1.6, "vdop": hdop * 1.3,
                    "speed_mps": float(np.hypot(*v)), "course_deg": math.degrees(math.atan2(v[1], v[0])) % 360.0,
-                   "svs": sorted(rng.choice(all_svs, size=num, replace=False).tolist()),
+                   "svs": sorted(sky[:num]),
                    "std_lat_m": model.sigma_h_m, "std_lon_m": model.sigma_h_m, "std_alt_m": model.sigma_v_m,
                    "range_rms_m": model.sigma_h_m * 0.7}
         else:

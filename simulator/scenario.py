@@ -283,7 +283,7 @@ def _gps_model(obj: _Obj, defaults: GpsErrorModel) -> GpsErrorModel:
     return model
 
 
-GOOD_DEFAULT = GpsErrorModel(3.2, 5.0, 60.0, 0.08, (0.8, 1.4), (8, 11))
+GOOD_DEFAULT = GpsErrorModel(3.0, 5.0, 60.0, 0.08, (0.8, 1.4), (8, 11))
 DEGRADED_DEFAULT = GpsErrorModel(6.0, 10.0, 30.0, 0.3, (2.0, 4.5), (4, 7))
 
 

@@ -77,7 +77,7 @@ def test_gps_fix_absent_indoors_and_metadata_windows(demo_file):
     for rec in iter_records(demo_file, topics=["d2s2/unit1/sensor/gps"]):
         msg = rec.decode()
         if msg.t_ns < boundary:
-            assert msg.fix == 1 and msg.lat_deg is not None and msg.pos_std_m is not None
+            assert msg.fix == 1 and msg.lat_deg is not None and msg.pos_std_m == [3.0, 3.0, 5.0]
             assert msg.sentences == ["GPGGA", "GPRMC", "GPGSA", "GPVTG", "GPGST"]
         else:
             assert msg.fix == 0 and msg.lat_deg is None and msg.speed_mps is None

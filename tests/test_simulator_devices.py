@@ -110,7 +110,7 @@ def test_gps_good_is_4_to_5_m_rms():
     rms = math.sqrt(np.mean(err ** 2))
     assert 3.8 <= rms <= 5.2
     fixes = [r[3] for r in rows if r[0] == "good"]
-    assert all(0.8 <= f["hdop"] <= 1.4 and 8 <= f["num_sats"] <= 11 and f["std_lat_m"] == 3.2 for f in fixes)
+    assert all(0.8 <= f["hdop"] <= 1.4 and 8 <= f["num_sats"] <= 11 and f["std_lat_m"] == 3.0 for f in fixes)
 
 
 def test_gps_degraded_has_blunders_of_20_to_60_m():
