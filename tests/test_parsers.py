@@ -69,8 +69,10 @@ def test_binary_parser_resyncs_after_truncated_frame_and_flipped_bits(values, wh
     others = [i for i in range(len(frames)) if i != k]
     assert all(i in got for i in others)  # every untouched frame survives
     assert len(got) <= len(frames)  # the broken one is dropped, or kept (a flip the framing cannot see)
-    if k > 0:
-        assert got == sorted(got)  # in step, a corrupted counter never comes out of order
+    if 0 < k < len(frames) - 1:
+        # in step and with a frame after it, a corrupted counter never comes out of order
+        # (at the very end of a stream nothing tells a flipped counter bit from a device restart)
+        assert got == sorted(got)
     cut = b"".join(frames[:k]) + frames[k][:pos] + b"".join(frames[k + 1:])  # truncated frame
     got = [f.count for f in BinaryParser(9).feed(cut, 0, final=True)]
     assert all(i in got for i in others)
