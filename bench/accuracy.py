@@ -238,12 +238,14 @@ def print_summary(summary: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.accuracy", description=__doc__.splitlines()[0])
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
-    parser.add_argument("--seeds", type=int, default=5, help="seeds 1..N (default 5)")
+    parser.add_argument("--seeds", type=int, default=None, help="seeds 1..N (default 5, 1 with --quick)")
     parser.add_argument("--quick", action="store_true", help="first 240 s of each scenario only")
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="override a FusionConfig value (tuning experiments)")
     args = parser.parse_args(argv)
+    if args.seeds is None:
+        args.seeds = 1 if args.quick else 5
     overrides = {}
     for item in args.set:
         name, _, value = item.partition("=")

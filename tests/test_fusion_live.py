@@ -155,3 +155,20 @@ def test_live_survives_malformed_and_out_of_order(procs, router):
         assert col.items[-1].mode in ("stationary", "dead_reckoning")
         hsub.undeclare()
     assert fusion.stop(timeout=10) == 0
+
+
+def test_ins_instance_runs_beside_fused(procs, router):
+    """--aiding ins is service fusion-ins on nav/ins, so both instances run at once."""
+    fused = procs.start([PYTHON, "-m", "services.fusion", "--connect", router, "--initial-position", "52,5,0"])
+    ins = procs.start([PYTHON, "-m", "services.fusion", "--connect", router, "--aiding", "ins",
+                       "--initial-position", "52,5,0"])
+    fused.wait_line("fusion: running on", timeout=30)
+    ins.wait_line("fusion-ins: running on", timeout=30)
+    with open_session(BusConfig(connect=(router,))) as session:
+        health = []
+        sub = session.declare_subscriber(keys.health("d2s2", "unit1", "fusion-ins"),
+                                         lambda s: health.append(s.payload.to_bytes()))
+        wait_for(lambda: health, 10, what="fusion-ins health")
+        sub.undeclare()
+    assert fused.popen.poll() is None and ins.popen.poll() is None
+    assert ins.stop(timeout=10) == 0 and fused.stop(timeout=10) == 0
