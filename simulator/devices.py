@@ -56,6 +56,9 @@ class ImuErrorFigures:
     gyro_bias_tc_radps_per_c: float = math.radians(0.05)
     gyro_scale: float = 0.01
     gyro_misalign_rad: float = 0.005
+    accel_bias_gm_mps2: float = 0.002 * STANDARD_GRAVITY_MPS2      # in-run bias instability
+    gyro_bias_gm_radps: float = math.radians(0.05)
+    bias_gm_tau_s: float = 120.0
     mag_noise_ut: float = 0.3
     mag_hard_iron_ut: float = 1.0
     sample_latency_s: float = 0.0003   # ADC conversion + firmware before the first byte
@@ -226,6 +229,24 @@ class SiTables:
         return acc, gyr, mag
 
 
+def gauss_markov(rng, t_s: np.ndarray, sigma: float, tau_s: float, step_s: float = 1.0) -> np.ndarray:
+    """A first-order Gauss-Markov process per axis (stationary, std ``sigma``) at times ``t_s``, (M, 3).
+
+    Drawn on a ``step_s`` grid and interpolated linearly: the process is slow (tau >> step).
+    """
+    if t_s.size == 0:
+        return np.zeros((0, 3))
+    n = int(math.ceil(t_s[-1] / step_s)) + 2
+    phi = math.exp(-step_s / tau_s)
+    w = rng.normal(0.0, sigma * math.sqrt(1.0 - phi * phi), (n, 3))
+    x = np.empty((n, 3))
+    x[0] = rng.normal(0.0, sigma, 3)
+    for k in range(1, n):
+        x[k] = phi * x[k - 1] + w[k]
+    grid = np.arange(n) * step_s
+    return np.stack([np.interp(t_s, grid, x[:, i]) for i in range(3)], axis=-1)
+
+
 # --------------------------------------------------------------------------- IMU
 def simulate_imu(sc: Scenario, traj: Trajectory, seed: int, duration_s: float,
                  figures: ImuErrorFigures = ImuErrorFigures()) -> ImuStream:
@@ -251,8 +272,10 @@ def simulate_imu(sc: Scenario, traj: Trajectory, seed: int, duration_s: float,
         tc_a = rng.normal(0.0, fig.accel_bias_tc_mps2_per_c, 3)
         tc_g = rng.normal(0.0, fig.gyro_bias_tc_radps_per_c, 3)
         hard = rng.normal(0.0, fig.mag_hard_iron_ut, 3)
-        f_b = f_ideal @ m_a.T + b_a + tc_a * dtemp + rng.normal(0.0, fig.accel_noise_mps2, (n, 3))
-        w_b = w_ideal @ m_g.T + b_g + tc_g * dtemp + rng.normal(0.0, fig.gyro_noise_radps, (n, 3))
+        gm_a = gauss_markov(rng, t, fig.accel_bias_gm_mps2, fig.bias_gm_tau_s)
+        gm_g = gauss_markov(rng, t, fig.gyro_bias_gm_radps, fig.bias_gm_tau_s)
+        f_b = f_ideal @ m_a.T + b_a + tc_a * dtemp + gm_a + rng.normal(0.0, fig.accel_noise_mps2, (n, 3))
+        w_b = w_ideal @ m_g.T + b_g + tc_g * dtemp + gm_g + rng.normal(0.0, fig.gyro_noise_radps, (n, 3))
         errors = {"accel_matrix": m_a.tolist(), "gyro_matrix": m_g.tolist(), "accel_bias_mps2": b_a.tolist(),
                   "gyro_bias_radps": b_g.tolist(), "accel_bias_tc_mps2_per_c": tc_a.tolist(),
                   "gyro_bias_tc_radps_per_c": tc_g.tolist(), "mag_hard_iron_ut": hard.tolist(),

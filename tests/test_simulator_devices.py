@@ -18,16 +18,19 @@ def test2():
     return scenario.load("test2")
 
 
-def _imu(sc, seed=1, duration=40.0, **imu_changes):
+NO_GM = ImuErrorFigures(accel_bias_gm_mps2=0.0, gyro_bias_gm_radps=0.0)  # constant biases, to check them
+
+
+def _imu(sc, seed=1, duration=40.0, figures=ImuErrorFigures(), **imu_changes):
     if imu_changes:
         sc = dataclasses.replace(sc, imu=dataclasses.replace(sc.imu, **imu_changes))
     traj = Trajectory(sc)
-    return sc, traj, devices.simulate_imu(sc, traj, seed, duration)
+    return sc, traj, devices.simulate_imu(sc, traj, seed, duration, figures)
 
 
 def test_imu_noise_bias_and_temperature_drift(test2):
     fig = ImuErrorFigures()
-    sc, traj, imu = _imu(test2, seed=4, duration=14.0)  # the first 15 s of test2 are a stop
+    sc, traj, imu = _imu(test2, seed=4, duration=14.0, figures=NO_GM)  # the first 15 s of test2 are a stop
     f_ideal, w_ideal = traj.ideal_imu(imu.t_s)
     m_a, m_g = np.array(imu.errors["accel_matrix"]), np.array(imu.errors["gyro_matrix"])
     temp = devices.temperature_c(sc, imu.t_s)[:, None] - devices.T_CAL_C
@@ -42,7 +45,7 @@ def test_imu_noise_bias_and_temperature_drift(test2):
 def test_bias_follows_the_temperature_profile(test2):
     hot = dataclasses.replace(test2, temperature=dataclasses.replace(test2.temperature, start_c=0.0, end_c=40.0,
                                                                       tau_s=60.0))
-    sc, traj, imu = _imu(hot, seed=2, duration=test2.duration_s)
+    sc, traj, imu = _imu(hot, seed=2, duration=test2.duration_s, figures=NO_GM)
     temp = devices.temperature_c(sc, imu.t_s)
     assert temp[0] == pytest.approx(0.0) and temp[-1] > 35.0
     # the turn-on bias seen at rest moves by tc * delta T between the first and the last stop
@@ -53,6 +56,23 @@ def test_bias_follows_the_temperature_profile(test2):
     drift = res[last].mean(axis=0) - res[first].mean(axis=0)
     expect = np.array(imu.errors["accel_bias_tc_mps2_per_c"]) * (temp[last].mean() - temp[first].mean())
     assert drift == pytest.approx(expect, abs=0.006)  # 3 sigma of the difference of two means
+
+
+def test_in_run_bias_instability_is_gauss_markov():
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 40000.0, 0.5)
+    x = devices.gauss_markov(rng, t, 2.0, 120.0)
+    assert x.std(axis=0) == pytest.approx([2.0] * 3, rel=0.1)
+    lag = int(120.0 / 0.5)
+    corr = [np.corrcoef(x[:-lag, i], x[lag:, i])[0, 1] for i in range(3)]
+    assert corr == pytest.approx([math.exp(-1.0)] * 3, abs=0.1)
+    # and it is in the IMU output: with everything else switched off, the rate error at rest is the process
+    only = ImuErrorFigures(accel_noise_mps2=0, accel_bias_mps2=0, accel_bias_tc_mps2_per_c=0, accel_scale=0,
+                           accel_misalign_rad=0, gyro_noise_radps=0, gyro_bias_radps=0, gyro_bias_tc_radps_per_c=0,
+                           gyro_scale=0, gyro_misalign_rad=0)
+    sc, traj, imu = _imu(scenario.load("test3"), duration=300.0, figures=only)
+    err = imu.omega_ib_b - traj.ideal_imu(imu.t_s)[1]
+    assert 0.2 * only.gyro_bias_gm_radps < err.std(axis=0).mean() < 2.0 * only.gyro_bias_gm_radps
 
 
 def test_quantization_goes_through_the_calibration(test2):
