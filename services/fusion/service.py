@@ -47,20 +47,30 @@ class LiveConfig:
 
 
 class Watermark:
-    """Oldest newest-``t_ns`` over the streams that are alive (wall clock decides "alive")."""
+    """Release bound: no message still to come from a live stream is older than it.
+
+    A stream in order promises that its next message is at least its shortest
+    interval so far (times 0.9) after its newest one: a 1 Hz GPS does not hold
+    the IMU back for a second. The wall clock only decides "alive".
+    """
 
     def __init__(self, stale_s: float, startup_hold_s: float, streams=("imu", "compass", "gps")):
         self.stale_s = stale_s
         self.startup_hold_s = startup_hold_s
         self.streams = streams
         self.latest: dict[str, int] = {}
+        self.min_gap: dict[str, int] = {}
         self.seen_wall: dict[str, float] = {}
         self.first_wall: float | None = None
 
     def update(self, kind: str, t_ns: int, now: float) -> None:
         if self.first_wall is None:
             self.first_wall = now
-        if t_ns > self.latest.get(kind, -(1 << 62)):
+        last = self.latest.get(kind)
+        if last is None or t_ns > last:
+            if last is not None:
+                gap = t_ns - last
+                self.min_gap[kind] = min(self.min_gap.get(kind, gap), gap)
             self.latest[kind] = t_ns
         self.seen_wall[kind] = now
 
@@ -77,7 +87,7 @@ class Watermark:
                 continue
             if now - self.seen_wall[kind] > self.stale_s:
                 continue
-            t = self.latest[kind]
+            t = self.latest[kind] + (self.min_gap.get(kind, 0) * 9) // 10
             bound = t if bound is None else min(bound, t)
         return bound
 
