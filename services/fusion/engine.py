@@ -78,7 +78,9 @@ class FusionConfig:
     compass_gate: float = 0.999
     compass_min_interval_s: float = 0.2
     compass_spread_deg: float = 6.0               # innovation spread that means "disturbed"
-    compass_reacquire_n: int = 10                 # consecutive clean-field rejections before re-acquisition
+    compass_reacquire_n: int = 25                 # rejections (5 s) in a clean field before re-acquisition
+    compass_reacquire_spread_deg: float = 3.0     # ... whose innovations agree this well
+    compass_field_deg: float = 0.0                # R grows by this (x closeness) as the field departs (off: benchmark)
     mag_ref_ut: float | None = None               # reference field strength; learnt when None
     mag_dip_deg: float | None = None              # reference dip; learnt when None
     mag_norm_tol: float = 0.08                    # relative
@@ -165,7 +167,7 @@ class FusionEngine:
         self._last_compass_t: int | None = None
         self._last_compass_fuse_t = -(1 << 62)
         self._compass_hist: deque = deque(maxlen=10)
-        self._compass_rejects = 0
+        self._compass_reacq: deque = deque(maxlen=cfg.compass_reacquire_n)
         self._mag_samples: list = []
         self._mag_ref = (cfg.mag_ref_ut, cfg.mag_dip_deg)
         self._step_sum = [0.0] * 6           # fwd, lat, vd, cos, sin, n over the current step
@@ -538,13 +540,17 @@ class FusionEngine:
         self._last_compass_fuse_t = t
         self._propagate_cov()
         C = self.ins.C_nb()
-        field_ok = self._field_ok(msg.mag_ut, C)
-        zHR = self.aid_heading.matrices(C, yaw_obs)
-        innov = float(zHR[0][0])
-        if not field_ok:
+        closeness = self._field_closeness(msg.mag_ut, C)
+        z, H, R = self.aid_heading.matrices(C, yaw_obs)
+        # a field a little off the reference is a little disturbed: widen R with it
+        R = R + (closeness * self.cfg.compass_field_deg * DEG) ** 2
+        zHR = (z, H, R)
+        innov = float(z[0])
+        reacq = self._compass_reacq
+        if closeness > 1.0:
             # field strength or dip off the reference: a disturbed field (steel, indoors)
             self._compass_hist.clear()
-            self._compass_rejects = 0
+            reacq.clear()
             self.counters["compass_field_rejected"] += 1
             self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], fuse=False)
             return
@@ -554,47 +560,49 @@ class FusionEngine:
         if spread > self.cfg.compass_spread_deg * DEG:
             # innovations jump around: a disturbance the field check did not see
             self.counters["compass_inconsistent"] += 1
-            self._compass_rejects = 0
+            reacq.clear()
             self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], fuse=False)
             return
         res = self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg])
-        if res.fused:
-            self._compass_rejects = 0
+        if res.fused or closeness > 0.5:
+            reacq.clear()
             return
-        self._compass_rejects += 1
-        if self._compass_rejects >= self.cfg.compass_reacquire_n and len(hist) == hist.maxlen:
-            # a clean field and a steady offset: the filter's heading drifted, not the compass
-            mean = float(np.mean(hist))
+        reacq.append(innov)
+        if len(reacq) == reacq.maxlen and float(np.std(reacq)) < self.cfg.compass_reacquire_spread_deg * DEG:
+            # a clean field and a steady offset for seconds: the filter's heading drifted, not the compass
+            mean = float(np.mean(reacq))
             k = S.att.start + 2
             P = self.ekf.P
             P[k, :] = 0.0
             P[:, k] = 0.0
             P[k, k] = mean ** 2 + (self.cfg.compass_sigma_deg * DEG) ** 2
             self.counters["compass_reacquired"] += 1
-            self._compass_rejects = 0
-            self.apply(self.aid_heading, t, self.aid_heading.matrices(C, yaw_obs), observation=[msg.heading_deg],
-                       gate=False)
+            reacq.clear()
+            self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], gate=False)
 
-    def _field_ok(self, mag_ut, C_nb: np.ndarray) -> bool:
-        """Field strength and dip against the reference (learnt over the first samples)."""
+    def _field_closeness(self, mag_ut, C_nb: np.ndarray) -> float:
+        """How far field strength and dip are from the reference, in tolerances (<= 1: clean).
+
+        The reference is learnt over the first 20 samples unless configured.
+        """
         if mag_ut is None:
-            return True
+            return 0.0
         m_n = C_nb @ np.asarray(mag_ut, float)
         norm = float(np.linalg.norm(m_n))
         if norm <= 0.0:
-            return False
+            return math.inf
         dip = math.degrees(math.atan2(m_n[2], math.hypot(m_n[0], m_n[1])))
         ref_norm, ref_dip = self._mag_ref
         if ref_norm is None or ref_dip is None:
             self._mag_samples.append((norm, dip))
             if len(self._mag_samples) < 20:
-                return True
+                return 0.0
             arr = np.array(self._mag_samples)
             self._mag_ref = (ref_norm if ref_norm is not None else float(np.median(arr[:, 0])),
                              ref_dip if ref_dip is not None else float(np.median(arr[:, 1])))
             ref_norm, ref_dip = self._mag_ref
-        return abs(norm - ref_norm) <= self.cfg.mag_norm_tol * ref_norm and \
-            abs(dip - ref_dip) <= self.cfg.mag_dip_tol_deg
+        return max(abs(norm - ref_norm) / (self.cfg.mag_norm_tol * ref_norm),
+                   abs(dip - ref_dip) / self.cfg.mag_dip_tol_deg)
 
     # ------------------------------------------------------------------ output
     def mode(self, t: int) -> str:
