@@ -5,7 +5,9 @@
    Publishers) sending ImuSample messages (~230 B) at stepped rates for a few
    seconds each, then as fast as it can. A step counts as sustained when every
    message is in the file, the recorder's summary reports no seq gap and its
-   queue (from its Health ``queue_depth``) stayed under one second's worth.
+   queue (from its Health ``queue_depth``) stayed under a quarter of a
+   second's worth of input. ``max_write_msg_s`` is the recorder's own write
+   rate from its Health ``rates_hz``: under saturation, its capacity.
 2. size: MB per hour for a nominal CIM, from the simulator's sensor and raw
    streams (IMU 100 Hz + compass 10 Hz + GPS 1 Hz + raw chunks as the readers
    publish them: one per read), with and without the nav outputs (fused and
@@ -50,7 +52,8 @@ def _health_watch(endpoint: str):
     session = open_session(BusConfig(connect=(endpoint,)))
     samples: list[dict] = []
     Subscriber(session, keys.health("d2s2", "unit1", "recorder"), Counters(),
-               callback=lambda item: samples.append(dict(item.msg.counters)))
+               callback=lambda item: samples.append(dict(item.msg.counters, **{
+                   f"rate.{k}": v for k, v in item.msg.rates_hz.items()})))
     return session, samples
 
 
@@ -81,12 +84,15 @@ def throughput(rates: list[float], seconds: float, work: Path) -> list[dict]:
             summary = read_metadata(path)["summary"][0]
             achieved = report["published"][key] / report["elapsed_s"]
             max_queue = max((s.get("queue_depth", 0) for s in samples), default=0)
+            write_rate = max((s.get("rate.recorded", 0.0) for s in samples), default=0.0)
             rows.append({
                 "target_msg_s": rate or "max", "published": report["published"][key],
                 "achieved_msg_s": round(achieved), "recorded": recorded, "lost": int(summary["lost_total"]),
-                "max_queue": max_queue, "file_mb": round(path.stat().st_size / 1e6, 2),
+                "max_queue": max_queue, "max_write_msg_s": round(write_rate),
+                "file_mb": round(path.stat().st_size / 1e6, 2),
                 "zero_loss": recorded == report["published"][key] and summary["lost_total"] == "0",
-                "sustained": recorded == report["published"][key] and max_queue < max(achieved, 1.0),
+                # kept up: the backlog never exceeded a quarter of a second of input
+                "sustained": recorded == report["published"][key] and max_queue < 0.25 * max(achieved, 1.0),
             })
             path.unlink()
         session.close()
@@ -242,7 +248,9 @@ def main(argv: list[str] | None = None) -> int:
     print("recorder throughput (ImuSample ~230 B, real router, recorder and publisher as processes)")
     print(_table(tp))
     best = max((r["achieved_msg_s"] for r in tp if r["sustained"]), default=0)
-    print(f"sustained with zero loss: {best} msg/s")
+    capacity = max((r["max_write_msg_s"] for r in tp), default=0)
+    print(f"sustained with zero loss: {best} msg/s; recorder write rate under saturation up to {capacity} msg/s; "
+          f"zero loss at every step: {all(r['zero_loss'] for r in tp)}")
 
     sizes = size_per_hour(60.0 if args.quick else 90.0, work)
     print("\nfile size per hour, nominal CIM (IMU 100 Hz + compass 10 Hz + GPS 1 Hz + raw chunks)")
@@ -253,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, value in rec.items():
         print(f"  {name}: {value}")
 
-    result = {"throughput": tp, "sustained_zero_loss_msg_s": best, "size_per_hour": sizes, "recovery": rec}
+    result = {"throughput": tp, "sustained_zero_loss_msg_s": best, "max_write_msg_s": capacity, "size_per_hour": sizes, "recovery": rec}
     (args.out / "recorder.json").write_text(json.dumps(result, indent=1))
     print(f"\nwrote {args.out / 'recorder.json'}")
     return 0

@@ -404,3 +404,16 @@ def test_raw_to_pty_through_the_readers_reproduces_the_sensor_messages(procs, ro
     devices = {d["device"]: d for d in read_metadata(tmp_path / "rerun.mcap")["device"]}
     assert {d: devices[d]["port"] for d in ports} == ports
     assert {devices[d]["service"] for d in ports} == {"imu-reader", "compass-reader", "gps-reader"}
+
+
+def test_sigterm_before_the_router_answers_ends_cleanly_with_a_finished_file(procs, tmp_path):
+    from support import free_port
+
+    out = tmp_path / "norouter.mcap"
+    rec = procs.module("services.recorder", "-o", str(out), "--connect", f"tcp/127.0.0.1:{free_port()}")
+    wait_for(out.exists, 20, what="the recorder's file")
+    time.sleep(1.0)  # well inside zenoh.open's endless retries
+    rec.signal(signal.SIGTERM)
+    assert rec.wait(timeout=15) == 0, rec.output
+    meta = read_metadata(out)  # finished: summary section and footer readable
+    assert meta["summary"][0]["messages"] == "0"

@@ -233,7 +233,7 @@ class Service:
         if self._install_signals and threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, self._on_signal)
             signal.signal(signal.SIGINT, self._on_signal)
-        self.session = open_session(self.bus)
+        self.session = self._open_session()
         self._token = self.session.liveliness().declare_token(keys.alive(self.prefix, self.unit, self.name))
         self._health_pub = Publisher(self.session, keys.health(self.prefix, self.unit, self.name), Health,
                                      unit=self.unit, src=self.src, block=False,
@@ -241,6 +241,30 @@ class Service:
         self._health_thread = threading.Thread(target=self._health_loop, name="health", daemon=True)
         self._health_thread.start()
         return self
+
+    def _open_session(self) -> zenoh.Session:
+        """Open the session; SIGTERM/SIGINT while the router is unreachable ends the process (exit 0).
+
+        ``zenoh.open`` keeps retrying the router inside native code, where
+        Python signal handlers cannot run, so it runs in a helper thread and
+        this thread watches ``stop``.
+        """
+        box: dict = {}
+
+        def target():
+            try:
+                box["session"] = open_session(self.bus)
+            except BaseException as exc:  # handed to the caller below
+                box["error"] = exc
+
+        thread = threading.Thread(target=target, name="zenoh-open", daemon=True)
+        thread.start()
+        while thread.is_alive():
+            if self.stop.wait(0.1) and thread.is_alive():
+                raise SystemExit(0)
+        if "error" in box:
+            raise box["error"]
+        return box["session"]
 
     def __exit__(self, *exc) -> None:
         self.stop.set()

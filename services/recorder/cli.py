@@ -119,7 +119,8 @@ def _check_keyexpr(expr: str) -> None:
     try:
         zenoh.KeyExpr(expr)
     except Exception as exc:  # zenoh.ZError
-        raise ConfigError(f"--keys {expr!r}: not a key expression ({exc})") from None
+        reason = str(exc).split(" at /")[0]
+        raise ConfigError(f"--keys {expr!r}: not a key expression ({reason})") from None
 
 
 def recover_main(argv: list[str]) -> int:

@@ -18,7 +18,7 @@ from pathlib import Path
 import zenoh
 
 from bus_schema import keys
-from services.common import BusConfig, Received, Service
+from services.common import BusConfig, ConfigError, Received, Service
 
 from .sink import RecordingSink, SinkConfig
 
@@ -40,26 +40,31 @@ def _covers_health(keyexprs: tuple[str, ...], prefix: str) -> bool:
 
 def run(config: RecorderConfig) -> int:
     work: queue.SimpleQueue[tuple[bool, Received]] = queue.SimpleQueue()
-    with Service(SERVICE, config.bus, rates=("messages_in", "recorded")) as svc:
+    try:  # the file first: a path that cannot be written is a one-line error, before any session
         sink = RecordingSink(config.sink)
-        svc.status_fn = lambda: _status(sink, work)
-        for keyexpr in config.keyexprs:
-            svc.subscriber(keyexpr, decode=False, callback=lambda item: work.put((True, item)))
-        if not _covers_health(config.keyexprs, svc.prefix):
-            # Health is how readers describe their device; watch it without recording it.
-            svc.subscriber(keys.team(svc.prefix, "health/*"), decode=False,
-                           callback=lambda item: work.put((False, item)))
-        print(f"recorder: recording {', '.join(config.keyexprs)} to {sink.current_file}", flush=True)
-        try:
-            _loop(svc, sink, work)
-        finally:
-            reason = "stopped"
-            # What already arrived is written before the file is finished.
-            _drain(sink, work, deadline=time.monotonic() + 5.0)
-            _publish_counters(svc, sink, work)
-            sink.close(reason)
-        print(f"recorder: wrote {sink.recorded} messages ({sink.bad_messages} undecodable, {sink.loss.lost} lost "
-              f"upstream) to {', '.join(str(p) for p in sink.files)}", flush=True)
+    except OSError as exc:
+        raise ConfigError(f"cannot write {config.sink.path}: {exc.strerror or exc}") from None
+    try:
+        with Service(SERVICE, config.bus, rates=("messages_in", "recorded")) as svc:
+            svc.status_fn = lambda: _status(sink, work)
+            for keyexpr in config.keyexprs:
+                svc.subscriber(keyexpr, decode=False, callback=lambda item: work.put((True, item)))
+            if not _covers_health(config.keyexprs, svc.prefix):
+                # Health is how readers describe their device; watch it without recording it.
+                svc.subscriber(keys.team(svc.prefix, "health/*"), decode=False,
+                               callback=lambda item: work.put((False, item)))
+            print(f"recorder: recording {', '.join(config.keyexprs)} to {sink.current_file}", flush=True)
+            try:
+                _loop(svc, sink, work)
+            finally:
+                # What already arrived is written before the file is finished.
+                _drain(sink, work, deadline=time.monotonic() + 5.0)
+                _publish_counters(svc, sink, work)
+                sink.close("stopped")
+    finally:
+        sink.close("stopped")  # also when stopped before the router answered (no-op otherwise)
+    print(f"recorder: wrote {sink.recorded} messages ({sink.bad_messages} undecodable, {sink.loss.lost} lost "
+          f"upstream) to {', '.join(str(p) for p in sink.files)}", flush=True)
     return 0
 
 
