@@ -1,0 +1,71 @@
+"""`fusion offline` on recordings that follow the contract but are not the simulator's."""
+
+import subprocess
+
+from bus_schema import codec, keys
+from bus_schema.mcap import BusMcapWriter, iter_records, topics
+from bus_schema.messages import NavState
+from services.fusion.synth import SynthSpec, generate
+from support import PYTHON, ROOT
+
+
+def _write(path, prefix, unit, *, compass=True, gps=True, foreign_schema=False, extra=True):
+    spec = SynthSpec(v_ned_mps=(0.0, 0.0, 0.0), duration_s=20.0, accel_sigma=0.02, gyro_sigma=0.002,
+                     gps_sigma_m=2.0 if gps else None, compass_sigma_deg=1.0 if compass else None, seed=5)
+    with BusMcapWriter(path) as w:
+        if foreign_schema:
+            w.schema_id("acme.Imu", data=b"{}")
+        for kind, msg in generate(spec):
+            if kind == "truth":
+                continue
+            topic = keys.sensor(prefix, unit, kind)
+            if kind == "imu" and foreign_schema:
+                w.channel_id(topic, "acme.Imu")
+                w.write_bytes(topic, codec.encode(msg), log_time_ns=msg.t_ns, type_name="acme.Imu")
+            else:
+                w.write(topic, msg)
+        if extra:   # a channel fusion has nothing to do with
+            w.write_bytes(f"{prefix}/{unit}/health/other", b"\x80", log_time_ns=spec_t0(), type_name="Health")
+    return path
+
+
+def spec_t0():
+    return next(generate(SynthSpec()))[1].t_ns
+
+
+def _offline(tmp_path, src, *extra):
+    out = tmp_path / "out.mcap"
+    proc = subprocess.run([PYTHON, "-m", "services.fusion", "offline", str(src), "-o", str(out), *extra],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    return out, proc
+
+
+def test_other_prefix_unit_foreign_schema_no_compass(tmp_path):
+    src = _write(tmp_path / "in.mcap", "acme/site", "u7", compass=False, foreign_schema=True)
+    out, proc = _offline(tmp_path, src)
+    assert "acme/site/u7" in proc.stdout
+    chans = topics(out)
+    assert "acme/site/u7/nav/fused" in chans and chans["acme/site/u7/nav/fused"] == "NavState"
+    assert any(t.startswith("acme/site/u7/nav/aid/") for t in chans)
+    navs = [codec.decode(NavState, r.data) for r in iter_records(out) if r.topic.endswith("/nav/fused")]
+    assert navs[-1].mode in ("stationary", "gps") and navs[-1].lat_deg is not None
+
+
+def test_no_gps_needs_initial_position_and_ins_key(tmp_path):
+    src = _write(tmp_path / "in.mcap", "d2s2", "unit9", gps=False)
+    out, _ = _offline(tmp_path, src)
+    navs = [codec.decode(NavState, r.data) for r in iter_records(out) if r.topic == "d2s2/unit9/nav/fused"]
+    assert navs and all(n.mode == "initializing" and n.lat_deg is None for n in navs)   # no invented position
+    out, _ = _offline(tmp_path, src, "--initial-position", "52,5,10", "--aiding", "ins")
+    navs = [codec.decode(NavState, r.data) for r in iter_records(out) if r.topic == "d2s2/unit9/nav/ins"]
+    assert navs[-1].source == "ins" and abs(navs[-1].lat_deg - 52.0) < 1e-4
+
+
+def test_bad_arguments_exit_2_with_one_line(tmp_path):
+    proc = subprocess.run([PYTHON, "-m", "services.fusion", "offline", str(tmp_path / "missing.mcap"), "-o",
+                           str(tmp_path / "o.mcap")], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.returncode == 2 and "no such file" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    proc = subprocess.run([PYTHON, "-m", "services.fusion", "--initial-position", "95,0,0"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.returncode == 2 and "out of range" in proc.stderr
