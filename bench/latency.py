@@ -105,6 +105,9 @@ def main(argv: list[str] | None = None) -> int:
                     arrivals.append((m.t_ns, now))
 
             sub = session.declare_subscriber(keys.nav("d2s2", "unit1", "fused"), on_nav)
+            health = []
+            hsub = session.declare_subscriber(keys.health("d2s2", "unit1", "fusion"),
+                                              lambda s: health.append(s.payload.to_bytes()))
             pubs = {}
             time.sleep(1.0)
             t_first = msgs[0][2].t_ns
@@ -130,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
                     published[msg.t_ns] = fields["t_rx_ns"]
             time.sleep(1.5)
             sub.undeclare()
+            hsub.undeclare()
     finally:
         if fusion is not None:
             _stop(fusion)
@@ -138,9 +142,13 @@ def main(argv: list[str] | None = None) -> int:
     lat = lat[len(lat) // 10:]           # after the start-up hold and alignment
     res = {"nav_messages": int(len(lat)), "median_ms": float(np.median(lat)), "p90_ms": float(np.percentile(lat, 90)),
            "p99_ms": float(np.percentile(lat, 99)), "max_ms": float(lat.max()), "duration_s": args.duration}
+    if health:
+        from bus_schema.messages import Health
+        counters = codec.decode(Health, health[-1]).counters
+        res["late_or_dropped"] = {k: v for k, v in counters.items() if k.endswith("_late") or "bad" in k}
     print(f"nav/fused latency over {len(lat)} messages ({args.duration:.0f} s real time, loopback router): "
           f"median {res['median_ms']:.1f} ms, p90 {res['p90_ms']:.1f} ms, p99 {res['p99_ms']:.1f} ms, "
-          f"max {res['max_ms']:.1f} ms")
+          f"max {res['max_ms']:.1f} ms; late/bad messages: {res.get('late_or_dropped', {}) or 'none'}")
     out = args.out / ("latency-quick.json" if args.quick else "latency.json")
     out.write_text(json.dumps(res, indent=1))
     print(f"wrote {out}")

@@ -12,7 +12,7 @@ second), so messages are released to the engine up to a *watermark*: the
 oldest of the newest ``t_ns`` of every live stream. Every message is then
 processed in the same ``(t_ns, kind)`` order as ``fusion offline`` gives it,
 so the outputs are identical. The wall clock is used only to decide that a
-stream is silent (no message for ``stale_s``: unplugged, or no GPS
+stream is silent (no message for ``stale_s``, 3 s: unplugged, or no GPS
 receiver) and to flush the buffer when nothing at all arrives for
 ``idle_flush_s`` (end of a replay).
 """
@@ -42,7 +42,7 @@ class LiveConfig:
     bus: BusConfig
     fusion: FusionConfig
     idle_flush_s: float = 0.5
-    stale_s: float = 1.0
+    stale_s: float = 3.0        # > the slowest stream's period (1 Hz GPS) plus its delivery delay
     startup_hold_s: float = 2.0
 
 
