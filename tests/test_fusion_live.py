@@ -71,12 +71,14 @@ def _assert_close(a, b, path=""):
         assert a == b, path
 
 
-def _replay(session, path):
-    """Publish a recording's sensor messages in t_ns order as fast as possible (bytes as recorded).
+def _replay(session, path, speed=None):
+    """Publish a recording's sensor messages in t_ns order (bytes as recorded), paced at ``speed``
+    times real time by their ``t_rx_ns`` (publish_time), or as fast as possible.
 
-    ``recorder replay --speed max`` does the same; publishing here keeps this test about fusion.
+    ``recorder replay --speed`` does the same; publishing here keeps this test about fusion.
     """
     pubs = {}
+    start = None
     for rec in iter_records(path):
         key = keys.parse(rec.topic)
         if key.kind != "sensor":
@@ -85,6 +87,13 @@ def _replay(session, path):
         if pub is None:
             pub = pubs[rec.topic] = Publisher(session, rec.topic, keys.SENSOR_TYPES[key.name], unit=key.unit,
                                               src="test-replay")
+        if speed is not None:
+            if start is None:
+                start = (rec.publish_time_ns, time.monotonic())
+            due = start[1] + (rec.publish_time_ns - start[0]) / 1e9 / speed
+            pause = due - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
         pub.put_bytes(rec.data)
     for pub in pubs.values():
         pub.close()
@@ -96,7 +105,8 @@ def recording(tmp_path_factory):
     return write_batch("demo", 3, tmp_path_factory.mktemp("rec"), duration_s=60.0)
 
 
-def test_live_from_replay_equals_offline(procs, router, recording, tmp_path):
+@pytest.mark.parametrize("speed", [None, 20.0], ids=["max", "x20"])
+def test_live_from_replay_equals_offline(procs, router, recording, tmp_path, speed):
     offline_out = tmp_path / "offline.mcap"
     run_offline(recording, offline_out, FusionConfig())
     expected = [codec.decode(NavState, r.data) for r in iter_records(offline_out)
@@ -107,7 +117,7 @@ def test_live_from_replay_equals_offline(procs, router, recording, tmp_path):
     with open_session(BusConfig(connect=(router,))) as session:
         col = Collector(session, keys.nav("d2s2", "unit1", "fused"))
         time.sleep(1.0)   # subscriptions propagate through the router
-        _replay(session, recording)
+        _replay(session, recording, speed)
         _settled(col)
         live = list(col.items)
         # nav/last answers with the latest NavState
