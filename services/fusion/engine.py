@@ -19,12 +19,11 @@ from __future__ import annotations
 import heapq
 import math
 from collections import Counter, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from . import aids as A
-from . import earth
 from .detectors import StationaryDetector, StepDetector
 from .ekf import ErrorStateEKF, chi2_threshold
 from .state import S

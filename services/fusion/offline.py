@@ -10,9 +10,9 @@ carry and the messages decode as v1). Writes NavState on
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Annotated, Optional
 
 import msgspec
@@ -20,7 +20,9 @@ from mcap.reader import make_reader
 
 from bus_schema import codec, keys
 from bus_schema.mcap import MESSAGE_ENCODING, BusMcapWriter, read_metadata, topics
-from bus_schema.messages import MESSAGE_TYPES, AidReport, ImuSample, NavState
+from bus_schema.messages import AidReport, ImuSample, NavState
+
+from .engine import FusionConfig, FusionEngine
 
 _Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
 
@@ -80,7 +82,6 @@ def _sorted_records(path, wanted: dict[str, str]):
     out.sort()
     return out
 
-from .engine import FusionConfig, FusionEngine
 
 
 @dataclass
@@ -131,7 +132,6 @@ def scenario_declination_deg(path) -> float | None:
                 if math.isfinite(value):
                     return value
         if "json" in record or "scenario" in record:
-            import json
             try:
                 data = json.loads(record.get("json") or record.get("scenario"))
                 value = float(data["magnetic"]["declination_deg"])
