@@ -31,7 +31,10 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="gpx-exporter", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="gpx-exporter", description="GPX 1.1 (tracks gps, ins, fused) from a recording or live from the bus.",
+        epilog="In file mode --unit picks the unit when the recording holds several; in live mode it is the unit "
+               "to follow. Errors are one line, exit status 2.")
     parser.add_argument("input", nargs="*", metavar="IN.mcap",
                         help="recording(s) to export, merged in t_ns order (not with --live)")
     parser.add_argument("-o", "--output", required=True, metavar="OUT.gpx")

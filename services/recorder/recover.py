@@ -146,6 +146,8 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike) -> RecoveryReport:
         raise ValueError("the output must be another file than the input")
     data = src.read_bytes()
     report = RecoveryReport(input_bytes=len(data))
+    if len(data) < len(MAGIC) and MAGIC.startswith(data):
+        raise NotMcapError(f"{src} holds no MCAP records ({len(data)} bytes)")
     if len(data) < len(MAGIC) or data[:len(MAGIC)] != MAGIC:
         raise NotMcapError(f"{src} is not an MCAP file (no MCAP magic at the start)")
     pos = len(MAGIC)
