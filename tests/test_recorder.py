@@ -10,6 +10,8 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from bus_schema import codec, keys
@@ -147,6 +149,36 @@ def test_recover_salvages_every_complete_chunk_of_a_cut_file(tmp_path):
         recover(tmp_path / "junk.mcap", tmp_path / "out.mcap")
 
 
+@pytest.fixture(scope="module")
+def small_recording(tmp_path_factory) -> bytes:
+    """A recording of 600 IMU messages in about 12 chunks, as the recorder writes it."""
+    path = tmp_path_factory.mktemp("small") / "small.mcap"
+    clock = FakeClock()
+    sink = RecordingSink(SinkConfig(path=path, fsync=False), clock=clock)
+    for seq in range(600):
+        sink.add(keys.sensor("d2s2", UNIT, "imu"), _imu(seq), time.time_ns())
+        clock.t += 0.01
+        sink.tick()
+    sink.close()
+    return path.read_bytes()
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(cut=st.floats(0.0, 1.0), flip=st.one_of(st.none(), st.floats(0.0, 1.0)))
+def test_recover_never_fails_on_a_cut_or_corrupted_file(small_recording, tmp_path, cut, flip):
+    data = bytearray(small_recording[: max(8, int(len(small_recording) * cut))])
+    if flip is not None and len(data) > 8:
+        data[8 + int((len(data) - 9) * flip)] ^= 0xFF
+    src, dst = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    src.write_bytes(bytes(data))
+    report = recover(src, dst)
+    seqs = [r.sequence for r in iter_records(dst)]  # the output is always a valid, readable file
+    assert len(seqs) == report.messages and seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    if flip is None:
+        assert seqs == list(range(len(seqs)))  # a cut keeps a prefix
+    assert report.good_bytes + report.bytes_dropped == len(data)
+
+
 def test_recover_and_replay_cli_give_one_line_errors(tmp_path, procs):
     (tmp_path / "junk.mcap").write_bytes(b"\x00" * 100)
     (tmp_path / "empty.mcap").write_bytes(b"")
@@ -232,13 +264,16 @@ def test_seq_gaps_are_reported_in_health_and_summary(procs, router, tmp_path):
         rec = _recorder(procs, router, tmp_path / "out.mcap")
         replay = procs.module("services.recorder", "replay", str(source), "--speed", "max", "--connect", router)
         assert replay.wait(timeout=30) == 0, replay.output
-        wait_for(lambda: health and health[-1].get("lost") == 10 and health[-1].get("recorded", 0) >= 190, 15,
-                 what="Health counting the 10 lost messages")
+        session.put(keys.sensor("d2s2", UNIT, "compass"), b"\xc1 not msgpack")  # a broken publisher
+        wait_for(lambda: health and health[-1].get("lost") == 10 and health[-1].get("recorded", 0) >= 190
+                 and health[-1].get("bad_messages") == 1, 15, what="Health counting 10 lost and 1 bad message")
         _stop(rec)
     finally:
         session.close()
     summary = read_metadata(tmp_path / "out.mcap")["summary"][0]
-    assert summary["lost_total"] == "10"
+    assert summary["lost_total"] == "10" and summary["bad_messages"] == "1"
+    kept = [m for m in _all_messages(tmp_path / "out.mcap") if m[1] == INVALID_ENCODING]
+    assert [(m[0], m[2]) for m in kept] == [(keys.sensor("d2s2", UNIT, "compass"), b"\xc1 not msgpack")]
     pubs = [p for p in json.loads(summary["publishers"]) if p["key"] == key]
     assert pubs == [{"key": key, "src": "imu-reader-aaaaaa", "first_seq": 0, "last_seq": 199, "received": 190,
                      "lost": 10, "reordered": 0, "duplicates": 0}]
