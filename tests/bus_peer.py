@@ -60,7 +60,7 @@ def main(argv=None):
         elif args.mode == "sub":
             sub = svc.subscriber(key)
             print("ready", flush=True)
-            seqs, got = [], 0
+            seqs, srcs, got = [], set(), 0
             t_first = None
             while got < args.count and not svc.stopping:
                 item = sub.get(timeout=0.2)
@@ -68,9 +68,10 @@ def main(argv=None):
                     continue
                 t_first = t_first or time.perf_counter()
                 seqs.append(item.msg.seq)
+                srcs.add(item.msg.src.rsplit("-", 1)[0])
                 got += 1
             elapsed = time.perf_counter() - (t_first or time.perf_counter())
-            Path(args.out).write_text(json.dumps({"seqs": seqs, "seconds": elapsed,
+            Path(args.out).write_text(json.dumps({"seqs": seqs, "srcs": sorted(srcs), "seconds": elapsed,
                                                   "counters": svc.counters.snapshot()}))
             print("done", flush=True)
         else:

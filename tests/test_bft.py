@@ -63,3 +63,51 @@ def test_bft_process_sees_a_unit(procs, router, tmp_path):
     udp.close()
     assert bft.stop() == 0
     assert "alpha" in bft.output
+
+
+def test_bft_bad_options_are_one_line(procs, tmp_path):
+
+
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen(1)
+    for args, reason in ((["--web", f"127.0.0.1:{busy.getsockname()[1]}"], "--web"),
+                         (["--web", "nohost.invalid:8080"], "--web"),
+                         (["--snapshot", str(tmp_path / "missing" / "team.json")], "folder does not exist"),
+                         (["--cot", "ftp://x:1"], "--cot must be")):
+        proc = procs.module("services.bft", *args)
+        assert proc.wait(timeout=20) == 2, args
+        assert len(proc.stderr_lines) == 1 and reason in proc.stderr_lines[0], proc.stderr_lines
+    busy.close()
+
+
+def test_team_picture_is_safe_across_threads():
+    """Liveliness callbacks add units while the loop and the web server read them."""
+    import threading
+
+    team = TeamPicture()
+    stop = threading.Event()
+    errors = []
+
+    def reader():
+        while not stop.is_set():
+            try:
+                team.rows(0)
+                team.latest()
+            except RuntimeError as exc:  # "dictionary changed size during iteration"
+                errors.append(exc)
+
+    import sys
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as possible
+    try:
+        thread = threading.Thread(target=reader)
+        thread.start()
+        for i in range(20000):
+            team.on_alive(f"u{i}", "fusion", True)
+        stop.set()
+        thread.join()
+    finally:
+        sys.setswitchinterval(interval)
+    assert not errors and len(team.units) == 20000

@@ -121,3 +121,15 @@ def test_router_bad_config_file(procs, tmp_path):
     proc = procs.module("services.router", "--config", str(bad), "--listen", f"tcp/127.0.0.1:{free_port()}")
     assert proc.wait(timeout=20) == 2
     assert len(proc.stderr_lines) == 1 and "error" in proc.stderr_lines[0]
+
+
+@pytest.mark.parametrize("args, reason", [
+    (["--listen", "foo"], "bad --listen endpoint"),
+    (["--connect", "tcp/nohost"], "expected tcp/HOST:PORT"),
+    (["--bogus"], "unrecognized arguments"),
+])
+def test_router_bad_options_are_one_line(procs, args, reason):
+    proc = procs.module("services.router", *args)
+    assert proc.wait(timeout=20) == 2
+    assert len(proc.stderr_lines) == 1 and reason in proc.stderr_lines[0]
+    assert proc.stderr_lines[0].startswith("d2s2-router: error:")

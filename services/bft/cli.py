@@ -8,7 +8,6 @@ events to a TAK client (``--cot udp://host:port``), and keeps a JSON snapshot
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import socket
@@ -18,7 +17,8 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from bus_schema import keys
-from services.common import BusConfig, ConfigError, Service, add_bus_arguments, bus_config_from_args, cli
+from services.common import (ArgumentParser, BusConfig, ConfigError, Service, add_bus_arguments,
+                             bus_config_from_args, cli)
 
 from .team import TeamPicture, cot_event
 from .web import serve
@@ -41,7 +41,7 @@ def _host_port(text: str, what: str) -> tuple[str, int]:
 
 
 def parse_args(argv) -> BftConfig:
-    parser = argparse.ArgumentParser(prog="bft", description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog="bft", description=__doc__.splitlines()[0])
     parser.add_argument("--web", metavar="HOST:PORT", help="serve the offline web map here")
     parser.add_argument("--cot", metavar="URL", help="send Cursor-on-Target events: udp://HOST:PORT or tcp://HOST:PORT")
     parser.add_argument("--table-period", type=float, default=2.0, metavar="S",
@@ -57,6 +57,8 @@ def parse_args(argv) -> BftConfig:
         cot = (url.scheme, url.hostname, url.port)
     if args.table_period < 0:
         raise ConfigError("--table-period must be >= 0")
+    if args.snapshot and not Path(args.snapshot).resolve().parent.is_dir():
+        raise ConfigError(f"--snapshot {args.snapshot}: its folder does not exist")
     return BftConfig(bus=bus_config_from_args(args), web=_host_port(args.web, "--web") if args.web else None,
                      cot=cot, table_period_s=args.table_period,
                      snapshot=Path(args.snapshot) if args.snapshot else None)
@@ -86,16 +88,26 @@ class CotSender:
             return False
 
 
-def _write_snapshot(path: Path | None, team: TeamPicture) -> None:
+def _write_snapshot(path: Path | None, team: TeamPicture, svc: Service) -> None:
     if path is None:
         return
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(team.rows(time.time_ns()), indent=1))
-    os.replace(tmp, path)
+    try:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(team.rows(time.time_ns()), indent=1))
+        os.replace(tmp, path)
+    except OSError:
+        svc.counters.inc("snapshot_errors")  # a full disk must not take the team picture down
 
 
 def run(config: BftConfig) -> int:
     team = TeamPicture()
+    web = None
+    if config.web:
+        # Bind before joining the bus, so a taken or unknown address is a one-line start-up error.
+        try:
+            web = serve(*config.web, lambda: team.rows(time.time_ns()))
+        except OSError as exc:
+            raise ConfigError(f"--web {config.web[0]}:{config.web[1]}: {exc.strerror or exc}") from None
     with Service("bft", config.bus) as svc:
         sub = svc.subscriber(keys.team(svc.prefix, "nav/fused"))
 
@@ -106,8 +118,7 @@ def run(config: BftConfig) -> int:
                 return
             team.on_alive(key.unit, key.name, sample.kind.name == "PUT")
 
-        tokens = svc.session.liveliness().declare_subscriber(f"{svc.prefix}/*/alive/*", on_token, history=True)
-        web = serve(*config.web, lambda: team.rows(time.time_ns())) if config.web else None
+        tokens = svc.session.liveliness().declare_subscriber(keys.team(svc.prefix, "alive/*"), on_token, history=True)
         cot = CotSender(*config.cot) if config.cot else None
         last_table = last_cot = time.monotonic()
         while not svc.stopping:
@@ -118,14 +129,13 @@ def run(config: BftConfig) -> int:
             now = time.monotonic()
             if cot and now - last_cot >= 1.0:
                 last_cot = now
-                for view in team.units.values():
-                    if view.nav is not None and view.nav.lat_deg is not None:
-                        svc.counters.inc("cot_sent" if cot.send(cot_event(view.nav)) else "cot_errors")
+                for nav in team.latest():
+                    svc.counters.inc("cot_sent" if cot.send(cot_event(nav)) else "cot_errors")
             if config.table_period_s and now - last_table >= config.table_period_s:
                 last_table = now
                 print(team.table(time.time_ns()), flush=True)
-                _write_snapshot(config.snapshot, team)
-        _write_snapshot(config.snapshot, team)
+                _write_snapshot(config.snapshot, team, svc)
+        _write_snapshot(config.snapshot, team, svc)
         tokens.undeclare()
         if web:
             web.shutdown()

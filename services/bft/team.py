@@ -8,6 +8,7 @@ map, and Cursor-on-Target events for TAK clients.
 from __future__ import annotations
 
 import math
+import threading
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone
@@ -15,6 +16,7 @@ from datetime import datetime, timedelta, timezone
 from bus_schema import NavState
 
 STALE_S = 5.0
+UNKNOWN_COT = "9999999.0"  # CoT's value for an unknown height or error
 
 
 @dataclass
@@ -36,29 +38,42 @@ class UnitView:
 
 
 class TeamPicture:
-    """The station's view of every unit it hears."""
+    """The station's view of every unit it hears.
+
+    Fed from Zenoh's delivery threads (liveliness) and the service loop (nav),
+    read by the web server's threads: every access holds one lock.
+    """
 
     def __init__(self):
         self.units: dict[str, UnitView] = {}
+        self._lock = threading.Lock()
 
     def _unit(self, unit: str) -> UnitView:
         return self.units.setdefault(unit, UnitView(unit))
 
     def on_nav(self, nav: NavState, t_recv_ns: int) -> None:
-        view = self._unit(nav.unit)
-        if view.nav is not None and nav.t_ns < view.nav.t_ns:
-            return  # late duplicate from a replay or a reconnect: keep the newest
-        view.nav, view.t_recv_ns = nav, t_recv_ns
-        view.count += 1
+        with self._lock:
+            view = self._unit(nav.unit)
+            if view.nav is not None and nav.t_ns < view.nav.t_ns:
+                return  # late duplicate from a replay or a reconnect: keep the newest
+            view.nav, view.t_recv_ns = nav, t_recv_ns
+            view.count += 1
 
     def on_alive(self, unit: str, service: str, present: bool) -> None:
-        view = self._unit(unit)
-        (view.alive.add if present else view.alive.discard)(service)
+        with self._lock:
+            view = self._unit(unit)
+            (view.alive.add if present else view.alive.discard)(service)
+
+    def latest(self) -> list[NavState]:
+        """The newest NavState of every unit that has a position."""
+        with self._lock:
+            return [v.nav for v in self.units.values() if v.nav is not None and v.nav.lat_deg is not None]
 
     def rows(self, now_ns: int) -> list[dict]:
+        with self._lock:
+            views = [(unit, self.units[unit], sorted(self.units[unit].alive)) for unit in sorted(self.units)]
         out = []
-        for unit in sorted(self.units):
-            view = self.units[unit]
+        for unit, view, alive in views:
             nav = view.nav
             age = view.age_s(now_ns)
             status = "no fix" if nav is None or nav.lat_deg is None else (
@@ -76,7 +91,7 @@ class TeamPicture:
                 "yaw_deg": None if nav is None else nav.yaw_deg,
                 "dist_m": None if nav is None else nav.dist_m,
                 "age_s": age,
-                "services": sorted(view.alive),
+                "services": alive,
                 "messages": view.count,
             })
         return out
@@ -110,8 +125,8 @@ def cot_event(nav: NavState, *, stale_s: float = 30.0, callsign: str | None = No
         "time": iso(t), "start": iso(t), "stale": iso(t + timedelta(seconds=stale_s)),
     })
     ET.SubElement(event, "point", {
-        "lat": f"{nav.lat_deg:.7f}", "lon": f"{nav.lon_deg:.7f}", "hae": f"{nav.h_m or 0.0:.1f}",
-        "ce": f"{math.hypot(n, e):.1f}", "le": f"{d:.1f}",
+        "lat": f"{nav.lat_deg:.7f}", "lon": f"{nav.lon_deg:.7f}", "hae": f"{nav.h_m:.1f}" if nav.h_m is not None else UNKNOWN_COT,
+        "ce": f"{math.hypot(n, e):.1f}", "le": f"{d:.1f}" if nav.h_m is not None else UNKNOWN_COT,
     })
     detail = ET.SubElement(event, "detail")
     ET.SubElement(detail, "contact", {"callsign": callsign or nav.unit})

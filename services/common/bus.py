@@ -37,6 +37,33 @@ class BusConfig:
     extra: dict = field(default_factory=dict)
 
 
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line and exit 2 (through ``services.common.cli``)."""
+
+    def error(self, message):
+        raise ConfigError(message)
+
+
+_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+
+
+def check_endpoint(endpoint: str, option: str) -> str:
+    """A Zenoh endpoint ``proto/host:port`` (or ``unixsock-stream/path``), else ConfigError."""
+    proto, sep, addr = endpoint.partition("/")
+    addr = addr.split("#", 1)[0]
+    if not sep or not addr or proto not in _PROTOCOLS:
+        raise ConfigError(f"bad {option} endpoint {endpoint!r} (expected e.g. tcp/127.0.0.1:7447)")
+    if proto != "unixsock-stream":
+        host, colon, port = addr.rpartition(":")
+        if not colon or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ConfigError(f"bad {option} endpoint {endpoint!r}: expected {proto}/HOST:PORT")
+    return endpoint
+
+
+def _zenoh_reason(exc: Exception) -> str:
+    return str(exc).split(" at /")[0]
+
+
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the common bus options (``--connect``, ``--zenoh-config``, ``--prefix``, ``--unit``)."""
     group = parser.add_argument_group("bus")
@@ -60,9 +87,7 @@ def bus_config_from_args(args: argparse.Namespace, environ: dict | None = None) 
     connect = args.connect or [e for e in env.get("D2S2_CONNECT", "").split(",") if e.strip()] or [DEFAULT_CONNECT]
     connect = tuple(e.strip() for e in connect)
     for endpoint in connect:
-        proto, sep, addr = endpoint.partition("/")
-        if not sep or not addr or proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream"):
-            raise ConfigError(f"bad --connect endpoint {endpoint!r} (expected e.g. tcp/127.0.0.1:7447)")
+        check_endpoint(endpoint, "--connect")
     prefix = args.prefix or env.get("D2S2_PREFIX") or DEFAULT_PREFIX
     unit = args.unit or env.get("D2S2_UNIT") or DEFAULT_UNIT
     try:
@@ -84,20 +109,22 @@ def zenoh_config(bus: BusConfig, *, mode: str = "client", listen: tuple[str, ...
     """
     try:
         conf = zenoh.Config.from_file(bus.zenoh_config) if bus.zenoh_config else zenoh.Config()
-    except Exception as exc:  # zenoh raises its own error type for a bad file
-        reason = str(exc).split(" at /")[0]
-        raise ConfigError(f"config {bus.zenoh_config}: {reason}") from None
-    conf.insert_json5("mode", json.dumps(mode))
-    if bus.connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(bus.connect)))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if mode == "client":
-        # Keep trying the router at start-up instead of failing: services
-        # and the router start in any order (compose, systemd).
-        conf.insert_json5("connect/timeout_ms", json.dumps({"client": -1}))
-        conf.insert_json5("connect/exit_on_failure", json.dumps({"client": False}))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"config {bus.zenoh_config}: {_zenoh_reason(exc)}") from None
+    try:
+        conf.insert_json5("mode", json.dumps(mode))
+        if bus.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(bus.connect)))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        if mode == "client":
+            # Keep trying the router at start-up instead of failing: services
+            # and the router start in any order (compose, systemd).
+            conf.insert_json5("connect/timeout_ms", json.dumps({"client": -1}))
+            conf.insert_json5("connect/exit_on_failure", json.dumps({"client": False}))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"bad Zenoh configuration: {_zenoh_reason(exc)}") from None
     return conf
 
 

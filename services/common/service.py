@@ -319,7 +319,8 @@ def cli(main: Callable[[list[str] | None], int | None]) -> Callable[[list[str] |
                             format="%(asctime)s %(name)s %(levelname)s %(message)s")
         prog = os.path.basename(sys.argv[0]) or "d2s2"
         if prog == "__main__.py":  # python -m services.xyz -> the script's name
-            prog = os.path.basename(os.path.dirname(sys.argv[0])).replace("_", "-")
+            folder = os.path.basename(os.path.dirname(sys.argv[0]))
+            prog = {"router": "d2s2-router", "simulator": "device-sim"}.get(folder, folder.replace("_", "-"))
         try:
             code = main(argv)
         except ConfigError as exc:

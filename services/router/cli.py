@@ -16,19 +16,24 @@ import threading
 
 import zenoh
 
-from services.common import BusConfig, ConfigError, cli, zenoh_config
+from services.common import ArgumentParser, BusConfig, ConfigError, check_endpoint, cli, zenoh_config
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="d2s2-router", description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog="d2s2-router", description=__doc__.splitlines()[0])
     parser.add_argument("--listen", action="append", default=[], metavar="EP",
                         help=f"endpoint to listen on, added to the config's, repeatable (default {DEFAULT_LISTEN} if none)")
     parser.add_argument("--connect", action="append", default=[], metavar="EP",
                         help="another router to link to (e.g. the station across the radio), added to the config's, repeatable")
     parser.add_argument("--config", metavar="FILE.json5", help="router config in zenohd's JSON5 format")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    for endpoint in args.listen:
+        check_endpoint(endpoint, "--listen")
+    for endpoint in args.connect:
+        check_endpoint(endpoint, "--connect")
+    return args
 
 
 def _endpoints(conf: zenoh.Config, path: str) -> list[str]:
@@ -61,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        raise ConfigError(f"cannot start router: {exc}") from None
+        raise ConfigError(f"cannot start router: {str(exc).split(' at /')[0]}") from None
     endpoints = _endpoints(conf, "listen/endpoints")
     print(f"d2s2-router {session.zid()} listening on {', '.join(endpoints)}", flush=True)
     try:
