@@ -133,12 +133,17 @@ def start_system(stack: Stack, *, scenario: str, seed: int, mcap: Path, duration
     Returns the children by name; the simulator ("device-sim") ends by itself
     when the scenario (or ``duration_s``) is over.
     """
+    from simulator.scenario import load as load_scenario
+
+    # On a real CIM the declination is site configuration; here it is the scenario's.
+    declination = f"{load_scenario(scenario).magnetic.declination_deg:g}"
     kids: dict[str, Child] = {"router": stack.router()}
     kids["recorder"] = stack.start("recorder", "services.recorder", "-o", str(mcap), "--foxglove")
     bft_args = ["--table-period", "5"] + (["--snapshot", str(bft_snapshot)] if bft_snapshot else [])
     kids["bft"] = stack.start("bft", "services.bft", *bft_args)
-    kids["fusion"] = stack.start("fusion", "services.fusion", "--aiding", "full")
-    kids["fusion-ins"] = stack.start("fusion-ins", "services.fusion", "--aiding", "ins")
+    kids["fusion"] = stack.start("fusion", "services.fusion", "--aiding", "full", "--declination-deg", declination)
+    kids["fusion-ins"] = stack.start("fusion-ins", "services.fusion", "--aiding", "ins",
+                                     "--declination-deg", declination)
     time.sleep(1.0)  # let subscribers declare before the first sample (the recorder must see everything)
     ports_file = stack.workdir / "ports.json"
     ports_file.unlink(missing_ok=True)
