@@ -31,66 +31,27 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_schema import codec, keys
-from bus_schema.mcap import iter_records, read_metadata
-from bus_schema.messages import GpsFix, NavState, Truth
+from bus_schema.mcap import read_metadata
+
+from .evaluate import load, ned_errors
 
 OUT = Path(__file__).resolve().parent / "out"
 SCENARIOS = ("test1", "test2", "test3", "test4")
-
-
-def _truth(path):
-    rows = []
-    gps = []
-    for rec in iter_records(path):
-        k = keys.parse(rec.topic)
-        if k.kind == "truth":
-            m = codec.decode(Truth, rec.data)
-            rows.append((m.t_ns, m.lat_deg, m.lon_deg, m.h_m, m.dist_m, m.gps == "good", m.blunder))
-        elif k.kind == "sensor" and k.name == "gps":
-            m = codec.decode(GpsFix, rec.data)
-            if m.fix and m.lat_deg is not None:
-                gps.append((m.t_ns, m.lat_deg, m.lon_deg))
-    return np.array(rows, dtype=float), np.array(gps, dtype=float)
-
-
-def _nav(path, source):
-    rows = []
-    for rec in iter_records(path):
-        k = keys.parse(rec.topic)
-        if k.kind == "nav" and k.name == source:
-            m = codec.decode(NavState, rec.data)
-            if m.mode == "initializing" or m.lat_deg is None:
-                continue
-            rows.append((m.t_ns, m.lat_deg, m.lon_deg, m.h_m, *m.pos_std_ned_m))
-    return np.array(rows, dtype=float)
-
-
-def _interp_truth(truth, t):
-    out = [np.interp(t, truth[:, 0], truth[:, i]) for i in (1, 2, 3, 4)]
-    return out
-
-
-def _ne(lat, lon, lat0, lon0):
-    from services.fusion.earth import local_ne_m
-    return local_ne_m(lat, lon, lat0, lon0)
 
 
 def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overrides: dict | None = None) -> dict:
     from services.fusion.engine import FusionConfig
     from services.fusion.offline import run_offline, scenario_declination_deg
 
-    truth, gps = _truth(batch)
+    tracks = load(batch)
+    truth, gps = tracks.truth, tracks.gps
     meta = read_metadata(batch).get("scenario", [{}])[0]
     dec = scenario_declination_deg(batch) if declination is None else declination
-    lat0, lon0 = truth[0, 1], truth[0, 2]
     res: dict = {"file": batch.name}
     # GPS only
     if len(gps):
-        tl, tn, _, _ = _interp_truth(truth, gps[:, 0])
-        n, e = _ne(gps[:, 1], gps[:, 2], lat0, lon0)
-        tn_n, tn_e = _ne(tl, tn, lat0, lon0)
-        eh = np.hypot(n - tn_n, e - tn_e)
+        en, ee, _ = ned_errors(gps, truth)
+        eh = np.hypot(en, ee)
         res["gps_rms_m"], res["gps_max_m"] = float(np.sqrt(np.mean(eh ** 2))), float(eh.max())
     else:
         res["gps_rms_m"] = res["gps_max_m"] = None
@@ -108,11 +69,8 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
         r = run_offline(batch, out, FusionConfig(aiding=aiding, declination_deg=dec or 0.0,
                                                  initial_position=initial, **(overrides or {})))
         timing[aiding] = (r.imu_samples, time.perf_counter() - t0)
-        nav = _nav(out, "fused" if aiding == "full" else "ins")
-        tl, tn, th, td = _interp_truth(truth, nav[:, 0])
-        n, e = _ne(nav[:, 1], nav[:, 2], lat0, lon0)
-        tn_n, tn_e = _ne(tl, tn, lat0, lon0)
-        en, ee, ed = n - tn_n, e - tn_e, -(nav[:, 3] - th)
+        nav = load(out).nav["fused" if aiding == "full" else "ins"]
+        en, ee, ed = ned_errors(nav, truth)
         eh = np.hypot(en, ee)
         pre = "fused" if aiding == "full" else "ins"
         res[f"{pre}_rms_m"], res[f"{pre}_max_m"] = float(np.sqrt(np.mean(eh ** 2))), float(eh.max())
@@ -151,10 +109,8 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
                 if len(gps):
                     gi = (gps[:, 0] >= bl["start_ns"]) & (gps[:, 0] <= bl["end_ns"])
                     if gi.any():
-                        tl2, tn2, _, _ = _interp_truth(truth, gps[gi, 0])
-                        n2, e2 = _ne(gps[gi, 1], gps[gi, 2], lat0, lon0)
-                        t2n, t2e = _ne(tl2, tn2, lat0, lon0)
-                        gmax = max(gmax, float(np.hypot(n2 - t2n, e2 - t2e).max()))
+                        n2, e2, _ = ned_errors(gps[gi], truth)
+                        gmax = max(gmax, float(np.hypot(n2, e2).max()))
             res["blunders"] = len(blunders)
             res["blunder_fused_max_m"] = bmax if blunders else None
             res["blunder_gps_max_m"] = gmax if blunders else None

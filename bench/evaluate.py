@@ -20,9 +20,9 @@ from services.fusion.earth import local_ne_m
 class Tracks:
     """Arrays loaded from one or more MCAP files; times in ns, angles in degrees."""
 
-    truth: np.ndarray   # (n, 6): t_ns, lat, lon, h, dist_m, gps_good
+    truth: np.ndarray   # (n, 7): t_ns, lat, lon, h, dist_m, gps_good, blunder
     gps: np.ndarray     # (n, 3): t_ns, lat, lon   (fixes with fix > 0)
-    nav: dict[str, np.ndarray]  # source -> (n, 6): t_ns, lat, lon, h, sigma_n, sigma_e
+    nav: dict[str, np.ndarray]  # source -> (n, 7): t_ns, lat, lon, h, sigma_n, sigma_e, sigma_d
     modes: dict[str, list[str]]
 
 
@@ -38,7 +38,7 @@ def load(*paths: Path) -> Tracks:
                 continue
             if key.kind == "truth":
                 m = codec.decode(Truth, rec.data)
-                truth.append((m.t_ns, m.lat_deg, m.lon_deg, m.h_m, m.dist_m, m.gps == "good"))
+                truth.append((m.t_ns, m.lat_deg, m.lon_deg, m.h_m, m.dist_m, m.gps == "good", m.blunder))
             elif key.kind == "sensor" and key.name == "gps":
                 m = codec.decode(GpsFix, rec.data)
                 if m.fix and m.lat_deg is not None and m.lon_deg is not None:
@@ -46,24 +46,33 @@ def load(*paths: Path) -> Tracks:
             elif key.kind == "nav" and key.name in nav:
                 m = codec.decode(NavState, rec.data)
                 if m.mode != "initializing" and m.lat_deg is not None:
-                    nav[key.name].append((m.t_ns, m.lat_deg, m.lon_deg, m.h_m or 0.0, *m.pos_std_ned_m[:2]))
+                    nav[key.name].append((m.t_ns, m.lat_deg, m.lon_deg, m.h_m or 0.0, *m.pos_std_ned_m))
                     modes[key.name].append(m.mode)
     as_array = lambda rows, width: np.array(sorted(rows), dtype=float).reshape(-1, width)  # noqa: E731
-    return Tracks(as_array(truth, 6), as_array(gps, 3), {k: as_array(v, 6) for k, v in nav.items()}, modes)
+    return Tracks(as_array(truth, 7), as_array(gps, 3), {k: as_array(v, 7) for k, v in nav.items()}, modes)
+
+
+def ned_errors(track: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """North, east (and down, when the track has heights) error of each track point against the truth.
+
+    ``track`` rows are (t_ns, lat, lon[, h, ...]); the truth is interpolated
+    linearly in time (held at its ends).
+    """
+    lat0, lon0 = float(truth[0, 1]), float(truth[0, 2])
+    n_t, e_t = local_ne_m(np.interp(track[:, 0], truth[:, 0], truth[:, 1]),
+                          np.interp(track[:, 0], truth[:, 0], truth[:, 2]), lat0, lon0)
+    n, e = local_ne_m(track[:, 1], track[:, 2], lat0, lon0)
+    down = -(track[:, 3] - np.interp(track[:, 0], truth[:, 0], truth[:, 3])) if track.shape[1] > 3 else None
+    return n - n_t, e - e_t, down
 
 
 def horizontal_error_m(track: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """Horizontal distance (m) of each track point (t_ns, lat, lon, ...) from the interpolated truth."""
+    """Horizontal distance (m) of each track point inside the truth's time span from the truth."""
     if len(track) == 0 or len(truth) < 2:
         return np.zeros(0)
-    inside = (track[:, 0] >= truth[0, 0]) & (track[:, 0] <= truth[-1, 0])
-    track = track[inside]
-    lat = np.interp(track[:, 0], truth[:, 0], truth[:, 1])
-    lon = np.interp(track[:, 0], truth[:, 0], truth[:, 2])
-    lat0, lon0 = float(truth[0, 1]), float(truth[0, 2])
-    n_t, e_t = local_ne_m(lat, lon, lat0, lon0)
-    n, e = local_ne_m(track[:, 1], track[:, 2], lat0, lon0)
-    return np.hypot(n - n_t, e - e_t)
+    track = track[(track[:, 0] >= truth[0, 0]) & (track[:, 0] <= truth[-1, 0])]
+    north, east, _ = ned_errors(track, truth)
+    return np.hypot(north, east)
 
 
 def error_stats(track: np.ndarray, truth: np.ndarray) -> dict[str, float | None]:
