@@ -149,6 +149,20 @@ def test_recover_salvages_every_complete_chunk_of_a_cut_file(tmp_path):
         recover(tmp_path / "junk.mcap", tmp_path / "out.mcap")
 
 
+def test_replay_pacing_follows_log_time_scaled_by_speed():
+    from services.recorder.replay import Pacer
+
+    clock = FakeClock()
+    clock.t = 100.0
+    pacer = Pacer(4.0, clock=clock)
+    t0 = 1_700_000_000_000_000_000
+    assert pacer.delay_s(t0) == 0.0
+    assert pacer.delay_s(t0 + 2_000_000_000) == pytest.approx(0.5)  # 2 s of log time at 4x
+    clock.t = 100.7  # a late sleeper: the next record is due relative to the start, not to the last send
+    assert pacer.delay_s(t0 + 3_000_000_000) == pytest.approx(0.05)
+    assert Pacer(None, clock=clock).delay_s(t0 + 10**12) == 0.0
+
+
 @pytest.fixture(scope="module")
 def small_recording(tmp_path_factory) -> bytes:
     """A recording of 600 IMU messages in about 12 chunks, as the recorder writes it."""
@@ -397,20 +411,27 @@ def test_raw_to_pty_through_the_readers_reproduces_the_sensor_messages(procs, ro
     rec = _recorder(procs, router, tmp_path / "rerun.mcap", "--keys", "d2s2/*/sensor/**")
     ports_file = tmp_path / "ports.json"
     replay = procs.module("services.recorder", "replay", str(original), "--raw-to-pty", "--speed", "10",
-                          "--ports-file", str(ports_file), "--connect", router)
+                          "--ports-file", str(ports_file), "--hold-s", "60", "--connect", router)
     wait_for(ports_file.exists, 20, what="ports file")
     ports = json.loads(ports_file.read_text())
     bauds = {"imu": "115200", "compass": "19200", "gps": "4800"}
     readers = [procs.module(f"services.{device}_reader", "--port", port, "--baud", bauds[device], "--connect", router)
                for device, port in ports.items()]
-    assert replay.wait(timeout=60) == 0, replay.output
+    replay.wait_line("holding the terminals open", timeout=60)
     want_counts = Counter(r.topic for r in iter_records(original) if keys.parse(r.topic).kind == "sensor")
+    seen: list = []
 
     def all_arrived():  # read the live recording through recover: it is flushed every 0.5 s
         recover(tmp_path / "rerun.mcap", tmp_path / "peek.mcap")
-        return Counter(r.topic for r in iter_records(tmp_path / "peek.mcap")) == want_counts
+        seen[:] = [Counter(r.topic for r in iter_records(tmp_path / "peek.mcap"))]
+        return seen[0] == want_counts
 
-    wait_for(all_arrived, 20, interval=0.5, what="the readers' last messages in the recording")
+    try:
+        wait_for(all_arrived, 30, interval=0.5, what="the readers' last messages in the recording")
+    except AssertionError:
+        raise AssertionError(f"recorded {dict(seen[0]) if seen else None}, expected {dict(want_counts)}") from None
+    replay.signal(signal.SIGTERM)
+    assert replay.wait(timeout=20) == 0, replay.output
     for reader in readers:
         reader.stop()
     _stop(rec)

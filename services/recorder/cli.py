@@ -71,6 +71,9 @@ def _replay_parser() -> argparse.ArgumentParser:
     parser.add_argument("--wait-readers", type=float, default=30.0, metavar="S",
                         help="with --raw-to-pty: wait up to S seconds for a reader to open every terminal before "
                              "the first byte (default 30)")
+    parser.add_argument("--hold-s", type=float, default=2.0, metavar="S",
+                        help="with --raw-to-pty: keep the terminals open S seconds after the readers have read "
+                             "everything, so they finish their last frames (default 2; SIGTERM ends it early)")
     parser.add_argument("--start-delay", type=float, default=0.0, metavar="S",
                         help="wait S more seconds before the first message (default 0)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (it is off when not a TTY)")
@@ -173,12 +176,13 @@ def replay_main(argv: list[str]) -> int:
         raise ConfigError("--ports-file needs --raw-to-pty")
     if args.raw_to_pty and args.new_unit:
         raise ConfigError("--unit and --raw-to-pty do not go together (the readers publish under their own unit)")
-    if args.start_delay < 0 or args.wait_readers < 0:
-        raise ConfigError("--start-delay and --wait-readers must not be negative")
+    if args.start_delay < 0 or args.wait_readers < 0 or args.hold_s < 0:
+        raise ConfigError("--start-delay, --wait-readers and --hold-s must not be negative")
     config = ReplayConfig(path=path, bus=bus, speed=speed, topics=tuple(args.topics), unit=args.new_unit,
                           raw_to_pty=args.raw_to_pty, ports_file=Path(args.ports_file) if args.ports_file else None,
                           start_delay_s=args.start_delay,
-                          wait_readers_s=args.wait_readers, progress=not args.no_progress)
+                          wait_readers_s=args.wait_readers,
+                          hold_s=args.hold_s, progress=not args.no_progress)
     try:
         return run(config)
     except ValueError as exc:

@@ -52,7 +52,7 @@ class ReplayConfig:
     start_delay_s: float = 0.0
     wait_readers_s: float = 30.0
     progress: bool = True
-    hold_s: float = 1.0
+    hold_s: float = 2.0
 
 
 @dataclass
@@ -90,6 +90,29 @@ def plan(config: ReplayConfig) -> tuple[list[str], list[str]]:
         elif parsed.kind not in ("health", "alive", "nav_last"):
             publish.append(topic)
     return publish, pty
+
+
+class Pacer:
+    """When each record is due: its log-time offset from the first record, divided by ``speed``,
+    on a monotonic clock started at the first record. ``speed`` None: always due (``--speed max``).
+
+    Pacing against the start, not from one record to the next, keeps sleep
+    overshoot from accumulating over a long replay.
+    """
+
+    def __init__(self, speed: float | None, clock=time.monotonic):
+        self.speed = speed
+        self.clock = clock
+        self._t0_log: int | None = None
+        self._t0_clock = 0.0
+
+    def delay_s(self, log_time_ns: int) -> float:
+        """Seconds to wait before sending a record logged at ``log_time_ns`` (<= 0: send now)."""
+        if self.speed is None:
+            return 0.0
+        if self._t0_log is None:
+            self._t0_log, self._t0_clock = log_time_ns, self.clock()
+        return self._t0_clock + (log_time_ns - self._t0_log) / 1e9 / self.speed - self.clock()
 
 
 def rewrite_unit(record: Record, unit: str) -> tuple[str, bytes]:
@@ -215,6 +238,8 @@ def run(config: ReplayConfig) -> int:
         with Service(SERVICE, config.bus) as svc:
             _replay(svc, config, publish, ptys, stats, wanted)
             if ptys and not svc.stopping:
+                print(f"recorder replay: all raw chunks written, holding the terminals open "
+                      f"(until read, then {config.hold_s:g} s)", flush=True)
                 _let_readers_drain(svc, ptys, config.hold_s)
     finally:
         for out in ptys.values():
@@ -239,9 +264,9 @@ def _replay(svc: Service, config: ReplayConfig, publish: list[str], ptys: dict[s
     if config.start_delay_s > 0:
         svc.sleep(config.start_delay_s)
     bar = _progress(_message_count(config.path, set(wanted)), config.progress)
-    t0_log = None
+    t0_log = last_log = None
     start = time.monotonic()
-    last_log = None
+    pacer = Pacer(config.speed)
     try:
         for rec in records(config, wanted):
             if svc.stopping:
@@ -249,11 +274,9 @@ def _replay(svc: Service, config: ReplayConfig, publish: list[str], ptys: dict[s
             if t0_log is None:
                 t0_log = rec.log_time_ns
             last_log = rec.log_time_ns
-            if config.speed is not None:
-                due = start + (rec.log_time_ns - t0_log) / 1e9 / config.speed
-                delay = due - time.monotonic()
-                if delay > 0 and svc.sleep(delay):
-                    break
+            delay = pacer.delay_s(rec.log_time_ns)
+            if delay > 0 and svc.sleep(delay):
+                break
             if rec.topic in publish_set:
                 key, data = rec.topic, rec.data
                 if config.unit is not None:
