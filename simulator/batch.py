@@ -3,8 +3,9 @@
 The messages are what imu_reader, compass_reader and gps_reader publish from
 the simulated bytes: IMU values are the ADC counts converted back with the
 same :class:`Calibration` (bit-identical to the reader's conversion), the
-compass values are the numbers in the ``$C`` sentence, the GPS fix is parsed
-back from the NMEA sentences with pynmeagps. ``t_ns`` is the sampling instant
+compass values are the numbers in the ``$C`` sentence, the GPS fix is decoded
+from the NMEA sentences by gps_reader's own decoder (:class:`NmeaDecoder`:
+the same parser and epoch assembler, so the same rules). ``t_ns`` is the sampling instant
 on the CIM clock (for GPS the receiver's fix time), ``t_rx_ns`` when the
 frame's last byte reached the host.
 
@@ -22,23 +23,21 @@ docs/simulator.md.
 
 from __future__ import annotations
 
-import datetime as _dt
 import json
 import math
 from importlib import metadata as _metadata
 from pathlib import Path
 
 import numpy as np
-from pynmeagps import NMEAReader
 
 from bus_schema import keys
 from bus_schema.mcap import BusMcapWriter
 from bus_schema.messages import CompassSample, GpsFix, ImuSample, RawChunk, Truth
-from services.imu_reader.calibration import STANDARD_GRAVITY_MPS2
+from services.common.framing import STANDARD_GRAVITY_MPS2
+from services.gps_reader.nmea import NmeaDecoder
 
 from . import scenario as scenario_mod
 from .devices import Simulation, SiTables, disturbance_n, simulate
-from .emitters import MPS_PER_KNOT
 
 TRUTH_HZ = 10.0
 SRC = {"imu": "imu-reader-sim", "compass": "compass-reader-sim", "gps": "gps-reader-sim", "truth": "device-sim"}
@@ -58,60 +57,21 @@ def _ns(sc, t_s) -> np.ndarray:
     return sc.start_ns + np.rint(np.asarray(t_s, float) * 1e9).astype(np.int64)
 
 
-def gps_fix_fields(sentences: list[bytes]) -> dict:
-    """GpsFix fields from one epoch's NMEA sentences, as a reader parsing them would fill them.
+def gps_fixes(epochs) -> list[dict]:
+    """GpsFix fields (with ``t_utc_ns``) of each epoch's NMEA sentences, decoded as gps_reader decodes them.
 
-    Fields no sentence gave are None. ``t_utc_ns`` needs RMC's date. The rules are
-    gps_reader's (docs/devices.md): position from GGA when its quality is not
-    0, hdop from GGA else GSA, speed and course from RMC else VTG, ``sentences``
-    the talker-and-type names in arrival order.
+    One decoder runs over the whole stream (the date carries over between
+    epochs as in the reader); the simulator knows where each epoch ends, so
+    each is flushed at its end instead of waiting for the next one.
     """
-    parsed, names = {}, []
-    for raw in sentences:
-        msg = NMEAReader.parse(raw)
-        parsed.setdefault(msg.msgID, msg)
-        name = msg.talker + msg.msgID
-        if name not in names:
-            names.append(name)
-
-    def num(msg, name):
-        value = getattr(msg, name, "") if msg is not None else ""
-        return None if value in ("", None) else value
-
-    gga, rmc, gst, vtg = (parsed.get(k) for k in ("GGA", "RMC", "GST", "VTG"))
-    fix = int(num(gga, "quality") or 0) if gga is not None else (1 if rmc is not None and rmc.status == "A" else 0)
-    t_utc_ns = None
-    tm = num(gga, "time") or num(rmc, "time")
-    date = num(rmc, "date")
-    if tm is not None and date is not None:
-        when = _dt.datetime.combine(date, tm, tzinfo=_dt.timezone.utc)
-        epoch = _dt.datetime(1970, 1, 1, tzinfo=_dt.timezone.utc)
-        t_utc_ns = ((when - epoch) // _dt.timedelta(microseconds=1)) * 1000
-    lat = num(gga, "lat") if fix else None
-    lon = num(gga, "lon") if fix else None
-    speed = num(rmc, "spd")
-    if speed is None and vtg is not None and num(vtg, "sogk") is not None:
-        speed_mps = float(num(vtg, "sogk")) / 3.6
-    else:
-        speed_mps = None if speed is None else float(speed) * MPS_PER_KNOT
-    course = num(rmc, "cog")
-    if course is None:
-        course = num(vtg, "cogt")
-    pos_std = None
-    if gst is not None and None not in (num(gst, "stdLat"), num(gst, "stdLong"), num(gst, "stdAlt")):
-        pos_std = [float(gst.stdLat), float(gst.stdLong), float(gst.stdAlt)]
-    num_sats = num(gga, "numSV")
-    return {
-        "t_utc_ns": t_utc_ns, "fix": fix,
-        "lat_deg": None if lat is None else float(lat), "lon_deg": None if lon is None else float(lon),
-        "alt_msl_m": None if not fix or num(gga, "alt") is None else float(gga.alt),
-        "geoid_sep_m": None if not fix or num(gga, "sep") is None else float(gga.sep),
-        "num_sats": None if num_sats is None else int(num_sats),
-        "hdop": (float(gga.HDOP) if num(gga, "HDOP") is not None
-                 else float(parsed["GSA"].HDOP) if num(parsed.get("GSA"), "HDOP") is not None else None),
-        "speed_mps": speed_mps, "course_deg": None if course is None else float(course),
-        "pos_std_m": pos_std, "sentences": names,
-    }
+    decoder = NmeaDecoder()
+    out = []
+    for ep in epochs:
+        fixes = decoder.feed(b"".join(ep.sentences)) + decoder.flush()
+        if len(fixes) != 1:
+            raise RuntimeError(f"simulated GPS epoch at {ep.t_utc_ns} ns decoded into {len(fixes)} fixes")
+        out.append(dict(fixes[0].fields, t_utc_ns=fixes[0].t_utc_ns))
+    return out
 
 
 def _windows_ns(sim: Simulation) -> list[dict]:
@@ -213,8 +173,7 @@ def messages(sim: Simulation, *, raw: bool = False, prefix: str = "d2s2", unit: 
                 device="compass", data=cp.sentences[i]))
             seq["raw_compass"] += 1
     # GPS
-    for ep in sim.gps:
-        fields = gps_fix_fields(ep.sentences)
+    for ep, fields in zip(sim.gps, gps_fixes(sim.gps)):
         rx = _ns(sc, ep.t_rx_s)
         add("gps", ep.t_utc_ns, topic["gps"], GpsFix(v=1, unit=unit, src=SRC["gps"], seq=seq["gps"],
                                                      t_ns=int(ep.t_utc_ns), t_rx_ns=int(rx[-1]), **fields))

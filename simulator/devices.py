@@ -30,14 +30,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.common.framing import BITS_PER_BYTE, STANDARD_GRAVITY_MPS2
 from services.fusion import earth
-from services.imu_reader.calibration import CHANNELS, STANDARD_GRAVITY_MPS2, Calibration
+from services.imu_reader.calibration import CHANNELS, Calibration
 
 from . import emitters
 from .scenario import Scenario
 from .truth import Trajectory
 
-BITS_PER_BYTE = 10  # 8N1
 T_CAL_C = 20.0      # temperature at which the calibration file was made
 
 
@@ -194,10 +194,7 @@ def counts_from_si(cal: Calibration, f_b: np.ndarray, omega_b: np.ndarray, mag_b
     """Vectorised :meth:`Calibration.accel_counts` / ``gyro_counts`` / ``mag_counts`` -> (N, 9) frame order."""
     m_acc = cal._m_accel  # noqa: SLF001 - the same matrices the reader inverts
     m_gyr = cal._m_gyro   # noqa: SLF001
-
-    def quant(v):
-        return np.clip(np.rint(v * (1023 / 3.3)), 0, 1023).astype(np.int64)
-
+    quant = cal.counts_of  # the ADC, as the reader's conversion inverts it
     acc = quant(np.asarray(cal.accel_zero_v) + (f_b / STANDARD_GRAVITY_MPS2) @ m_acc * cal.accel_v_per_g)
     gyr = quant(np.asarray(cal.gyro_zero_v) + np.degrees(omega_b) @ m_gyr * cal.gyro_v_per_dps)
     mag = quant(np.asarray(cal.mag_zero_v) + (mag_b / cal.mag_ut_per_v) @ m_acc)

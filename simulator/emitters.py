@@ -14,10 +14,11 @@
 from __future__ import annotations
 
 import datetime as _dt
-from functools import reduce
 
 import numpy as np
 from pynmeagps import GET, NMEAMessage
+
+from services.common.framing import checksum_hex
 
 MPS_PER_KNOT = 1852.0 / 3600.0
 
@@ -66,12 +67,6 @@ def imu_ascii_frames(count: np.ndarray, counts: np.ndarray) -> list[bytes]:
 
 
 # --------------------------------------------------------------------------- OS5000
-def xor_checksum(body: str | bytes) -> str:
-    """NMEA-style checksum: two upper-case hex digits of the XOR of ``body``'s bytes."""
-    data = body.encode("ascii") if isinstance(body, str) else body
-    return f"{reduce(lambda a, b: a ^ b, data, 0):02X}"
-
-
 def os5000_fields(heading_deg, pitch_deg, roll_deg, temp_c, mag_mg=None, accel_g=None) -> str:
     """The text between ``$`` and ``*`` of a ``$C`` sentence (values as formatted by the compass)."""
     parts = ["C"]
@@ -93,7 +88,7 @@ def os5000_fields(heading_deg, pitch_deg, roll_deg, temp_c, mag_mg=None, accel_g
 def os5000_sentence(heading_deg, pitch_deg, roll_deg, temp_c, mag_mg=None, accel_g=None) -> bytes:
     """A complete OS5000 ``$C`` sentence with checksum and CR LF."""
     body = os5000_fields(heading_deg, pitch_deg, roll_deg, temp_c, mag_mg, accel_g)
-    return f"${body}*{xor_checksum(body)}\r\n".encode("ascii")
+    return f"${body}*{checksum_hex(body)}\r\n".encode("ascii")
 
 
 # --------------------------------------------------------------------------- NMEA

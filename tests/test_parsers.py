@@ -8,9 +8,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from services.common.framing import xor_checksum
 from services.compass_reader.parser import CompassParser, encode as encode_compass, to_fields
 from services.gps_reader.gpsd import GpsdDecoder, parse_time
-from services.gps_reader.nmea import NmeaDecoder, NmeaParser, nmea_checksum
+from services.gps_reader.nmea import NmeaDecoder, NmeaParser
 from services.imu_reader.parser import AsciiParser, BinaryParser, encode_ascii, encode_binary
 
 PROPS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -96,14 +97,24 @@ def test_binary_parser_frame_time_accounts_for_later_bytes():
     assert [f.t_rx_ns for f in frames] == [10_000_000 - 22 * 1000, 10_000_000]
 
 
+# Garbage built from the bytes the framings care about (frame and sentence starts and ends, the
+# checksum star, digits, blanks, CR LF) mixed with arbitrary bytes, so that A, Z, $ and * do stand
+# between valid frames. At most 20 bytes: a valid 9-channel ASCII frame needs 21 (A, ten decimals
+# and their separators, Z), so a garbage run can never hold a valid frame of its own. It can open a
+# frame ("A 12 3"): the real frame after it starts with its own A, which cuts the open one, so the
+# real frame stays unambiguous; likewise an open "$..." is cut by the next sentence's "$".
+framing_garbage = st.lists(st.one_of(st.sampled_from([b"A", b"Z", b"$", b"*", b" ", b"7", b"\r\n"]),
+                                     st.binary(max_size=4)), max_size=10).map(lambda parts: b"".join(parts)[:20])
+
+
 @PROPS
 @given(st.integers(0, 65535), st.lists(frame_values, min_size=1, max_size=10),
-       st.lists(st.binary(max_size=20), min_size=11, max_size=11), st.lists(st.integers(0, 10_000), max_size=5),
+       st.lists(framing_garbage, min_size=11, max_size=11), st.lists(st.integers(0, 10_000), max_size=5),
        st.sampled_from([" ", "\t", "  "]), st.booleans())
 def test_ascii_frames_in_garbage_are_all_recovered(start, values, garbage, cuts, sep, z_space):
     stream = bytearray()
     for k, vals in enumerate(values):
-        stream += garbage[k].replace(b"A", b"a").replace(b"Z", b"z")  # garbage that ends without an open frame
+        stream += garbage[k]
         stream += encode_ascii(start + k, vals, sep=sep, z_space=z_space)
     stream += garbage[-1]
     got = [(f.count, list(f.values)) for f in feed_in_pieces(AsciiParser(9), bytes(stream), cuts)]
@@ -136,9 +147,9 @@ def test_thesis_example_parses():
 
 def test_compass_absent_fields_are_none_and_reasons_counted():
     p = CompassParser()
-    data = (b"$CP1.5R-2.0*" + b"%02X" % nmea_checksum(b"CP1.5R-2.0") + b"\r\n" + THESIS.replace(b"*3A", b"*3B")
-            + b"$C212.4P2.5\r\n" + b"$C1.0P?*" + b"%02X" % nmea_checksum(b"C1.0P?") + b"\r\n"
-            + b"$C400.0*" + b"%02X" % nmea_checksum(b"C400.0") + b"\r\n")
+    data = (b"$CP1.5R-2.0*" + b"%02X" % xor_checksum(b"CP1.5R-2.0") + b"\r\n" + THESIS.replace(b"*3A", b"*3B")
+            + b"$C212.4P2.5\r\n" + b"$C1.0P?*" + b"%02X" % xor_checksum(b"C1.0P?") + b"\r\n"
+            + b"$C400.0*" + b"%02X" % xor_checksum(b"C400.0") + b"\r\n")
     (s,) = p.feed(data, 0)
     f = to_fields(s.values)
     assert f["heading_deg"] is None and f["pitch_deg"] == 1.5 and f["roll_deg"] == -2.0
@@ -154,11 +165,11 @@ compass_values = st.fixed_dictionaries({}, optional={
 
 @PROPS
 @given(st.lists(compass_values.filter(bool), min_size=1, max_size=8),
-       st.lists(st.binary(max_size=20), min_size=9, max_size=9), st.lists(st.integers(0, 10_000), max_size=5))
+       st.lists(framing_garbage, min_size=9, max_size=9), st.lists(st.integers(0, 10_000), max_size=5))
 def test_compass_sentences_in_garbage_are_all_recovered(sentences, garbage, cuts):
     stream = bytearray()
     for k, values in enumerate(sentences):
-        stream += garbage[k].replace(b"$", b"#") + b"\r\n"
+        stream += garbage[k]
         stream += encode_compass(values)
     stream += garbage[-1]
     got = feed_in_pieces(CompassParser(), bytes(stream), cuts)
@@ -191,7 +202,7 @@ def test_compass_flipped_bit_is_never_accepted_silently(pos, bit):
 
 # ------------------------------------------------------------------ NMEA
 def sentence(body: str) -> bytes:
-    return b"$" + body.encode() + b"*%02X\r\n" % nmea_checksum(body.encode())
+    return b"$" + body.encode() + b"*%02X\r\n" % xor_checksum(body.encode())
 
 
 EPOCH = [

@@ -384,6 +384,55 @@ def test_bad_configuration_exits_2_with_one_line(procs, args):
     assert len(lines) == 1 and "error" in lines[0]
 
 
+BAD_NETWORK_URLS = ["socket://nohost", "socket://h:99999", "socket://h:0", "rfc2217://nohost", "rfc2217://h:99999",
+                    "rfc2217://h:80?bogus=1"]
+
+
+@pytest.mark.parametrize("module, url", [("services.imu_reader", url) for url in BAD_NETWORK_URLS]
+                         + [(m, url) for m in ("services.compass_reader", "services.gps_reader")
+                            for url in ("socket://nohost", "rfc2217://h:99999")])
+def test_bad_network_port_exits_2_with_one_line(procs, module, url):
+    proc = procs.module(module, "--port", url)
+    assert proc.wait(20) == 2
+    lines = [l for l in proc.stderr_lines if l.strip()]
+    assert len(lines) == 1 and "error" in lines[0] and url in lines[0], lines
+
+
+@pytest.mark.parametrize("content, key", [
+    ({"accel_range_g": "abc"}, "accel_range_g"), ({"accel_range_g": None}, "accel_range_g"),
+    ({"accel_zero_v": 5}, "accel_zero_v"), ({"accel_zero_v": ["a", "b", "c"]}, "accel_zero_v"),
+    ({"axes": ["+x", "+y"]}, "axes"), ({"axes": ["+x", "+y", "-z"]}, "axes"),
+    ({"gyro_v_per_dps": 0}, "gyro_v_per_dps"), ({"mag_ut_per_v": "x"}, "mag_ut_per_v"),
+    ([1, 2, 3], "object"),
+])
+def test_bad_calibration_file_exits_2_with_one_line(procs, tmp_path, content, key):
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(content))
+    proc = procs.module("services.imu_reader", "--port", "/dev/null", "--calibration", str(path))
+    assert proc.wait(20) == 2
+    lines = [l for l in proc.stderr_lines if l.strip()]
+    assert len(lines) == 1 and "error" in lines[0] and key in lines[0], lines
+
+
+def test_gps_reader_one_unpublishable_fix_loses_only_itself(procs, router, bus, pty):
+    """A fix the bus cannot carry (a satellite count beyond 64 bits) costs that fix, not its chunk."""
+    reader = _reader(procs, "services.gps_reader", "--port", pty.path, "--baud", "9600", router=router)
+    bus.wait_health("gps-reader", lambda h: h.status == "ok")
+    sats = ["08", "99999999999999999999999", "09", "99999999999999999999999", "10", "11"]
+    data = b""
+    for k, n in enumerate(sats):
+        gga = f"GPGGA,12000{k}.00,4807.038,N,01131.000,E,1,{n},0.9,545.4,M,46.9,M,,".encode()
+        rmc = f"GPRMC,12000{k}.00,A,4807.038,N,01131.000,E,0.0,0.0,230394,,,A".encode()
+        data += b"".join(b"$" + body + b"*%02X\r\n" % _xor(body) for body in (gga, rmc))
+    pty.write(data)  # one write: the fixes arrive in one or few chunks
+    wait_for(lambda: len(bus.of(GpsFix)) >= 4, 10, what="4 fixes")
+    health = bus.wait_health("gps-reader", lambda h: h.counters.get("fixes", 0) >= 4)
+    assert [f.num_sats for f in bus.of(GpsFix)] == [8, 9, 10, 11]
+    assert health.counters["frames_bad_invalid"] == 2 and health.counters.get("parser_errors", 0) == 0
+    reader.stop()
+    assert sum("Traceback" in line for line in reader.stderr_lines) == 1  # the first failure only
+
+
 class TcpDevice:
     """A device behind a TCP serial server (``socket://``), which the test can stop and restart on its port."""
 

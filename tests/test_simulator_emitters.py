@@ -8,6 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pynmeagps import NMEAReader
 
+from services.common.framing import checksum_hex, xor_checksum
 from simulator import emitters
 
 
@@ -75,5 +76,6 @@ def test_nmea_no_fix_and_other_talker():
 
 
 def test_xor_checksum():
-    assert emitters.xor_checksum("GPGGA,") == "{:02X}".format(
+    assert checksum_hex("GPGGA,") == "{:02X}".format(
         ord("G") ^ ord("P") ^ ord("G") ^ ord("G") ^ ord("A") ^ ord(","))
+    assert xor_checksum(b"GPGGA,") == ord("G") ^ ord("P") ^ ord("G") ^ ord("G") ^ ord("A") ^ ord(",")

@@ -10,7 +10,7 @@ import pytest
 import serial
 from pynmeagps import NMEAReader
 
-from simulator.emitters import xor_checksum
+from services.common.framing import checksum_hex
 from support import PYTHON, wait_for
 
 SIM = [PYTHON, "-m", "simulator"]
@@ -72,7 +72,7 @@ def test_ptys_stream_valid_frames_at_the_scenario_rates(procs, tmp_path):
     assert len(compass) == pytest.approx(10 * span, rel=0.2)
     for s in compass:
         body, cc = s[1:].split(b"*")
-        assert xor_checksum(body) == cc.decode()
+        assert checksum_hex(body) == cc.decode()
     nmea = [s + b"\r\n" for s in bytes(got["gps"]).split(b"\r\n") if s.startswith(b"$GP")]
     ids = [NMEAReader.parse(s, validate=1).msgID for s in nmea]
     assert ids.count("GGA") == pytest.approx(span, abs=2) and "RMC" in ids and "GST" in ids

@@ -28,8 +28,9 @@ import argparse
 import logging
 import os
 import time
+import urllib.parse
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Iterable, Mapping, TypeVar
 
 import serial
 
@@ -37,12 +38,13 @@ from bus_schema import keys
 from bus_schema.messages import RawChunk
 
 from .bus import ConfigError
+from .framing import BITS_PER_BYTE
 from .service import Service
 
 log = logging.getLogger("d2s2.reader")
 
 RECONNECT_PROOF_S = 1.0
-BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit
+NETWORK_SCHEMES = ("socket", "rfc2217")  # URL schemes that name a TCP host and port
 STANDARD_BAUDS = (300, 600, 1200, 2400, 4800, 9600, 14400, 19200, 28800, 38400, 57600, 115200, 230400,
                   460800, 500000, 921600, 1000000)
 
@@ -94,20 +96,41 @@ def check_port(url: str, baud: int) -> None:
     Raises
     ------
     ConfigError
-        For an empty or malformed URL, an unknown URL scheme, or a bad baud rate.
+        For an empty or malformed URL, an unknown URL scheme, a ``socket://`` or
+        ``rfc2217://`` URL without a host or with a port outside 1..65535, or a
+        bad baud rate.
     """
     if not url or not url.strip():
         raise ConfigError("--port must not be empty")
     if baud <= 0 or baud > 4_000_000:
         raise ConfigError(f"--baud {baud}: must be a positive line rate up to 4000000")
-    if "://" in url:
-        try:
-            # do_not_open: only the URL is parsed and the scheme's handler found.
-            port = serial.serial_for_url(url, baudrate=baud, do_not_open=True)
-            if url.startswith("socket://"):
-                port.from_url(url)
-        except (ValueError, serial.SerialException) as exc:
-            raise ConfigError(f"--port {url}: {exc}") from None
+    if "://" not in url:
+        return
+    scheme = url.split("://", 1)[0].lower()
+    if scheme in NETWORK_SCHEMES:
+        _check_host_port(url, scheme)
+    try:
+        # do_not_open: only the URL is parsed and the scheme's handler found. pyserial's URL
+        # parsers raise TypeError / KeyError / ... on URLs they do not expect: any of them is
+        # a configuration error here, never a traceback.
+        port = serial.serial_for_url(url, baudrate=baud, do_not_open=True)
+        if scheme in NETWORK_SCHEMES:
+            port.from_url(url)
+    except Exception as exc:  # noqa: BLE001 - see above
+        raise ConfigError(f"--port {url}: {exc}") from None
+
+
+def _check_host_port(url: str, scheme: str) -> None:
+    form = f"expected {scheme}://HOST:PORT with PORT in 1..65535"
+    parts = urllib.parse.urlsplit(url)
+    try:
+        port = parts.port
+    except ValueError as exc:  # not a number, or above 65535
+        raise ConfigError(f"--port {url}: {exc}; {form}") from None
+    if not parts.hostname:
+        raise ConfigError(f"--port {url}: no host; {form}")
+    if port is None or not 1 <= port <= 65535:
+        raise ConfigError(f"--port {url}: {'no port' if port is None else f'port {port}'}; {form}")
 
 
 def device_tokens(device: dict[str, object]) -> str:
@@ -175,11 +198,14 @@ def read_loop(svc: ReaderService, port: PortConfig, on_data: Callable[[bytes, in
     backoff = port.backoff_min_s
     was_open = False
     while not svc.stopping:
+        ser = None
         try:
             ser = serial.serial_for_url(port.url, baudrate=port.baud, timeout=port.read_timeout_s)
             if on_open is not None:
                 on_open(ser)
         except (OSError, serial.SerialException, ValueError) as exc:
+            if ser is not None:  # opened, but on_open failed (gpsd ?WATCH): do not leak the socket
+                _close(ser)
             svc.counters.inc("open_failures")
             svc.port_detail = f"cannot open {port.url}: {exc}"[:200]
             log.info("%s; retrying in %.1f s", svc.port_detail, backoff)
@@ -198,12 +224,16 @@ def read_loop(svc: ReaderService, port: PortConfig, on_data: Callable[[bytes, in
             log.warning("%s", svc.port_detail)
         finally:
             svc.port_open = False
-            try:
-                ser.close()
-            except (OSError, serial.SerialException):
-                pass
+            _close(ser)
         if not svc.stopping and svc.sleep(backoff):
             break
+
+
+def _close(ser) -> None:
+    try:
+        ser.close()
+    except (OSError, serial.SerialException):
+        pass
 
 
 def _describe(url: str) -> str:
@@ -244,3 +274,51 @@ def _guard(svc: ReaderService, fn, *args) -> None:
     except Exception:  # never raise out of the read loop: count, log, go on
         svc.counters.inc("parser_errors")
         log.exception("parser failed; bytes skipped")
+
+
+T = TypeVar("T")
+
+
+class FrameBook:
+    """Health bookkeeping of a reader's frames: ``frames_bad`` and ``frames_bad_<reason>``.
+
+    A parser keeps cumulative counts of bad frames by reason; :meth:`count_bad`
+    adds what is new since the last call to ``frames_bad`` and
+    ``frames_bad_<reason>``. :meth:`each` handles the frames of a chunk one by
+    one, so that one frame whose handling raises (a value the bus schema
+    refuses, a publisher error) loses only itself: it is counted as
+    ``frames_bad`` and ``frames_bad_invalid``, the first such failure is logged
+    with its traceback, later ones only counted (a steady fault must not flood
+    the log).
+    """
+
+    INVALID = "invalid"
+
+    def __init__(self, svc: Service):
+        self.counters = svc.counters
+        self.reported: dict[str, int] = {}
+        self.failures = 0
+
+    def count_bad(self, bad: Mapping[str, int]) -> None:
+        """Add the parser's new bad frames (``bad``: cumulative counts by reason)."""
+        for reason, n in bad.items():
+            new = n - self.reported.get(reason, 0)
+            if new:
+                self._bad(reason, new)
+                self.reported[reason] = n
+
+    def each(self, frames: Iterable[T], handle: Callable[[T], None]) -> None:
+        """Call ``handle(frame)`` for every frame; a frame that raises is counted and skipped."""
+        for frame in frames:
+            try:
+                handle(frame)
+            except Exception:  # noqa: BLE001 - one bad frame must not cost the rest of the chunk
+                self.failures += 1
+                self._bad(self.INVALID, 1)
+                if self.failures == 1:
+                    log.exception("a frame could not be published; counted as frames_bad_%s "
+                                  "(further failures are only counted)", self.INVALID)
+
+    def _bad(self, reason: str, n: int) -> None:
+        self.counters.inc("frames_bad", n)
+        self.counters.inc(f"frames_bad_{reason}", n)

@@ -4,7 +4,8 @@ Inputs: ``$C...*cc`` sentences. Outputs: ``{prefix}/{unit}/sensor/compass``
 (CompassSample; ``t_ns`` is ``t_rx_ns`` minus the sentence's transmission
 time at ``--baud``, 10 bits per byte), ``{prefix}/{unit}/raw/compass``
 (RawChunk), ``health/compass-reader`` (frames_ok, frames_bad and
-frames_bad_<reason>, bytes, reconnects; rates_hz: frames_ok) and the
+frames_bad_<reason>, ``invalid`` for a sentence that could not be
+published, bytes, reconnects; rates_hz: frames_ok) and the
 liveliness token ``alive/compass-reader``. Units and axes: see
 services/compass_reader/parser.py and docs/devices.md.
 """
@@ -18,7 +19,8 @@ from bus_schema import keys
 from bus_schema.messages import CompassSample
 from services.common import add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
-from services.common.reader import ArgumentParser, PortConfig, ReaderService, byte_time_ns, check_port, read_loop
+from services.common.reader import (ArgumentParser, FrameBook, PortConfig, ReaderService, byte_time_ns, check_port,
+                                    read_loop)
 
 from .parser import CompassParser, to_fields
 
@@ -62,19 +64,16 @@ def run(config: CompassConfig) -> int:
                   mag_units=config.mag_units, true_north=str(config.true_north).lower())
     with ReaderService(NAME, config.bus, rates=("frames_ok",), device=device) as svc:
         pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "compass"), CompassSample)
-        reported: dict[str, int] = {}
+        book = FrameBook(svc)
+
+        def publish(sentence) -> None:
+            pub.put(t_ns=sentence.t_rx_ns - sentence.size * byte_ns, t_rx_ns=sentence.t_rx_ns,
+                    **to_fields(sentence.values, mag_units=config.mag_units, true_north=config.true_north))
+            svc.counters.inc("frames_ok")
 
         def on_data(data: bytes, t_rx_ns: int) -> None:
-            for sentence in parser.feed(data, t_rx_ns):
-                pub.put(t_ns=sentence.t_rx_ns - sentence.size * byte_ns, t_rx_ns=sentence.t_rx_ns,
-                        **to_fields(sentence.values, mag_units=config.mag_units, true_north=config.true_north))
-                svc.counters.inc("frames_ok")
-            for reason, n in parser.bad.items():
-                new = n - reported.get(reason, 0)
-                if new:
-                    svc.counters.inc("frames_bad", new)
-                    svc.counters.inc(f"frames_bad_{reason}", new)
-                    reported[reason] = n
+            book.each(parser.feed(data, t_rx_ns), publish)
+            book.count_bad(parser.bad)
 
         read_loop(svc, config.port, on_data)
     return 0

@@ -40,7 +40,8 @@ import re
 from collections import Counter
 from dataclasses import dataclass
 
-STANDARD_GRAVITY_MPS2 = 9.80665
+from services.common.framing import STANDARD_GRAVITY_MPS2, LineSplitter, checksum_hex, xor_checksum
+
 UT_PER_MILLIGAUSS = 0.1
 MAX_SENTENCE = 200
 
@@ -57,13 +58,6 @@ class CompassSentence:
     values: dict[str, float]
     t_rx_ns: int
     size: int  # bytes on the wire, $ to LF
-
-
-def checksum(body: bytes) -> int:
-    value = 0
-    for byte in body:
-        value ^= byte
-    return value
 
 
 def parse_body(body: bytes) -> dict[str, float] | str:
@@ -106,53 +100,19 @@ class CompassParser:
 
     def __init__(self, byte_ns: int = 0):
         self.byte_ns = byte_ns
-        self.buf = bytearray()
         self.bad: Counter[str] = Counter()
         self.ok = 0
-        self._in_garbage = False
-
-    def _garbage(self) -> None:
-        if not self._in_garbage:
-            self.bad["framing"] += 1
-            self._in_garbage = True
+        self.lines = LineSplitter(self.bad, MAX_SENTENCE, byte_ns)
 
     def feed(self, data: bytes, t_rx_ns: int = 0, final: bool = False) -> list[CompassSentence]:
-        self.buf += data
-        b = self.buf
         out: list[CompassSentence] = []
-        p = 0
-        while True:
-            start = b.find(b"$", p)
-            if start < 0:
-                if b[p:].strip(b"\r\n \t\x00"):
-                    self._garbage()
-                p = len(b)
-                break
-            if b[p:start].strip(b"\r\n \t\x00"):
-                self._garbage()
-            p = start
-            end = b.find(b"\n", p)
-            nxt = b.find(b"$", p + 1, end if end >= 0 else len(b))
-            if nxt >= 0:  # cut by the next sentence
-                self._garbage()
-                p = nxt
-                continue
-            if end < 0:
-                if len(b) - p > MAX_SENTENCE or final:
-                    self._garbage()
-                    p = len(b) if final else p + 1
-                    continue
-                break
-            line = bytes(b[p:end]).rstrip(b"\r")
-            self._in_garbage = False
+        for line, t_line_ns, size in self.lines.feed(data, t_rx_ns, final):
             reason = self._check(line)
             if isinstance(reason, str):
                 self.bad[reason] += 1
             else:
                 self.ok += 1
-                out.append(CompassSentence(reason, t_rx_ns - (len(b) - end - 1) * self.byte_ns, end + 1 - p))
-            p = end + 1
-        del b[:p]
+                out.append(CompassSentence(reason, t_line_ns, size))
         return out
 
     @staticmethod
@@ -165,7 +125,7 @@ class CompassParser:
             given = int(cc, 16) if len(cc) == 2 else None
         except ValueError:
             given = None
-        if given is None or given != checksum(body):
+        if given is None or given != xor_checksum(body):
             return "checksum"
         return parse_body(body)
 
@@ -190,4 +150,4 @@ def encode(values: dict[str, float]) -> bytes:
              ("my", "My", 2), ("mz", "Mz", 2), ("ax", "Ax", 3), ("ay", "Ay", 3), ("az", "Az", 3))
     body = "".join(f"{tag}{values[name]:.{digits}f}" for name, tag, digits in order if name in values)
     raw = ("C" + body).encode()
-    return b"$" + raw + b"*" + f"{checksum(raw):02X}".encode() + b"\r\n"
+    return b"$" + raw + b"*" + checksum_hex(raw).encode() + b"\r\n"

@@ -5,7 +5,8 @@ Inputs: NMEA sentences (``--port``), or gpsd's JSON TPV/SKY/GST reports
 one per receiver epoch; ``t_ns`` is the receiver's UTC fix time mapped to
 the host clock), ``{prefix}/{unit}/raw/gps`` (RawChunk, serial mode only:
 gpsd's JSON is not the device's byte stream), ``health/gps-reader``
-(frames_ok, frames_bad and frames_bad_<reason>, sentences_ignored, fixes,
+(frames_ok, frames_bad and frames_bad_<reason>, ``invalid`` for a fix that
+could not be published, sentences_ignored, fixes,
 bytes, reconnects; rates_hz: frames_ok, fixes) and the liveliness token
 ``alive/gps-reader``.
 """
@@ -19,7 +20,8 @@ from bus_schema import keys
 from bus_schema.messages import GpsFix
 from services.common import ConfigError, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
-from services.common.reader import ArgumentParser, PortConfig, ReaderService, byte_time_ns, check_port, read_loop
+from services.common.reader import (ArgumentParser, FrameBook, PortConfig, ReaderService, byte_time_ns, check_port,
+                                    read_loop)
 
 from .gpsd import WATCH, GpsdDecoder
 from .nmea import NmeaDecoder
@@ -71,23 +73,20 @@ def run(config: GpsConfig) -> int:
         device = dict(model="nmea-0183", port=config.port.url, baud=config.port.baud)
     with ReaderService(NAME, config.bus, rates=("frames_ok", "fixes"), device=device) as svc:
         pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "gps"), GpsFix)
-        reported: dict[str, int] = {}
+        book = FrameBook(svc)
+
+        def publish_nmea_fix(fix) -> None:
+            t_ns = clock.update(fix.t_utc_ns, fix.t_rx_first_ns, fix.tx_first_ns)
+            pub.put(t_ns=t_ns, t_rx_ns=fix.t_rx_last_ns, t_utc_ns=fix.t_utc_ns, **fix.fields)
+            svc.counters.inc("fixes")
 
         def publish_nmea(fixes) -> None:
-            for fix in fixes:
-                t_ns = clock.update(fix.t_utc_ns, fix.t_rx_first_ns, fix.tx_first_ns)
-                pub.put(t_ns=t_ns, t_rx_ns=fix.t_rx_last_ns, t_utc_ns=fix.t_utc_ns, **fix.fields)
-                svc.counters.inc("fixes")
+            book.each(fixes, publish_nmea_fix)
 
         def count(decoder, extra: dict[str, int] | None = None) -> None:
             svc.counters.set("frames_ok", decoder.ok)
             svc.counters.set("sentences_ignored", sum(decoder.ignored.values()))
-            for reason, n in {**decoder.bad, **(extra or {})}.items():
-                new = n - reported.get(reason, 0)
-                if new:
-                    svc.counters.inc("frames_bad", new)
-                    svc.counters.inc(f"frames_bad_{reason}", new)
-                    reported[reason] = n
+            book.count_bad({**decoder.bad, **(extra or {})})
 
         def on_nmea(data: bytes, t_rx_ns: int) -> None:
             publish_nmea(nmea.feed(data, t_rx_ns))
@@ -99,11 +98,13 @@ def run(config: GpsConfig) -> int:
             if open_epoch and now_ns - open_epoch[-1].t_rx_ns > QUIET_FLUSH_NS:
                 publish_nmea(nmea.flush())
 
+        def publish_gpsd_fix(fix) -> None:
+            t_ns = clock.update(fix.t_utc_ns, fix.t_rx_ns)
+            pub.put(t_ns=t_ns, t_rx_ns=fix.t_rx_ns, t_utc_ns=fix.t_utc_ns, **fix.fields)
+            svc.counters.inc("fixes")
+
         def on_gpsd(data: bytes, t_rx_ns: int) -> None:
-            for fix in gpsd.feed(data, t_rx_ns):
-                t_ns = clock.update(fix.t_utc_ns, fix.t_rx_ns)
-                pub.put(t_ns=t_ns, t_rx_ns=fix.t_rx_ns, t_utc_ns=fix.t_utc_ns, **fix.fields)
-                svc.counters.inc("fixes")
+            book.each(gpsd.feed(data, t_rx_ns), publish_gpsd_fix)
             count(gpsd)
 
         def on_open_gpsd(port) -> None:

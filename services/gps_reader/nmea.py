@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 
 from pynmeagps import NMEAReader, VALCKSUM
 
+from services.common.framing import LineSplitter, xor_checksum
+
 KNOT_MPS = 1852.0 / 3600.0
 MAX_SENTENCE = 120  # NMEA says 82 characters; receivers exceed it, nothing sane exceeds this
 USED = frozenset({"GGA", "RMC", "GLL", "VTG", "GSA", "GST", "ZDA"})
@@ -63,13 +65,6 @@ class Sentence:
         return self.talker + self.kind
 
 
-def nmea_checksum(body: bytes) -> int:
-    value = 0
-    for byte in body:
-        value ^= byte
-    return value
-
-
 def _value(msg, name: str):
     """A field of a pynmeagps message, None when empty or absent or not finite."""
     value = getattr(msg, name, "")
@@ -91,56 +86,17 @@ class NmeaParser:
 
     def __init__(self, byte_ns: int = 0):
         self.byte_ns = byte_ns
-        self.buf = bytearray()
         self.bad: Counter[str] = Counter()
         self.ignored: Counter[str] = Counter()
         self.ok = 0
-        self._in_garbage = False
         self._index = 0
-
-    def _garbage(self) -> None:
-        if not self._in_garbage:
-            self.bad["framing"] += 1
-            self._in_garbage = True
+        # a log may end without CR LF: its last sentence still counts
+        self.lines = LineSplitter(self.bad, MAX_SENTENCE, byte_ns, partial_is_line=True)
 
     def feed(self, data: bytes, t_rx_ns: int = 0, final: bool = False) -> list[Sentence]:
-        self.buf += data
-        b = self.buf
         out: list[Sentence] = []
-        p = 0
-        while True:
-            start = b.find(b"$", p)
-            if start < 0:
-                if b[p:].strip(b"\r\n \t\x00"):
-                    self._garbage()
-                p = len(b)
-                break
-            if b[p:start].strip(b"\r\n \t\x00"):
-                self._garbage()
-            p = start
-            end = b.find(b"\n", p)
-            nxt = b.find(b"$", p + 1, end if end >= 0 else len(b))
-            if nxt >= 0:
-                self._garbage()
-                p = nxt
-                continue
-            if end < 0:
-                if len(b) - p > MAX_SENTENCE:
-                    self._garbage()
-                    p += 1
-                    continue
-                if final and b[p:].strip():
-                    line = bytes(b[p:]).rstrip(b"\r\n")
-                    self._line(line, t_rx_ns, len(line), out)
-                    p = len(b)
-                break
-            line = bytes(b[p:end]).rstrip(b"\r")
-            if len(line) > MAX_SENTENCE:
-                self._garbage()
-            else:
-                self._line(line, t_rx_ns - (len(b) - end - 1) * self.byte_ns, end + 1 - p, out)
-            p = end + 1
-        del b[:p]
+        for line, t_line_ns, size in self.lines.feed(data, t_rx_ns, final):
+            self._line(line, t_line_ns, size, out)
         return out
 
     @staticmethod
@@ -152,14 +108,13 @@ class NmeaParser:
         return False
 
     def _line(self, line: bytes, t_rx_ns: int, size: int, out: list[Sentence]) -> None:
-        self._in_garbage = False
         star = line.rfind(b"*")
         if star < 0:
             self.bad["no_checksum"] += 1
             return
         body, cc = line[1:star], line[star + 1:].strip()
         try:
-            good = len(cc) == 2 and int(cc, 16) == nmea_checksum(body)
+            good = len(cc) == 2 and int(cc, 16) == xor_checksum(body)
         except ValueError:
             good = False
         if not good:

@@ -9,8 +9,15 @@ The board samples a 10-bit ADC at 3.3 V. A channel's voltage is
 - magnetometer: ``B_ut = (V - zero_V) * mag_ut_per_v``.
 
 Sensor axes are mapped to body axes (x forward, y right, z down) by
-``axes``: entry ``i`` is ``"+x"`` / ``"-z"`` etc., the sensor axis (with sign)
-that becomes body axis ``i``.
+``axes`` (accelerometer and magnetometer) and ``gyro_axes``: entry ``i`` is
+``"+x"`` / ``"-z"`` etc., the sensor axis (with sign) that becomes body axis
+``i``. The MMA7260Q and IDG300 triads are right-handed; mounted with sensor x
+forward, y left, z up (FLU) the mapping to body FRD is ``("+x", "-y", "-z")``,
+the default. A mapping must be a rotation (determinant +1): one with
+determinant -1 is a reflection, which would turn a right-handed sensor triad
+into a left-handed body frame and flip the sign of every rotation; it is
+almost always a wiring or configuration mistake, so it is refused unless
+``allow_reflection`` is set (a board whose triad really is left-handed).
 
 The accelerometer measures specific force; a board at rest and level reads
 +1 g on its upward sensor axis, so with the default mapping (sensor z up ->
@@ -23,14 +30,17 @@ which inverts exactly these conversions.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
 
+from services.common.framing import STANDARD_GRAVITY_MPS2
+
 VREF_V = 3.3
 ADC_MAX = 1023
-STANDARD_GRAVITY_MPS2 = 9.80665
+COUNTS_PER_V = ADC_MAX / VREF_V
 ACCEL_SENS_V_PER_G = {1.5: 0.800, 2.0: 0.600, 4.0: 0.300, 6.0: 0.200}
 GYRO_SENS_V_PER_DPS = 0.002
 CHANNELS = ("mag_x", "mag_y", "mag_z", "accel_x", "accel_y", "accel_z", "gyro_x", "gyro_y", "gyro_z")
@@ -40,16 +50,29 @@ class CalibrationError(ValueError):
     pass
 
 
-def _axis_matrix(axes: tuple[str, str, str]) -> np.ndarray:
-    """Matrix M with ``v_body = M @ v_sensor`` for an axis mapping like ("+x", "+y", "-z")."""
+def _axis_matrix(name: str, axes, allow_reflection: bool) -> np.ndarray:
+    """Matrix M with ``v_body = M @ v_sensor`` for an axis mapping like ("+x", "-y", "-z")."""
+    form = "three entries of +x/-x/+y/-y/+z/-z, each sensor axis once"
+    if isinstance(axes, (str, bytes)) or not hasattr(axes, "__len__") or len(axes) != 3:
+        raise CalibrationError(f"{name} must be {form}, got {axes!r}")
     m = np.zeros((3, 3))
     used = set()
     for i, spec in enumerate(axes):
-        if len(spec) != 2 or spec[0] not in "+-" or spec[1] not in "xyz" or spec[1] in used:
-            raise CalibrationError(f"bad axis mapping {list(axes)!r}: each entry is +x/-x/+y/-y/+z/-z, once each")
+        if (not isinstance(spec, str) or len(spec) != 2 or spec[0] not in "+-" or spec[1] not in "xyz"
+                or spec[1] in used):
+            raise CalibrationError(f"{name} must be {form}, got {list(axes)!r}")
         used.add(spec[1])
         m[i, "xyz".index(spec[1])] = 1.0 if spec[0] == "+" else -1.0
+    if np.linalg.det(m) < 0 and not allow_reflection:
+        raise CalibrationError(
+            f"{name} {list(axes)!r} is a reflection (determinant -1): it makes the body frame left-handed and "
+            f"flips the sign of rotations; a right-handed sensor mounted x forward, y left, z up maps as "
+            f'["+x", "-y", "-z"]; set "allow_reflection": true only if the triad really is left-handed')
     return m
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
 @dataclass(frozen=True)
@@ -65,19 +88,33 @@ class Calibration:
     accel_range_g: float = 1.5
     gyro_v_per_dps: float = GYRO_SENS_V_PER_DPS
     mag_ut_per_v: float = 100.0
-    axes: tuple[str, str, str] = ("+x", "+y", "-z")
-    gyro_axes: tuple[str, str, str] = ("+x", "+y", "-z")
+    axes: tuple[str, str, str] = ("+x", "-y", "-z")
+    gyro_axes: tuple[str, str, str] = ("+x", "-y", "-z")
     active: tuple[str, ...] = CHANNELS
+    allow_reflection: bool = False
     _m_accel: np.ndarray = field(init=False, repr=False, compare=False)
     _m_gyro: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        if self.accel_range_g not in ACCEL_SENS_V_PER_G:
-            raise CalibrationError(f"accel_range_g must be one of {sorted(ACCEL_SENS_V_PER_G)}, got {self.accel_range_g}")
+        if not _is_number(self.accel_range_g) or self.accel_range_g not in ACCEL_SENS_V_PER_G:
+            raise CalibrationError(f"accel_range_g must be one of {sorted(ACCEL_SENS_V_PER_G)}, "
+                                   f"got {self.accel_range_g!r}")
+        object.__setattr__(self, "accel_range_g", float(self.accel_range_g))
         for name in ("accel_zero_v", "gyro_zero_v", "mag_zero_v"):
             value = getattr(self, name)
-            if len(value) != 3 or not all(0.0 <= float(v) <= VREF_V for v in value):
+            if (isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 3
+                    or not all(_is_number(v) and 0.0 <= float(v) <= VREF_V for v in value)):
                 raise CalibrationError(f"{name} must be three voltages in 0..{VREF_V} V, got {value!r}")
+            object.__setattr__(self, name, tuple(float(v) for v in value))
+        for name in ("gyro_v_per_dps", "mag_ut_per_v"):
+            value = getattr(self, name)
+            if not _is_number(value) or not math.isfinite(value) or not value > 0:
+                raise CalibrationError(f"{name} must be a finite sensitivity > 0, got {value!r}")
+        if not isinstance(self.allow_reflection, bool):
+            raise CalibrationError(f"allow_reflection must be true or false, got {self.allow_reflection!r}")
+        if isinstance(self.active, (str, bytes)) or not all(isinstance(c, str) for c in self.active):
+            raise CalibrationError(f"active must be a list of channel names from {list(CHANNELS)}, "
+                                   f"got {self.active!r}")
         unknown = [c for c in self.active if c not in CHANNELS]
         if unknown or not self.active:
             raise CalibrationError(f"active channels must be a non-empty subset of {list(CHANNELS)}, got {list(self.active)}")
@@ -85,8 +122,10 @@ class Calibration:
             if any(c.startswith(need) for c in self.active) and not all(f"{need}_{a}" in self.active for a in "xyz"):
                 raise CalibrationError(f"{need} channels must be all active or all inactive")
         object.__setattr__(self, "active", tuple(c for c in CHANNELS if c in self.active))
-        object.__setattr__(self, "_m_accel", _axis_matrix(tuple(self.axes)))
-        object.__setattr__(self, "_m_gyro", _axis_matrix(tuple(self.gyro_axes)))
+        object.__setattr__(self, "_m_accel", _axis_matrix("axes", self.axes, self.allow_reflection))
+        object.__setattr__(self, "_m_gyro", _axis_matrix("gyro_axes", self.gyro_axes, self.allow_reflection))
+        object.__setattr__(self, "axes", tuple(self.axes))
+        object.__setattr__(self, "gyro_axes", tuple(self.gyro_axes))
 
     @property
     def accel_v_per_g(self) -> float:
@@ -99,6 +138,11 @@ class Calibration:
     @staticmethod
     def volts(counts) -> np.ndarray:
         return np.asarray(counts, float) * (VREF_V / ADC_MAX)
+
+    @staticmethod
+    def counts_of(volts) -> np.ndarray:
+        """Voltages -> the 10-bit ADC's counts (rounded, clipped to 0..1023), any shape."""
+        return np.clip(np.rint(np.asarray(volts, float) * COUNTS_PER_V), 0, ADC_MAX).astype(np.int64)
 
     def accel_mps2(self, counts_xyz) -> np.ndarray:
         """Sensor-axis accel counts (3,) -> body specific force, m/s^2."""
@@ -113,21 +157,17 @@ class Calibration:
         return self._m_accel @ ((self.volts(counts_xyz) - np.asarray(self.mag_zero_v)) * self.mag_ut_per_v)
 
     # SI -> counts (the simulator's emitter) ------------------------------
-    @staticmethod
-    def _counts(volts) -> np.ndarray:
-        return np.clip(np.rint(np.asarray(volts, float) * (ADC_MAX / VREF_V)), 0, ADC_MAX).astype(int)
-
     def accel_counts(self, f_b_mps2) -> np.ndarray:
         g_sensor = self._m_accel.T @ (np.asarray(f_b_mps2, float) / STANDARD_GRAVITY_MPS2)
-        return self._counts(np.asarray(self.accel_zero_v) + g_sensor * self.accel_v_per_g)
+        return self.counts_of(np.asarray(self.accel_zero_v) + g_sensor * self.accel_v_per_g)
 
     def gyro_counts(self, omega_b_radps) -> np.ndarray:
         dps_sensor = self._m_gyro.T @ np.degrees(np.asarray(omega_b_radps, float))
-        return self._counts(np.asarray(self.gyro_zero_v) + dps_sensor * self.gyro_v_per_dps)
+        return self.counts_of(np.asarray(self.gyro_zero_v) + dps_sensor * self.gyro_v_per_dps)
 
     def mag_counts(self, mag_b_ut) -> np.ndarray:
         v_sensor = self._m_accel.T @ (np.asarray(mag_b_ut, float) / self.mag_ut_per_v)
-        return self._counts(np.asarray(self.mag_zero_v) + v_sensor)
+        return self.counts_of(np.asarray(self.mag_zero_v) + v_sensor)
 
     # files ----------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -136,14 +176,31 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, data: dict) -> "Calibration":
+        """A calibration from a file's JSON object; missing keys keep the thesis defaults.
+
+        Raises
+        ------
+        CalibrationError
+            One line naming the key and what is wrong with it, for any bad value.
+        """
+        if not isinstance(data, dict):
+            raise CalibrationError(f"calibration must be a JSON object, got {type(data).__name__}")
         known = {f.name for f in fields(cls) if f.init}
-        unknown = sorted(set(data) - known)
+        unknown = sorted(set(map(str, data)) - known)
         if unknown:
             raise CalibrationError(f"unknown calibration keys {unknown} (known: {sorted(known)})")
-        kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
-        if "accel_range_g" in kwargs:
-            kwargs["accel_range_g"] = float(kwargs["accel_range_g"])
-        return replace(cls(), **kwargs)
+        cal = cls()
+        # one key at a time, so that the error names it; allow_reflection first, the axes depend on it
+        for key, value in sorted(data.items(), key=lambda item: item[0] != "allow_reflection"):
+            if isinstance(value, list):
+                value = tuple(value)
+            try:
+                cal = replace(cal, **{key: value})
+            except CalibrationError:
+                raise
+            except (TypeError, ValueError, ArithmeticError) as exc:
+                raise CalibrationError(f"calibration key {key!r}: bad value {value!r} ({exc})") from None
+        return cal
 
     @classmethod
     def load(cls, path: str | Path) -> "Calibration":

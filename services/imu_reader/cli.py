@@ -4,7 +4,8 @@ Inputs: the device's byte stream (binary or ASCII frames). Outputs:
 ``{prefix}/{unit}/sensor/imu`` (ImuSample, SI, body frame x forward, y right,
 z down, ``t_ns`` from the counter clock model), ``{prefix}/{unit}/raw/imu``
 (RawChunk, the bytes as read), ``health/imu-reader`` (frames_ok, frames_bad
-and frames_bad_<reason>, bytes, reconnects, dropped, duplicates,
+and frames_bad_<reason>: the parser's reasons, and ``invalid`` for a frame
+that could not be published, bytes, reconnects, dropped, duplicates,
 clock_resets; rates_hz: frames_ok and sample_rate_hz, the device's measured
 rate) and the liveliness token ``alive/imu-reader``.
 """
@@ -18,7 +19,8 @@ from bus_schema import keys
 from bus_schema.messages import ImuSample
 from services.common import ConfigError, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
-from services.common.reader import ArgumentParser, PortConfig, ReaderService, byte_time_ns, check_port, read_loop
+from services.common.reader import (ArgumentParser, FrameBook, PortConfig, ReaderService, byte_time_ns, check_port,
+                                    read_loop)
 
 from .calibration import CHANNELS, Calibration, CalibrationError
 from .clock import CounterClock
@@ -103,21 +105,18 @@ def run(config: ImuConfig) -> int:
     with ReaderService(NAME, config.bus, rates=("frames_ok",), device=device,
                        extra_rates=lambda: {"sample_rate_hz": clock.rate_hz}) as svc:
         pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "imu"), ImuSample)
-        reported = dict(parser.bad)
+        book = FrameBook(svc)
+
+        def publish(frame: ImuFrame) -> None:
+            stamp = clock.update(frame.count, frame.t_rx_ns, frame.size * byte_ns)
+            if stamp is None:
+                return
+            pub.put(t_ns=stamp.t_ns, t_rx_ns=frame.t_rx_ns, **convert.fields(frame))
+            svc.counters.inc("frames_ok")
 
         def on_data(data: bytes, t_rx_ns: int) -> None:
-            for frame in parser.feed(data, t_rx_ns):
-                stamp = clock.update(frame.count, frame.t_rx_ns, frame.size * byte_ns)
-                if stamp is None:
-                    continue
-                pub.put(t_ns=stamp.t_ns, t_rx_ns=frame.t_rx_ns, **convert.fields(frame))
-                svc.counters.inc("frames_ok")
-            for reason, n in parser.bad.items():
-                new = n - reported.get(reason, 0)
-                if new:
-                    svc.counters.inc("frames_bad", new)
-                    svc.counters.inc(f"frames_bad_{reason}", new)
-                    reported[reason] = n
+            book.each(parser.feed(data, t_rx_ns), publish)
+            book.count_bad(parser.bad)
             svc.counters.set("dropped", clock.dropped)
             svc.counters.set("duplicates", clock.duplicates)
             svc.counters.set("clock_resets", clock.resets)
