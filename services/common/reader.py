@@ -90,6 +90,25 @@ class PortConfig:
     backoff_max_s: float = 2.0
 
 
+def add_port_arguments(parser: argparse.ArgumentParser, device: str, baud: int, port_group=None) -> None:
+    """The options every reader has: ``--port URL``, ``--baud`` (default ``baud``), ``--no-raw``.
+
+    ``port_group``: a mutually exclusive group to put ``--port`` in (gps-reader's ``--gpsd``
+    alternative); otherwise ``--port`` is required.
+    """
+    (port_group or parser).add_argument(
+        "--port", required=port_group is None, metavar="URL",
+        help="serial port, anything serial_for_url accepts (/dev/ttyUSB0, /dev/pts/N, socket://h:p, rfc2217://h:p)")
+    parser.add_argument("--baud", type=int, default=baud, help=f"line rate of --port (default {baud})")
+    parser.add_argument("--no-raw", action="store_true", help=f"do not publish raw/{device}")
+
+
+def port_config_from_args(args: argparse.Namespace, device: str) -> PortConfig:
+    """The checked :class:`PortConfig` of the options of :func:`add_port_arguments` (ConfigError if bad)."""
+    check_port(args.port, args.baud)
+    return PortConfig(args.port, args.baud, device, raw=not args.no_raw)
+
+
 def check_port(url: str, baud: int) -> None:
     """Reject a port configuration that can never work (exit 2), but not a path that may appear later.
 

@@ -19,8 +19,8 @@ from bus_schema import keys
 from bus_schema.messages import CompassSample
 from services.common import add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
-from services.common.reader import (ArgumentParser, FrameBook, PortConfig, ReaderService, byte_time_ns, check_port,
-                                    read_loop)
+from services.common.reader import (ArgumentParser, FrameBook, PortConfig, ReaderService, add_port_arguments,
+                                    byte_time_ns, port_config_from_args, read_loop)
 
 from .parser import CompassParser, to_fields
 
@@ -37,24 +37,19 @@ class CompassConfig:
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = ArgumentParser(prog=NAME, description=__doc__.splitlines()[0])
-    parser.add_argument("--port", required=True, metavar="URL",
-                        help="serial port, anything serial_for_url accepts (/dev/ttyUSB0, /dev/pts/N, socket://h:p)")
-    parser.add_argument("--baud", type=int, default=19200, help="line rate (default 19200)")
+    add_port_arguments(parser, "compass", 19200)
     parser.add_argument("--mag-units", choices=("mG", "none"), default="mG",
                         help="what the compass's Mx/My/Mz are: milligauss after the user's field calibration "
                              "(default), or unknown (publish mag_ut nil)")
     parser.add_argument("--true-north", action="store_true",
                         help="the compass has the local declination entered: its heading is true")
-    parser.add_argument("--no-raw", action="store_true", help="do not publish raw/compass")
     add_bus_arguments(parser)
     return parser.parse_args(argv)
 
 
 def config_from_args(args: argparse.Namespace) -> CompassConfig:
     bus = bus_config_from_args(args)
-    check_port(args.port, args.baud)
-    return CompassConfig(bus, PortConfig(args.port, args.baud, "compass", raw=not args.no_raw),
-                         args.mag_units, args.true_north)
+    return CompassConfig(bus, port_config_from_args(args, "compass"), args.mag_units, args.true_north)
 
 
 def run(config: CompassConfig) -> int:

@@ -20,8 +20,8 @@ from bus_schema import keys
 from bus_schema.messages import GpsFix
 from services.common import ConfigError, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
-from services.common.reader import (ArgumentParser, FrameBook, PortConfig, ReaderService, byte_time_ns, check_port,
-                                    read_loop)
+from services.common.reader import (ArgumentParser, FrameBook, PortConfig, ReaderService, add_port_arguments,
+                                    byte_time_ns, port_config_from_args, read_loop)
 
 from .gpsd import WATCH, GpsdDecoder
 from .nmea import NmeaDecoder
@@ -41,11 +41,8 @@ class GpsConfig:
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = ArgumentParser(prog=NAME, description=__doc__.splitlines()[0])
     source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--port", metavar="URL",
-                        help="serial port, anything serial_for_url accepts (/dev/ttyUSB0, /dev/pts/N, socket://h:p)")
+    add_port_arguments(parser, "gps", 4800, port_group=source)
     source.add_argument("--gpsd", metavar="HOST:PORT", help="take fixes from a running gpsd (JSON TPV)")
-    parser.add_argument("--baud", type=int, default=4800, help="line rate of --port (default 4800)")
-    parser.add_argument("--no-raw", action="store_true", help="do not publish raw/gps")
     add_bus_arguments(parser)
     return parser.parse_args(argv)
 
@@ -58,8 +55,7 @@ def config_from_args(args: argparse.Namespace) -> GpsConfig:
             raise ConfigError(f"--gpsd {args.gpsd!r}: expected HOST:PORT, e.g. localhost:2947")
         url = f"socket://{host}:{int(port)}"
         return GpsConfig(bus, PortConfig(url, 115200, "gps", raw=False), gpsd=True)
-    check_port(args.port, args.baud)
-    return GpsConfig(bus, PortConfig(args.port, args.baud, "gps", raw=not args.no_raw), gpsd=False)
+    return GpsConfig(bus, port_config_from_args(args, "gps"), gpsd=False)
 
 
 def run(config: GpsConfig) -> int:

@@ -19,8 +19,8 @@ from bus_schema import keys
 from bus_schema.messages import ImuSample
 from services.common import ConfigError, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
-from services.common.reader import (ArgumentParser, FrameBook, PortConfig, ReaderService, byte_time_ns, check_port,
-                                    read_loop)
+from services.common.reader import (ArgumentParser, FrameBook, PortConfig, ReaderService, add_port_arguments,
+                                    byte_time_ns, port_config_from_args, read_loop)
 
 from .calibration import CHANNELS, Calibration, CalibrationError
 from .clock import CounterClock
@@ -41,9 +41,7 @@ class ImuConfig:
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = ArgumentParser(prog=NAME, description=__doc__.splitlines()[0])
-    parser.add_argument("--port", required=True, metavar="URL",
-                        help="serial port, anything serial_for_url accepts (/dev/ttyUSB0, /dev/pts/N, socket://h:p)")
-    parser.add_argument("--baud", type=int, default=115200, help="line rate (default 115200)")
+    add_port_arguments(parser, "imu", 115200)
     parser.add_argument("--format", choices=("binary", "ascii"), default="binary", help="frame format (default binary)")
     parser.add_argument("--calibration", metavar="FILE.json",
                         help="calibration file (zero levels, accel range, axis mapping, active channels); "
@@ -51,14 +49,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--channels", metavar="GROUPS",
                         help="active channel groups, comma-separated from mag,accel,gyro "
                              "(overrides the calibration's 'active'; accel and gyro are required)")
-    parser.add_argument("--no-raw", action="store_true", help="do not publish raw/imu")
     add_bus_arguments(parser)
     return parser.parse_args(argv)
 
 
 def config_from_args(args: argparse.Namespace) -> ImuConfig:
     bus = bus_config_from_args(args)
-    check_port(args.port, args.baud)
+    port = port_config_from_args(args, "imu")
     try:
         cal = Calibration.load(args.calibration) if args.calibration else Calibration()
         if args.channels:
@@ -71,8 +68,7 @@ def config_from_args(args: argparse.Namespace) -> ImuConfig:
         raise ConfigError(str(exc)) from None
     if not (cal.has("accel") and cal.has("gyro")):
         raise ConfigError("accel and gyro channels must be active (ImuSample carries both)")
-    return ImuConfig(bus, PortConfig(args.port, args.baud, "imu", raw=not args.no_raw), args.format, cal,
-                     args.calibration)
+    return ImuConfig(bus, port, args.format, cal, args.calibration)
 
 
 class ImuConverter:
