@@ -49,13 +49,6 @@ STANDARD_BAUDS = (300, 600, 1200, 2400, 4800, 9600, 14400, 19200, 28800, 38400, 
                   460800, 500000, 921600, 1000000)
 
 
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line and exit 2 (through ``services.common.cli``)."""
-
-    def error(self, message):
-        raise ConfigError(message)
-
-
 def byte_time_ns(baud: int) -> int:
     """Transmission time of one byte at ``baud`` (8N1), ns."""
     return round(BITS_PER_BYTE * 1e9 / baud)

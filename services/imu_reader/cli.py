@@ -17,9 +17,9 @@ from dataclasses import dataclass, replace
 
 from bus_schema import keys
 from bus_schema.messages import ImuSample
-from services.common import ConfigError, add_bus_arguments, bus_config_from_args, cli
+from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
-from services.common.reader import (ArgumentParser, FrameBook, PortConfig, ReaderService, add_port_arguments,
+from services.common.reader import (FrameBook, PortConfig, ReaderService, add_port_arguments,
                                     byte_time_ns, port_config_from_args, read_loop)
 
 from .calibration import CHANNELS, Calibration, CalibrationError
