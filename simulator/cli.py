@@ -22,18 +22,13 @@ import threading
 import time
 from pathlib import Path
 
-from services.common import ConfigError, add_bus_arguments, bus_config_from_args, cli
+from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli
 
 from . import scenario as scenario_mod
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (through services.common.cli)
-        raise ConfigError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="device-sim", description="Simulated IMU 6DOF v4, OS5000 compass and NMEA GPS.")
+    parser = ArgumentParser(prog="device-sim", description="Simulated IMU 6DOF v4, OS5000 compass and NMEA GPS.")
     parser.add_argument("--scenario", required=True,
                         help=f"shipped scenario ({', '.join(scenario_mod.names())}) or a path to a .json file")
     parser.add_argument("--seed", type=int, default=1, help="random seed (default 1)")

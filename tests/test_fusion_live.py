@@ -1,11 +1,9 @@
 """Live fusion as a real process behind a real router: replay == offline, bad input survives."""
 
-import math
 import threading
 import time
 
 import pytest
-import zenoh
 
 from bus_schema import codec, keys
 from bus_schema.mcap import iter_records

@@ -20,7 +20,7 @@ from bus_schema.messages import Health, ImuSample, RawChunk
 from services.recorder import foxglove, loadgen
 from services.recorder.recover import NotMcapError, recover
 from services.recorder.sink import INVALID_ENCODING, RecordingSink, SinkConfig
-from support import PYTHON, wait_for
+from support import wait_for
 
 UNIT = "unit1"
 

@@ -7,7 +7,7 @@ import math
 import sys
 import time
 
-from services.common.bus import ConfigError, add_bus_arguments, bus_config_from_args
+from services.common.bus import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args
 from services.common.service import cli
 
 from .engine import FusionConfig
@@ -52,7 +52,7 @@ def offline_main(argv: list[str]) -> int:
 
     from .offline import NoImuError, run_offline, scenario_declination_deg
 
-    parser = argparse.ArgumentParser(prog="fusion offline",
+    parser = ArgumentParser(prog="fusion offline",
                                      description="Run the fusion engine on a recording as fast as possible.")
     parser.add_argument("input", metavar="IN.mcap")
     parser.add_argument("-o", "--output", metavar="OUT.mcap", required=True)
@@ -81,7 +81,7 @@ def offline_main(argv: list[str]) -> int:
 def live_main(argv: list[str]) -> int:
     from .service import LiveConfig, run
 
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="fusion", description="Strapdown INS + error-state EKF: subscribes the unit's sensors, "
                                    "publishes nav/fused (or nav/ins), AidReports and nav/last. "
                                    "Use 'fusion offline IN.mcap -o OUT.mcap' for recordings.")

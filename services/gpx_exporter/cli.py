@@ -22,7 +22,7 @@ from pathlib import Path
 
 from bus_schema import codec, keys
 from bus_schema.messages import Truth
-from services.common import ConfigError, add_bus_arguments, bus_config_from_args, cli
+from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli
 
 from .build import DEFAULT_GAP_S, TrackSet, build_gpx, to_xml
 
@@ -31,7 +31,7 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="gpx-exporter", description="GPX 1.1 (tracks gps, ins, fused) from a recording or live from the bus.",
         epilog="In file mode --unit picks the unit when the recording holds several; in live mode it is the unit "
                "to follow. Errors are one line, exit status 2.")

@@ -15,13 +15,13 @@ import sys
 from pathlib import Path
 
 from bus_schema import keys
-from services.common import ConfigError, add_bus_arguments, bus_config_from_args, cli
+from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli
 
 from .sink import DEFAULT_FLUSH_S, SinkConfig
 
 
 def _record_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="recorder", description="Record the bus to MCAP (DESIGN.md section 9).",
         epilog="Subcommands: `recorder recover BROKEN.mcap -o FIXED.mcap`, "
                "`recorder replay FILE.mcap ...` (see `recorder replay --help`).")
@@ -45,7 +45,7 @@ def _record_parser() -> argparse.ArgumentParser:
 
 
 def _recover_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="recorder recover",
+    parser = ArgumentParser(prog="recorder recover",
                                      description="Salvage every complete record of an unfinished MCAP file.")
     parser.add_argument("input", metavar="BROKEN.mcap")
     parser.add_argument("-o", "--output", required=True, metavar="FIXED.mcap")
@@ -54,7 +54,7 @@ def _recover_parser() -> argparse.ArgumentParser:
 
 def _replay_parser() -> argparse.ArgumentParser:
     # --unit NEW replaces the bus option of the same name: the replay lives under the unit it publishes.
-    parser = argparse.ArgumentParser(prog="recorder replay", conflict_handler="resolve",
+    parser = ArgumentParser(prog="recorder replay", conflict_handler="resolve",
                                      description="Republish a recording in t_ns order with its original pacing.")
     add_bus_arguments(parser)
     parser.add_argument("input", metavar="FILE.mcap")
