@@ -95,6 +95,10 @@ def _fmt(value: float | None, unit: str = " m") -> str:
     return f"{value:7.1f}{unit}" if value is not None else "      -  "
 
 
+def _size(n: int) -> str:
+    return f"{n} B" if n < 1024 else f"{n / 1024:.0f} kB" if n < 1024 ** 2 else f"{n / 1024 ** 2:.1f} MB"
+
+
 def _summary(mcap: Path, files: list[Path], elapsed_s: float) -> None:
     tracks = load(mcap)
     truth = tracks.truth
@@ -118,11 +122,12 @@ def _summary(mcap: Path, files: list[Path], elapsed_s: float) -> None:
                      f"({pct:.1f} % of the distance), max {err.max():.1f} m")
         dr = sum(1 for m in tracks.modes["fused"] if m == "dead_reckoning")
         _say(f"Fused modes: {dr} of {len(tracks.modes['fused'])} nav messages in dead reckoning")
+    _say(f"Station view at the end (bft): {_team_line(files[3])}")
     _say("")
     _say("Files written:")
     for path in files:
         if path.exists():
-            _say(f"  {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}  ({path.stat().st_size / 1024:.0f} kB)")
+            _say(f"  {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}  ({_size(path.stat().st_size)})")
     _say(f"Demo finished in {elapsed_s:.0f} s. Open {files[2]} to see the tracks; {files[0].name} opens in Foxglove.")
 
 
