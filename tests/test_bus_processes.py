@@ -65,6 +65,7 @@ def test_liveliness_token_follows_the_process(procs, router):
         wait_for(lambda: any(k == key and kind == zenoh.SampleKind.DELETE for k, kind, _ in events), 5,
                  what="token withdrawal")
         t_gone = next(t for k, kind, t in events if k == key and kind == zenoh.SampleKind.DELETE)
+        print(f"liveliness token withdrawn {1000 * (t_gone - t_kill):.0f} ms after SIGKILL")
         assert t_gone - t_kill < 2.0
         assert key not in _alive_tokens(session)
         listener.undeclare()
