@@ -207,6 +207,45 @@ def test_bad_and_out_of_order_input_is_counted_not_fatal():
     assert engine.latest_nav["mode"] == "stationary"
 
 
+def _still_imu(engine, t_ns, g):
+    engine.push("imu", NS(t_ns=t_ns, accel_mps2=[0.0, 0.0, -g], gyro_radps=[0.0, 0.0, 0.0]))
+
+
+@pytest.mark.parametrize("auto_release", [True, False])
+def test_one_sample_an_hour_ahead_is_refused_not_a_watermark(auto_release):
+    engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0)), auto_release=auto_release)
+    t0 = 1_700_000_000_000_000_000
+    g = earth.gravity(math.radians(52.0), 0.0)
+    for k in range(300):
+        _still_imu(engine, t0 + k * 10_000_000, g)
+        if not auto_release:
+            engine.release(t0 + k * 10_000_000)
+    engine.push("imu", NS(t_ns=t0 + 3600 * 10**9, accel_mps2=[0.0, 0.0, -g], gyro_radps=[0.0] * 3))
+    for k in range(300, 800):
+        _still_imu(engine, t0 + k * 10_000_000, g)
+        if not auto_release:
+            engine.release(t0 + k * 10_000_000)
+    engine.finish()
+    c = engine.counters
+    assert c["imu_future"] == 1 and c["imu_late"] == 0 and c["imu"] == 800, c
+    assert engine.t_ns == t0 + 799 * 10_000_000
+
+
+def test_a_real_gap_is_followed_after_one_refused_sample():
+    engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0)))
+    t0 = 1_700_000_000_000_000_000
+    g = earth.gravity(math.radians(52.0), 0.0)
+    for k in range(300):
+        _still_imu(engine, t0 + k * 10_000_000, g)
+    t1 = t0 + 60 * 10**9              # unplugged for a minute
+    for k in range(300):
+        _still_imu(engine, t1 + k * 10_000_000, g)
+    engine.finish()
+    c = engine.counters
+    assert c["imu_future"] == 1 and c["imu"] == 599 and c["imu_late"] == 0, c
+    assert engine.t_ns == t1 + 299 * 10_000_000
+
+
 def test_state_layout_named_blocks():
     assert S.N == 19
     assert (S.step, S.gps) == (slice(15, 16), slice(16, 19))

@@ -7,11 +7,12 @@ import pytest
 
 from bus_schema import codec, keys
 from bus_schema.mcap import iter_records
-from bus_schema.messages import ImuSample, NavState
+from bus_schema.messages import Health, ImuSample, NavState
 from services.common.bus import BusConfig, open_session
 from services.common.service import Publisher
 from services.fusion.engine import FusionConfig
 from services.fusion.offline import run_offline
+from services.fusion.service import LiveConfig
 from support import PYTHON, wait_for
 
 pytestmark = pytest.mark.timeout(120)
@@ -97,6 +98,23 @@ def _replay(session, path, speed=None):
         pub.close()
 
 
+def _wait_fusion_ready(session, service="fusion", prefix="d2s2", unit="unit1"):
+    """Instead of sleeping: wait until the fusion service can hear us and we can hear it.
+
+    Its sensor subscribers match probe publishers on our session, and a health message of
+    it reaches a subscriber declared after every subscriber of the test (declarations go
+    through the router in order, so those have reached the service too).
+    """
+    probes = [session.declare_publisher(keys.sensor(prefix, unit, dev)) for dev in keys.DEVICES]
+    wait_for(lambda: all(p.matching_status.matching for p in probes), 30, what="fusion's sensor subscribers")
+    for p in probes:
+        p.undeclare()
+    heard = []
+    sub = session.declare_subscriber(keys.health(prefix, unit, service), lambda s: heard.append(1))
+    wait_for(lambda: heard, 30, what=f"{service} health")
+    sub.undeclare()
+
+
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     from simulator.batch import write_batch
@@ -114,7 +132,7 @@ def test_live_from_replay_equals_offline(procs, router, recording, tmp_path, spe
     fusion.wait_line("running on", timeout=30)
     with open_session(BusConfig(connect=(router,))) as session:
         col = Collector(session, keys.nav("d2s2", "unit1", "fused"))
-        time.sleep(1.0)   # subscriptions propagate through the router
+        _wait_fusion_ready(session)
         _replay(session, recording, speed)
         _settled(col)
         live = list(col.items)
@@ -138,26 +156,41 @@ def test_live_survives_malformed_and_out_of_order(procs, router):
         health = []
         hsub = session.declare_subscriber(keys.health("d2s2", "unit1", "fusion"),
                                           lambda s: health.append(s.payload.to_bytes()))
-        time.sleep(1.0)
+        _wait_fusion_ready(session)
         imu_key = keys.sensor("d2s2", "unit1", "imu")
         pub = Publisher(session, imu_key, ImuSample, unit="unit1", src="test")
         raw = session.declare_publisher(imu_key)
         t0 = 1_767_268_800_000_000_000
+
+        def counters():
+            return codec.decode(Health, health[-1]).counters if health else {}
+
         for k in range(600):
             fields = dict(t_ns=t0 + k * 10_000_000, t_rx_ns=t0 + k * 10_000_000, count=k, accel_mps2=[0.0, 0.0, -g],
                           gyro_radps=[0.0, 0.0, 0.0], mag_ut=None, raw=None, temp_c=None)
             pub.put(**fields)
+            if k == 0:
+                t_first = time.monotonic()
+            if k == 100:
+                # once the service releases samples as they come (its startup hold is over),
+                # one sample from a clock an hour ahead
+                wait_for(lambda: counters().get("imu", 0) >= 100
+                         and time.monotonic() - t_first > LiveConfig.startup_hold_s + 0.5,
+                         20, what=f"100 IMU samples: {counters()}")
+                pub.put(**dict(fields, t_ns=t0 + 3600 * 10**9))
             if k % 50 == 7:
                 raw.put(b"\x93garbage")                                   # not a message
                 raw.put(b"\x80")                                          # an empty map
                 pub.put(**dict(fields, t_ns=t0 + (k - 40) * 10_000_000))  # far out of order
-                pub.put(**dict(fields, accel_mps2=[1e9, 0.0, 0.0]))       # absurd, duplicate time
+                pub.put(**dict(fields, t_ns=fields["t_ns"] + 5_000_000,   # absurd, in order
+                               accel_mps2=[1e9, 0.0, 0.0]))
         _settled(col, quiet_s=1.5)
         assert fusion.popen.poll() is None, fusion.output
-        wait_for(lambda: len(health) >= 2, 10, what="health")
-        from bus_schema.messages import Health
-        h = codec.decode(Health, health[-1])
-        c = h.counters
+        # every good sample after the one from the future is still processed
+        wait_for(lambda: counters().get("imu", 0) >= 600, 10, what=f"600 IMU samples processed: {counters()}")
+        c = counters()
+        assert c.get("imu_future", 0) == 1, c
+        assert c.get("imu_absurd", 0) == 12, c
         assert c.get("bad_messages", 0) >= 20, c
         assert c.get("imu_late", 0) + c.get("imu_out_of_order", 0) >= 10, c
         assert col.items[-1].mode in ("stationary", "dead_reckoning")

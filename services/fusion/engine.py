@@ -47,6 +47,7 @@ class FusionConfig:
     cov_every: int = 10                           # IMU samples per covariance step
     reorder_ns: int = 300_000_000                 # reorder buffer, sample time
     max_gap_s: float = 0.5                        # longer IMU gaps are not integrated
+    future_s: float = 5.0                         # a sample this far ahead of its stream is held as suspect
     align_s: float = 1.0
     yaw_wait_s: float = 3.0                       # wait this long for a compass heading
     # process noise (PSDs) and initial sigmas
@@ -98,6 +99,42 @@ class FusionConfig:
     step_threshold_mps2: float = 0.35
 
 
+class FutureGuard:
+    """Per stream: refuse a ``t_ns`` far ahead of the stream's newest accepted one.
+
+    One sample with a clock an hour ahead would otherwise lift the release
+    bound and turn every real sample after it into "late". A sample more than
+    ``ahead_ns`` ahead of its stream's newest accepted sample (for a stream's
+    first sample: of the newest of the other streams) is refused and kept as a
+    candidate; the next sample of that stream confirms a real jump (a gap, a
+    receiver plugged back in) when it follows the candidate within
+    ``ahead_ns``. The decision depends only on the stream's own order, which
+    the bus keeps per publisher, so live and offline decide alike.
+    Not caught: a future sample that is the very first message of all.
+    """
+
+    def __init__(self, ahead_ns: int):
+        self.ahead_ns = ahead_ns
+        self.newest: dict[str, int] = {}
+        self._candidate: dict[str, int] = {}
+
+    def admit(self, kind: str, t_ns: int) -> bool:
+        newest = self.newest.get(kind)
+        if newest is not None:
+            ref = newest
+        else:
+            ref = max((v for k, v in self.newest.items() if k != kind), default=None)
+        if ref is not None and t_ns - ref > self.ahead_ns:
+            cand = self._candidate.get(kind)
+            if cand is None or not 0 < t_ns - cand <= self.ahead_ns:
+                self._candidate[kind] = t_ns
+                return False
+        self._candidate.pop(kind, None)
+        if newest is None or t_ns > newest:
+            self.newest[kind] = t_ns
+        return True
+
+
 class FusionEngine:
     """Strapdown INS + closed-loop error-state EKF with gated aids.
 
@@ -120,6 +157,7 @@ class FusionEngine:
         self._arrival = 0
         self._released_t = -(1 << 62)
         self._newest_t = -(1 << 62)
+        self._future = FutureGuard(int(cfg.future_s * 1e9))
         self._period_ns = int(round(1e9 / cfg.rate_hz))
         self._next_out_ns: int | None = None
         # aids
@@ -177,18 +215,26 @@ class FusionEngine:
         self._block_start_t: int | None = None
 
     # ------------------------------------------------------------------ input
-    def push(self, kind: str, msg) -> None:
-        """Queue one decoded sensor message (ImuSample / CompassSample / GpsFix)."""
+    def push(self, kind: str, msg) -> bool:
+        """Queue one decoded sensor message (ImuSample / CompassSample / GpsFix).
+
+        Returns False when the sample is refused as ``{kind}_future`` (see
+        :class:`FutureGuard`): it must not advance a watermark either.
+        """
         t = msg.t_ns
+        if not self._future.admit(kind, t):
+            self.counters[f"{kind}_future"] += 1
+            return False
         if t < self._released_t:
             self.counters[f"{kind}_late"] += 1
-            return
+            return True
         self._arrival += 1
         heapq.heappush(self._heap, (t, RANK[kind], self._arrival, kind, msg))
         if t > self._newest_t:
             self._newest_t = t
             if self.auto_release:
                 self._release(t - self.cfg.reorder_ns)
+        return True
 
     def finish(self) -> None:
         """Process everything still buffered (end of a recording, or an idle live input)."""

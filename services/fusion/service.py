@@ -168,8 +168,9 @@ def run(config: LiveConfig) -> int:
             flushed = False
             try:
                 kind = keys.parse(item.key).name
-                mark.update(kind, item.msg.t_ns, now)
-                engine.push(kind, item.msg)
+                # the engine refuses a t_ns far in the future; it must not lift the watermark
+                if engine.push(kind, item.msg):
+                    mark.update(kind, item.msg.t_ns, now)
                 bound = mark.value(now)
                 if bound is not None:
                     engine.release(bound)
