@@ -2,6 +2,8 @@
 
 import subprocess
 
+import pytest
+
 from bus_schema import codec, keys
 from bus_schema.mcap import BusMcapWriter, iter_records, topics
 from bus_schema.messages import NavState
@@ -69,3 +71,42 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path):
     proc = subprocess.run([PYTHON, "-m", "services.fusion", "--initial-position", "95,0,0"],
                           capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert proc.returncode == 2 and "out of range" in proc.stderr
+
+
+def _offline_error(*args):
+    proc = subprocess.run([PYTHON, "-m", "services.fusion", "offline", *map(str, args)],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, (proc.returncode, proc.stderr)
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def good_recording(tmp_path_factory):
+    return _write(tmp_path_factory.mktemp("good") / "in.mcap", "d2s2", "unit1")
+
+
+def test_output_same_as_input_is_refused_and_input_kept(tmp_path, good_recording):
+    src = tmp_path / "in.mcap"
+    src.write_bytes(good_recording.read_bytes())
+    before = src.read_bytes()
+    assert "input" in _offline_error(src, "-o", src)
+    assert "input" in _offline_error(src, "-o", tmp_path / "." / "in.mcap")
+    (tmp_path / "link.mcap").hardlink_to(src)
+    assert "input" in _offline_error(src, "-o", tmp_path / "link.mcap")
+    assert src.read_bytes() == before
+
+
+@pytest.mark.parametrize("case", ["empty", "not_mcap", "truncated"])
+def test_unreadable_input_is_one_line(tmp_path, good_recording, case):
+    src = tmp_path / "in.mcap"
+    data = good_recording.read_bytes()
+    src.write_bytes({"empty": b"", "not_mcap": b"hello, this is not an MCAP file\n" * 10,
+                     "truncated": data[: len(data) // 2]}[case])
+    assert str(src) in _offline_error(src, "-o", tmp_path / "out.mcap")
+    assert not (tmp_path / "out.mcap").exists()
+
+
+@pytest.mark.parametrize("out", ["/proc/x.mcap", "/nonexist/x.mcap"])
+def test_unwritable_output_is_one_line(good_recording, out):
+    assert out in _offline_error(good_recording, "-o", out)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 
@@ -50,7 +51,9 @@ def _fusion_config(args) -> FusionConfig:
 def offline_main(argv: list[str]) -> int:
     from pathlib import Path
 
-    from .offline import NoImuError, run_offline, scenario_declination_deg
+    from services.recorder.cli import _check_readable_mcap
+
+    from .offline import NoImuError, OutputError, run_offline, scenario_declination_deg
 
     parser = ArgumentParser(prog="fusion offline",
                                      description="Run the fusion engine on a recording as fast as possible.")
@@ -59,8 +62,12 @@ def offline_main(argv: list[str]) -> int:
     parser.add_argument("--unit", help="unit to navigate when the recording holds several (default: the first)")
     _common(parser)
     args = parser.parse_args(argv)
-    if not Path(args.input).is_file():
-        raise ConfigError(f"{args.input}: no such file")
+    src, out = Path(args.input), Path(args.output)
+    _check_readable_mcap(src)       # missing, empty, not MCAP, truncated: one line, before any work
+    if out.resolve() == src.resolve() or (out.exists() and os.path.samefile(out, src)):
+        raise ConfigError(f"-o {args.output}: is the input file; it would be overwritten before it is read")
+    if not out.resolve().parent.is_dir():
+        raise ConfigError(f"-o {args.output}: no such folder {out.resolve().parent}")
     config = _fusion_config(args)
     if args.declination_deg is None:
         dec = scenario_declination_deg(args.input)
@@ -69,7 +76,7 @@ def offline_main(argv: list[str]) -> int:
     t0 = time.perf_counter()
     try:
         res = run_offline(args.input, args.output, config, unit=args.unit)
-    except NoImuError as exc:
+    except (NoImuError, OutputError) as exc:
         raise ConfigError(str(exc)) from None
     dt = time.perf_counter() - t0
     print(f"fusion offline: {res.prefix}/{res.unit}: {res.imu_samples} IMU samples in {dt:.2f} s "

@@ -99,6 +99,10 @@ class NoImuError(ValueError):
     """The recording has no IMU channel to navigate from."""
 
 
+class OutputError(ValueError):
+    """The output file cannot be created."""
+
+
 def sensor_channels(path, unit: str | None = None) -> tuple[str, str, dict[str, str]]:
     """(prefix, unit, {device: topic}) of the recording's sensor channels."""
     found: dict[tuple[str, str], dict[str, str]] = {}
@@ -157,7 +161,11 @@ def run_offline(in_path, out_path, config: FusionConfig, *, unit: str | None = N
     MessageError = codec.MessageError
     push = engine.push
 
-    with BusMcapWriter(out_path) as writer:
+    try:
+        out = BusMcapWriter(out_path)
+    except OSError as exc:
+        raise OutputError(f"{out_path}: cannot write ({exc.strerror or exc})") from None
+    with out as writer:
         def write_outputs():
             for item in engine.drain():
                 if item[0] == "nav":
