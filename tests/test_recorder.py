@@ -312,6 +312,28 @@ def test_burst_of_20000_messages_is_recorded_whole(procs, router, tmp_path):
     assert read_metadata(tmp_path / "burst.mcap")["summary"][0]["lost_total"] == "0"
 
 
+def test_sigterm_on_a_live_100hz_bus_stops_promptly_and_keeps_everything_received(procs, router, tmp_path):
+    out = tmp_path / "live.mcap"
+    key = keys.sensor("d2s2", UNIT, "imu")
+    rec = _recorder(procs, router, out, "--keys", key)
+    gen = _loadgen(procs, router, "--mode", "burst", "--count", "1000000", "--rate", "200", "--progress", "100")
+    wait_for(lambda: sum('"progress"' in line for line in gen.stdout_lines) >= 4, 30, what="400 messages out")
+    t0 = time.monotonic()
+    rec.signal(signal.SIGTERM)  # the publisher keeps streaming: the queue never stays empty
+    assert rec.wait(timeout=20) == 0, rec.output
+    took = time.monotonic() - t0
+    gen.stop()
+    assert took < 4.0, f"shutdown took {took:.1f} s (the drain deadline is 5 s): {rec.output}"
+    line = next(line for line in rec.stdout_lines if line.startswith("recorder: received"))
+    received = int(line.split()[2])
+    assert "0 dropped at shutdown" in line, line
+    seqs = sorted(r.sequence for r in iter_records(out, topics=[key]))
+    assert received >= 400 and len(seqs) == received, line
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # nothing missing in between
+    summary = read_metadata(out)["summary"][-1]
+    assert summary["dropped"] == "0" and summary["messages"] == str(received)
+
+
 def test_sigkill_then_recover_keeps_all_but_the_last_second(procs, router, tmp_path):
     broken = tmp_path / "killed.mcap"
     rec = _recorder(procs, router, broken)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import queue
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +24,7 @@ from services.common import BusConfig, ConfigError, Received, Service
 from .sink import RecordingSink, SinkConfig
 
 SERVICE = "recorder"
+DRAIN_S = 5.0  # at shutdown: at most this long to write what is queued
 
 
 @dataclass(frozen=True)
@@ -40,6 +42,8 @@ def _covers_health(keyexprs: tuple[str, ...], prefix: str) -> bool:
 
 def run(config: RecorderConfig) -> int:
     work: queue.SimpleQueue[tuple[bool, Received]] = queue.SimpleQueue()
+    received = 0
+    inflight = _InFlight()
     try:  # the file first: a path that cannot be written is a one-line error, before any session
         sink = RecordingSink(config.sink)
     except OSError as exc:
@@ -47,24 +51,38 @@ def run(config: RecorderConfig) -> int:
     try:
         with Service(SERVICE, config.bus, rates=("messages_in", "recorded")) as svc:
             svc.status_fn = lambda: _status(sink, work)
-            for keyexpr in config.keyexprs:
-                svc.subscriber(keyexpr, decode=False, callback=lambda item: work.put((True, item)))
+
+            def record(item: Received) -> None:
+                svc.counters.inc("received")
+                work.put((True, item))
+
+            def watch(item: Received) -> None:
+                work.put((False, item))
+
+            subs = [svc.subscriber(keyexpr, decode=False, callback=inflight.wrap(record))
+                    for keyexpr in config.keyexprs]
             if not _covers_health(config.keyexprs, svc.prefix):
                 # Health is how readers describe their device; watch it without recording it.
-                svc.subscriber(keys.team(svc.prefix, "health/*"), decode=False,
-                               callback=lambda item: work.put((False, item)))
+                subs.append(svc.subscriber(keys.team(svc.prefix, "health/*"), decode=False,
+                                           callback=inflight.wrap(watch)))
             print(f"recorder: recording {', '.join(config.keyexprs)} to {sink.current_file}", flush=True)
             try:
                 _loop(svc, sink, work)
             finally:
-                # What already arrived is written before the file is finished.
-                _drain(sink, work, deadline=time.monotonic() + 5.0)
+                # No new input first (a live bus would keep the queue full forever), then everything
+                # that already arrived goes into the file before it is finished. Whatever a deadline
+                # leaves behind is counted as dropped, in the counters and the summary record.
+                for sub in subs:
+                    sub.close()
+                sink.dropped += _drain(sink, work, inflight, deadline=time.monotonic() + DRAIN_S)
                 _publish_counters(svc, sink, work)
+                received = svc.counters["received"]
                 sink.close("stopped")
     finally:
         sink.close("stopped")  # also when stopped before the router answered (no-op otherwise)
-    print(f"recorder: wrote {sink.recorded} messages ({sink.bad_messages} undecodable, {sink.loss.lost} lost "
-          f"upstream) to {', '.join(str(p) for p in sink.files)}", flush=True)
+    print(f"recorder: received {received} messages to record; wrote {sink.recorded} messages "
+          f"({sink.bad_messages} undecodable, {sink.loss.duplicates} duplicates, {sink.loss.lost} lost upstream, "
+          f"{sink.dropped} dropped at shutdown) to {', '.join(str(p) for p in sink.files)}", flush=True)
     return 0
 
 
@@ -96,13 +114,43 @@ def _add(sink: RecordingSink, record: bool, item: Received) -> None:
         sink.note_health(item.key, item.data)
 
 
-def _drain(sink: RecordingSink, work: queue.SimpleQueue, deadline: float) -> None:
+class _InFlight:
+    """How many subscriber callbacks are running (one may still finish after its undeclare returned)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.n = 0
+
+    def wrap(self, fn):
+        def callback(item: Received) -> None:
+            with self._lock:
+                self.n += 1
+            try:
+                fn(item)
+            finally:
+                with self._lock:
+                    self.n -= 1
+        return callback
+
+
+def _drain(sink: RecordingSink, work: queue.SimpleQueue, inflight: _InFlight, deadline: float) -> int:
+    """Write everything queued (the subscribers are gone); returns how many recordable items are left
+    when ``deadline`` passes first (0 normally)."""
     while time.monotonic() < deadline:
         try:
-            record, item = work.get(timeout=0.2)
+            record, item = work.get(timeout=0.02)
         except queue.Empty:
-            return
+            if inflight.n == 0:
+                return 0
+            continue
         _add(sink, record, item)
+    left = 0
+    while True:
+        try:
+            record, _ = work.get_nowait()
+        except queue.Empty:
+            return left
+        left += record
 
 
 def _publish_counters(svc: Service, sink: RecordingSink, work: queue.SimpleQueue) -> None:
@@ -112,6 +160,7 @@ def _publish_counters(svc: Service, sink: RecordingSink, work: queue.SimpleQueue
     c.set("lost", sink.loss.lost)
     c.set("duplicates", sink.loss.duplicates)
     c.set("reordered", sink.loss.reordered)
+    c.set("dropped", sink.dropped)
     c.set("files", len(sink.files))
     c.set("queue_depth", work.qsize())
     c.set("publishers", len(sink.loss.publishers))

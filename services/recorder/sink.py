@@ -250,6 +250,7 @@ class RecordingSink:
         self.devices = DeviceTracker()
         self.recorded = 0
         self.bad_messages = 0
+        self.dropped = 0  # received but not written (queued past the shutdown deadline)
         self.files: list[Path] = []
         self.started_ns = time.time_ns()
         self._writer: BusMcapWriter | None = None
@@ -338,6 +339,7 @@ class RecordingSink:
             "messages": str(sum(self._seg_counts.values())),
             "messages_per_topic": json.dumps(self._seg_counts, sort_keys=True),
             "bad_messages": str(self._seg_bad),
+            "dropped": str(self.dropped),
             "lost_in_segment": str(self.loss.lost - self._seg_lost0),
             "lost_total": str(self.loss.lost),
             "duplicates_total": str(self.loss.duplicates),
