@@ -251,3 +251,14 @@ def test_state_layout_named_blocks():
     assert (S.step, S.gps) == (slice(15, 16), slice(16, 19))
     assert (S.pos, S.vel, S.att, S.ba, S.bg) == (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15))
     assert S.index("vel", 2) == 5
+
+
+def test_no_hand_written_offsets_into_the_state():
+    """STYLE rule 5: indices come from the layout (S.index, slices), never S.<block>.start + k."""
+    import re
+    from pathlib import Path
+    import services.fusion as pkg
+    for path in Path(pkg.__file__).parent.glob("*.py"):
+        if path.name != "state.py":
+            hits = re.findall(r"S\.\w+\.(?:start|stop)\b", path.read_text())
+            assert not hits, (path.name, hits)

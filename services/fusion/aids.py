@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .state import S
+from .state import DOWN, EAST, NORTH, S
 
 
 def wrap_pi(angle_rad: float) -> float:
@@ -84,7 +84,7 @@ class GpsVelocity(Aid):
     def matrices(self, v_ne_hat: np.ndarray, speed_mps: float, course_rad: float):
         v_obs = np.array([speed_mps * math.cos(course_rad), speed_mps * math.sin(course_rad)])
         H = np.zeros((2, S.N))
-        H[:, S.vel.start:S.vel.start + 2] = np.eye(2)
+        H[:, [S.index("vel", NORTH), S.index("vel", EAST)]] = np.eye(2)
         # along-track from the speed, cross-track from the course
         c, s = math.cos(course_rad), math.sin(course_rad)
         along = self.sigma_mps ** 2
@@ -159,9 +159,9 @@ class PedestrianConstraint(Aid):
     def matrices(self, lat_mean: float, vd_mean: float, cos_mean: float, sin_mean: float, turn_rad: float,
                  speed_mps: float):
         H = np.zeros((2, S.N))
-        H[0, S.vel.start] = -sin_mean
-        H[0, S.vel.start + 1] = cos_mean
-        H[1, S.vel.start + 2] = 1.0
+        H[0, S.index("vel", NORTH)] = -sin_mean
+        H[0, S.index("vel", EAST)] = cos_mean
+        H[1, S.index("vel", DOWN)] = 1.0
         lat_var = self.lateral_sigma_mps ** 2 + (0.5 * turn_rad * speed_mps) ** 2
         return np.array([lat_mean, vd_mean]), H, np.diag([lat_var, self.vertical_sigma_mps ** 2])
 
@@ -182,8 +182,8 @@ class StepSpeed(Aid):
 
     def matrices(self, fwd_mean: float, cos_mean: float, sin_mean: float, speed_mps: float, dspeed_dk: float):
         H = np.zeros((1, S.N))
-        H[0, S.vel.start] = cos_mean
-        H[0, S.vel.start + 1] = sin_mean
+        H[0, S.index("vel", NORTH)] = cos_mean
+        H[0, S.index("vel", EAST)] = sin_mean
         H[0, S.step] = -dspeed_dk
         return np.array([fwd_mean - speed_mps]), H, np.array([[self.sigma_mps ** 2]])
 
@@ -201,7 +201,7 @@ class HeightHold(Aid):
 
     def matrices(self, h_hat_m: float, h_ref_m: float, age_s: float):
         H = np.zeros((1, S.N))
-        H[0, S.pos.start + 2] = 1.0
+        H[0, S.index("pos", DOWN)] = 1.0
         # down position error: D_hat - D_ref = -(h_hat - h_ref)
         var = self.sigma0_m ** 2 + self.drift_m2ps * max(age_s, 0.0)
         return np.array([-(h_hat_m - h_ref_m)]), H, np.array([[var]])

@@ -26,7 +26,7 @@ import numpy as np
 from . import aids as A
 from .detectors import StationaryDetector, StepDetector
 from .ekf import ErrorStateEKF, chi2_threshold
-from .state import S
+from .state import DOWN, EAST, NORTH, S
 from .strapdown import Strapdown, dcm_to_euler
 
 RANK = {"imu": 0, "gps": 1, "compass": 2}
@@ -351,11 +351,11 @@ class FusionEngine:
         self.ins = ins
         P0 = np.zeros(S.N)
         P0[S.pos] = sig_pos ** 2
-        P0[S.pos.start + 2] = (2.0 * sig_pos if self._pos_from_gps else sig_pos) ** 2
+        P0[S.index("pos", DOWN)] = (2.0 * sig_pos if self._pos_from_gps else sig_pos) ** 2
         P0[S.vel] = 0.3 ** 2
         att0 = np.array(cfg.sigma_att0)
         if self._yaw_candidate is None:
-            att0[2] = math.pi
+            att0[DOWN] = math.pi             # yaw unknown
         P0[S.att] = att0 ** 2
         P0[S.ba] = cfg.sigma_ba0 ** 2
         P0[S.bg] = cfg.sigma_bg0 ** 2
@@ -368,13 +368,13 @@ class FusionEngine:
         sig_b = np.array([sig_pos, sig_pos, 2.0 * sig_pos]) * math.sqrt(frac)
         P = self.ekf.P
         for i in range(3):
-            P[S.gps.start + i, S.gps.start + i] = sig_b[i] ** 2
+            P[S.index("gps", i), S.index("gps", i)] = sig_b[i] ** 2
             if self._pos_from_gps:
-                P[S.pos.start + i, S.gps.start + i] = P[S.gps.start + i, S.pos.start + i] = -sig_b[i] ** 2
+                P[S.index("pos", i), S.index("gps", i)] = P[S.index("gps", i), S.index("pos", i)] = -sig_b[i] ** 2
         self.ekf.gps_sigma = sig_b
         self.t_ns = t
         self._h_ref, self._h_ref_t = h, t
-        self._h_ref_var = float(P0[S.pos.start + 2])
+        self._h_ref_var = float(P0[S.index("pos", DOWN)])
         self._block_start_t = t
         self.counters["aligned"] += 1
 
@@ -440,7 +440,7 @@ class FusionEngine:
             # (and the hold is fused only while the height is less certain than that: a
             # common reference error fused again and again would otherwise look like news)
             R = R + self._h_ref_var
-            k = S.pos.start + 2
+            k = S.index("pos", DOWN)
             if self.ekf.P[k, k] > R[0, 0]:
                 self.apply(self.aid_height, t, (z, H, R), observation=[self._h_ref])
 
@@ -455,7 +455,7 @@ class FusionEngine:
             self._step_rejects = 0
             z = float(zHR[0][0])
             P = self.ekf.P
-            for k in (S.vel.start, S.vel.start + 1):
+            for k in (S.index("vel", NORTH), S.index("vel", EAST)):
                 P[k, k] += z * z
             self.counters["step_reacquired"] += 1
             self.apply(self.aid_step, t, zHR, observation=[speed], gate=False)
@@ -474,10 +474,10 @@ class FusionEngine:
         if res.fused:
             dx = res.dx
             self.ins.correct(dx[S.pos], dx[S.vel], dx[S.att], dx[S.ba], dx[S.bg])
-            self.step_k -= float(dx[S.step.start])
+            self.step_k -= float(dx[S.index("step")])
             gb = self.gps_bias
             for i in range(3):
-                gb[i] -= float(dx[S.gps.start + i])
+                gb[i] -= float(dx[S.index("gps", i)])
             self._last_fused[aid.name] = t_ns
         self.counters[f"aid_{aid.name}_{'fused' if res.fused else 'rejected' if res.rejected else 'skipped'}"] += 1
         self.outputs.append(("aid", aid.name, dict(
@@ -527,7 +527,8 @@ class FusionEngine:
             self._gps_rejects.clear()
             self._last_gps_pos_fused_t = t
             self._h_ref, self._h_ref_t = ins.h, t
-            self._h_ref_var = float(self.ekf.P[S.pos.start + 2, S.pos.start + 2])
+            k = S.index("pos", DOWN)
+            self._h_ref_var = float(self.ekf.P[k, k])
         else:
             self._gps_rejects.append(d[:2].copy())
             self._maybe_reacquire(t, z, H, R, obs)
@@ -554,7 +555,7 @@ class FusionEngine:
         off = arr.mean(axis=0)
         P = self.ekf.P
         for i in range(2):
-            k = S.pos.start + i
+            k = S.index("pos", i)
             P[k, :] = 0.0
             P[:, k] = 0.0
             P[k, k] = off[i] ** 2 + R[i, i]
@@ -616,7 +617,7 @@ class FusionEngine:
         if len(reacq) == reacq.maxlen and float(np.std(reacq)) < self.cfg.compass_reacquire_spread_deg * DEG:
             # a clean field and a steady offset for seconds: the filter's heading drifted, not the compass
             mean = float(np.mean(reacq))
-            k = S.att.start + 2
+            k = S.index("att", DOWN)          # yaw
             P = self.ekf.P
             P[k, :] = 0.0
             P[:, k] = 0.0

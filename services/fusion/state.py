@@ -57,4 +57,8 @@ class StateLayout:
         return block.start + component
 
 
+NORTH, EAST, DOWN = 0, 1, 2
+"""Components of the NED blocks (``pos``, ``vel``, ``att``, ``gps``): ``S.index("pos", DOWN)``.
+The ``DOWN`` component of ``att`` is the yaw error."""
+
 S = StateLayout()
