@@ -175,18 +175,27 @@ def test_gps_blunder_rejected_then_reacquired(walking_engine):
     base = e.counters["aid_gps_pos_rejected"]
     r_n, r_e = earth.radii(ins.lat)
 
-    def fix(t_ns, north_off):
-        return NS(t_ns=t_ns, fix=1, lat_deg=math.degrees(ins.lat + north_off / (r_n + ins.h)),
-                  lon_deg=math.degrees(ins.lon), alt_msl_m=ins.h, geoid_sep_m=0.0, hdop=1.0,
+    lat_fix, lon_fix, h_fix = ins.lat + 60.0 / (r_n + ins.h), ins.lon, ins.h   # 60 m north, held still
+
+    def fix(t_ns):
+        return NS(t_ns=t_ns, fix=1, lat_deg=math.degrees(lat_fix), lon_deg=math.degrees(lon_fix),
+                  alt_msl_m=h_fix, geoid_sep_m=0.0, hdop=1.0,
                   pos_std_m=[2.0, 2.0, 3.0], speed_mps=None, course_deg=None)
 
+    def north_to_fix_m():
+        return (lat_fix - ins.lat) * (r_n + ins.h)
+
     t = e.t_ns
-    e.on_gps(fix(t + 1, 60.0))
+    e.on_gps(fix(t + 1))
     assert e.counters["aid_gps_pos_rejected"] == base + 1
+    assert north_to_fix_m() == pytest.approx(60.0, abs=0.5)          # the blunder moved nothing
     # a steady offset that persists is the filter's error, not a blunder: re-acquired
     for k in range(2, 2 + e.cfg.gps_reacquire_n + 1):
-        e.on_gps(fix(t + k, 60.0))
+        e.on_gps(fix(t + k))
     assert e.counters["gps_reacquired"] >= 1
+    # ... and the position went to the fix (within the GPS sigma), not just a counter
+    assert abs(north_to_fix_m()) < 3.0, north_to_fix_m()
+    assert abs((ins.lon - lon_fix) * (earth.radii(ins.lat)[1] + ins.h) * math.cos(ins.lat)) < 3.0
 
 
 def test_bad_and_out_of_order_input_is_counted_not_fatal():
