@@ -176,3 +176,35 @@ def test_live_mode_keeps_a_valid_gpx_on_disk(procs, router, tmp_path):
     assert set(tracks) == {"gps", "ins", "fused"}
     assert tracks["gps"] == [20, 5]  # 40 fixes, 15 s outage from t=20
     assert checks >= 3
+
+
+def test_bad_outputs_and_options_give_one_line_errors_and_leave_the_input_alone(procs, tmp_path):
+    import os
+
+    walk = tmp_path / "walk.mcap"
+    loadgen.write_walk(walk, config=loadgen.WalkConfig(duration_s=20, truth=False, raw=False))
+    original = walk.read_bytes()
+    alias = tmp_path / "alias.mcap"
+    os.link(walk, alias)  # another name for the same file
+    gpx = str(tmp_path / "x.gpx")
+    cases = [
+        [str(walk), "-o", str(walk)],                        # would replace the recording with GPX
+        [str(walk), "-o", str(alias)],
+        [str(walk), "-o", gpx, "--plot", str(walk)],
+        [str(walk), "-o", gpx, "--plot", gpx],               # the plot would replace the GPX
+        [str(walk), "-o", gpx, "--plot", "/proc/x.png"],     # PIL's FileNotFoundError
+        [str(walk), "-o", "/proc/x.gpx"],
+        [str(walk), "-o", gpx, "--gap-s", "nan"],
+        [str(walk), "-o", gpx, "--gap-s", "-1"],
+        [str(walk), "-o", gpx, "--gap-s", "inf"],
+        [str(walk), "-o", gpx, "--interval-s", "nan"],
+        ["--live", "-o", gpx, "--interval-s", "nan", "--connect", "tcp/127.0.0.1:1"],
+        ["--live", "-o", gpx, "--gap-s", "0", "--connect", "tcp/127.0.0.1:1"],
+    ]
+    running = [(args, procs.module("services.gpx_exporter", *args)) for args in cases]
+    for args, proc in running:
+        code = proc.wait(timeout=60)
+        err = [line for line in proc.stderr_lines if line.strip()]
+        assert code == 2 and len(err) == 1 and err[0].startswith("gpx-exporter: error:"), (args, proc.output)
+        assert "Traceback" not in proc.output
+    assert walk.read_bytes() == original

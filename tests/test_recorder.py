@@ -193,19 +193,49 @@ def test_recover_never_fails_on_a_cut_or_corrupted_file(small_recording, tmp_pat
     assert report.good_bytes + report.bytes_dropped == len(data)
 
 
-def test_recover_and_replay_cli_give_one_line_errors(tmp_path, procs):
+def test_recover_and_replay_cli_give_one_line_errors(tmp_path, procs, small_recording):
     (tmp_path / "junk.mcap").write_bytes(b"\x00" * 100)
     (tmp_path / "empty.mcap").write_bytes(b"")
-    for args in (["recover", str(tmp_path / "junk.mcap"), "-o", str(tmp_path / "o.mcap")],
-                 ["recover", str(tmp_path / "missing.mcap"), "-o", str(tmp_path / "o.mcap")],
-                 ["replay", str(tmp_path / "empty.mcap")],
-                 ["replay", str(tmp_path / "junk.mcap"), "--speed", "max"],
-                 ["--rotate-mb", "-1"]):
-        proc = procs.module("services.recorder", *args)
-        assert proc.wait(timeout=20) == 2
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(small_recording[: len(small_recording) // 2])
+    os.link(cut, tmp_path / "cut-alias.mcap")
+    finished = tmp_path / "finished.mcap"
+    finished.write_bytes(small_recording)
+    out = str(tmp_path / "o.mcap")
+    nowhere = "tcp/127.0.0.1:1"  # never reached: every case fails before a session
+    cases = [["recover", str(tmp_path / "junk.mcap"), "-o", out],
+             ["recover", str(tmp_path / "missing.mcap"), "-o", out],
+             ["recover", str(cut), "-o", "/proc/x.mcap"],  # was a FileNotFoundError traceback
+             ["recover", str(cut), "-o", str(cut)],
+             ["recover", str(cut), "-o", str(tmp_path / "cut-alias.mcap")],
+             ["replay", str(tmp_path / "empty.mcap")],
+             ["replay", str(tmp_path / "junk.mcap"), "--speed", "max"],
+             ["replay", str(finished), "--speed", "nan", "--connect", nowhere],
+             ["replay", str(finished), "--speed", "inf", "--connect", nowhere],
+             ["replay", str(finished), "--hold-s", "nan", "--connect", nowhere],
+             ["replay", str(finished), "--start-delay", "inf", "--connect", nowhere],
+             ["--rotate-mb", "-1"]]
+    for option in ("--rotate-mb", "--rotate-s", "--flush-s"):
+        for value in ("nan", "inf", "-inf", "0", "-1"):
+            cases.append(["-o", out, option, value, "--connect", nowhere])
+    running = [(args, procs.module("services.recorder", *args)) for args in cases]
+    for args, proc in running:
+        assert proc.wait(timeout=20) == 2, (args, proc.output)
         err = [line for line in proc.stderr_lines if line.strip()]
-        assert len(err) == 1 and err[0].startswith("recorder: error:"), proc.output
+        assert len(err) == 1 and err[0].startswith("recorder: error:"), (args, proc.output)
         assert "Traceback" not in proc.output
+    assert cut.read_bytes() == small_recording[: len(small_recording) // 2]
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_check_readable_mcap_is_public_and_keeps_its_old_name(tmp_path):
+    from services.common import ConfigError
+    from services.recorder.cli import _check_readable_mcap, check_readable_mcap
+
+    assert _check_readable_mcap is check_readable_mcap
+    (tmp_path / "junk.mcap").write_bytes(b"\x00" * 100)
+    with pytest.raises(ConfigError, match="not a readable MCAP"):
+        check_readable_mcap(tmp_path / "junk.mcap")
 
 
 # -- real processes ------------------------------------------------------------------------------------------------

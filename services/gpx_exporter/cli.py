@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import heapq
+import math
 import os
 import queue
 import time
@@ -161,9 +162,9 @@ def export_file(args: argparse.Namespace) -> int:
     paths = [Path(p) for p in args.input]
     names = ", ".join(str(p) for p in paths)
     out = Path(args.output)
-    _check_output(out)
+    _check_output(out, paths, "-o")
     if args.plot:
-        _check_output(Path(args.plot))
+        _check_output(Path(args.plot), [*paths, out], "--plot")
     tracks, truth, unit, bad = load(paths, unit=args.unit, gap_s=args.gap_s)
     if tracks.points == 0:
         raise InputError(f"{names}: no positions to export for unit {unit} "
@@ -183,17 +184,32 @@ def export_file(args: argparse.Namespace) -> int:
     if args.plot:
         from .plot import plot
 
-        info = plot(tracks, Path(args.plot), truth=truth, unit=unit)
+        try:
+            info = plot(tracks, Path(args.plot), truth=truth, unit=unit)
+        except OSError as exc:
+            raise ConfigError(f"cannot write {args.plot}: {exc.strerror or exc}") from None
         print(f"gpx-exporter: wrote {args.plot}: {info['outages']} GPS outages ({info['outage_source']}) "
               f"{info['outage_s']} s")
     return 0
 
 
-def _check_output(out: Path) -> None:
+def _check_output(out: Path, inputs: list[Path] = (), option: str = "-o") -> None:
     if not out.parent.exists():
         raise ConfigError(f"{out}: directory {out.parent} does not exist")
     if out.is_dir():
         raise ConfigError(f"{out}: is a directory")
+    for path in inputs:
+        try:
+            same = out.resolve() == path.resolve() or (out.exists() and path.exists() and out.samefile(path))
+        except OSError:
+            same = False
+        if same:
+            raise ConfigError(f"{option} {out} is the input {path}; it would be overwritten")
+
+
+def _check_seconds(option: str, value: float) -> None:
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{option} must be a finite number above zero, got {value}")
 
 
 # -- live mode --------------------------------------------------------------------------------------------------
@@ -204,8 +220,6 @@ def run_live(args: argparse.Namespace) -> int:
     bus = bus_config_from_args(args)
     out = Path(args.output)
     _check_output(out)
-    if args.interval_s <= 0:
-        raise ConfigError(f"--interval-s must be positive, got {args.interval_s}")
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     tracks = TrackSet(gap_s=args.gap_s)
     with Service(SERVICE, bus, rates=("messages_in",)) as svc:
@@ -244,6 +258,8 @@ def run_live(args: argparse.Namespace) -> int:
 @cli
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    _check_seconds("--gap-s", args.gap_s)
+    _check_seconds("--interval-s", args.interval_s)
     if args.live:
         if args.input:
             raise ConfigError("--live takes no input file")

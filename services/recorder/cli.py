@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -80,12 +81,25 @@ def _replay_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _positive(option: str, value: float | None) -> None:
+    """A float option must be a finite number above zero (nan/inf would never flush or rotate)."""
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{option} must be a finite number above zero, got {value}")
+
+
+def _not_negative(option: str, value: float) -> None:
+    if not (math.isfinite(value) and value >= 0):
+        raise ConfigError(f"{option} must be a finite number, zero or more, got {value}")
+
+
 def _mb(value: float | None) -> int | None:
+    _positive("--rotate-mb", value)
     if value is None:
         return None
-    if value <= 0:
-        raise ConfigError(f"--rotate-mb must be positive, got {value}")
-    return int(value * 1_000_000)
+    nbytes = int(value * 1_000_000)
+    if nbytes <= 0:
+        raise ConfigError(f"--rotate-mb must be at least one byte, got {value}")
+    return nbytes
 
 
 def record_main(argv: list[str]) -> int:
@@ -93,9 +107,9 @@ def record_main(argv: list[str]) -> int:
 
     args = _record_parser().parse_args(argv)
     bus = bus_config_from_args(args)
-    if args.rotate_s is not None and args.rotate_s <= 0:
-        raise ConfigError(f"--rotate-s must be positive, got {args.rotate_s}")
-    if args.flush_s <= 0 or args.flush_s > 1.0:
+    _mb(args.rotate_mb)
+    _positive("--rotate-s", args.rotate_s)
+    if not (math.isfinite(args.flush_s) and 0 < args.flush_s <= 1.0):
         raise ConfigError(f"--flush-s must be in (0, 1] (a crash may lose at most a second), got {args.flush_s}")
     keyexprs = tuple(args.keys or [keys.everything(bus.prefix)])
     for expr in keyexprs:
@@ -135,12 +149,17 @@ def recover_main(argv: list[str]) -> int:
         raise ConfigError(f"{src}: no such file")
     if not dst.parent.exists():
         raise ConfigError(f"-o {dst}: directory {dst.parent} does not exist")
+    _check_not_same(src, dst)
     try:
         report = recover(src, dst)
     except NotMcapError as exc:
         raise ConfigError(str(exc)) from None
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    except OSError as exc:
+        if exc.filename is not None and Path(exc.filename) == src:
+            raise ConfigError(f"cannot read {src}: {exc.strerror or exc}") from None
+        raise ConfigError(f"cannot write {dst}: {exc.strerror or exc}") from None
     for line in report.lines():
         print(line)
     print(f"wrote {dst} in {report.seconds:.3f} s")
@@ -154,7 +173,7 @@ def replay_main(argv: list[str]) -> int:
     args.new_unit = args.unit
     bus = bus_config_from_args(args)
     path = Path(args.input)
-    _check_readable_mcap(path)
+    check_readable_mcap(path)
     speed_text = str(args.speed).strip().lower()
     if speed_text == "max":
         speed = None
@@ -163,8 +182,8 @@ def replay_main(argv: list[str]) -> int:
             speed = float(speed_text)
         except ValueError:
             raise ConfigError(f"--speed must be a number or 'max', got {args.speed!r}") from None
-        if not speed > 0:
-            raise ConfigError(f"--speed must be positive, got {args.speed!r}")
+        if not (math.isfinite(speed) and speed > 0):
+            raise ConfigError(f"--speed must be a finite number above zero or 'max', got {args.speed!r}")
     if args.new_unit is not None:
         try:
             keys.unit_all(bus.prefix, args.new_unit)
@@ -176,8 +195,9 @@ def replay_main(argv: list[str]) -> int:
         raise ConfigError("--ports-file needs --raw-to-pty")
     if args.raw_to_pty and args.new_unit:
         raise ConfigError("--unit and --raw-to-pty do not go together (the readers publish under their own unit)")
-    if args.start_delay < 0 or args.wait_readers < 0 or args.hold_s < 0:
-        raise ConfigError("--start-delay, --wait-readers and --hold-s must not be negative")
+    _not_negative("--start-delay", args.start_delay)
+    _not_negative("--wait-readers", args.wait_readers)
+    _not_negative("--hold-s", args.hold_s)
     config = ReplayConfig(path=path, bus=bus, speed=speed, topics=tuple(args.topics), unit=args.new_unit,
                           raw_to_pty=args.raw_to_pty, ports_file=Path(args.ports_file) if args.ports_file else None,
                           start_delay_s=args.start_delay,
@@ -189,8 +209,18 @@ def replay_main(argv: list[str]) -> int:
         raise ConfigError(str(exc)) from None
 
 
-def _check_readable_mcap(path: Path) -> None:
-    """One-line errors for a file replay cannot read (before any session is opened)."""
+def _check_not_same(src: Path, dst: Path) -> None:
+    """``recover X -o X`` would replace the only copy with what was salvaged so far."""
+    try:
+        same = dst.exists() and src.samefile(dst)
+    except OSError:
+        same = False
+    if same:
+        raise ConfigError(f"-o {dst} is the input file; write the salvaged copy elsewhere")
+
+
+def check_readable_mcap(path: Path) -> None:
+    """One-line errors (ConfigError) for a file replay cannot read (before any session is opened)."""
     from mcap.reader import make_reader
 
     if not path.is_file():
@@ -205,6 +235,9 @@ def _check_readable_mcap(path: Path) -> None:
                           "salvaged with `recorder recover`") from None
     if summary is None:
         raise ConfigError(f"{path}: MCAP file without a summary (unfinished?); run `recorder recover` first")
+
+
+_check_readable_mcap = check_readable_mcap  # the old name, still imported elsewhere
 
 
 @cli
