@@ -364,15 +364,27 @@ def test_sigterm_on_a_live_100hz_bus_stops_promptly_and_keeps_everything_receive
     assert summary["dropped"] == "0" and summary["messages"] == str(received)
 
 
-def test_sigkill_then_recover_keeps_all_but_the_last_second(procs, router, tmp_path):
+def test_sigkill_then_recover_keeps_everything_the_recorder_had_flushed(procs, router, tmp_path):
+    """kill -9 loses at most the last flush interval: everything the recorder's Health reported as
+    flushed before the kill is in the salvaged file (a behavioural check, no wall-clock bound)."""
+    from services.common import BusConfig, open_session
+    from services.common.service import Counters, Subscriber
+
     broken = tmp_path / "killed.mcap"
-    rec = _recorder(procs, router, broken)
-    gen = _loadgen(procs, router, "--mode", "burst", "--count", "100000", "--rate", "2000", "--progress", "500")
-    wait_for(lambda: sum('"progress"' in line for line in gen.stdout_lines) >= 6, 30, what="3000 messages out")
-    t_kill_ns = time.time_ns()
-    os.killpg(rec.pid, signal.SIGKILL)
-    rec.wait(timeout=10)
-    gen.stop()
+    health: list[dict] = []
+    session = open_session(BusConfig(connect=(router,)))
+    try:
+        Subscriber(session, keys.health("d2s2", UNIT, "recorder"), Counters(),
+                   callback=lambda item: health.append(item.msg.counters))
+        rec = _recorder(procs, router, broken)
+        gen = _loadgen(procs, router, "--mode", "burst", "--count", "100000", "--rate", "2000", "--progress", "500")
+        wait_for(lambda: health and health[-1].get("flushed", 0) >= 3000, 60, what="3000 messages flushed")
+        flushed_before_kill = max(h.get("flushed", 0) for h in health)
+        os.killpg(rec.pid, signal.SIGKILL)
+        rec.wait(timeout=10)
+        gen.stop()
+    finally:
+        session.close()
     fixed = tmp_path / "fixed.mcap"
     proc = procs.module("services.recorder", "recover", str(broken), "-o", str(fixed))
     assert proc.wait(timeout=30) == 0, proc.output
@@ -384,8 +396,8 @@ def test_sigkill_then_recover_keeps_all_but_the_last_second(procs, router, tmp_p
     records = list(iter_records(fixed, topics=[key]))
     seqs = sorted(r.sequence for r in records)
     assert seqs == list(range(len(seqs)))  # nothing missing in what was kept
-    last_kept_ns = max(r.log_time_ns for r in records)
-    assert last_kept_ns >= t_kill_ns - 1_000_000_000, (t_kill_ns - last_kept_ns) / 1e9
+    kept = sum(1 for _ in iter_records(fixed))  # every topic: "flushed" counts all recorded messages
+    assert kept >= flushed_before_kill, (kept, flushed_before_kill)
 
 
 def _simulated_run(tmp_path, raw: bool, duration_s: float) -> Path:
@@ -515,13 +527,19 @@ def test_raw_to_pty_through_the_readers_reproduces_the_sensor_messages(procs, ro
 
 
 def test_sigterm_before_the_router_answers_ends_cleanly_with_a_finished_file(procs, tmp_path):
-    from support import free_port
+    import socket
 
-    out = tmp_path / "norouter.mcap"
-    rec = procs.module("services.recorder", "-o", str(out), "--connect", f"tcp/127.0.0.1:{free_port()}")
-    wait_for(out.exists, 20, what="the recorder's file")
-    time.sleep(1.0)  # well inside zenoh.open's endless retries
-    rec.signal(signal.SIGTERM)
-    assert rec.wait(timeout=15) == 0, rec.output
+    # A "router" that accepts the TCP connection and never answers: once the recorder has connected
+    # it is certainly inside zenoh.open, waiting for the handshake.
+    with socket.create_server(("127.0.0.1", 0)) as silent:
+        silent.settimeout(20)
+        port = silent.getsockname()[1]
+        out = tmp_path / "norouter.mcap"
+        rec = procs.module("services.recorder", "-o", str(out), "--connect", f"tcp/127.0.0.1:{port}")
+        conn, _ = silent.accept()
+        with conn:
+            assert out.exists()  # the file comes before the session
+            rec.signal(signal.SIGTERM)
+            assert rec.wait(timeout=15) == 0, rec.output
     meta = read_metadata(out)  # finished: summary section and footer readable
     assert meta["summary"][0]["messages"] == "0"

@@ -156,6 +156,7 @@ def _drain(sink: RecordingSink, work: queue.SimpleQueue, inflight: _InFlight, de
 def _publish_counters(svc: Service, sink: RecordingSink, work: queue.SimpleQueue) -> None:
     c = svc.counters
     c.set("recorded", sink.recorded)
+    c.set("flushed", sink.flushed)
     c.set("bad_messages", sink.bad_messages + c["handler_errors"])
     c.set("lost", sink.loss.lost)
     c.set("duplicates", sink.loss.duplicates)

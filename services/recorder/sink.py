@@ -251,6 +251,7 @@ class RecordingSink:
         self.recorded = 0
         self.bad_messages = 0
         self.dropped = 0  # received but not written (queued past the shutdown deadline)
+        self.flushed = 0  # of ``recorded``, how many are out of the process (flushed, fsynced unless disabled)
         self.files: list[Path] = []
         self.started_ns = time.time_ns()
         self._writer: BusMcapWriter | None = None
@@ -330,6 +331,7 @@ class RecordingSink:
         writer.add_metadata("summary", self.summary(reason))
         writer.close()
         self._writer = None
+        self.flushed = self.recorded
 
     def summary(self, reason: str) -> dict[str, str]:
         """The "summary" record of the segment being written (all values are strings)."""
@@ -460,6 +462,7 @@ class RecordingSink:
         self._writer.flush(fsync=self.config.fsync)
         self._last_flush = self.clock()
         self._dirty = False
+        self.flushed = self.recorded
 
     def rotate(self) -> None:
         self._close_segment("rotated")
