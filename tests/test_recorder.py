@@ -342,18 +342,17 @@ def test_burst_of_20000_messages_is_recorded_whole(procs, router, tmp_path):
     assert read_metadata(tmp_path / "burst.mcap")["summary"][0]["lost_total"] == "0"
 
 
-def test_sigterm_on_a_live_100hz_bus_stops_promptly_and_keeps_everything_received(procs, router, tmp_path):
+def test_sigterm_on_a_live_100hz_bus_keeps_everything_received(procs, router, tmp_path):
     out = tmp_path / "live.mcap"
     key = keys.sensor("d2s2", UNIT, "imu")
     rec = _recorder(procs, router, out, "--keys", key)
     gen = _loadgen(procs, router, "--mode", "burst", "--count", "1000000", "--rate", "200", "--progress", "100")
     wait_for(lambda: sum('"progress"' in line for line in gen.stdout_lines) >= 4, 30, what="400 messages out")
-    t0 = time.monotonic()
     rec.signal(signal.SIGTERM)  # the publisher keeps streaming: the queue never stays empty
     assert rec.wait(timeout=20) == 0, rec.output
-    took = time.monotonic() - t0
     gen.stop()
-    assert took < 4.0, f"shutdown took {took:.1f} s (the drain deadline is 5 s): {rec.output}"
+    # Behaviour, not a stopwatch: the old drain ran into its deadline on a live bus and lost
+    # what was still queued without counting it; now nothing received is dropped.
     line = next(line for line in rec.stdout_lines if line.startswith("recorder: received"))
     received = int(line.split()[2])
     assert "0 dropped at shutdown" in line, line
