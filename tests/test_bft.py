@@ -55,14 +55,20 @@ def test_bft_process_sees_a_unit(procs, router, tmp_path):
                                                    if r["unit"] == "alpha" and r["messages"] == 50],
                     20, what="alpha in the snapshot")
     assert rows[0]["lat_deg"] is not None
+    # the publisher's liveliness token is in the team picture, and goes when it ends
+    wait_for(lambda: "bus-peer" in [r for r in json.loads(snapshot.read_text()) if r["unit"] == "alpha"][0]["services"],
+             20, what="the publisher's liveliness in the snapshot")
     web = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{web_port}/units.json", timeout=5).read())
     assert [r["unit"] for r in web] == ["alpha"]
     assert b"d2s2 team" in urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=5).read()
     datagram, _ = udp.recvfrom(65536)
     assert ET.fromstring(datagram).get("uid") == "d2s2-alpha"
     udp.close()
+    pub.wait(timeout=20)
+    wait_for(lambda: [r for r in json.loads(snapshot.read_text()) if r["unit"] == "alpha"][0]["services"] == [],
+             20, what="the publisher's token gone from the snapshot")
     assert bft.stop() == 0
-    assert "alpha" in bft.output
+    assert "alpha" in bft.output and "Traceback" not in bft.output
 
 
 def test_bft_bad_options_are_one_line(procs, tmp_path):

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlparse
 
+import zenoh
+
 from bus_schema import keys
 from services.common import (ArgumentParser, BusConfig, ConfigError, Service, add_bus_arguments,
                              bus_config_from_args, cli)
@@ -116,7 +118,9 @@ def run(config: BftConfig) -> int:
                 key = keys.parse(str(sample.key_expr))
             except ValueError:
                 return
-            team.on_alive(key.unit, key.name, sample.kind.name == "PUT")
+            if (key.unit, key.name) == (svc.unit, svc.name):
+                return  # the station's own token is not a team member
+            team.on_alive(key.unit, key.name, sample.kind == zenoh.SampleKind.PUT)
 
         tokens = svc.session.liveliness().declare_subscriber(keys.team(svc.prefix, "alive/*"), on_token, history=True)
         cot = CotSender(*config.cot) if config.cot else None
