@@ -24,6 +24,7 @@ SEGMENT_TYPES = ("walk", "stop", "stairs", "turn")
 IMU_FORMATS = ("binary", "ascii")
 DEFAULT_UTC = "2026-01-01T12:00:00Z"
 MAX_DURATION_S = 6 * 3600.0
+MIN_SEGMENT_S = 0.1
 
 
 class ScenarioError(ValueError):
@@ -304,7 +305,8 @@ def parse(data: dict, source: str = "") -> Scenario:
     segments = []
     for seg in top.items("walk", required=True):
         kind = seg.get("type", str, choices=SEGMENT_TYPES)
-        duration = seg.get("duration_s", float, lo=0.0, lo_open=True, hi=MAX_DURATION_S)
+        # a segment shorter than a few IMU samples has no meaning, and a vanishing one divides by ~0
+        duration = seg.get("duration_s", float, lo=MIN_SEGMENT_S, hi=MAX_DURATION_S)
         speed = seg.get("speed_mps", float, 1.3 if kind in ("walk",) else (0.5 if kind == "stairs" else 0.0),
                         lo=0.0, hi=3.0)
         if kind in ("stop", "turn") and speed != 0.0:

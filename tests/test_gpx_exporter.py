@@ -1,8 +1,8 @@
-"""gpx-exporter: pure track building, files from a simulated run (validated with xmllint), errors, live mode."""
+"""gpx-exporter: pure track building, files from a simulated run (validated against the GPX 1.1 XSD with xmlschema), errors, live mode."""
 
 from __future__ import annotations
 
-import shutil
+import functools
 import signal
 import subprocess
 import time
@@ -10,6 +10,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
+import xmlschema
 
 from bus_schema.mcap import BusMcapWriter
 from bus_schema.messages import GpsFix, NavState
@@ -22,12 +23,18 @@ GPX_NS = "{http://www.topografix.com/GPX/1/1}"
 T0 = 1_797_000_000_000_000_000
 
 
-def xmllint_ok(path: Path) -> tuple[bool, str]:
-    if shutil.which("xmllint") is None:
-        pytest.fail("xmllint is missing (apt-get install libxml2-utils; .ci/run installs it)")
-    proc = subprocess.run(["xmllint", "--noout", "--schema", str(XSD), str(path)], capture_output=True, text=True,
-                          timeout=30)
-    return proc.returncode == 0, proc.stderr
+@functools.cache
+def gpx_schema() -> xmlschema.XMLSchema:
+    return xmlschema.XMLSchema(str(XSD))
+
+
+def gpx_valid(path: Path) -> tuple[bool, str]:
+    """Whether the file validates against shared's GPX 1.1 XSD, and the first errors if not."""
+    try:
+        errors = [str(e).splitlines()[0] for e in gpx_schema().iter_errors(str(path))][:5]
+    except ET.ParseError as exc:  # not even well-formed XML
+        errors = [f"not well-formed: {exc}"]
+    return not errors, "; ".join(errors)
 
 
 def tracks_of(path: Path) -> dict[str, list[int]]:
@@ -67,7 +74,7 @@ def test_segments_break_at_gaps_and_at_reinitialisation(tmp_path):
     assert nav_speed_course([-1.0, -1.0e-9, 0.0])[1] == pytest.approx(180.0)
     out = tmp_path / "t.gpx"
     out.write_text(to_xml(build_gpx(tracks, unit="unit1")))
-    ok, err = xmllint_ok(out)
+    ok, err = gpx_valid(out)
     assert ok, err
     root = ET.parse(out).getroot()
     assert tracks_of(out) == {"gps": [4, 3], "fused": [3, 2]}
@@ -108,7 +115,7 @@ def test_gpx_of_a_simulated_run_validates_and_has_three_tracks(procs, simulated_
     gpx, png = tmp_path / "run.gpx", tmp_path / "run.png"
     code, proc = _export(procs, *map(str, simulated_run), "-o", str(gpx), "--plot", str(png))
     assert code == 0, proc.output
-    ok, err = xmllint_ok(gpx)
+    ok, err = gpx_valid(gpx)
     assert ok, err
     tracks = tracks_of(gpx)
     assert list(tracks) == ["gps", "ins", "fused"]
@@ -121,7 +128,7 @@ def test_recording_without_nav_gives_the_gps_track_and_says_so(procs, simulated_
     gpx = tmp_path / "gps.gpx"
     code, proc = _export(procs, str(simulated_run[0]), "-o", str(gpx), "--plot", str(tmp_path / "gps.png"))
     assert code == 0, proc.output
-    assert xmllint_ok(gpx)[0]
+    assert gpx_valid(gpx)[0]
     assert list(tracks_of(gpx)) == ["gps"]
     assert any("gps track only" in line for line in proc.stdout_lines)
 
@@ -157,13 +164,13 @@ def test_live_mode_keeps_a_valid_gpx_on_disk(procs, router, tmp_path):
     live = procs.module("services.gpx_exporter", "--live", "-o", str(gpx), "--interval-s", "0.5",
                         "--connect", router)
     live.wait_line("following", timeout=20)
-    assert xmllint_ok(gpx)[0]  # valid from the start, before any point
+    assert gpx_valid(gpx)[0]  # valid from the start, before any point
     gen = procs.module("services.recorder.loadgen", "--connect", router, "--mode", "walk", "--duration-s", "40",
                        "--speedup", "20", "--no-raw", "--wait-for", "gpx-exporter")
     checks = 0
     deadline = time.monotonic() + 30
     while gen.popen.poll() is None and time.monotonic() < deadline:
-        ok, err = xmllint_ok(gpx)  # whenever we look, the file is whole and valid
+        ok, err = gpx_valid(gpx)  # whenever we look, the file is whole and valid
         assert ok, err
         checks += 1
         time.sleep(0.2)
@@ -171,7 +178,7 @@ def test_live_mode_keeps_a_valid_gpx_on_disk(procs, router, tmp_path):
     wait_for(lambda: sum(sum(n) for n in tracks_of(gpx).values()) > 0, 10, what="points in the live GPX")
     live.signal(signal.SIGTERM)
     assert live.wait(timeout=20) == 0, live.output
-    assert xmllint_ok(gpx)[0]
+    assert gpx_valid(gpx)[0]
     tracks = tracks_of(gpx)
     assert set(tracks) == {"gps", "ins", "fused"}
     assert tracks["gps"] == [20, 5]  # 40 fixes, 15 s outage from t=20
@@ -208,3 +215,13 @@ def test_bad_outputs_and_options_give_one_line_errors_and_leave_the_input_alone(
         assert code == 2 and len(err) == 1 and err[0].startswith("gpx-exporter: error:"), (args, proc.output)
         assert "Traceback" not in proc.output
     assert walk.read_bytes() == original
+
+
+def test_the_xsd_check_refuses_an_invalid_gpx(tmp_path):
+    bad = tmp_path / "bad.gpx"
+    bad.write_text('<?xml version="1.0"?><gpx xmlns="http://www.topografix.com/GPX/1/1" version="1.1" '
+                   'creator="t"><trk><trkseg><trkpt lon="4.0"><time>yesterday</time></trkpt></trkseg></trk></gpx>')
+    ok, err = gpx_valid(bad)
+    assert not ok and "lat" in err
+    bad.write_text("<gpx>")
+    assert not gpx_valid(bad)[0]

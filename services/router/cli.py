@@ -3,6 +3,14 @@
 Takes zenohd's JSON5 config format (``--config``), plus ``--listen`` and
 ``--connect`` endpoints that are applied on top of it. Multicast scouting is
 always off: routers are linked by explicit endpoints.
+
+Downsampling is for the radio, never for the services of this host: a
+``downsampling`` item of the config that names no ``interfaces`` is applied to
+every network interface of the host except loopback (the interfaces present
+when the router starts). Services of the host reach their router on loopback
+and get every message; the link toward the other host is throttled, whatever
+the radio's interface is called in this deployment. An item that names its
+``interfaces`` is taken as written.
 """
 
 from __future__ import annotations
@@ -11,7 +19,9 @@ import argparse
 import json
 import os
 import signal
+import socket
 import threading
+from pathlib import Path
 
 import zenoh
 
@@ -55,10 +65,45 @@ def build_config(args: argparse.Namespace) -> zenoh.Config:
                         listen=tuple(dict.fromkeys(listen or [DEFAULT_LISTEN])))
 
 
+_IFF_LOOPBACK = 0x8
+
+
+def _is_loopback(name: str) -> bool:
+    try:
+        return bool(int(Path(f"/sys/class/net/{name}/flags").read_text(), 16) & _IFF_LOOPBACK)
+    except (OSError, ValueError):
+        return name == "lo" or name.startswith("lo")
+
+
+def link_interfaces() -> list[str]:
+    """The host's network interfaces that can carry a link to another host (all but loopback)."""
+    return sorted(name for _, name in socket.if_nameindex() if not _is_loopback(name))
+
+
+def limit_downsampling_to_links(conf: zenoh.Config, interfaces: list[str]) -> int:
+    """Give every downsampling item without ``interfaces`` the list ``interfaces``; returns how many changed."""
+    items = json.loads(conf.get_json("downsampling") or "null") or []
+    changed = 0
+    for item in items:
+        if item.get("interfaces") is None:
+            item["interfaces"] = list(interfaces)
+            changed += 1
+    if changed:
+        for item in items:  # zenoh's own nulls are "absent", and not every field accepts null on insert
+            for name in [k for k, v in item.items() if v is None]:
+                del item[name]
+        conf.insert_json5("downsampling", json.dumps(items))
+    return changed
+
+
 @cli
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     conf = build_config(args)
+    interfaces = link_interfaces()
+    if limit_downsampling_to_links(conf, interfaces):
+        print(f"d2s2-router downsampling applies to the links on {', '.join(interfaces) or 'no interface'}"
+              " (not loopback)", flush=True)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -1,0 +1,271 @@
+"""A real walk through the product: ``../shared/data/realwalk/`` (consumer MEMS IMU, u-blox RTK, no compass).
+
+The recording is converted to a bus recording (``sensor/imu`` ImuSample in the
+body frame, ``sensor/gps`` GpsFix from the receiver's own 4 Hz RTK solution),
+then GNSS is withheld in windows or degraded, ``fusion offline`` runs on it,
+and the fused track is scored against the RTK *fixed* epochs (centimetre
+level; the only truth there is), including the withheld ones.
+
+Cases (``CASES``):
+
+- ``outages3x15``: three 15 s outages; error at each window end, RMS outside;
+- ``outage30``: one 30 s outage; error at its end;
+- ``degraded``: GNSS with a 2.5 m RMS error per horizontal axis, correlated over 60 s
+  (an ordinary receiver), its sigma stated honestly; fused / GNSS-only RMS;
+- ``degraded_outage30``: the same with a 30 s outage; error at its end.
+
+Every window end is also compared with the reported horizontal sigma
+(``err / sigma_h``; honest when it stays under about 2.5).
+
+Degraded cases draw their GNSS error from seeds: ``TUNE_SEEDS`` are the ones
+the filter may be tuned on, ``REPORT_SEEDS`` the ones reported (worst case).
+
+    python -m bench.realwalk [--seeds report|tune] [--set NAME=VALUE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bus_schema import GpsFix, ImuSample, keys
+from bus_schema.mcap import BusMcapWriter
+
+DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "realwalk"
+OUT = Path(__file__).resolve().parent / "out"
+GPST_MINUS_UTC_S = 18
+STANDARD_GRAVITY = 9.80665
+# imu_misalign = [180, 0, -90] of the author's configuration: sensor axes -> forward-right-down
+C_BODY_SENSOR = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+GEOID_SEP_M = -21.387          # from the receiver's own $GNGGA in gnss_1730.ubx
+FIX_OF_Q = {1: 4, 2: 5, 5: 1}  # RTKLIB Q (1 fixed, 2 float, 5 single) -> GGA quality
+UNIT = "walker"
+TUNE_SEEDS = (101, 102, 103)
+REPORT_SEEDS = (1, 2, 3, 4, 5)
+
+
+@dataclass
+class Walk:
+    imu: np.ndarray     # (n, 7): t_utc_s, f_FRD (3) m/s^2, w_FRD (3) rad/s
+    gnss: np.ndarray    # (m, 11): t_utc_s, lat, lon, h_msl, Q, sdn, sde, sdu, vn, ve, vu
+    t0: float           # first GNSS epoch, UTC s
+
+    def rel(self, t_s):
+        return np.asarray(t_s) - self.t0
+
+
+def load_walk(data: Path = DATA) -> Walk:
+    raw = np.loadtxt(data / "imu_1730_gpst_raw.csv", delimiter=",", skiprows=1)
+    # a third of the rows repeat the previous sample exactly: the sensor's own rate is ~100 Hz
+    keep = np.ones(len(raw), bool)
+    keep[1:] = np.any(raw[1:, 1:] != raw[:-1, 1:], axis=1)
+    raw = raw[keep]
+    t = raw[:, 0] - GPST_MINUS_UTC_S
+    order = np.argsort(t, kind="stable")
+    raw, t = raw[order], t[order]
+    f = raw[:, 1:4] @ C_BODY_SENSOR.T * STANDARD_GRAVITY
+    w = np.radians(raw[:, 4:7]) @ C_BODY_SENSOR.T
+    rows = []
+    for line in (data / "gnss_1730_sf.pos").read_text().splitlines():
+        if not line.strip() or line.startswith("%"):
+            continue
+        p = line.split()
+        hh, mm, ss = p[1].split(":")
+        date = np.datetime64(p[0].replace("/", "-") + "T00:00:00", "s").astype(np.int64)
+        t_gpst = date + int(hh) * 3600 + int(mm) * 60 + float(ss)
+        # lat lon height Q ns sdn sde sdu sdne sdeu sdun age ratio vn ve vu
+        rows.append([t_gpst - GPST_MINUS_UTC_S, *(float(p[k]) for k in (2, 3, 4, 5, 7, 8, 9, 15, 16, 17))])
+    gnss = np.array(rows)
+    return Walk(np.column_stack([t, f, w]), gnss, float(gnss[0, 0]))
+
+
+def gauss_markov(n: int, dt: float, tau: float, sigma: float, rng) -> np.ndarray:
+    a = math.exp(-dt / tau)
+    x = np.empty(n)
+    x[0] = rng.normal(0.0, sigma)
+    q = sigma * math.sqrt(1.0 - a * a)
+    for i in range(1, n):
+        x[i] = a * x[i - 1] + rng.normal(0.0, q)
+    return x
+
+
+def ne_m(lat, lon, lat0, lon0):
+    from services.fusion.earth import local_ne_m
+
+    return local_ne_m(np.asarray(lat), np.asarray(lon), lat0, lon0)
+
+
+def write_recording(path: Path, walk: Walk, *, outages=(), degrade_sigma_m: float = 0.0, seed: int = 0,
+                    degrade_tau_s: float = 60.0) -> np.ndarray:
+    """The walk as a bus recording; returns the GNSS fixes given to fusion (t, lat, lon) for scoring."""
+    imu_topic, gps_topic = keys.sensor("d2s2", UNIT, "imu"), keys.sensor("d2s2", UNIT, "gps")
+    g = walk.gnss
+    lat, lon = g[:, 1].copy(), g[:, 2].copy()
+    fix = np.array([FIX_OF_Q.get(int(q), 1) for q in g[:, 4]])
+    sd = g[:, 5:8].copy()
+    if degrade_sigma_m > 0.0:
+        rng = np.random.default_rng(seed)
+        dt = float(np.median(np.diff(g[:, 0])))
+        en = gauss_markov(len(g), dt, degrade_tau_s, degrade_sigma_m, rng)
+        ee = gauss_markov(len(g), dt, degrade_tau_s, degrade_sigma_m, rng)
+        r_m = 6371000.0
+        lat = lat + np.degrees(en / r_m)
+        lon = lon + np.degrees(ee / (r_m * np.cos(np.radians(lat))))
+        sd = np.column_stack([np.full(len(g), degrade_sigma_m)] * 2 + [np.full(len(g), 1.8 * degrade_sigma_m)])
+        fix = np.ones(len(g), int)
+    t_rel = walk.rel(g[:, 0])
+    given = np.ones(len(g), bool)
+    for a, b in outages:
+        given &= ~((t_rel > a) & (t_rel <= b))
+    msgs = []
+    for i, row in enumerate(walk.imu):
+        t_ns = int(round(row[0] * 1e9))
+        msgs.append((t_ns, 0, imu_topic, ImuSample(
+            v=1, unit=UNIT, src="realwalk-imu", seq=i, t_ns=t_ns, t_rx_ns=t_ns, count=i % 65536,
+            accel_mps2=row[1:4].tolist(), gyro_radps=row[4:7].tolist(), mag_ut=None, raw=None, temp_c=None)))
+    seq = 0
+    for i in np.flatnonzero(given):
+        row = g[i]
+        t_ns = int(round(row[0] * 1e9))
+        vn, ve = float(row[8]), float(row[9])
+        speed = math.hypot(vn, ve)
+        msgs.append((t_ns, 1, gps_topic, GpsFix(
+            v=1, unit=UNIT, src="realwalk-gnss", seq=seq, t_ns=t_ns, t_rx_ns=t_ns, t_utc_ns=t_ns, fix=int(fix[i]),
+            lat_deg=float(lat[i]), lon_deg=float(lon[i]), alt_msl_m=float(row[3]), geoid_sep_m=GEOID_SEP_M,
+            num_sats=None, hdop=None, speed_mps=speed, course_deg=math.degrees(math.atan2(ve, vn)) % 360.0,
+            pos_std_m=sd[i].tolist(), sentences=["NAV-PVT"])))
+        seq += 1
+    msgs.sort(key=lambda m: (m[0], m[1]))
+    with BusMcapWriter(path) as writer:
+        writer.add_metadata("session", {"units": UNIT, "source": "shared/data/realwalk (BSD-3-Clause, T. Everett)"})
+        for _, _, topic, msg in msgs:
+            writer.write(topic, msg)
+    return np.column_stack([g[given, 0], lat[given], lon[given]])
+
+
+CASES = {
+    "outages3x15": dict(outages=((20.0, 35.0), (45.0, 60.0), (70.0, 85.0))),
+    "outage30": dict(outages=((45.0, 75.0),)),
+    "degraded": dict(degrade_sigma_m=2.5),
+    "degraded_outage30": dict(degrade_sigma_m=2.5, outages=((45.0, 75.0),)),
+}
+
+
+def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | None = None) -> dict:
+    from bench.evaluate import load
+    from services.fusion.engine import FusionConfig
+    from services.fusion.offline import run_offline
+
+    spec = CASES[name]
+    rec = workdir / f"realwalk-{name}-s{seed}.mcap"
+    out = workdir / f"realwalk-{name}-s{seed}-fused.mcap"
+    given = write_recording(rec, walk, seed=seed, **spec)
+    result = run_offline(rec, out, FusionConfig(**(overrides or {})))
+    nav = load(out).nav["fused"]
+    g = walk.gnss
+    fixed = g[g[:, 4] == 1]
+    lat0, lon0 = float(fixed[0, 1]), float(fixed[0, 2])
+    # fused position at every fixed epoch (nav at 10 Hz, linear interpolation; the walker is slow)
+    inside = (fixed[:, 0] * 1e9 >= nav[0, 0]) & (fixed[:, 0] * 1e9 <= nav[-1, 0])
+    fixed = fixed[inside]
+    tf = fixed[:, 0] * 1e9
+    n_f, e_f = ne_m(np.interp(tf, nav[:, 0], nav[:, 1]), np.interp(tf, nav[:, 0], nav[:, 2]), lat0, lon0)
+    n_t, e_t = ne_m(fixed[:, 1], fixed[:, 2], lat0, lon0)
+    err = np.hypot(n_f - n_t, e_f - e_t)
+    sig_h = np.hypot(np.interp(tf, nav[:, 0], nav[:, 4]), np.interp(tf, nav[:, 0], nav[:, 5]))
+    t_rel = walk.rel(fixed[:, 0])
+    res: dict = {"case": name, "seed": seed, "counters": {k: v for k, v in result.counters.items()
+                                                           if "rejected" in k or "reacq" in k or k == "aligned"}}
+    outside = np.ones(len(t_rel), bool)
+    ends = []
+    for a, b in spec.get("outages", ()):
+        win = (t_rel > a) & (t_rel <= b)
+        outside &= ~win
+        j = int(np.flatnonzero(win)[-1])
+        ends.append({"window_s": [a, b], "end_error_m": float(err[j]), "sigma_h_m": float(sig_h[j]),
+                     "ratio": float(err[j] / max(sig_h[j], 1e-9))})
+    res["window_ends"] = ends
+    res["rms_outside_m"] = float(np.sqrt(np.mean(err[outside] ** 2)))
+    res["max_outside_m"] = float(err[outside].max())
+    if spec.get("degrade_sigma_m"):
+        gi = (given[:, 0] >= fixed[0, 0]) & (given[:, 0] <= fixed[-1, 0])
+        n_g, e_g = ne_m(given[gi, 1], given[gi, 2], lat0, lon0)
+        n_gt = np.interp(given[gi, 0], fixed[:, 0], n_t)
+        e_gt = np.interp(given[gi, 0], fixed[:, 0], e_t)
+        gnss_rms = float(np.sqrt(np.mean((n_g - n_gt) ** 2 + (e_g - e_gt) ** 2)))
+        res["gnss_only_rms_m"] = gnss_rms
+        res["fused_over_gnss"] = res["rms_outside_m"] / gnss_rms
+    rec.unlink(missing_ok=True)
+    out.unlink(missing_ok=True)
+    return res
+
+
+def summarise(results: list[dict]) -> dict[str, dict]:
+    """Worst case over seeds, per case."""
+    table: dict[str, dict] = {}
+    for name in CASES:
+        rows = [r for r in results if r["case"] == name]
+        if not rows:
+            continue
+        n_ends = len(rows[0]["window_ends"])
+        table[name] = {
+            "seeds": [r["seed"] for r in rows],
+            "window_end_max_m": [max(r["window_ends"][k]["end_error_m"] for r in rows) for k in range(n_ends)],
+            "window_end_ratio_max": max((e["ratio"] for r in rows for e in r["window_ends"]), default=None),
+            "rms_outside_max_m": max(r["rms_outside_m"] for r in rows),
+            "fused_over_gnss_max": max((r["fused_over_gnss"] for r in rows if "fused_over_gnss" in r), default=None),
+            "rejected_max": max(sum(v for k, v in r["counters"].items() if "gps_pos_rejected" in k) for r in rows),
+        }
+    return table
+
+
+def print_table(table: dict[str, dict]) -> None:
+    print("| case | seeds | error at window ends, m (worst seed) | err / sigma_h at ends (worst) "
+          "| RMS outside outages, m (worst) | fused / GNSS-only RMS (worst) | GNSS fixes rejected (worst) |")
+    print("|---|---|---|---|---|---|---|")
+    for name, row in table.items():
+        fmt = lambda v, f="{:.2f}": "-" if v is None else f.format(v)  # noqa: E731
+        ends = " / ".join(f"{v:.1f}" for v in row["window_end_max_m"]) or "-"
+        print(f"| {name} | {len(row['seeds'])} | {ends} | {fmt(row['window_end_ratio_max'])} "
+              f"| {fmt(row['rms_outside_max_m'])} | {fmt(row['fused_over_gnss_max'])} | {row['rejected_max']} |")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.realwalk", description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", choices=["report", "tune"], default="report")
+    parser.add_argument("--cases", nargs="*", default=list(CASES))
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="override a FusionConfig field (tuning)")
+    args = parser.parse_args(argv)
+    if not DATA.is_dir():
+        print(f"realwalk: {DATA} not found (it comes with ../shared)", file=sys.stderr)
+        return 2
+    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
+    seeds = REPORT_SEEDS if args.seeds == "report" else TUNE_SEEDS
+    walk = load_walk()
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.cases:
+            for seed in (seeds if CASES[name].get("degrade_sigma_m") else (0,)):
+                r = run_case(walk, name, seed, Path(tmp), overrides)
+                results.append(r)
+                ends = ", ".join(f"{e['end_error_m']:.1f} m ({e['ratio']:.1f} sigma)" for e in r["window_ends"])
+                print(f"{name} s{seed}: ends [{ends}] rms outside {r['rms_outside_m']:.2f} m"
+                      + (f" fused/GNSS {r['fused_over_gnss']:.2f}" if "fused_over_gnss" in r else "")
+                      + f" {r['counters']}", flush=True)
+    table = summarise(results)
+    print_table(table)
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / f"realwalk-{args.seeds}.json").write_text(json.dumps({"results": results, "summary": table}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+"""The shipped router configs on two hosts (network namespaces joined by a veth "radio")."""
+
+from __future__ import annotations
+
+import json
+
+from support import PYTHON, ROOT
+
+PEER = str(ROOT / "tests" / "sensor_peer.py")
+SECONDS = 5.0
+
+
+def test_cim_router_feeds_local_services_everything_and_throttles_only_the_link(procs, hosts, tmp_path):
+    cim, station = hosts.host("cim"), hosts.host("station")
+    cim_if, _, _, station_addr = hosts.link(cim, station)
+    procs.start(hosts.run_in(station, [PYTHON, "-m", "services.router", "--config",
+                                       str(ROOT / "config" / "router-station.json5")])).wait_line("listening")
+    cim_router = procs.start(hosts.run_in(cim, [PYTHON, "-m", "services.router", "--config",
+                                                str(ROOT / "config" / "router-cim.json5"),
+                                                "--connect", f"tcp/{station_addr}:7447"]))
+    limited = cim_router.wait_line("downsampling applies")
+    assert cim_if in limited and " lo" not in limited.split("(")[0]
+    cim_router.wait_line("listening")
+
+    local_out, remote_out = tmp_path / "local.json", tmp_path / "remote.json"
+    subs = [procs.start(hosts.run_in(ns, [PYTHON, PEER, "sub", "--seconds", str(SECONDS + 8), "--out", str(out)]))
+            for ns, out in ((cim, local_out), (station, remote_out))]
+    for sub in subs:
+        sub.wait_line("ready")
+    pub = procs.start(hosts.run_in(cim, [PYTHON, PEER, "pub", "--seconds", str(SECONDS)]))
+    sent = json.loads(pub.wait_line('"imu"', timeout=40))
+    for sub in subs:
+        sub.wait_line("done", timeout=30)
+    local, remote = json.loads(local_out.read_text()), json.loads(remote_out.read_text())
+
+    # The CIM's own fusion gets every IMU sample and every fix, at the sensors' rates.
+    assert local["got"] == sent and sent["imu"] >= 90 * SECONDS and sent["gps"] >= 3 * SECONDS
+    # The station gets each sensor stream on its own 1 Hz allowance: GPS is not starved by the IMU.
+    for name in ("imu", "gps"):
+        assert 1 <= remote["got"].get(name, 0) <= SECONDS + 2, (name, remote)
+    assert remote["got"]["gps"] >= SECONDS - 2, remote
