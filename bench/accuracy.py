@@ -195,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.accuracy", description=__doc__.splitlines()[0])
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
     parser.add_argument("--seeds", type=int, default=None, help="seeds 1..N (default 5, 1 with --quick)")
+    parser.add_argument("--first-seed", type=int, default=1,
+                        help="seeds FIRST..FIRST+N-1 (tune on 101.., report 1..: keep them apart)")
     parser.add_argument("--quick", action="store_true", help="first 240 s of each scenario only")
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
@@ -212,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     results = []
     for name in args.scenarios:
-        for seed in range(1, args.seeds + 1):
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
             try:
                 batch = write_batch(name, seed, work / "in", duration_s=240.0 if args.quick else None)
             except Exception as exc:  # a scenario the simulator does not ship (yet)

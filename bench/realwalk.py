@@ -10,9 +10,12 @@ Cases (``CASES``):
 
 - ``outages3x15``: three 15 s outages; error at each window end, RMS outside;
 - ``outage30``: one 30 s outage; error at its end;
-- ``degraded``: GNSS with a 2.5 m RMS error per horizontal axis, correlated over 60 s
-  (an ordinary receiver), its sigma stated honestly; fused / GNSS-only RMS;
-- ``degraded_outage30``: the same with a 30 s outage; error at its end.
+- ``degraded``: GNSS with a 2.5 m RMS error per horizontal axis, as an ordinary receiver
+  has: 2.0 m correlated over 60 s (Gauss-Markov) plus 1.5 m white, its sigma stated
+  honestly (2.5 m); fused / GNSS-only RMS;
+- ``degraded_outage30``: the same with a 30 s outage; error at its end;
+- ``degraded_bias_only``: all 2.5 m as the 60 s bias (shown for what it is: a bias that
+  outlasts the walk cannot be averaged away, fused / GNSS-only stays near 1).
 
 Every window end is also compared with the reported horizontal sigma
 (``err / sigma_h``; honest when it stays under about 2.5).
@@ -47,6 +50,7 @@ C_BODY_SENSOR = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 GEOID_SEP_M = -21.387          # from the receiver's own $GNGGA in gnss_1730.ubx
 FIX_OF_Q = {1: 4, 2: 5, 5: 1}  # RTKLIB Q (1 fixed, 2 float, 5 single) -> GGA quality
 UNIT = "walker"
+IMU_PROFILE = "imu-consumer-mems"   # the walk's IMU; the GNSS and the (absent) compass keep their defaults
 TUNE_SEEDS = (101, 102, 103)
 REPORT_SEEDS = (1, 2, 3, 4, 5)
 
@@ -103,7 +107,7 @@ def ne_m(lat, lon, lat0, lon0):
 
 
 def write_recording(path: Path, walk: Walk, *, outages=(), degrade_sigma_m: float = 0.0, seed: int = 0,
-                    degrade_tau_s: float = 60.0) -> np.ndarray:
+                    degrade_tau_s: float = 60.0, white_share: float = 0.36) -> np.ndarray:
     """The walk as a bus recording; returns the GNSS fixes given to fusion (t, lat, lon) for scoring."""
     imu_topic, gps_topic = keys.sensor("d2s2", UNIT, "imu"), keys.sensor("d2s2", UNIT, "gps")
     g = walk.gnss
@@ -113,8 +117,12 @@ def write_recording(path: Path, walk: Walk, *, outages=(), degrade_sigma_m: floa
     if degrade_sigma_m > 0.0:
         rng = np.random.default_rng(seed)
         dt = float(np.median(np.diff(g[:, 0])))
-        en = gauss_markov(len(g), dt, degrade_tau_s, degrade_sigma_m, rng)
-        ee = gauss_markov(len(g), dt, degrade_tau_s, degrade_sigma_m, rng)
+        # per horizontal axis: a slow part (multipath, atmosphere; Gauss-Markov) and white noise,
+        # together degrade_sigma_m RMS; white_share is the white part's share of the variance
+        sig_c = degrade_sigma_m * math.sqrt(1.0 - white_share)
+        sig_w = degrade_sigma_m * math.sqrt(white_share)
+        en = gauss_markov(len(g), dt, degrade_tau_s, sig_c, rng) + rng.normal(0.0, sig_w, len(g))
+        ee = gauss_markov(len(g), dt, degrade_tau_s, sig_c, rng) + rng.normal(0.0, sig_w, len(g))
         r_m = 6371000.0
         lat = lat + np.degrees(en / r_m)
         lon = lon + np.degrees(ee / (r_m * np.cos(np.radians(lat))))
@@ -155,6 +163,8 @@ CASES = {
     "outage30": dict(outages=((45.0, 75.0),)),
     "degraded": dict(degrade_sigma_m=2.5),
     "degraded_outage30": dict(degrade_sigma_m=2.5, outages=((45.0, 75.0),)),
+    # the same 2.5 m as a slow bias only: no filter can average it out without another reference
+    "degraded_bias_only": dict(degrade_sigma_m=2.5, white_share=0.0),
 }
 
 
@@ -167,7 +177,7 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
     rec = workdir / f"realwalk-{name}-s{seed}.mcap"
     out = workdir / f"realwalk-{name}-s{seed}-fused.mcap"
     given = write_recording(rec, walk, seed=seed, **spec)
-    result = run_offline(rec, out, FusionConfig(**(overrides or {})))
+    result = run_offline(rec, out, FusionConfig(**{"imu_profile": IMU_PROFILE, **(overrides or {})}))
     nav = load(out).nav["fused"]
     g = walk.gnss
     fixed = g[g[:, 4] == 1]

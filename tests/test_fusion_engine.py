@@ -169,33 +169,45 @@ def test_pedestrian_gates(walking_engine):
                e.aid_height.matrices(e.ins.h, e.ins.h + 30.0, 1.0))
 
 
-def test_gps_blunder_rejected_then_reacquired(walking_engine):
+@pytest.mark.parametrize("rate_hz", [1.0, 4.0, 10.0])
+def test_gps_blunder_rejected_then_reacquired(walking_engine, rate_hz):
+    """A fix 60 m off is refused; the same offset held for longer than a blunder lasts
+    (``gps_reacquire_s`` of fix time, at any GNSS rate) is re-acquired."""
     e = walking_engine
     ins = e.ins
     base = e.counters["aid_gps_pos_rejected"]
     r_n, r_e = earth.radii(ins.lat)
+    lat0, lon0, h0, vn, ve = ins.lat, ins.lon, ins.h, ins.vn, ins.ve
+    t0 = e.t_ns
 
-    lat_fix, lon_fix, h_fix = ins.lat + 60.0 / (r_n + ins.h), ins.lon, ins.h   # 60 m north, held still
+    def fix(k):
+        """The k-th fix: where the walker is going, 60 m north of it."""
+        dt = k / rate_hz
+        lat = lat0 + (60.0 + vn * dt) / (r_n + h0)
+        lon = lon0 + ve * dt / ((r_e + h0) * math.cos(lat0))
+        return NS(t_ns=t0 + int(round(dt * 1e9)) + 1, fix=1, lat_deg=math.degrees(lat), lon_deg=math.degrees(lon),
+                  alt_msl_m=h0, geoid_sep_m=0.0, hdop=1.0, pos_std_m=[2.0, 2.0, 3.0], speed_mps=None,
+                  course_deg=None), lat, lon
 
-    def fix(t_ns):
-        return NS(t_ns=t_ns, fix=1, lat_deg=math.degrees(lat_fix), lon_deg=math.degrees(lon_fix),
-                  alt_msl_m=h_fix, geoid_sep_m=0.0, hdop=1.0,
-                  pos_std_m=[2.0, 2.0, 3.0], speed_mps=None, course_deg=None)
+    def to_fix_m(lat, lon):
+        return (lat - ins.lat) * (r_n + ins.h), (lon - ins.lon) * (r_e + ins.h) * math.cos(ins.lat)
 
-    def north_to_fix_m():
-        return (lat_fix - ins.lat) * (r_n + ins.h)
-
-    t = e.t_ns
-    e.on_gps(fix(t + 1))
+    msg, lat, lon = fix(0)
+    e.on_gps(msg)
     assert e.counters["aid_gps_pos_rejected"] == base + 1
-    assert north_to_fix_m() == pytest.approx(60.0, abs=0.5)          # the blunder moved nothing
+    assert to_fix_m(lat, lon)[0] == pytest.approx(60.0, abs=0.5)          # the blunder moved nothing
+    n_blunder = int(rate_hz * e.cfg.gps_reacquire_s * 0.5)                # half the time: still a blunder
+    for k in range(1, n_blunder):
+        e.on_gps(fix(k)[0])
+    assert e.counters["gps_reacquired"] == 0 and e.counters["aid_gps_pos_rejected"] == base + n_blunder
     # a steady offset that persists is the filter's error, not a blunder: re-acquired
-    for k in range(2, 2 + e.cfg.gps_reacquire_n + 1):
-        e.on_gps(fix(t + k))
-    assert e.counters["gps_reacquired"] >= 1
+    for k in range(n_blunder, int(rate_hz * (e.cfg.gps_reacquire_s + 1)) + 1):
+        msg, lat, lon = fix(k)
+        e.on_gps(msg)
+    assert e.counters["gps_reacquired"] == 1
     # ... and the position went to the fix (within the GPS sigma), not just a counter
-    assert abs(north_to_fix_m()) < 3.0, north_to_fix_m()
-    assert abs((ins.lon - lon_fix) * (earth.radii(ins.lat)[1] + ins.h) * math.cos(ins.lat)) < 3.0
+    north, east = to_fix_m(lat, lon)
+    assert abs(north - vn * (msg.t_ns - e.t_ns) * 1e-9) < 3.0 and abs(east - ve * (msg.t_ns - e.t_ns) * 1e-9) < 3.0
 
 
 def test_bad_and_out_of_order_input_is_counted_not_fatal():

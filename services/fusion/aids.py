@@ -30,12 +30,72 @@ def yaw_row(C: np.ndarray) -> np.ndarray:
     return np.array([c11 * c31, c21 * c31, -h2]) / max(h2, 1e-9)
 
 
+class AdaptiveNoise:
+    """The observation noise the data supports: ``R`` is raised to what the innovations show.
+
+    Per component, an exponentially weighted mean of ``z^2 - (H P H')`` (the part of the
+    innovation's spread the filter's own uncertainty does not explain) estimates the real
+    observation variance (Mehra's innovation-based estimate). The pedestrian aids' errors
+    are not white: a unit held off the walking direction, a gait that changes in a turn,
+    stay for several steps. So the variance is further scaled by ``(1 + rho) / (1 - rho)``,
+    ``rho`` the lag-one correlation of successive innovations: fusing n correlated samples
+    as if independent would claim n times the information they hold.
+
+    It is learnt only while an independent reference holds the state (GPS fused moments
+    ago), so in dead reckoning the aid keeps the accuracy it showed against GPS and the
+    covariance stays honest: a walker or a device whose steps say less than the nominal
+    model gets a looser aid, one that fits it keeps the nominal one.
+    """
+
+    def __init__(self, size: int, memory: int = 60, max_scale: float = 100.0, max_rho: float = 0.9):
+        self.alpha = 1.0 / memory
+        self.var = np.zeros(size)      # observation variance beyond the filter's own
+        self.zz = np.zeros(size)       # mean z^2
+        self.lag = np.zeros(size)      # mean z_k z_(k-1)
+        self._last: np.ndarray | None = None
+        self.n = 0
+        self.max_scale = max_scale
+        self.max_rho = max_rho
+
+    @property
+    def rho(self) -> np.ndarray:
+        return np.clip(self.lag / np.maximum(self.zz, 1e-12), 0.0, self.max_rho)
+
+    def inflate(self, R: np.ndarray) -> np.ndarray:
+        if self.n < 10:
+            return R
+        d = np.diag(R)
+        k = len(d)
+        rho = self.rho[:k]
+        out = R.copy()
+        out[np.diag_indices_from(out)] = np.clip(np.maximum(self.var[:k], d) * (1.0 + rho) / (1.0 - rho),
+                                                 d, d * self.max_scale)
+        return out
+
+    def learn(self, z: np.ndarray, innovation_var: np.ndarray, R_used: np.ndarray) -> None:
+        k = len(z)
+        z = np.clip(z, -5.0 * np.sqrt(innovation_var), 5.0 * np.sqrt(innovation_var))  # a blunder must not blow it up
+        hph = np.maximum(innovation_var - np.diag(R_used), 0.0)
+        a = self.alpha if self.n else 1.0
+        self.var[:k] += a * (np.maximum(z * z - hph, 0.0) - self.var[:k])
+        self.zz[:k] += a * (z * z - self.zz[:k])
+        if self._last is not None and len(self._last) == k:
+            self.lag[:k] += a * (z * self._last - self.lag[:k])
+        self._last = z.copy()
+        self.n += 1
+
+    def forget_sequence(self) -> None:
+        """A gap in the sequence (no GPS reference for a while): the next sample has no predecessor."""
+        self._last = None
+
+
 @dataclass
 class Aid:
     """Common tuning of an aid. ``gate_prob`` None means ungated."""
 
     name: str
     gate_prob: float | None = 0.999
+    gate_floor: float = 0.0       # innovations within this (per component, 1 sigma) are never refused
 
 
 @dataclass
@@ -47,30 +107,43 @@ class GpsPosition(Aid):
     HDOP times the user-equivalent range error and the fix quality) is split
     into that correlated part (``correlated_fraction`` of the variance) and
     white noise (the rest, ``R``).
+
+    Both depend on the fix quality: a stand-alone or DGPS fix's error is
+    mostly slow (multipath, atmosphere), an RTK fixed solution's is
+    centimetres and close to white, so RTK is used at the accuracy the
+    receiver states, with a floor of ``MIN_SIGMA_M`` for its quality.
     """
 
     uere_m: float = 3.0
     vertical_factor: float = 1.8
-    min_sigma_m: float = 0.5
     correlated_fraction: float = 0.85
 
     QUALITY = {1: 1.0, 2: 0.6, 3: 1.0, 4: 0.05, 5: 0.3, 6: 6.0}
+    #: smallest one-sigma believed per GGA quality (1 GPS, 2 DGPS, 4 RTK fixed, 5 RTK float, 6 estimated)
+    MIN_SIGMA_M = {1: 0.5, 2: 0.3, 3: 0.5, 4: 0.02, 5: 0.05, 6: 3.0}
+    #: share of the variance that is a slow bias, per quality (the rest is white)
+    CORRELATED = {4: 0.3, 5: 0.6}
 
     def sigma(self, fix: int, hdop: float | None, pos_std_m) -> np.ndarray | None:
+        floor = self.MIN_SIGMA_M.get(fix, 0.5)
         if pos_std_m is not None:
-            sig = np.maximum(np.asarray(pos_std_m, float), self.min_sigma_m)
+            sig = np.maximum(np.asarray(pos_std_m, float), floor)
             return sig * max(self.QUALITY.get(fix, 1.0), 1.0) if fix == 6 else sig
         if hdop is None:
             hdop = 2.0
-        s_h = max(self.min_sigma_m, hdop * self.uere_m * self.QUALITY.get(fix, 1.0))
+        s_h = max(floor, hdop * self.uere_m * self.QUALITY.get(fix, 1.0))
         return np.array([s_h, s_h, s_h * self.vertical_factor])
 
-    def matrices(self, dpos_ned_m: np.ndarray, sigma_ned_m: np.ndarray):
+    def correlated(self, fix: int) -> float:
+        """Share of the fix's variance carried by the GPS bias state."""
+        return self.CORRELATED.get(fix, self.correlated_fraction)
+
+    def matrices(self, dpos_ned_m: np.ndarray, sigma_ned_m: np.ndarray, fix: int = 1):
         """``dpos_ned_m``: predicted (with the bias) minus GPS position, NED, m (3,)."""
         H = np.zeros((3, S.N))
         H[:, S.pos] = np.eye(3)
         H[:, S.gps] = np.eye(3)
-        white = (1.0 - self.correlated_fraction) * sigma_ned_m ** 2
+        white = (1.0 - self.correlated(fix)) * sigma_ned_m ** 2
         return np.asarray(dpos_ned_m, float), H, np.diag(white)
 
 

@@ -11,6 +11,7 @@ import time
 from services.common.bus import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args
 from services.common.service import cli
 
+from . import profiles
 from .engine import FusionConfig
 
 
@@ -36,6 +37,9 @@ def _common(parser: argparse.ArgumentParser) -> None:
                         help="magnetic declination, true = magnetic + declination (default 0; offline: "
                              "the recording's scenario metadata when present)")
     parser.add_argument("--rate", type=float, default=10.0, help="NavState rate, Hz (default 10)")
+    for kind in ("imu", "gnss", "compass"):
+        parser.add_argument(f"--{kind}-profile", metavar="NAME|FILE.json", default=profiles.DEFAULTS[kind],
+                            help=f"{kind} device profile: a shipped name or a JSON file (default {profiles.DEFAULTS[kind]})")
 
 
 def _fusion_config(args) -> FusionConfig:
@@ -43,9 +47,13 @@ def _fusion_config(args) -> FusionConfig:
         raise ConfigError(f"--rate {args.rate}: must be within 0.1..100 Hz")
     if args.declination_deg is not None and not -90 <= args.declination_deg <= 90:
         raise ConfigError(f"--declination-deg {args.declination_deg}: must be within -90..90")
-    return FusionConfig(aiding=args.aiding, rate_hz=args.rate,
-                        initial_position=_position(args.initial_position) if args.initial_position else None,
-                        declination_deg=args.declination_deg or 0.0)
+    try:
+        return FusionConfig(aiding=args.aiding, rate_hz=args.rate,
+                            initial_position=_position(args.initial_position) if args.initial_position else None,
+                            declination_deg=args.declination_deg or 0.0, imu_profile=args.imu_profile,
+                            gnss_profile=args.gnss_profile, compass_profile=args.compass_profile)
+    except profiles.ProfileError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def offline_main(argv: list[str]) -> int:

@@ -118,12 +118,13 @@ class ErrorStateEKF:
         self.P = 0.5 * (P + P.T)
 
     def correct(self, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float | None,
-                fuse: bool = True, frozen: slice | None = None) -> Correction:
+                fuse: bool = True, frozen=None, gate_floor_var: float = 0.0) -> Correction:
         """Gate and fuse ``z = H dx + v``, ``v ~ N(0, R)``.
 
         ``gate`` is the chi-square threshold (None: no gate). The test ratio is
-        ``z' S^-1 z / gate`` (reject when > 1), as PX4 EKF2 reports it.
-        ``frozen`` states are "considered" (Schmidt-Kalman): their uncertainty
+        ``z' S^-1 z / gate`` (reject when > 1), as PX4 EKF2 reports it; with
+        ``gate_floor_var`` the test uses ``S + gate_floor_var I`` instead.
+        ``frozen`` states (a slice or index list) are "considered" (Schmidt-Kalman): their uncertainty
         enters the innovation covariance but they are not corrected (zero gain
         rows; the Joseph form keeps ``P`` right for any gain).
         Returns the :class:`Correction`; its ``dx`` is the error estimate to feed back.
@@ -135,7 +136,12 @@ class ErrorStateEKF:
             Sinv = np.linalg.inv(Sm)
         except np.linalg.LinAlgError:
             return Correction(z, np.diag(Sm).copy(), math.inf, True, False, None)
-        d2 = float(z @ Sinv @ z)
+        if gate_floor_var > 0.0:
+            # the gate tests against S plus a floor: an innovation that small is the
+            # filter's own error, never a blunder worth refusing (RTK: S is centimetres)
+            d2 = float(z @ np.linalg.solve(Sm + np.eye(len(z)) * gate_floor_var, z))
+        else:
+            d2 = float(z @ Sinv @ z)
         ratio = d2 / gate if gate else 0.0
         rejected = bool(gate is not None and ratio > 1.0)
         if rejected or not fuse:
@@ -148,6 +154,16 @@ class ErrorStateEKF:
         P = IKH @ P @ IKH.T + K @ R @ K.T   # Joseph form: stays symmetric positive
         self.P = 0.5 * (P + P.T)
         return Correction(z, np.diag(Sm).copy(), ratio, False, True, dx)
+
+    def reset_block(self, indices, variances) -> None:
+        """Forget what the filter knew about some states: their rows and columns of ``P``
+        are cleared and their variances set to ``variances`` (a re-initialisation, e.g. a
+        heading taken from the GNSS course, or a position taken from a fix after divergence)."""
+        idx = np.atleast_1d(np.asarray(indices, int))
+        P = self.P
+        P[idx, :] = 0.0
+        P[:, idx] = 0.0
+        P[idx, idx] = np.broadcast_to(np.asarray(variances, float), idx.shape)
 
     def std(self, block: slice) -> np.ndarray:
         return np.sqrt(np.maximum(np.diag(self.P)[block], 0.0))

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import aids as A
+from . import profiles
 from .detectors import StationaryDetector, StepDetector
 from .ekf import ErrorStateEKF, chi2_threshold
 from .state import DOWN, EAST, NORTH, S
@@ -36,8 +37,16 @@ DEG = math.pi / 180.0
 
 @dataclass
 class FusionConfig:
-    """Everything that tunes the engine (defaults: the benchmark-tuned values)."""
+    """Everything that tunes the engine.
 
+    Fields left ``None`` come from the device profiles (:mod:`.profiles`):
+    ``imu_profile``, ``gnss_profile``, ``compass_profile`` name a shipped
+    profile or a JSON file; a field given here overrides its profile.
+    """
+
+    imu_profile: str = profiles.DEFAULTS["imu"]
+    gnss_profile: str = profiles.DEFAULTS["gnss"]
+    compass_profile: str = profiles.DEFAULTS["compass"]
     aiding: str = "full"                          # "full" | "ins" (ZUPT only)
     pedestrian: bool = True                       # step speed, chest-worn constraints, height hold
     rate_hz: float = 10.0                         # NavState output rate, on a grid of IMU time
@@ -50,16 +59,32 @@ class FusionConfig:
     future_s: float = 5.0                         # a sample this far ahead of its stream is held as suspect
     align_s: float = 1.0
     yaw_wait_s: float = 3.0                       # wait this long for a compass heading
+    # the align window is "at rest" (its gyro mean is the bias) only when it is this quiet
+    align_rest_accel_std_mps2: float = 0.2        # std of |f|
+    align_rest_gyro_std_radps: float = 0.05       # per-axis std of the rate
+    align_rest_gyro_mean_radps: float = 0.15      # no gyro has a bias this large: it is turning
+    sigma_bg_motion: float | None = None  # gyro bias sigma when aligned in motion (no rest mean)
+    # heading from motion: GNSS course while walking (no compass, or a heading that went wrong)
+    heading_min_speed_mps: float = 0.6            # course is trusted above this speed
+    heading_sigma_deg: float = 20.0               # yaw from the course: chest vs walking direction, sway
+    heading_check_s: float = 3.0                  # window of course-minus-yaw samples
+    heading_reset_deg: float = 35.0               # a steady offset this large is a wrong heading
+    heading_spread_deg: float = 25.0              # ... when the samples agree this well
+    heading_init_s: float = 1.5                   # a course steady over this long gives an unknown yaw
+    course_sigma_deg: float = 15.0                # the course as a heading measurement: chest vs walking direction
+    course_min_interval_s: float = 1.0            # at most this often, whatever the GNSS rate
+    course_max_rate_radps: float = 0.3            # not in a turn (the walking direction lags the chest)
+    heading_init_spread_deg: float = 15.0
     # process noise (PSDs) and initial sigmas
-    accel_psd: float = 4e-3                       # (m/s^2)^2/Hz
-    gyro_psd: float = 2e-5                        # (rad/s)^2/Hz
-    ba_psd: float = 1e-6
-    bg_psd: float = 3e-8                          # tracks the gyro bias' temperature drift
-    tau_ba_s: float = 600.0
-    tau_bg_s: float = 1200.0
+    accel_psd: float | None = None  # (m/s^2)^2/Hz
+    gyro_psd: float | None = None  # (rad/s)^2/Hz
+    ba_psd: float | None = None
+    bg_psd: float | None = None  # tracks the gyro bias' temperature drift
+    tau_ba_s: float | None = None
+    tau_bg_s: float | None = None
     step_psd: float = 1e-6
-    sigma_ba0: float = 0.3
-    sigma_bg0: float = 0.7 * DEG                  # rest mean is off by up to half a count
+    sigma_ba0: float | None = None
+    sigma_bg0: float | None = None  # rest mean is off by up to half a count
     sigma_att0: tuple[float, float, float] = (2 * DEG, 2 * DEG, 10 * DEG)
     # step length L = K h^p from the chest's vertical excursion h per step: p = 1/2 is the
     # inverted pendulum (Zijlstra & Hof 2003), K = 2 sqrt(2 * 0.95 m) * 1.25 = 3.45
@@ -69,12 +94,13 @@ class FusionConfig:
     step_freeze_s: float = 5.0                    # K learnt only with a GPS position this recent
     # aids
     gps_gate: float = 0.999
-    tau_gps_s: float = 60.0                       # correlation time of the GPS error
-    gps_uere_m: float = 3.0
-    gps_reacquire_n: int = 20                     # consecutive rejections (s at 1 Hz) before re-acquisition: longer than a multipath blunder
+    gps_gate_floor_m: float | None = None  # a fix this close to the prediction is never refused (blunders are tens of m)
+    tau_gps_s: float | None = None  # correlation time of the GPS error
+    gps_uere_m: float | None = None
+    gps_reacquire_s: float = 20.0                 # seconds of consecutive rejections before re-acquisition: longer than a multipath blunder
     gps_reacquire_spread_m: float = 8.0           # max spread of those innovations
     gps_mode_s: float = 2.5
-    compass_sigma_deg: float = 3.0
+    compass_sigma_deg: float | None = None
     compass_gate: float = 0.999
     compass_min_interval_s: float = 0.2
     compass_spread_deg: float = 6.0               # innovation spread that means "disturbed"
@@ -83,11 +109,11 @@ class FusionConfig:
     compass_field_deg: float = 0.0                # R grows by this (x closeness) as the field departs (off: benchmark)
     mag_ref_ut: float | None = None               # reference field strength; learnt when None
     mag_dip_deg: float | None = None              # reference dip; learnt when None
-    mag_norm_tol: float = 0.08                    # relative
-    mag_dip_tol_deg: float = 4.0
+    mag_norm_tol: float | None = None  # relative
+    mag_dip_tol_deg: float | None = None
     zupt_sigma_mps: float = 0.02
     zaru_sigma_radps: float = 0.003
-    gyro_lsb_radps: float = 3.3 / 1023 / 0.002 * DEG   # one ADC count of the IDG300 (~1.6 deg/s)
+    gyro_lsb_radps: float | None = None  # one ADC count of the IDG300 (~1.6 deg/s)
     nhc_lateral_sigma_mps: float = 0.12
     nhc_vertical_sigma_mps: float = 0.15          # stairs: 0.2-0.3 m/s up or down
     step_sigma_mps: float = 0.12
@@ -97,6 +123,16 @@ class FusionConfig:
     stationary_accel_std_mps2: float = 0.12       # slow walking (stairs) bobs more than this
     stationary_gyro_rms_radps: float = 0.08
     step_threshold_mps2: float = 0.35
+    adaptive_pedestrian_noise: bool = True        # step / nhc noise raised to what the innovations show
+    adaptive_max_rho: float = 0.9                 # largest step-to-step correlation credited (R x (1+rho)/(1-rho))
+
+
+    def __post_init__(self):
+        for kind, name in (("imu", self.imu_profile), ("gnss", self.gnss_profile),
+                           ("compass", self.compass_profile)):
+            for key, value in profiles.load(kind, name).items():
+                if getattr(self, key) is None:
+                    setattr(self, key, value)
 
 
 class FutureGuard:
@@ -161,7 +197,7 @@ class FusionEngine:
         self._period_ns = int(round(1e9 / cfg.rate_hz))
         self._next_out_ns: int | None = None
         # aids
-        self.aid_gps_pos = A.GpsPosition("gps_pos", cfg.gps_gate, uere_m=cfg.gps_uere_m)
+        self.aid_gps_pos = A.GpsPosition("gps_pos", cfg.gps_gate, gate_floor=cfg.gps_gate_floor_m, uere_m=cfg.gps_uere_m)
         self.aid_gps_vel = A.GpsVelocity("gps_vel", cfg.gps_gate)
         self.aid_heading = A.CompassHeading("heading", cfg.compass_gate, sigma_rad=cfg.compass_sigma_deg * DEG)
         self.aid_zupt = A.ZeroVelocity("zupt", 0.9999, sigma_mps=cfg.zupt_sigma_mps)
@@ -172,6 +208,13 @@ class FusionEngine:
         # free-inertial velocity run away, so a run of rejections re-acquires (see _step_update)
         self.aid_step = A.StepSpeed("step", 0.9999, sigma_mps=cfg.step_sigma_mps)
         self._step_rejects = 0
+        # the pedestrian aids' real accuracy depends on the walker and the mounting: learnt against GPS
+        self._adaptive = {name: A.AdaptiveNoise(size, max_rho=cfg.adaptive_max_rho)
+                          for name, size in (("step", 1), ("nhc", 2))} \
+            if cfg.adaptive_pedestrian_noise else {}
+        # the GNSS course while walking straight is a (loose) measurement of the heading
+        self.aid_course = A.CompassHeading("course", 0.999, sigma_rad=cfg.course_sigma_deg * DEG)
+        self._last_course_t = -(1 << 62)
         self.aid_nostep = A.ZeroVelocity("nostep", 0.999, sigma_mps=cfg.nostep_sigma_mps)
         self.aid_height = A.HeightHold("height", 0.999, sigma0_m=cfg.height_sigma0_m,
                                        drift_m2ps=cfg.height_drift_m2ps)
@@ -183,20 +226,24 @@ class FusionEngine:
         self.step_k = cfg.step_k0
         self.gps_bias = [0.0, 0.0, 0.0]       # estimated GPS error, NED, m
         self._pos_from_gps = cfg.initial_position is None
+        self._yaw_known = False               # False: yaw is a guess until the compass or the GNSS course gives it
+        self._vel_candidate: tuple[int, float, float] | None = None   # t_ns, speed, course of the last fix
+        self._course_diffs: deque = deque()   # (t_ns, course - yaw) while walking with GNSS
         self.t_ns: int | None = None          # time of the INS state (last IMU sample)
         self._last_imu_t: int | None = None
         self._n_in_block = 0
         self._align_blocks: deque = deque(maxlen=max(1, int(round(cfg.align_s * 10))))
-        self._align_acc = [0.0] * 7
+        self._align_acc = [0.0] * 12          # sums: f (3), w (3), n, |f|, |f|^2, w^2 (3)
         self._align_first_t: int | None = None
         self._pos_candidate: tuple[float, float, float, float] | None = None   # lat, lon, h, sigma
         if cfg.initial_position is not None:
             lat, lon, h = cfg.initial_position
-            self._pos_candidate = (lat * DEG, lon * DEG, float(h), cfg.initial_position_sigma_m)
+            self._pos_candidate = (lat * DEG, lon * DEG, float(h), cfg.initial_position_sigma_m, 0.85)
         self._yaw_candidate: float | None = None
         self._last_fused: dict[str, int] = {}
         self._gps_rejects: list = []
         self._last_gps_t: int | None = None
+        self._gps_interval_s = 1.0            # the GNSS fix interval, learnt from the fixes
         self._last_gps_pos_fused_t: int | None = None
         self._h_ref: float | None = None
         self._h_ref_t: int | None = None
@@ -320,12 +367,15 @@ class FusionEngine:
         acc = self._align_acc
         acc[0] += fx; acc[1] += fy; acc[2] += fz
         acc[3] += wx; acc[4] += wy; acc[5] += wz; acc[6] += 1
+        ff = fx * fx + fy * fy + fz * fz
+        acc[7] += math.sqrt(ff); acc[8] += ff
+        acc[9] += wx * wx; acc[10] += wy * wy; acc[11] += wz * wz
         if self._align_first_t is None:
             self._align_first_t = t
             self._next_out_ns = (t // self._period_ns + 1) * self._period_ns
         if acc[6] >= self.cfg.cov_every:
             self._align_blocks.append(tuple(acc))
-            for i in range(7):
+            for i in range(len(acc)):
                 acc[i] = 0.0
             self._try_align(t)
         if t >= self._next_out_ns:
@@ -338,33 +388,58 @@ class FusionEngine:
         waited = (t - self._align_first_t) * 1e-9
         if self._yaw_candidate is None and waited < cfg.align_s + cfg.yaw_wait_s:
             return
-        tot = [sum(b[i] for b in self._align_blocks) for i in range(7)]
+        tot = [sum(b[i] for b in self._align_blocks) for i in range(len(self._align_acc))]
         n = tot[6]
         fx, fy, fz = tot[0] / n, tot[1] / n, tot[2] / n
+        w_mean = [tot[3] / n, tot[4] / n, tot[5] / n]
+        f_norm = tot[7] / n
+        f_std = math.sqrt(max(tot[8] / n - f_norm * f_norm, 0.0))
+        w_std = max(math.sqrt(max(tot[9 + i] / n - w_mean[i] ** 2, 0.0)) for i in range(3))
+        at_rest = (f_std < cfg.align_rest_accel_std_mps2 and w_std < cfg.align_rest_gyro_std_radps
+                   and math.sqrt(sum(w * w for w in w_mean)) < cfg.align_rest_gyro_mean_radps)
+        vel = self._vel_candidate
+        moving_with_gnss = (vel is not None and vel[1] >= cfg.heading_min_speed_mps
+                            and 0 <= t - vel[0] <= 1_500_000_000)
+        if not at_rest and not moving_with_gnss:
+            # a moving window's mean rate is no gyro bias and its mean force no level: wait for
+            # rest, or for the GNSS velocity that lets the unit align on the move
+            self.counters["align_waiting"] += 1
+            return
         roll = math.atan2(-fy, -fz)
         pitch = math.atan2(fx, math.hypot(fy, fz))
-        yaw = self._yaw_candidate if self._yaw_candidate is not None else 0.0
-        lat, lon, h, sig_pos = self._pos_candidate
-        ins = Strapdown(lat, lon, h, rpy_rad=(roll, pitch, yaw))
-        # the gyro mean at rest is the first bias estimate (Earth rate is below one count)
-        ins.bg = [tot[3] / n, tot[4] / n, tot[5] / n]
+        v0 = (0.0, 0.0, 0.0)
+        yaw_sigma = cfg.sigma_att0[DOWN]
+        if self._yaw_candidate is not None:
+            yaw, self._yaw_known = self._yaw_candidate, True
+        elif not at_rest:
+            yaw, self._yaw_known = vel[2], True          # walking: the chest faces the course
+            yaw_sigma = cfg.heading_sigma_deg * DEG
+        else:
+            yaw, self._yaw_known = 0.0, False            # at rest without a compass: unknown yet
+        if not at_rest:
+            v0 = (vel[1] * math.cos(vel[2]), vel[1] * math.sin(vel[2]), 0.0)
+        lat, lon, h, sig_pos, frac = self._pos_candidate
+        ins = Strapdown(lat, lon, h, v_n=v0, rpy_rad=(roll, pitch, yaw))
+        # the gyro mean at rest is the first bias estimate (Earth rate is below one count);
+        # on the move it is not, and the bias starts at zero with a wide sigma
+        ins.bg = w_mean if at_rest else [0.0, 0.0, 0.0]
         self.ins = ins
         P0 = np.zeros(S.N)
         P0[S.pos] = sig_pos ** 2
         P0[S.index("pos", DOWN)] = (2.0 * sig_pos if self._pos_from_gps else sig_pos) ** 2
         P0[S.vel] = 0.3 ** 2
         att0 = np.array(cfg.sigma_att0)
-        if self._yaw_candidate is None:
-            att0[DOWN] = math.pi             # yaw unknown
+        if not at_rest:
+            att0[NORTH] = att0[EAST] = 5 * DEG           # level from a walking mean
+        att0[DOWN] = yaw_sigma if self._yaw_known else math.pi
         P0[S.att] = att0 ** 2
         P0[S.ba] = cfg.sigma_ba0 ** 2
-        P0[S.bg] = cfg.sigma_bg0 ** 2
+        P0[S.bg] = (cfg.sigma_bg0 if at_rest else cfg.sigma_bg_motion) ** 2
         P0[S.step] = cfg.sigma_step_k0 ** 2
         self.ekf = ErrorStateEKF(P0, dict(accel_psd=cfg.accel_psd, gyro_psd=cfg.gyro_psd, ba_psd=cfg.ba_psd,
                                           bg_psd=cfg.bg_psd, tau_ba_s=cfg.tau_ba_s, tau_bg_s=cfg.tau_bg_s,
                                           step_psd=cfg.step_psd, tau_gps_s=cfg.tau_gps_s))
         # the start position is a GPS fix: its error is the GPS bias (correlated), plus white noise
-        frac = self.aid_gps_pos.correlated_fraction
         sig_b = np.array([sig_pos, sig_pos, 2.0 * sig_pos]) * math.sqrt(frac)
         P = self.ekf.P
         for i in range(3):
@@ -376,7 +451,7 @@ class FusionEngine:
         self._h_ref, self._h_ref_t = h, t
         self._h_ref_var = float(P0[S.index("pos", DOWN)])
         self._block_start_t = t
-        self.counters["aligned"] += 1
+        self.counters["aligned" if at_rest else "aligned_moving"] += 1
 
     # ------------------------------------------------------------------ filter steps
     def _propagate_cov(self, extra_T: float = 0.0) -> None:
@@ -415,7 +490,10 @@ class FusionEngine:
                 self.apply(self.aid_zaru, t, (z, H, R), observation=list(mg))
         if not (self.full and self.cfg.pedestrian):
             return
-        if self._pending_step is not None:
+        if not self._yaw_known:
+            # steps and the chest constraints act along the heading: not before it is known
+            self._pending_step = None
+        elif self._pending_step is not None:
             fwd, lat, vd, mc, ms, turn = self._pending_step
             self._pending_step = None
             if not stationary and self.steps.intervals:
@@ -465,12 +543,22 @@ class FusionEngine:
         if zHR is None:
             return None
         z, H, R = zHR
+        adapt = self._adaptive.get(aid.name)
+        if adapt is not None:
+            R = adapt.inflate(R)
         thr = chi2_threshold(aid.gate_prob, len(z)) if (gate and aid.gate_prob is not None) else None
         # the step-length coefficient is learnt only against GPS: without it the INS velocity
         # would teach it its own errors (Schmidt "consider" state: kept in P, not updated)
         gps_t = self._last_gps_pos_fused_t
-        frozen = S.step if (gps_t is None or t_ns - gps_t > self.cfg.step_freeze_s * 1e9) else None
-        res = self.ekf.correct(z, H, R, thr, fuse=fuse, frozen=frozen)
+        frozen = []
+        if gps_t is None or t_ns - gps_t > self.cfg.step_freeze_s * 1e9:
+            frozen.append(S.index("step"))
+        if not self._yaw_known:
+            # an unknown yaw is far outside the linear range: no update may "estimate" it
+            frozen.append(S.index("att", DOWN))
+        res = self.ekf.correct(z, H, R, thr, fuse=fuse, frozen=frozen or None, gate_floor_var=aid.gate_floor ** 2)
+        if adapt is not None and gps_t is not None and t_ns - gps_t < 1_000_000_000:
+            adapt.learn(np.asarray(z, float), res.innovation_var, R)
         if res.fused:
             dx = res.dx
             self.ins.correct(dx[S.pos], dx[S.vel], dx[S.att], dx[S.ba], dx[S.bg])
@@ -493,6 +581,11 @@ class FusionEngine:
         if self._last_gps_t is not None and t <= self._last_gps_t:
             self.counters["gps_out_of_order"] += 1
             return
+        if self._last_gps_t is not None:
+            # the receiver's rate, read from the data (1-10 Hz): windows counted in fixes scale with it
+            dt_fix = (t - self._last_gps_t) * 1e-9
+            if dt_fix < 5.0:
+                self._gps_interval_s += 0.1 * (dt_fix - self._gps_interval_s)
         self._last_gps_t = t
         if msg.fix == 0 or msg.lat_deg is None or msg.lon_deg is None:
             self.counters["gps_nofix"] += 1
@@ -502,9 +595,12 @@ class FusionEngine:
             h = msg.alt_msl_m + (msg.geoid_sep_m or 0.0)
         lat, lon = msg.lat_deg * DEG, msg.lon_deg * DEG
         sigma = self.aid_gps_pos.sigma(msg.fix, msg.hdop, msg.pos_std_m)
+        if msg.speed_mps is not None and msg.course_deg is not None:
+            self._vel_candidate = (t, float(msg.speed_mps), A.wrap_pi(msg.course_deg * DEG))
         if self.ins is None:
             if self.cfg.initial_position is None and (msg.hdop is None or msg.hdop < 5.0):
-                self._pos_candidate = (lat, lon, h if h is not None else 0.0, float(sigma[0]))
+                self._pos_candidate = (lat, lon, h if h is not None else 0.0, float(sigma[0]),
+                                       self.aid_gps_pos.correlated(msg.fix))
             return
         if not self.full:
             return
@@ -516,8 +612,8 @@ class FusionEngine:
         d = np.array([(ins.lat - lat) * rn_h + ins.vn * dt_ex + gb[0],
                       (ins.lon - lon) * re_h * ins.cos_lat + ins.ve * dt_ex + gb[1],
                       -(ins.h - (h if h is not None else ins.h)) + ins.vd * dt_ex + gb[2]])
-        self.ekf.gps_sigma = sigma * math.sqrt(self.aid_gps_pos.correlated_fraction)
-        z, H, R = self.aid_gps_pos.matrices(d, sigma)
+        self.ekf.gps_sigma = sigma * math.sqrt(self.aid_gps_pos.correlated(msg.fix))
+        z, H, R = self.aid_gps_pos.matrices(d, sigma, msg.fix)
         obs = [msg.lat_deg, msg.lon_deg, h if h is not None else ins.h]
         if h is None:
             z, H, R = z[:2], H[:2], R[:2, :2]
@@ -530,40 +626,111 @@ class FusionEngine:
             k = S.index("pos", DOWN)
             self._h_ref_var = float(self.ekf.P[k, k])
         else:
-            self._gps_rejects.append(d[:2].copy())
+            self._gps_rejects.append((t, d[:2].copy()))
             self._maybe_reacquire(t, z, H, R, obs)
+        if msg.speed_mps is not None and msg.course_deg is not None:
+            self._heading_from_course(t, float(msg.speed_mps), A.wrap_pi(msg.course_deg * DEG))
         if msg.speed_mps is not None and msg.course_deg is not None and res.fused:
             zHR = self.aid_gps_vel.matrices(ins.v_n(), msg.speed_mps, msg.course_deg * DEG)
             self.apply(self.aid_gps_vel, t, zHR, observation=[msg.speed_mps, msg.course_deg])
 
     def _maybe_reacquire(self, t, z, H, R, obs) -> None:
-        """After a run of rejected fixes that agree with each other, trust GPS again.
+        """After ``gps_reacquire_s`` of rejected fixes, trust GPS again (at any fix rate).
 
-        A multipath blunder jumps around; a filter that drifted sees GPS
-        steadily offset. When the last ``gps_reacquire_n`` rejected innovations
-        have a spread below ``gps_reacquire_spread_m``, the position covariance
-        is widened by their mean offset and the fix is fused without the gate.
+        A multipath blunder lasts seconds; a filter that drifted sees GPS
+        offset for as long as it is wrong. When the rejected innovations agree
+        (spread below ``gps_reacquire_spread_m``) the position covariance is
+        widened by their mean offset; when they keep growing the filter has
+        diverged (velocity or heading wrong, not only position): position and
+        velocity start again from the fix and the heading is taken anew from
+        the GNSS course. Either way the fix is then fused without the gate.
         """
         cfg = self.cfg
         rej = self._gps_rejects
-        if len(rej) < cfg.gps_reacquire_n:
+        if len(rej) < 3 or (rej[-1][0] - rej[0][0]) * 1e-9 < cfg.gps_reacquire_s:
             return
-        arr = np.array(rej[-cfg.gps_reacquire_n:])
+        arr = np.array([d for _, d in rej])
         spread = float(np.sqrt(np.mean(np.sum((arr - arr.mean(axis=0)) ** 2, axis=1))))
-        if spread > cfg.gps_reacquire_spread_m:
-            return
-        off = arr.mean(axis=0)
-        P = self.ekf.P
-        for i in range(2):
-            k = S.index("pos", i)
-            P[k, :] = 0.0
-            P[:, k] = 0.0
-            P[k, k] = off[i] ** 2 + R[i, i]
-        self.counters["gps_reacquired"] += 1
+        pos_n, pos_e = S.index("pos", NORTH), S.index("pos", EAST)
+        if spread <= cfg.gps_reacquire_spread_m:
+            off = arr.mean(axis=0)
+            self.ekf.reset_block([pos_n, pos_e], off ** 2 + np.diag(R)[:2])
+            self.counters["gps_reacquired"] += 1
+        else:
+            self.ekf.reset_block([pos_n, pos_e], arr[-1] ** 2 + np.diag(R)[:2])
+            self.ekf.reset_block([S.index("vel", NORTH), S.index("vel", EAST)], 1.0)
+            self._yaw_known = False
+            self.ekf.reset_block([S.index("att", DOWN)], math.pi ** 2)
+            self.counters["gps_restarted"] += 1
         rej.clear()
         res = self.apply(self.aid_gps_pos, t, (z, H, R), observation=obs, gate=False)
         if res is not None and res.fused:
             self._last_gps_pos_fused_t = t
+
+    def _heading_from_course(self, t: int, speed: float, course: float) -> None:
+        """Heading from motion: the GNSS course while walking.
+
+        Without a known yaw (no compass) the first course above
+        ``heading_min_speed_mps`` gives it. With one, a watchdog compares the
+        course with the chest's heading over ``heading_check_s``: a steady
+        offset larger than ``heading_reset_deg`` (and than 3 sigma) is a wrong
+        heading (a compass that misled the alignment, a filter that
+        diverged), and the heading starts again from the course.
+        """
+        cfg = self.cfg
+        if not self.full or speed < cfg.heading_min_speed_mps or self.stationary.stationary:
+            return
+        C = self.ins.C_nb()
+        yaw = math.atan2(C[1, 0], C[0, 0])
+        # course minus the heading the filter believes; while the yaw is unknown the gyros still carry its changes, so a window of these
+        # differences is steady through turns when the course is right
+        diffs = self._course_diffs
+        diffs.append((t, A.wrap_pi(course - yaw)))
+        window = cfg.heading_check_s if self._yaw_known else cfg.heading_init_s
+        window = max(window, 2.2 * self._gps_interval_s)    # three fixes at least, at any rate
+        while diffs and t - diffs[0][0] > window * 1e9:
+            diffs.popleft()
+        if len(diffs) < 3 or (t - diffs[0][0]) < 0.6 * window * 1e9:
+            return
+        sn = sum(math.sin(d) for _, d in diffs) / len(diffs)
+        cs = sum(math.cos(d) for _, d in diffs) / len(diffs)
+        mean, r = math.atan2(sn, cs), math.hypot(sn, cs)
+        spread = math.sqrt(-2.0 * math.log(max(r, 1e-12)))
+        if not self._yaw_known:
+            if spread < cfg.heading_init_spread_deg * DEG:
+                self._set_heading(yaw + mean, speed, course)
+                self.counters["heading_from_gnss"] += 1
+            return
+        k = S.index("att", DOWN)
+        sig = math.sqrt(max(self.ekf.P[k, k], 0.0))
+        if abs(mean) > max(cfg.heading_reset_deg * DEG, 3.0 * sig) and spread < cfg.heading_spread_deg * DEG:
+            self._set_heading(yaw + mean, speed, course)
+            self.counters["heading_reacquired"] += 1
+            return
+        # walking straight: the course says where the chest points, to the mounting's accuracy
+        w = self.stationary.mean_gyro
+        if (t - self._last_course_t >= cfg.course_min_interval_s * 1e9 and spread < cfg.heading_spread_deg * DEG
+                and abs(w[2] - self.ins.bg[2]) < cfg.course_max_rate_radps):
+            self._last_course_t = t
+            self._propagate_cov()
+            self.apply(self.aid_course, t, self.aid_course.matrices(C, course), observation=[math.degrees(course)])
+
+    def _set_heading(self, yaw: float, speed: float, course: float) -> None:
+        """Start the heading (and the horizontal velocity) again from the GNSS course."""
+        ins = self.ins
+        roll, pitch, _ = dcm_to_euler(ins.C_nb())
+        ins.set_attitude(roll, pitch, yaw)
+        ins.vn, ins.ve = speed * math.cos(course), speed * math.sin(course)
+        ekf = self.ekf
+        ekf.reset_block([S.index("att", DOWN)], (self.cfg.heading_sigma_deg * DEG) ** 2)
+        ekf.reset_block([S.index("vel", NORTH), S.index("vel", EAST)], 0.3 ** 2)
+        self._yaw_known = True
+        self._course_diffs.clear()
+        # the step being summed was resolved in the old heading
+        for i in range(len(self._step_sum)):
+            self._step_sum[i] = 0.0
+        self._step_start_cs = None
+        self._pending_step = None
 
     # ------------------------------------------------------------------ compass
     def on_compass(self, msg) -> None:

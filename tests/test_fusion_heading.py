@@ -1,0 +1,114 @@
+"""Alignment that is safe and a heading that comes from motion, on the simulator's walk (test2).
+
+test2 stands still for 15 s, then walks north for 45 s and on around a block, with good GPS.
+What the engine is given is cut and bent here to make the situations the filter must survive:
+no compass at all, a compass 90 degrees wrong at switch-on, and switch-on in mid-walk.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bus_schema import keys
+from bus_schema.messages import CompassSample
+from services.fusion.engine import FusionConfig, FusionEngine
+from simulator import batch, devices, scenario
+
+WALK_STARTS_S = 15.0
+
+
+@pytest.fixture(scope="module")
+def walk():
+    sc = scenario.load("test2")
+    sim = devices.simulate(sc, 7, 110.0)
+    msgs = batch.messages(sim)
+    t0 = msgs[0][1].t_ns
+    return sc, msgs, t0
+
+
+def run(msgs, t0, *, keep=lambda kind, t_s, msg: msg, declination=0.0):
+    engine = FusionEngine(FusionConfig(declination_deg=declination))
+    truth = []
+    for topic, msg in msgs:
+        key = keys.parse(topic)
+        t_s = (msg.t_ns - t0) * 1e-9
+        if key.kind == "truth":
+            truth.append((t_s, msg.yaw_deg, msg.lat_deg, msg.lon_deg))
+            continue
+        msg = keep(key.name, t_s, msg)
+        if msg is not None:
+            engine.push(key.name, msg)
+    engine.finish()
+    navs = [o[1] for o in engine.drain() if o[0] == "nav" and o[1]["mode"] != "initializing"]
+    return engine, navs, np.array(truth)
+
+
+def yaw_errors_deg(navs, truth, t0, from_s, to_s):
+    t = np.array([(n["t_ns"] - t0) * 1e-9 for n in navs])
+    yaw = np.array([n["yaw_deg"] for n in navs])
+    sel = (t >= from_s) & (t <= to_s)
+    true_yaw = np.degrees(np.unwrap(np.radians(truth[:, 1])))
+    ref = np.interp(t[sel], truth[:, 0], true_yaw)
+    return np.abs((yaw[sel] - ref + 180.0) % 360.0 - 180.0)
+
+
+def test_no_compass_heading_comes_from_the_gnss_course(walk):
+    sc, msgs, t0 = walk
+    engine, navs, truth = run(msgs, t0, keep=lambda kind, t, m: None if kind == "compass" else m)
+    assert engine.counters["aligned"] == 1 and engine.counters["heading_from_gnss"] == 1
+    # while standing without a compass the yaw is unknown, and says so
+    standing = [n for n in navs if (n["t_ns"] - t0) * 1e-9 < WALK_STARTS_S - 1]
+    assert standing and all(n["att_std_deg"][2] > 90.0 for n in standing)
+    # within 20 s of walking the heading is right, and stays right around the block
+    err = yaw_errors_deg(navs, truth, t0, WALK_STARTS_S + 20.0, 108.0)
+    assert err.size and err.max() < 15.0, err.max()
+
+
+def test_a_heading_90_degrees_wrong_at_switch_on_converges_while_walking(walk):
+    sc, msgs, t0 = walk
+
+    def wrong_compass_then_none(kind, t, msg):
+        if kind != "compass":
+            return msg
+        if t > WALK_STARTS_S - 2.0:
+            return None                     # the compass is gone (unplugged, or always disturbed)
+        fields = {f: getattr(msg, f) for f in msg.__struct_fields__}
+        fields["heading_deg"] = (msg.heading_deg + 90.0) % 360.0
+        return CompassSample(**fields)
+
+    engine, navs, truth = run(msgs, t0, keep=wrong_compass_then_none, declination=sc.magnetic.declination_deg)
+    early = yaw_errors_deg(navs, truth, t0, 5.0, WALK_STARTS_S - 3.0)
+    assert early.size and np.median(early) > 60.0          # it really started wrong
+    assert engine.counters["heading_reacquired"] >= 1
+    err = yaw_errors_deg(navs, truth, t0, WALK_STARTS_S + 20.0, 108.0)
+    assert err.size and err.max() < 15.0, err.max()
+
+
+def test_switched_on_while_walking_aligns_on_the_move_without_a_moving_gyro_bias(walk):
+    sc, msgs, t0 = walk
+    on_s = 30.0                                            # mid-way along the first straight
+    engine, navs, truth = run(msgs, t0, keep=lambda kind, t, m: m if t >= on_s else None,
+                              declination=sc.magnetic.declination_deg)
+    assert engine.counters["aligned"] == 0 and engine.counters["aligned_moving"] == 1
+    first = navs[0]
+    assert (first["t_ns"] - t0) * 1e-9 < on_s + 5.0        # it did not wait for a stop
+    # the bias did not come from a walking second's mean rate
+    assert max(abs(b) for b in first["gyro_bias_radps"]) < math.radians(2.0)
+    err = yaw_errors_deg(navs, truth, t0, on_s + 30.0, 108.0)
+    assert err.size and err.max() < 15.0, err.max()
+
+
+def test_a_moving_window_is_never_taken_for_rest():
+    """No GNSS velocity, no rest: the engine waits instead of aligning on a turning second."""
+    engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0)))
+    t0 = 1_767_268_800_000_000_000
+    for k in range(800):                                   # 8 s of turning at 20 deg/s, shaking
+        t = t0 + k * 10_000_000
+        shake = 1.5 * math.sin(2 * math.pi * 1.9 * k / 100.0)
+        engine.push("imu", type("M", (), dict(t_ns=t, accel_mps2=[shake, 0.0, -9.81],
+                                              gyro_radps=[0.0, 0.0, math.radians(20.0)]))())
+    engine.finish()
+    assert engine.ins is None and engine.counters["align_waiting"] > 0
