@@ -39,7 +39,8 @@ OUT = Path(__file__).resolve().parent / "out"
 SCENARIOS = ("test1", "test2", "test3", "test4")
 
 
-def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overrides: dict | None = None) -> dict:
+def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overrides: dict | None = None,
+             aidings: tuple[str, ...] = ("full", "ins")) -> dict:
     from services.fusion.engine import FusionConfig
     from services.fusion.offline import run_offline, scenario_declination_deg
 
@@ -63,7 +64,7 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
         st = json.loads(meta["start"])
         initial = (st["lat_deg"], st["lon_deg"], st["h_m"])
     res["initial_position"] = initial is not None
-    for aiding in ("full", "ins"):
+    for aiding in aidings:
         out = out_dir / f"{batch.stem}-{aiding}.mcap"
         t0 = time.perf_counter()
         r = run_offline(batch, out, FusionConfig(aiding=aiding, declination_deg=dec or 0.0,

@@ -17,22 +17,34 @@ Cases (``CASES``):
 - ``degraded_bias_only``: all 2.5 m as the 60 s bias (shown for what it is: a bias that
   outlasts the walk cannot be averaged away, fused / GNSS-only stays near 1).
 
+The GNSS comes either from the receiver's own solution file (``.pos``: position,
+velocity and their sigmas) or, with ``--via-reader``, from the receiver's raw
+byte stream (``gnss_1730.ubx``: UBX binary with NMEA between) played to a
+pseudo-terminal with its original timing (``.tag``, sped up) and read by the
+real ``gps-reader`` through a real router: GGA quality 4/5 RTK fixes whose only
+accuracy is the HDOP, as a unit in the field would get them.
+
 Every window end is also compared with the reported horizontal sigma
 (``err / sigma_h``; honest when it stays under about 2.5).
 
 Degraded cases draw their GNSS error from seeds: ``TUNE_SEEDS`` are the ones
 the filter may be tuned on, ``REPORT_SEEDS`` the ones reported (worst case).
 
-    python -m bench.realwalk [--seeds report|tune] [--set NAME=VALUE]
+    python -m bench.realwalk [--seeds report|tune] [--via-reader] [--set NAME=VALUE]
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import math
+import os
+import struct
 import sys
 import tempfile
+import time
+import tty
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -106,9 +118,75 @@ def ne_m(lat, lon, lat0, lon0):
     return local_ne_m(np.asarray(lat), np.asarray(lon), lat0, lon0)
 
 
+def _tag_schedule(tag: Path) -> list[tuple[float, int]]:
+    """RTKLIB time tags: (seconds after the start, file position) of each block of the log."""
+    data = tag.read_bytes()[76:]      # 60-byte header, then tick_f, time, sec
+    return [(ms / 1000.0, pos) for ms, pos in struct.iter_unpack("<II", data[: len(data) // 8 * 8])]
+
+
+def fixes_through_reader(data: Path = DATA, speed: float = 8.0) -> list[GpsFix]:
+    """The receiver's byte stream through a pseudo-terminal, a real router and a real ``gps-reader``.
+
+    Returns the GpsFix messages the reader published, with ``t_ns`` set to their
+    receiver UTC (``t_utc_ns``): the walk's clock is the receiver's, and the IMU is
+    stamped in it; the reader's own host-clock mapping is for live units.
+    """
+    from services.common import Service
+    from services.common.bus import BusConfig
+    from tools.stack import Stack
+
+    stream = (data / "gnss_1730.ubx").read_bytes()
+    schedule = _tag_schedule(data / "gnss_1730.ubx.tag")
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    with tempfile.TemporaryDirectory() as tmp:
+        stack = Stack(Path(tmp))
+        try:
+            stack.router()
+            reader = stack.start("gps-reader", "services.gps_reader", "--port", os.ttyname(slave),
+                                 "--baud", "115200", "--unit", UNIT)
+            bus = BusConfig(connect=(stack.endpoint,), unit=UNIT)
+            with Service("realwalk-bench", bus) as svc:
+                sub = svc.subscriber(keys.sensor(bus.prefix, UNIT, "gps"))
+                health = svc.subscriber(keys.health(bus.prefix, UNIT, "gps-reader"))
+                deadline = time.monotonic() + 30
+                while health.get(timeout=0.2) is None:   # its first Health: the port is open
+                    if time.monotonic() > deadline or not reader.alive():
+                        raise RuntimeError(f"gps-reader did not come up: {reader.tail()}")
+                start, sent = time.monotonic(), 0
+                for t_s, pos in schedule + [(schedule[-1][0] + 0.25, len(stream))]:
+                    time.sleep(max(0.0, start + t_s / speed - time.monotonic()))
+                    if pos > sent:
+                        os.write(master, stream[sent:pos])
+                        sent = pos
+                fixes, quiet_since = [], time.monotonic()
+                while time.monotonic() - quiet_since < 3.0:   # the reader closes its last epoch when quiet
+                    item = sub.get(timeout=0.2)
+                    if item is not None and item.msg is not None:
+                        fixes.append(item.msg)
+                        quiet_since = time.monotonic()
+        finally:
+            stack.close()
+            os.close(master)
+            os.close(slave)
+    out = []
+    for i, m in enumerate(sorted(fixes, key=lambda m: m.t_utc_ns or 0)):
+        if m.t_utc_ns is None:
+            continue
+        fields = {f: getattr(m, f) for f in m.__struct_fields__}
+        fields.update(t_ns=m.t_utc_ns, t_rx_ns=m.t_utc_ns, seq=i, unit=UNIT)
+        out.append(GpsFix(**fields))
+    return out
+
+
 def write_recording(path: Path, walk: Walk, *, outages=(), degrade_sigma_m: float = 0.0, seed: int = 0,
-                    degrade_tau_s: float = 60.0, white_share: float = 0.36) -> np.ndarray:
-    """The walk as a bus recording; returns the GNSS fixes given to fusion (t, lat, lon) for scoring."""
+                    degrade_tau_s: float = 60.0, white_share: float = 0.36,
+                    reader_fixes: list[GpsFix] | None = None) -> np.ndarray:
+    """The walk as a bus recording; returns the GNSS fixes given to fusion (t, lat, lon) for scoring.
+
+    With ``reader_fixes`` (from :func:`fixes_through_reader`) those are the GNSS input,
+    withheld in the same windows, instead of the receiver's solution file.
+    """
     imu_topic, gps_topic = keys.sensor("d2s2", UNIT, "imu"), keys.sensor("d2s2", UNIT, "gps")
     g = walk.gnss
     lat, lon = g[:, 1].copy(), g[:, 2].copy()
@@ -150,6 +228,18 @@ def write_recording(path: Path, walk: Walk, *, outages=(), degrade_sigma_m: floa
             num_sats=None, hdop=None, speed_mps=speed, course_deg=math.degrees(math.atan2(ve, vn)) % 360.0,
             pos_std_m=sd[i].tolist(), sentences=["NAV-PVT"])))
         seq += 1
+    if reader_fixes is not None:
+        msgs = [m for m in msgs if m[2] != gps_topic]
+        kept = [f for f in reader_fixes
+                if not any(a < walk.rel(f.t_ns * 1e-9) <= b for a, b in outages)]
+        msgs += [(f.t_ns, 1, gps_topic, f) for f in kept]
+        given = np.array([(f.t_ns * 1e-9, f.lat_deg, f.lon_deg) for f in kept if f.lat_deg is not None])
+        msgs.sort(key=lambda m: (m[0], m[1]))
+        with BusMcapWriter(path) as writer:
+            writer.add_metadata("session", {"units": UNIT, "source": "shared/data/realwalk via gps-reader"})
+            for _, _, topic, msg in msgs:
+                writer.write(topic, msg)
+        return given
     msgs.sort(key=lambda m: (m[0], m[1]))
     with BusMcapWriter(path) as writer:
         writer.add_metadata("session", {"units": UNIT, "source": "shared/data/realwalk (BSD-3-Clause, T. Everett)"})
@@ -168,7 +258,8 @@ CASES = {
 }
 
 
-def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | None = None) -> dict:
+def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | None = None,
+             reader_fixes: list[GpsFix] | None = None) -> dict:
     from bench.evaluate import load
     from services.fusion.engine import FusionConfig
     from services.fusion.offline import run_offline
@@ -176,7 +267,7 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
     spec = CASES[name]
     rec = workdir / f"realwalk-{name}-s{seed}.mcap"
     out = workdir / f"realwalk-{name}-s{seed}-fused.mcap"
-    given = write_recording(rec, walk, seed=seed, **spec)
+    given = write_recording(rec, walk, seed=seed, reader_fixes=reader_fixes, **spec)
     result = run_offline(rec, out, FusionConfig(**{"imu_profile": IMU_PROFILE, **(overrides or {})}))
     nav = load(out).nav["fused"]
     g = walk.gnss
@@ -251,6 +342,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.realwalk", description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", choices=["report", "tune"], default="report")
     parser.add_argument("--cases", nargs="*", default=list(CASES))
+    parser.add_argument("--via-reader", action="store_true",
+                        help="GNSS from the raw .ubx stream through a pseudo-terminal and the real gps-reader "
+                             "(the RTK cases only)")
+    parser.add_argument("--speed", type=float, default=8.0, help="--via-reader: play the stream this much faster")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="override a FusionConfig field (tuning)")
     args = parser.parse_args(argv)
@@ -260,11 +355,17 @@ def main(argv=None) -> int:
     overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
     seeds = REPORT_SEEDS if args.seeds == "report" else TUNE_SEEDS
     walk = load_walk()
+    reader_fixes = None
+    if args.via_reader:
+        reader_fixes = fixes_through_reader(speed=args.speed)
+        qual = collections.Counter(f.fix for f in reader_fixes)
+        print(f"gps-reader published {len(reader_fixes)} fixes from the .ubx stream (GGA quality: {dict(qual)})")
+        args.cases = [c for c in args.cases if not CASES[c].get("degrade_sigma_m")]
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.cases:
             for seed in (seeds if CASES[name].get("degrade_sigma_m") else (0,)):
-                r = run_case(walk, name, seed, Path(tmp), overrides)
+                r = run_case(walk, name, seed, Path(tmp), overrides, reader_fixes)
                 results.append(r)
                 ends = ", ".join(f"{e['end_error_m']:.1f} m ({e['ratio']:.1f} sigma)" for e in r["window_ends"])
                 print(f"{name} s{seed}: ends [{ends}] rms outside {r['rms_outside_m']:.2f} m"
@@ -273,7 +374,7 @@ def main(argv=None) -> int:
     table = summarise(results)
     print_table(table)
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / f"realwalk-{args.seeds}.json").write_text(json.dumps({"results": results, "summary": table}, indent=1))
+    (OUT / f"realwalk-{args.seeds}{'-reader' if args.via_reader else ''}.json").write_text(json.dumps({"results": results, "summary": table}, indent=1))
     return 0
 
 

@@ -182,7 +182,15 @@ class NavState(Message, kw_only=True):
 
 
 class AidReport(Message, kw_only=True):
-    """What one aiding source did at one update (PX4 EKF2's aid-source report)."""
+    """What one aiding source did at one update (PX4 EKF2's aid-source report).
+
+    ``reason`` says why a refused sample was refused: ``gate`` (the innovation
+    test), ``field`` (a compass sample whose field strength or dip departs from
+    the reference: a disturbed field), ``disturbed`` (compass innovations that
+    jump around), ``heading_unknown`` (a heading aid before the yaw is known);
+    nil when the sample was fused. Added to v1 as an optional field: older
+    messages without it decode with nil, older readers ignore it.
+    """
 
     aid: str
     observation: list[float]
@@ -191,6 +199,7 @@ class AidReport(Message, kw_only=True):
     test_ratio: float
     rejected: bool
     fused: bool
+    reason: Optional[Literal["gate", "field", "disturbed", "heading_unknown"]] = None
 
 
 class Health(Message, kw_only=True):

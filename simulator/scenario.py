@@ -54,6 +54,7 @@ class Gait:
     roll_deg: float = 1.5
     yaw_deg: float = 2.0
     mount_pitch_deg: float = 3.0
+    mount_yaw_deg: float = 0.0          # the box's x axis off the walking direction (+ to the right)
     reference_speed_mps: float = 1.4
 
 
@@ -325,7 +326,9 @@ def parse(data: dict, source: str = "") -> Scenario:
 
     g = top.sub("gait")
     d = Gait()
-    gait = Gait(**{f: g.get(f, float, getattr(d, f), lo=0.0) for f in d.__dataclass_fields__})
+    signed = {"mount_yaw_deg": 45.0}     # may be either side of zero, within this
+    gait = Gait(**{f: g.get(f, float, getattr(d, f), lo=-signed.get(f, 0.0), hi=signed.get(f))
+                   if f in signed else g.get(f, float, getattr(d, f), lo=0.0) for f in d.__dataclass_fields__})
     g.done()
     if not 1.0 <= gait.step_hz <= 3.0:
         raise ScenarioError(f"gait.step_hz: must be in 1..3 Hz, got {gait.step_hz}")

@@ -246,7 +246,7 @@ class Trajectory:
         pitch, dpitch, _ = _osc(a, da, dda, math.radians(g.pitch_deg), 2.0, *ph, 1.1)
         pitch = pitch + math.radians(g.mount_pitch_deg)
         yaw_o, dyaw_o, _ = _osc(a, da, dda, math.radians(g.yaw_deg), 1.0, *ph, 0.2)
-        yaw, dyaw = psi + yaw_o, dpsi + dyaw_o
+        yaw, dyaw = psi + yaw_o + math.radians(g.mount_yaw_deg), dpsi + dyaw_o
         sr, cr = np.sin(roll), np.cos(roll)
         sp, cp = np.sin(pitch), np.cos(pitch)
         omega_nb_b = np.stack([droll - dyaw * sp,

@@ -112,3 +112,35 @@ def test_a_moving_window_is_never_taken_for_rest():
                                               gyro_radps=[0.0, 0.0, math.radians(20.0)]))())
     engine.finish()
     assert engine.ins is None and engine.counters["align_waiting"] > 0
+
+
+def _weak_building_field(heading_offset_deg: float, from_s: float = 40.0):
+    """From ``from_s`` on, the compass sees a field 35 % weaker everywhere (a building's steel),
+    its heading turned by ``heading_offset_deg``."""
+    def keep(kind, t, msg):
+        if kind != "compass" or t < from_s or msg.mag_ut is None:
+            return msg
+        fields = {f: getattr(msg, f) for f in msg.__struct_fields__}
+        fields["mag_ut"] = [0.65 * v for v in msg.mag_ut]
+        fields["heading_deg"] = (msg.heading_deg + heading_offset_deg) % 360.0
+        return CompassSample(**fields)
+    return keep
+
+
+def test_a_building_whose_field_is_weaker_everywhere_becomes_the_reference(walk):
+    sc, msgs, t0 = walk
+    engine, navs, truth = run(msgs, t0, keep=_weak_building_field(0.0), declination=sc.magnetic.declination_deg)
+    c = engine.counters
+    assert c["aid_heading_rejected_field"] > 0            # at first: a field off the outdoor reference
+    assert c["compass_field_relearnt"] == 1               # then: the compass agrees with the gyros
+    fused_late = [o for o in navs if (o["t_ns"] - t0) * 1e-9 > 75.0 and "heading" in o["aiding"]]
+    assert fused_late                                     # and the heading is used again
+
+
+def test_a_weak_field_that_misleads_the_compass_is_not_learnt(walk):
+    sc, msgs, t0 = walk
+    engine, navs, truth = run(msgs, t0, keep=_weak_building_field(25.0), declination=sc.magnetic.declination_deg)
+    assert engine.counters["aid_heading_rejected_field"] > 0
+    assert engine.counters["compass_field_relearnt"] == 0
+    err = yaw_errors_deg(navs, truth, t0, 40.0, 108.0)
+    assert err.max() < 15.0, err.max()                    # the 25 deg lie never reached the yaw

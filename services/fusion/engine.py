@@ -26,6 +26,7 @@ import numpy as np
 from . import aids as A
 from . import profiles
 from .detectors import StationaryDetector, StepDetector
+from .mounting import GaitAxis
 from .ekf import ErrorStateEKF, chi2_threshold
 from .state import DOWN, EAST, NORTH, S
 from .strapdown import Strapdown, dcm_to_euler
@@ -111,6 +112,7 @@ class FusionConfig:
     mag_dip_deg: float | None = None              # reference dip; learnt when None
     mag_norm_tol: float | None = None  # relative
     mag_dip_tol_deg: float | None = None
+    mag_relearn_s: float = 20.0                   # a steady off-reference field this long, compass agreeing: the building's field
     zupt_sigma_mps: float = 0.02
     zaru_sigma_radps: float = 0.003
     gyro_lsb_radps: float | None = None  # one ADC count of the IDG300 (~1.6 deg/s)
@@ -124,6 +126,7 @@ class FusionConfig:
     stationary_gyro_rms_radps: float = 0.08
     step_threshold_mps2: float = 0.35
     adaptive_pedestrian_noise: bool = True        # step / nhc noise raised to what the innovations show
+    mount_from_gait: bool = True                  # learn the unit's offset from the walking direction from the gait
     adaptive_max_rho: float = 0.9                 # largest step-to-step correlation credited (R x (1+rho)/(1-rho))
 
 
@@ -229,6 +232,7 @@ class FusionEngine:
         self._yaw_known = False               # False: yaw is a guess until the compass or the GNSS course gives it
         self._vel_candidate: tuple[int, float, float] | None = None   # t_ns, speed, course of the last fix
         self._course_diffs: deque = deque()   # (t_ns, course - yaw) while walking with GNSS
+        self.gait_axis = GaitAxis() if cfg.mount_from_gait else None
         self.t_ns: int | None = None          # time of the INS state (last IMU sample)
         self._last_imu_t: int | None = None
         self._n_in_block = 0
@@ -254,6 +258,8 @@ class FusionEngine:
         self._compass_reacq: deque = deque(maxlen=cfg.compass_reacquire_n)
         self._mag_samples: list = []
         self._mag_ref = (cfg.mag_ref_ut, cfg.mag_dip_deg)
+        self._off_field: deque = deque()      # (t, norm, dip, innovation) of samples refused for their field
+        self._last_field = (0.0, 0.0)
         self._step_sum = [0.0] * 6           # fwd, lat, vd, cos, sin, n over the current step
         self._step_start_cs = None
         self._pending_step: tuple | None = None
@@ -340,6 +346,12 @@ class FusionEngine:
             s_ = 2.0 * (qb * qc + qa * qd)
             inv = 1.0 / math.sqrt(c * c + s_ * s_)
             c *= inv; s_ *= inv
+            gait = self.gait_axis
+            if gait is not None:
+                if self.steps.intervals and self.steps.idle_s(t) < 1.0:
+                    fn = ins.f_n
+                    gait.add(c * fn[0] + s_ * fn[1], c * fn[1] - s_ * fn[0])
+                c, s_ = gait.turn(c, s_)          # the walking direction, not the unit's x axis
             vn, ve = ins.vn, ins.ve
             ss = self._step_sum
             ss[0] += c * vn + s_ * ve; ss[1] += c * ve - s_ * vn; ss[2] += ins.vd
@@ -347,6 +359,8 @@ class FusionEngine:
             if self._step_start_cs is None:
                 self._step_start_cs = (c, s_)
             if self.steps.add(t, fx, fy, fz):
+                if gait is not None:
+                    gait.update()
                 n = ss[5]
                 c0, s0 = self._step_start_cs
                 turn = abs(math.atan2(c0 * s_ - s0 * c, c0 * c + s0 * s_))
@@ -538,8 +552,16 @@ class FusionEngine:
             self.counters["step_reacquired"] += 1
             self.apply(self.aid_step, t, zHR, observation=[speed], gate=False)
 
-    def apply(self, aid: A.Aid, t_ns: int, zHR, observation, fuse: bool = True, gate: bool = True):
-        """Gate, fuse, feed back and report one measurement ``(z, H, R)``; returns the Correction."""
+    def apply(self, aid: A.Aid, t_ns: int, zHR, observation, fuse: bool = True, gate: bool = True,
+              refuse: str | None = None):
+        """Gate, fuse, feed back and report one measurement ``(z, H, R)``; returns the Correction.
+
+        ``refuse`` names why a sample is refused before the gate (``field``,
+        ``disturbed``, ...): it is reported (innovation and all) as rejected for
+        that reason, counted as ``aid_{name}_rejected_{reason}``, and not fused.
+        """
+        if refuse is not None:
+            fuse = False
         if zHR is None:
             return None
         z, H, R = zHR
@@ -567,12 +589,16 @@ class FusionEngine:
             for i in range(3):
                 gb[i] -= float(dx[S.index("gps", i)])
             self._last_fused[aid.name] = t_ns
-        self.counters[f"aid_{aid.name}_{'fused' if res.fused else 'rejected' if res.rejected else 'skipped'}"] += 1
+        reason = refuse if refuse is not None else ("gate" if res.rejected else None)
+        if reason is not None and reason != "gate":
+            self.counters[f"aid_{aid.name}_rejected_{reason}"] += 1
+        else:
+            self.counters[f"aid_{aid.name}_{'fused' if res.fused else 'rejected' if res.rejected else 'skipped'}"] += 1
         self.outputs.append(("aid", aid.name, dict(
             t_ns=int(t_ns), aid=aid.name, observation=[float(v) for v in observation],
             innovation=[float(v) for v in res.innovation], innovation_var=[float(v) for v in res.innovation_var],
             test_ratio=float(res.test_ratio) if math.isfinite(res.test_ratio) else 1e9,
-            rejected=res.rejected, fused=res.fused)))
+            rejected=res.rejected or reason is not None, fused=res.fused, reason=reason)))
         return res
 
     # ------------------------------------------------------------------ GPS
@@ -682,10 +708,13 @@ class FusionEngine:
             return
         C = self.ins.C_nb()
         yaw = math.atan2(C[1, 0], C[0, 0])
-        # course minus the heading the filter believes; while the yaw is unknown the gyros still carry its changes, so a window of these
-        # differences is steady through turns when the course is right
+        # where the unit's x axis points when walking this way (the gait's mounting offset off)
+        offset = self.gait_axis.offset_rad if self.gait_axis is not None else 0.0
+        axis = A.wrap_pi(course - offset)
+        # that minus the heading the filter believes; while the yaw is unknown the gyros still carry
+        # its changes, so a window of these differences is steady through turns when the course is right
         diffs = self._course_diffs
-        diffs.append((t, A.wrap_pi(course - yaw)))
+        diffs.append((t, A.wrap_pi(axis - yaw)))
         window = cfg.heading_check_s if self._yaw_known else cfg.heading_init_s
         window = max(window, 2.2 * self._gps_interval_s)    # three fixes at least, at any rate
         while diffs and t - diffs[0][0] > window * 1e9:
@@ -713,7 +742,7 @@ class FusionEngine:
                 and abs(w[2] - self.ins.bg[2]) < cfg.course_max_rate_radps):
             self._last_course_t = t
             self._propagate_cov()
-            self.apply(self.aid_course, t, self.aid_course.matrices(C, course), observation=[math.degrees(course)])
+            self.apply(self.aid_course, t, self.aid_course.matrices(C, axis), observation=[math.degrees(course)])
 
     def _set_heading(self, yaw: float, speed: float, course: float) -> None:
         """Start the heading (and the horizontal velocity) again from the GNSS course."""
@@ -761,20 +790,22 @@ class FusionEngine:
         innov = float(z[0])
         reacq = self._compass_reacq
         if closeness > 1.0:
-            # field strength or dip off the reference: a disturbed field (steel, indoors)
+            # field strength or dip off the reference: a disturbed field (steel, indoors) ...
             self._compass_hist.clear()
             reacq.clear()
-            self.counters["compass_field_rejected"] += 1
-            self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], fuse=False)
+            self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], refuse="field")
+            # ... unless the whole building is like that: judged by the heading's agreement with
+            # the gyro-propagated yaw, not by distance from the outdoor field alone
+            self._maybe_relearn_field(t, innov)
             return
+        self._off_field.clear()
         hist = self._compass_hist
         hist.append(innov)
         spread = float(np.std(hist)) if len(hist) >= 5 else 0.0
         if spread > self.cfg.compass_spread_deg * DEG:
             # innovations jump around: a disturbance the field check did not see
-            self.counters["compass_inconsistent"] += 1
             reacq.clear()
-            self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], fuse=False)
+            self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], refuse="disturbed")
             return
         res = self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg])
         if res.fused or closeness > 0.5:
@@ -793,6 +824,30 @@ class FusionEngine:
             reacq.clear()
             self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], gate=False)
 
+    def _maybe_relearn_field(self, t: int, innov: float) -> None:
+        """A field that is off the reference but steady, while the compass agrees with the gyros, is the
+        building's own field: it becomes the reference (a local disturbance is neither steady nor
+        in agreement with the gyro-propagated yaw)."""
+        cfg = self.cfg
+        off = self._off_field
+        norm, dip = self._last_field
+        off.append((t, norm, dip, innov))
+        while off and t - off[0][0] > cfg.mag_relearn_s * 1e9:
+            off.popleft()
+        if len(off) < 20 or t - off[0][0] < 0.9 * cfg.mag_relearn_s * 1e9:
+            return
+        arr = np.array([(n, d, z) for _, n, d, z in off])
+        k = S.index("att", DOWN)
+        sig_yaw = math.sqrt(max(self.ekf.P[k, k], 0.0))
+        steady = (arr[:, 0].std() < 0.5 * cfg.mag_norm_tol * arr[:, 0].mean()
+                  and arr[:, 1].std() < 0.5 * cfg.mag_dip_tol_deg)
+        agrees = (abs(float(arr[:, 2].mean())) < max(cfg.compass_sigma_deg * DEG, 2.0 * sig_yaw)
+                  and float(arr[:, 2].std()) < cfg.compass_reacquire_spread_deg * DEG)
+        if steady and agrees:
+            self._mag_ref = (float(np.median(arr[:, 0])), float(np.median(arr[:, 1])))
+            self.counters["compass_field_relearnt"] += 1
+            off.clear()
+
     def _field_closeness(self, mag_ut, C_nb: np.ndarray) -> float:
         """How far field strength and dip are from the reference, in tolerances (<= 1: clean).
 
@@ -805,6 +860,7 @@ class FusionEngine:
         if norm <= 0.0:
             return math.inf
         dip = math.degrees(math.atan2(m_n[2], math.hypot(m_n[0], m_n[1])))
+        self._last_field = (norm, dip)
         ref_norm, ref_dip = self._mag_ref
         if ref_norm is None or ref_dip is None:
             self._mag_samples.append((norm, dip))

@@ -1,0 +1,168 @@
+"""Robustness campaign: the accuracy goals on randomised walks, devices and GNSS, worst decile.
+
+The filter was tuned on the simulator's four scenarios; this asks whether it
+holds on walks it was not tuned on. For every scenario (test1..test4), ``--walks``
+variants are drawn, each from its own seed, with what the filter must not
+assume randomised around the scenario:
+
+- gait: cadence 1.6-2.2 Hz, bob 12-35 mm, sway 10-40 mm, surge, pitch / roll /
+  yaw oscillation, the box's mounting pitch 0-8 deg and yaw -8..8 deg off the
+  walking direction (and so the step length for a given bounce: the step law);
+- the walk: each segment's speed x0.8-1.2 and turn x0.8-1.2;
+- GNSS: error sigma x0.7-1.4, correlation time 20-120 s (the simulated receiver gives 1 Hz only;
+  other rates are covered by the real 4 Hz walk and the engine tests at 1, 4 and 10 Hz);
+- magnetic disturbances indoors: strength x0.5-2;
+- temperature (the gyro bias drifts with it): start 0-25 degC, rise 0-15 degC;
+- the IMU's biases, scale factors and noise: drawn by the simulator from the
+  datasheet ranges for each seed.
+
+Tuning seeds (``--seeds tune``: 1000+) and reporting seeds (``--seeds report``:
+2000+, the default) are kept apart. The table gives, per scenario, the worst
+decile (90th percentile of errors, 10th of consistency) against the goals.
+
+    python -m bench.campaign [--walks 50] [--seeds report|tune] [--scenarios ...] [--jobs N] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import sys
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from .accuracy import OUT, SCENARIOS, evaluate
+
+SEED_BASE = {"tune": 1000, "report": 2000}
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "simulator" / "scenarios"
+
+
+def randomise(base: dict, rng: np.random.Generator, pin: dict | None = None) -> dict:
+    """One variant of a scenario file's contents; ``pin`` holds gait fields at a value (to see what costs)."""
+    sc = copy.deepcopy(base)
+    u = rng.uniform
+    sc["gait"] = dict(sc.get("gait", {}), step_hz=u(1.6, 2.2), bob_m=u(0.012, 0.035), sway_m=u(0.01, 0.04),
+                      surge_m=u(0.005, 0.02), pitch_deg=u(0.5, 3.0), roll_deg=u(0.5, 3.0), yaw_deg=u(1.0, 5.0),
+                      mount_pitch_deg=u(0.0, 8.0), mount_yaw_deg=u(-8.0, 8.0))
+    sc["gait"].update(pin or {})
+    for seg in sc["walk"]:
+        if seg.get("speed_mps"):
+            seg["speed_mps"] = float(np.clip(seg["speed_mps"] * u(0.8, 1.2), 0.3, 2.5))
+        if seg.get("turn_deg"):
+            seg["turn_deg"] = seg["turn_deg"] * u(0.8, 1.2)
+    gps = sc.setdefault("gps", {})
+    scale, tau = u(0.7, 1.4), u(20.0, 120.0)
+    from simulator.scenario import DEGRADED_DEFAULT, GOOD_DEFAULT
+
+    for cond, default in (("good", GOOD_DEFAULT), ("degraded", DEGRADED_DEFAULT)):
+        model = dict(gps.get(cond, {}))
+        model["sigma_h_m"] = model.get("sigma_h_m", default.sigma_h_m) * scale
+        model["sigma_v_m"] = model.get("sigma_v_m", default.sigma_v_m) * scale
+        model["tau_s"] = tau
+        gps[cond] = model
+    mag = sc.setdefault("magnetic", {})
+    for dist in mag.get("disturbances", []):
+        dist["strength_ut"] = dist["strength_ut"] * u(0.5, 2.0)
+    start = u(0.0, 25.0)
+    sc["temperature"] = dict(sc.get("temperature", {}), start_c=start, end_c=start + u(0.0, 15.0),
+                             tau_s=u(150.0, 600.0))
+    return sc
+
+
+def run_walk(args: tuple[str, int, str, dict, dict]) -> dict:
+    from simulator.batch import write_batch
+
+    name, seed, workdir, overrides, pin = args
+    base = json.loads((SCENARIO_DIR / f"{name}.json").read_text())
+    variant = randomise(base, np.random.default_rng(seed), pin)
+    work = Path(workdir) / f"{name}-{seed}"
+    work.mkdir(parents=True, exist_ok=True)
+    path = work / f"{name}.json"
+    path.write_text(json.dumps(variant))
+    batch = write_batch(str(path), seed, work)
+    res = evaluate(batch, work, overrides=overrides, aidings=("full",))
+    for f in work.iterdir():
+        f.unlink()
+    work.rmdir()
+    res.update(scenario=name, seed=seed, mount_yaw_deg=variant["gait"]["mount_yaw_deg"])
+    return res
+
+
+def worst_decile(results: list[dict]) -> dict:
+    def p(values, q):
+        vals = [v for v in values if v is not None]
+        return float(np.percentile(vals, q)) if vals else None
+
+    ends_m = [o["end_error_m"] for r in results for o in r.get("outages", [])]
+    ends_pct = [o["end_error_pct"] for r in results for o in r.get("outages", [])]
+    return {
+        "walks": len(results),
+        "fused_over_gps_p90": p([r["fused_rms_m"] / r["gps_rms_m"] if r.get("gps_rms_m") else None for r in results], 90),
+        "outage_end_m_p90": p(ends_m, 90),
+        "outage_end_pct_p90": p(ends_pct, 90),
+        "blunder_max_m_p90": p([r.get("blunder_fused_max_m") for r in results], 90),
+        "in_2sigma_p10": p([r["fused_in_2sigma"] for r in results], 10),
+        "fused_rms_m_p90": p([r["fused_rms_m"] for r in results], 90),
+        "worst": {"outage_end_m": max(ends_m, default=None), "in_2sigma": min(r["fused_in_2sigma"] for r in results)},
+    }
+
+
+GOALS = {  # scenario -> (metric, goal, "<=" or ">=")
+    "test1": [("blunder_max_m_p90", 8.0, "<"), ("fused_over_gps_p90", 0.5, "<"), ("in_2sigma_p10", 0.9, ">=")],
+    "test2": [("fused_over_gps_p90", 0.7, "<="), ("in_2sigma_p10", 0.9, ">=")],
+    "test3": [("outage_end_pct_p90", 3.0, "<"), ("in_2sigma_p10", 0.9, ">=")],
+    "test4": [("outage_end_m_p90", 5.0, "<"), ("in_2sigma_p10", 0.9, ">=")],
+}
+
+
+def print_table(table: dict) -> None:
+    print("| scenario | walks | fused/GPS RMS p90 | outage end m p90 | outage end % p90 | blunder max m p90 "
+          "| in 2-sigma p10 | goals |")
+    print("|---|---|---|---|---|---|---|---|")
+    fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    for name, row in table.items():
+        verdicts = []
+        for metric, goal, op in GOALS.get(name, []):
+            v = row[metric]
+            ok = v is not None and (v < goal if op == "<" else v <= goal if op == "<=" else v >= goal)
+            verdicts.append(f"{metric.rsplit('_', 1)[0]} {op} {goal:g}: {'met' if ok else 'MISSED'}")
+        print(f"| {name} | {row['walks']} | {fmt(row['fused_over_gps_p90'])} | {fmt(row['outage_end_m_p90'])} "
+              f"| {fmt(row['outage_end_pct_p90'])} | {fmt(row['blunder_max_m_p90'])} | {fmt(row['in_2sigma_p10'])} "
+              f"| {'; '.join(verdicts)} |")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.campaign", description=__doc__.splitlines()[0])
+    parser.add_argument("--walks", type=int, default=50, help="walks per scenario (default 50)")
+    parser.add_argument("--seeds", choices=sorted(SEED_BASE), default="report")
+    parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--quick", action="store_true", help="10 walks per scenario")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="FusionConfig override")
+    parser.add_argument("--pin", action="append", default=[], metavar="GAIT_FIELD=VALUE",
+                        help="hold a gait field (e.g. mount_yaw_deg=0) to see what its randomisation costs")
+    args = parser.parse_args(argv)
+    walks = 10 if args.quick else args.walks
+    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
+    base = SEED_BASE[args.seeds]
+    with tempfile.TemporaryDirectory() as tmp:
+        pin = {k: float(v) for k, v in (s.split("=", 1) for s in args.pin)}
+        jobs = [(name, base + i, tmp, overrides, pin) for name in args.scenarios for i in range(walks)]
+        with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+            results = list(pool.map(run_walk, jobs))
+    table = {name: worst_decile([r for r in results if r["scenario"] == name]) for name in args.scenarios}
+    print(f"campaign: {walks} randomised walks per scenario, {args.seeds} seeds {base}..{base + walks - 1}")
+    print_table(table)
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / f"campaign-{args.seeds}.json").write_text(json.dumps({"summary": table, "walks": results}, indent=1,
+                                                                default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
