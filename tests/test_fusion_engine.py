@@ -268,8 +268,8 @@ def test_a_real_gap_is_followed_after_one_refused_sample():
 
 
 def test_state_layout_named_blocks():
-    assert S.N == 19
-    assert (S.step, S.gps) == (slice(15, 16), slice(16, 19))
+    assert S.N == 20
+    assert (S.step, S.gps, S.mount) == (slice(15, 16), slice(16, 19), slice(19, 20))
     assert (S.pos, S.vel, S.att, S.ba, S.bg) == (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15))
     assert S.index("vel", 2) == 5
 

@@ -230,10 +230,13 @@ class PedestrianConstraint(Aid):
     vertical_sigma_mps: float = 0.08
 
     def matrices(self, lat_mean: float, vd_mean: float, cos_mean: float, sin_mean: float, turn_rad: float,
-                 speed_mps: float):
+                 speed_mps: float, forward_mps: float = 0.0):
         H = np.zeros((2, S.N))
         H[0, S.index("vel", NORTH)] = -sin_mean
         H[0, S.index("vel", EAST)] = cos_mean
+        # the direction is the heading turned by the mounting offset: an offset error turns
+        # the forward speed into apparent lateral velocity
+        H[0, S.mount] = -forward_mps
         H[1, S.index("vel", DOWN)] = 1.0
         lat_var = self.lateral_sigma_mps ** 2 + (0.5 * turn_rad * speed_mps) ** 2
         return np.array([lat_mean, vd_mean]), H, np.diag([lat_var, self.vertical_sigma_mps ** 2])

@@ -13,6 +13,7 @@ Continuous error model (estimate minus truth, ``C = C_nb``)::
     d(ba)/dt  = -ba / tau_a + w_ba      d(bg)/dt = -bg / tau_g + w_bg
     d(step)/dt = w_step
     d(gps)/dt  = -gps / tau_gps + w_gps          (GPS bias, Gauss-Markov)
+    d(mount)/dt = w_mount                        (mounting offset, a random constant)
 
 Propagation uses ``Phi = I + F T + (F T)^2 / 2`` over an interval ``T`` of
 several IMU samples, with ``f_n`` the mean specific force over the interval.
@@ -87,6 +88,7 @@ class ErrorStateEKF:
         q[S.ba] = noise["ba_psd"]
         q[S.bg] = noise["bg_psd"]
         q[S.step] = noise["step_psd"]
+        q[S.mount] = noise.get("mount_psd", 0.0)
         self._qc = q
         self._F[S.pos, S.vel] = np.eye(3)
         self._F[S.ba, S.ba] = -np.eye(3) / noise["tau_ba_s"]

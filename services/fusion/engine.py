@@ -26,7 +26,6 @@ import numpy as np
 from . import aids as A
 from . import profiles
 from .detectors import StationaryDetector, StepDetector
-from .mounting import GaitAxis
 from .ekf import ErrorStateEKF, chi2_threshold
 from .state import DOWN, EAST, NORTH, S
 from .strapdown import Strapdown, dcm_to_euler
@@ -126,7 +125,9 @@ class FusionConfig:
     stationary_gyro_rms_radps: float = 0.08
     step_threshold_mps2: float = 0.35
     adaptive_pedestrian_noise: bool = True        # step / nhc noise raised to what the innovations show
-    mount_from_gait: bool = True                  # learn the unit's offset from the walking direction from the gait
+    mount_sigma0_deg: float | None = None         # the unit's offset from the walking direction, prior (0: not estimated)
+    mount_psd: float | None = None                # rad^2/s: how fast that offset changes
+
     adaptive_max_rho: float = 0.9                 # largest step-to-step correlation credited (R x (1+rho)/(1-rho))
 
 
@@ -232,7 +233,9 @@ class FusionEngine:
         self._yaw_known = False               # False: yaw is a guess until the compass or the GNSS course gives it
         self._vel_candidate: tuple[int, float, float] | None = None   # t_ns, speed, course of the last fix
         self._course_diffs: deque = deque()   # (t_ns, course - yaw) while walking with GNSS
-        self.gait_axis = GaitAxis() if cfg.mount_from_gait else None
+        self.mount_offset = 0.0               # walking direction minus the unit's x axis, rad (state "mount")
+        self._mount_cs = (1.0, 0.0)
+
         self.t_ns: int | None = None          # time of the INS state (last IMU sample)
         self._last_imu_t: int | None = None
         self._n_in_block = 0
@@ -346,12 +349,8 @@ class FusionEngine:
             s_ = 2.0 * (qb * qc + qa * qd)
             inv = 1.0 / math.sqrt(c * c + s_ * s_)
             c *= inv; s_ *= inv
-            gait = self.gait_axis
-            if gait is not None:
-                if self.steps.intervals and self.steps.idle_s(t) < 1.0:
-                    fn = ins.f_n
-                    gait.add(c * fn[0] + s_ * fn[1], c * fn[1] - s_ * fn[0])
-                c, s_ = gait.turn(c, s_)          # the walking direction, not the unit's x axis
+            mc_, ms_ = self._mount_cs
+            c, s_ = c * mc_ - s_ * ms_, s_ * mc_ + c * ms_    # the walking direction, not the unit's x axis
             vn, ve = ins.vn, ins.ve
             ss = self._step_sum
             ss[0] += c * vn + s_ * ve; ss[1] += c * ve - s_ * vn; ss[2] += ins.vd
@@ -359,8 +358,6 @@ class FusionEngine:
             if self._step_start_cs is None:
                 self._step_start_cs = (c, s_)
             if self.steps.add(t, fx, fy, fz):
-                if gait is not None:
-                    gait.update()
                 n = ss[5]
                 c0, s0 = self._step_start_cs
                 turn = abs(math.atan2(c0 * s_ - s0 * c, c0 * c + s0 * s_))
@@ -450,9 +447,11 @@ class FusionEngine:
         P0[S.ba] = cfg.sigma_ba0 ** 2
         P0[S.bg] = (cfg.sigma_bg0 if at_rest else cfg.sigma_bg_motion) ** 2
         P0[S.step] = cfg.sigma_step_k0 ** 2
+        P0[S.mount] = (cfg.mount_sigma0_deg * DEG) ** 2
         self.ekf = ErrorStateEKF(P0, dict(accel_psd=cfg.accel_psd, gyro_psd=cfg.gyro_psd, ba_psd=cfg.ba_psd,
                                           bg_psd=cfg.bg_psd, tau_ba_s=cfg.tau_ba_s, tau_bg_s=cfg.tau_bg_s,
-                                          step_psd=cfg.step_psd, tau_gps_s=cfg.tau_gps_s))
+                                          step_psd=cfg.step_psd, tau_gps_s=cfg.tau_gps_s,
+                                          mount_psd=cfg.mount_psd))
         # the start position is a GPS fix: its error is the GPS bias (correlated), plus white noise
         sig_b = np.array([sig_pos, sig_pos, 2.0 * sig_pos]) * math.sqrt(frac)
         P = self.ekf.P
@@ -514,7 +513,7 @@ class FusionEngine:
                 f = self.steps.frequency_hz
                 root_h = min(max(self.steps.excursion_m(), 0.002), 0.25) ** self.cfg.step_exponent
                 speed = self.step_k * root_h * f
-                self.apply(self.aid_nhc, t, self.aid_nhc.matrices(lat, vd, mc, ms, turn, speed),
+                self.apply(self.aid_nhc, t, self.aid_nhc.matrices(lat, vd, mc, ms, turn, speed, fwd),
                            observation=[0.0, 0.0])
                 self._step_update(t, self.aid_step.matrices(fwd, mc, ms, speed, root_h * f), speed)
         elif not stationary and self.steps.idle_s(t) > 2.0 and t - self._last_nostep_t >= 500_000_000:
@@ -585,6 +584,7 @@ class FusionEngine:
             dx = res.dx
             self.ins.correct(dx[S.pos], dx[S.vel], dx[S.att], dx[S.ba], dx[S.bg])
             self.step_k -= float(dx[S.index("step")])
+            self._set_mount(self.mount_offset - float(dx[S.index("mount")]))
             gb = self.gps_bias
             for i in range(3):
                 gb[i] -= float(dx[S.index("gps", i)])
@@ -693,6 +693,10 @@ class FusionEngine:
         if res is not None and res.fused:
             self._last_gps_pos_fused_t = t
 
+    def _set_mount(self, offset: float) -> None:
+        self.mount_offset = max(-0.5, min(0.5, offset))
+        self._mount_cs = (math.cos(self.mount_offset), math.sin(self.mount_offset))
+
     def _heading_from_course(self, t: int, speed: float, course: float) -> None:
         """Heading from motion: the GNSS course while walking.
 
@@ -708,8 +712,8 @@ class FusionEngine:
             return
         C = self.ins.C_nb()
         yaw = math.atan2(C[1, 0], C[0, 0])
-        # where the unit's x axis points when walking this way (the gait's mounting offset off)
-        offset = self.gait_axis.offset_rad if self.gait_axis is not None else 0.0
+        # where the unit's x axis points when walking this way (the mounting offset off)
+        offset = self.mount_offset
         axis = A.wrap_pi(course - offset)
         # that minus the heading the filter believes; while the yaw is unknown the gyros still carry
         # its changes, so a window of these differences is steady through turns when the course is right

@@ -19,7 +19,7 @@ PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
 #: the FusionConfig fields each kind of profile may set
 FIELDS: dict[str, frozenset[str]] = {
     "imu": frozenset({"accel_psd", "gyro_psd", "ba_psd", "bg_psd", "tau_ba_s", "tau_bg_s", "sigma_ba0",
-                      "sigma_bg0", "sigma_bg_motion", "gyro_lsb_radps"}),
+                      "sigma_bg0", "sigma_bg_motion", "gyro_lsb_radps", "mount_sigma0_deg", "mount_psd"}),
     "gnss": frozenset({"gps_uere_m", "tau_gps_s", "gps_gate_floor_m"}),
     "compass": frozenset({"compass_sigma_deg", "mag_norm_tol", "mag_dip_tol_deg"}),
 }

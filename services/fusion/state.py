@@ -14,6 +14,11 @@ Error conventions (all "estimate minus truth"):
 - ``gps``  (3) error of the estimated GPS position bias, NED, m: the receiver's error is
   strongly time-correlated (multipath, atmosphere: first-order Gauss-Markov, tens of
   seconds), so fusing fixes as white noise would make the filter over-confident.
+- ``mount`` (1) error of the angle from the unit's x axis to the walking direction, rad: a
+  chest box sits a few degrees off, and the pedestrian constraints act along the walking
+  direction, so an offset nobody estimates is a steady sideways drift in dead reckoning.
+  A random constant (it changes only when the unit is re-strapped): observable against
+  GNSS through the lateral constraint, and from the gait's own axes indoors.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ class StateLayout:
         ("bg", 3),
         ("step", 1),
         ("gps", 3),
+        ("mount", 1),
     )
 
     def __init__(self):
