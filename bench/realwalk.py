@@ -283,7 +283,8 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
     sig_h = np.hypot(np.interp(tf, nav[:, 0], nav[:, 4]), np.interp(tf, nav[:, 0], nav[:, 5]))
     t_rel = walk.rel(fixed[:, 0])
     res: dict = {"case": name, "seed": seed, "counters": {k: v for k, v in result.counters.items()
-                                                           if "rejected" in k or "reacq" in k or k == "aligned"}}
+                                                           if "rejected" in k or "reacq" in k or "restart" in k
+                                                           or k.startswith(("aligned", "heading_"))}}
     outside = np.ones(len(t_rel), bool)
     ends = []
     for a, b in spec.get("outages", ()):
@@ -338,32 +339,18 @@ def print_table(table: dict[str, dict]) -> None:
               f"| {fmt(row['rms_outside_max_m'])} | {fmt(row['fused_over_gnss_max'])} | {row['rejected_max']} |")
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.realwalk", description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", choices=["report", "tune"], default="report")
-    parser.add_argument("--cases", nargs="*", default=list(CASES))
-    parser.add_argument("--via-reader", action="store_true",
-                        help="GNSS from the raw .ubx stream through a pseudo-terminal and the real gps-reader "
-                             "(the RTK cases only)")
-    parser.add_argument("--speed", type=float, default=8.0, help="--via-reader: play the stream this much faster")
-    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="override a FusionConfig field (tuning)")
-    args = parser.parse_args(argv)
-    if not DATA.is_dir():
-        print(f"realwalk: {DATA} not found (it comes with ../shared)", file=sys.stderr)
-        return 2
-    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
-    seeds = REPORT_SEEDS if args.seeds == "report" else TUNE_SEEDS
-    walk = load_walk()
+def run_source(walk: Walk, source: str, cases: list[str], seeds, overrides: dict, speed: float) -> dict:
+    """Every case on one GNSS source (``pos``: the receiver's solution file; ``reader``: its byte stream
+    through gps-reader); prints a line per run and the table, returns the summary."""
     reader_fixes = None
-    if args.via_reader:
-        reader_fixes = fixes_through_reader(speed=args.speed)
+    if source == "reader":
+        reader_fixes = fixes_through_reader(speed=speed)
         qual = collections.Counter(f.fix for f in reader_fixes)
         print(f"gps-reader published {len(reader_fixes)} fixes from the .ubx stream (GGA quality: {dict(qual)})")
-        args.cases = [c for c in args.cases if not CASES[c].get("degrade_sigma_m")]
+        cases = [c for c in cases if not CASES[c].get("degrade_sigma_m")]
     results = []
     with tempfile.TemporaryDirectory() as tmp:
-        for name in args.cases:
+        for name in cases:
             for seed in (seeds if CASES[name].get("degrade_sigma_m") else (0,)):
                 r = run_case(walk, name, seed, Path(tmp), overrides, reader_fixes)
                 results.append(r)
@@ -372,9 +359,33 @@ def main(argv=None) -> int:
                       + (f" fused/GNSS {r['fused_over_gnss']:.2f}" if "fused_over_gnss" in r else "")
                       + f" {r['counters']}", flush=True)
     table = summarise(results)
+    print(f"\nreal walk, GNSS from {'the .pos solution' if source == 'pos' else 'the .ubx stream via gps-reader'}:")
     print_table(table)
+    return {"results": results, "summary": table}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.realwalk", description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", choices=["report", "tune"], default="report")
+    parser.add_argument("--cases", nargs="*", default=list(CASES))
+    parser.add_argument("--source", choices=["pos", "reader", "both"], default="both",
+                        help="GNSS from the receiver's .pos solution, from the raw .ubx stream through a "
+                             "pseudo-terminal and the real gps-reader (RTK cases only), or both (default)")
+    parser.add_argument("--via-reader", action="store_true", help="the same as --source reader")
+    parser.add_argument("--speed", type=float, default=8.0, help="reader: play the stream this much faster")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="override a FusionConfig field (tuning)")
+    args = parser.parse_args(argv)
+    if not DATA.is_dir():
+        print(f"realwalk: {DATA} not found (it comes with ../shared)", file=sys.stderr)
+        return 2
+    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
+    seeds = REPORT_SEEDS if args.seeds == "report" else TUNE_SEEDS
+    sources = ["reader"] if args.via_reader else (["pos", "reader"] if args.source == "both" else [args.source])
+    walk = load_walk()
+    out = {src: run_source(walk, src, list(args.cases), seeds, overrides, args.speed) for src in sources}
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / f"realwalk-{args.seeds}{'-reader' if args.via_reader else ''}.json").write_text(json.dumps({"results": results, "summary": table}, indent=1))
+    (OUT / f"realwalk-{args.seeds}.json").write_text(json.dumps(out, indent=1))
     return 0
 
 

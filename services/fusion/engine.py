@@ -74,6 +74,7 @@ class FusionConfig:
     course_sigma_deg: float = 15.0                # the course as a heading measurement: chest vs walking direction
     course_min_interval_s: float = 1.0            # at most this often, whatever the GNSS rate
     course_max_rate_radps: float = 0.3            # not in a turn (the walking direction lags the chest)
+    course_without_compass_s: float = 10.0        # used only when no compass heading was fused this long
     heading_init_spread_deg: float = 15.0
     # process noise (PSDs) and initial sigmas
     accel_psd: float | None = None  # (m/s^2)^2/Hz
@@ -740,8 +741,12 @@ class FusionEngine:
             self._set_heading(yaw + mean, speed, course)
             self.counters["heading_reacquired"] += 1
             return
-        # walking straight: the course says where the chest points, to the mounting's accuracy
+        # walking straight without a compass: the course says where the chest points, to the
+        # mounting's accuracy (with a compass fused lately it adds nothing but the gait's sway)
         w = self.stationary.mean_gyro
+        compass_t = self._last_fused.get("heading")
+        if compass_t is not None and t - compass_t < cfg.course_without_compass_s * 1e9:
+            return
         if (t - self._last_course_t >= cfg.course_min_interval_s * 1e9 and spread < cfg.heading_spread_deg * DEG
                 and abs(w[2] - self.ins.bg[2]) < cfg.course_max_rate_radps):
             self._last_course_t = t

@@ -1,0 +1,61 @@
+"""Device profiles: shipped files complete and used, bad files refused in one line; RTK used as such."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from services.fusion import profiles
+from services.fusion.aids import GpsPosition
+from services.fusion.engine import FusionConfig
+from support import PYTHON, ROOT
+
+
+@pytest.mark.parametrize("path", sorted(profiles.PROFILE_DIR.glob("*.json")), ids=lambda p: p.stem)
+def test_every_shipped_profile_is_complete(path):
+    kind = path.stem.split("-", 1)[0]
+    values = profiles.load(kind, path.stem)
+    assert set(values) == profiles.FIELDS[kind]
+
+
+def test_profiles_set_the_config_and_an_explicit_value_wins():
+    default, consumer = FusionConfig(), FusionConfig(imu_profile="consumer-mems")
+    assert default.gyro_lsb_radps == pytest.approx(0.02815) and consumer.gyro_lsb_radps == 0.0
+    assert consumer.bg_psd < default.bg_psd
+    assert FusionConfig(imu_profile="imu-consumer-mems", accel_psd=0.5).accel_psd == 0.5
+
+
+@pytest.mark.parametrize("content, needle", [
+    ("{", "bad JSON"),
+    ('{"kind": "gnss"}', "not 'imu'"),
+    ('{"kind": "imu", "accel_psd": "x"}', "accel_psd must be a finite number"),
+    ('{"kind": "imu", "warp_drive": 1}', "unknown key 'warp_drive'"),
+    ('{"kind": "imu", "accel_psd": 1e-3}', "missing"),
+])
+def test_a_bad_profile_stops_fusion_with_one_line(tmp_path, content, needle):
+    import subprocess
+
+    path = tmp_path / "imu.json"
+    path.write_text(content)
+    out = subprocess.run([PYTHON, "-m", "services.fusion", "--imu-profile", str(path)], capture_output=True,
+                         text=True, timeout=60, cwd=ROOT)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], out.stderr
+
+
+def test_an_unknown_profile_name_lists_the_shipped_ones():
+    with pytest.raises(profiles.ProfileError, match="imu-6dof-v4"):
+        profiles.load("imu", "no-such-imu")
+
+
+def test_rtk_fixes_are_used_at_their_stated_accuracy():
+    gps = GpsPosition("gps_pos")
+    rtk = gps.sigma(4, 0.6, [0.01, 0.012, 0.02])
+    assert np.allclose(rtk, [0.02, 0.02, 0.02])                    # floor 2 cm, not 0.5 m
+    assert gps.correlated(4) < 0.5 <= gps.correlated(1)            # RTK error is close to white
+    assert gps.sigma(1, 1.0, None)[0] == pytest.approx(3.0)        # stand-alone: HDOP x UERE
+    assert gps.sigma(4, 0.62, None)[0] == pytest.approx(0.093)     # RTK from GGA alone: HDOP x UERE x 0.05
+    assert json.loads((profiles.PROFILE_DIR / "gnss-nmea-generic.json").read_text())["kind"] == "gnss"
