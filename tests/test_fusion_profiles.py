@@ -59,3 +59,8 @@ def test_rtk_fixes_are_used_at_their_stated_accuracy():
     assert gps.sigma(1, 1.0, None)[0] == pytest.approx(3.0)        # stand-alone: HDOP x UERE
     assert gps.sigma(4, 0.62, None)[0] == pytest.approx(0.093)     # RTK from GGA alone: HDOP x UERE x 0.05
     assert json.loads((profiles.PROFILE_DIR / "gnss-nmea-generic.json").read_text())["kind"] == "gnss"
+
+
+def test_a_gate_probability_outside_the_chi_square_table_is_refused_at_configuration():
+    with pytest.raises(ValueError, match="gps_gate 0.95"):
+        FusionConfig(gps_gate=0.95)

@@ -26,7 +26,7 @@ import numpy as np
 from . import aids as A
 from . import profiles
 from .detectors import StationaryDetector, StepDetector
-from .ekf import ErrorStateEKF, chi2_threshold
+from .ekf import CHI2, ErrorStateEKF, chi2_threshold
 from .state import DOWN, EAST, NORTH, S
 from .strapdown import Strapdown, dcm_to_euler
 
@@ -133,6 +133,10 @@ class FusionConfig:
 
 
     def __post_init__(self):
+        for name in ("gps_gate", "compass_gate"):
+            if getattr(self, name) not in CHI2:
+                raise ValueError(f"{name} {getattr(self, name)!r}: must be one of the tabled gate "
+                                 f"probabilities {', '.join(map(str, sorted(CHI2)))}")
         for kind, name in (("imu", self.imu_profile), ("gnss", self.gnss_profile),
                            ("compass", self.compass_profile)):
             for key, value in profiles.load(kind, name).items():
