@@ -22,7 +22,7 @@ def router(procs):
 @pytest.fixture
 def hosts():
     """Separate network hosts (namespaces) joined by veth links; skipped where they cannot be made."""
-    import netns
+    from tools import netns
 
     reason = netns.unavailable_reason()
     if reason:

@@ -1,7 +1,7 @@
 """Sensor-stream peer for router tests, built only from services.common.
 
-    python tests/sensor_peer.py pub --seconds S ...            ImuSample at 100 Hz and GpsFix at 4 Hz for S seconds
-    python tests/sensor_peer.py sub --seconds S --out FILE ... count what arrives per key on {prefix}/{unit}/sensor/**
+    python tests/sensor_peer.py pub --seconds S ...            ImuSample at 100 Hz, GpsFix at 4 Hz, NavState at 10 Hz
+    python tests/sensor_peer.py sub --seconds S --out FILE ... count what arrives per key (after the unit)
 """
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bus_schema import GpsFix, ImuSample, keys  # noqa: E402
+from bus_peer import nav_fields  # noqa: E402
+from bus_schema import GpsFix, ImuSample, NavState, keys  # noqa: E402
 from services.common import Service, add_bus_arguments, bus_config_from_args, cli  # noqa: E402
 
 IMU_HZ = 100
@@ -25,8 +26,9 @@ GPS_EVERY = 25  # one fix per 25 IMU samples: 4 Hz
 def publish(svc: Service, prefix: str, unit: str, seconds: float) -> dict:
     imu = svc.publisher(keys.sensor(prefix, unit, "imu"), ImuSample)
     gps = svc.publisher(keys.sensor(prefix, unit, "gps"), GpsFix)
+    nav = svc.publisher(keys.nav(prefix, unit, "fused"), NavState)
     deadline = time.monotonic() + 20
-    while not (imu._pub.matching_status.matching and gps._pub.matching_status.matching):
+    while not all(p._pub.matching_status.matching for p in (imu, gps, nav)):
         if time.monotonic() > deadline or svc.sleep(0.05):
             raise SystemExit("no subscriber matched within 20 s")
     svc.sleep(1.0)  # let subscriptions of other hosts reach this router too
@@ -37,12 +39,15 @@ def publish(svc: Service, prefix: str, unit: str, seconds: float) -> dict:
         t_ns = time.time_ns()
         imu.put(t_ns=t_ns, t_rx_ns=t_ns, count=i % 65536, accel_mps2=[0.0, 0.0, -9.8], gyro_radps=[0.0] * 3,
                 mag_ut=None, raw=None, temp_c=None)
-        sent["imu"] += 1
+        sent["sensor/imu"] += 1
+        if i % 10 == 0:
+            nav.put(**dict(nav_fields(i), t_ns=t_ns))
+            sent["nav/fused"] += 1
         if i % GPS_EVERY == 0:
             gps.put(t_ns=t_ns, t_rx_ns=t_ns, t_utc_ns=t_ns, fix=1, lat_deg=52.0, lon_deg=4.0, alt_msl_m=0.0,
                     geoid_sep_m=47.0, num_sats=9, hdop=0.9, speed_mps=None, course_deg=None, pos_std_m=None,
                     sentences=["GGA"])
-            sent["gps"] += 1
+            sent["sensor/gps"] += 1
         i += 1
         time.sleep(max(0.0, start + i / IMU_HZ - time.monotonic()))
     return dict(sent)
@@ -63,21 +68,23 @@ def main(argv=None):
             print(json.dumps(publish(svc, bus.prefix, bus.unit, args.seconds)), flush=True)
             svc.sleep(1.0)
             return 0
-        sub = svc.subscriber(f"{bus.prefix}/{bus.unit}/sensor/**")
+        subs = [svc.subscriber(f"{bus.prefix}/{bus.unit}/{kind}/**") for kind in ("sensor", "nav")]
         print("ready", flush=True)
         got = collections.Counter()
         first = collections.defaultdict(lambda: None)
         last = {}
         deadline = time.monotonic() + args.seconds
         while time.monotonic() < deadline and not svc.stopping:
-            item = sub.get(timeout=0.1)
-            if item is None:
+            items = [i for sub in subs for i in sub.drain()]
+            if not items:
+                time.sleep(0.02)
                 continue
-            name = item.key.rsplit("/", 1)[-1]
-            got[name] += 1
-            now = time.monotonic()
-            first[name] = first[name] or now
-            last[name] = now
+            for item in items:
+                name = item.key.split("/", 2)[2]
+                got[name] += 1
+                now = time.monotonic()
+                first[name] = first[name] or now
+                last[name] = now
         Path(args.out).write_text(json.dumps({"got": dict(got),
                                               "span_s": {k: last[k] - first[k] for k in last}}))
         print("done", flush=True)

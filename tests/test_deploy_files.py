@@ -66,5 +66,8 @@ def test_both_cim_router_configs_throttle_the_radio_the_same_way():
 
     plain = downsampling(ROOT / "config" / "router-cim.json5")
     assert plain and plain == downsampling(ROOT / "config" / "tls" / "router-cim-tls.json5")
-    keys = [rule["key_expr"] for item in plain for rule in item["rules"]]
-    assert len(keys) == len(set(keys)) and not any(k.endswith("/sensor/**") for k in keys)
+    rules = {rule["key_expr"]: rule["freq"] for item in plain for rule in item["rules"]}
+    assert len(rules) == sum(len(item["rules"]) for item in plain)
+    # a wildcard rule shares one timer among its keys: only blocking rules (freq 0) may use one
+    assert all(freq == 0.0 for key, freq in rules.items() if key.endswith("/**"))
+    assert rules["d2s2/*/raw/**"] == rules["d2s2/*/sensor/**"] == 0.0

@@ -28,14 +28,13 @@ def test_cim_router_feeds_local_services_everything_and_throttles_only_the_link(
     for sub in subs:
         sub.wait_line("ready")
     pub = procs.start(hosts.run_in(cim, [PYTHON, PEER, "pub", "--seconds", str(SECONDS)]))
-    sent = json.loads(pub.wait_line('"imu"', timeout=40))
+    sent = json.loads(pub.wait_line('"sensor/imu"', timeout=40))
     for sub in subs:
         sub.wait_line("done", timeout=30)
     local, remote = json.loads(local_out.read_text()), json.loads(remote_out.read_text())
 
     # The CIM's own fusion gets every IMU sample and every fix, at the sensors' rates.
-    assert local["got"] == sent and sent["imu"] >= 90 * SECONDS and sent["gps"] >= 3 * SECONDS
-    # The station gets each sensor stream on its own 1 Hz allowance: GPS is not starved by the IMU.
-    for name in ("imu", "gps"):
-        assert 1 <= remote["got"].get(name, 0) <= SECONDS + 2, (name, remote)
-    assert remote["got"]["gps"] >= SECONDS - 2, remote
+    assert local["got"] == sent and sent["sensor/imu"] >= 90 * SECONDS and sent["sensor/gps"] >= 3 * SECONDS
+    # Across the radio: nav/fused at its 1 Hz allowance, and no sensor stream at all.
+    assert set(remote["got"]) == {"nav/fused"}, remote
+    assert SECONDS - 2 <= remote["got"]["nav/fused"] <= SECONDS + 2, remote

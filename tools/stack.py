@@ -50,13 +50,14 @@ class Stack:
     workdir: Path
     children: list[Child] = field(default_factory=list)
     endpoint: str = ""
+    prefix: list[str] = field(default_factory=list)   # e.g. ["ip", "netns", "exec", "cim"]: another host
 
     def __post_init__(self):
         (self.workdir / "logs").mkdir(parents=True, exist_ok=True)
 
     def start(self, name: str, module: str, *args: str, bus: bool = True) -> Child:
         log = self.workdir / "logs" / f"{name}.log"
-        argv = [PYTHON, "-m", module, *args]
+        argv = [*self.prefix, PYTHON, "-m", module, *args]
         if bus:
             argv += ["--connect", self.endpoint]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
