@@ -128,9 +128,7 @@ class FusionConfig:
     adaptive_pedestrian_noise: bool = True        # step / nhc noise raised to what the innovations show
     mount_sigma0_deg: float | None = None         # the unit's offset from the walking direction, prior (0: not estimated)
     mount_psd: float | None = None                # rad^2/s: how fast that offset changes
-
     adaptive_max_rho: float = 0.9                 # largest step-to-step correlation credited (R x (1+rho)/(1-rho))
-
 
     def __post_init__(self):
         for name in ("gps_gate", "compass_gate"):
