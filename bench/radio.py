@@ -50,8 +50,9 @@ def measure(seconds: float, warmup: float, scenario: str = "test2") -> dict:
             cm = Stack(tmp / "cim", prefix=hosts.run_in(cim, []), endpoint="tcp/127.0.0.1:7447")
             st.wait_log(st.start("router", "services.router", "--config",
                                  str(ROOT / "config" / "router-station.json5"), bus=False), "listening", 20)
-            st.start("recorder", "services.recorder", "-o", str(tmp / "station.mcap"))
-            st.start("bft", "services.bft", "--table-period", "30")
+            # station services live under their own id, not a unit's
+            st.start("recorder", "services.recorder", "-o", str(tmp / "station.mcap"), "--unit", "station")
+            st.start("bft", "services.bft", "--table-period", "30", "--unit", "station")
             cm.wait_log(cm.start("router", "services.router", "--config", str(ROOT / "config" / "router-cim.json5"),
                                  "--connect", f"tcp/{station_addr}:7447", bus=False), "listening", 20)
             cm.start("recorder", "services.recorder", "-o", str(tmp / "cim.mcap"))
