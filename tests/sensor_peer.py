@@ -1,6 +1,6 @@
 """Sensor-stream peer for router tests, built only from services.common.
 
-    python tests/sensor_peer.py pub --seconds S ...            ImuSample at 100 Hz, GpsFix at 4 Hz, NavState at 10 Hz
+    python tests/sensor_peer.py pub --seconds S [--bulk] ...   ImuSample at 100 Hz, GpsFix at 4 Hz, NavState at 10 Hz
     python tests/sensor_peer.py sub --seconds S --out FILE ... count what arrives per key (after the unit)
 """
 
@@ -17,16 +17,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bus_peer import nav_fields  # noqa: E402
 from bus_schema import GpsFix, ImuSample, NavState, keys  # noqa: E402
+from bus_schema.messages import Truth  # noqa: E402
 from services.common import Service, add_bus_arguments, bus_config_from_args, cli  # noqa: E402
 
 IMU_HZ = 100
 GPS_EVERY = 25  # one fix per 25 IMU samples: 4 Hz
 
 
-def publish(svc: Service, prefix: str, unit: str, seconds: float) -> dict:
+BULK_KEY = "truth"   # no CIM router rule limits it: 100 Hz of Truth crosses the link unthrottled
+
+
+def publish(svc: Service, prefix: str, unit: str, seconds: float, bulk: bool = False) -> dict:
     imu = svc.publisher(keys.sensor(prefix, unit, "imu"), ImuSample)
     gps = svc.publisher(keys.sensor(prefix, unit, "gps"), GpsFix)
     nav = svc.publisher(keys.nav(prefix, unit, "fused"), NavState)
+    bulk_pub = svc.publisher(keys.truth(prefix, unit), Truth) if bulk else None
     deadline = time.monotonic() + 20
     while not all(p._pub.matching_status.matching for p in (imu, gps, nav)):
         if time.monotonic() > deadline or svc.sleep(0.05):
@@ -40,6 +45,11 @@ def publish(svc: Service, prefix: str, unit: str, seconds: float) -> dict:
         imu.put(t_ns=t_ns, t_rx_ns=t_ns, count=i % 65536, accel_mps2=[0.0, 0.0, -9.8], gyro_radps=[0.0] * 3,
                 mag_ut=None, raw=None, temp_c=None)
         sent["sensor/imu"] += 1
+        if bulk_pub is not None:
+            bulk_pub.put(t_ns=t_ns, lat_deg=52.0, lon_deg=4.0, h_m=0.0, vel_ned_mps=[1.0, 0.0, 0.0], roll_deg=0.0,
+                         pitch_deg=0.0, yaw_deg=0.0, dist_m=float(i), gps="good", blunder=False,
+                         mag_disturbed=False)
+            sent[BULK_KEY] += 1
         if i % 10 == 0:
             nav.put(**dict(nav_fields(i), t_ns=t_ns))
             sent["nav/fused"] += 1
@@ -59,20 +69,23 @@ def main(argv=None):
     parser.add_argument("mode", choices=["pub", "sub"])
     parser.add_argument("--seconds", type=float, required=True)
     parser.add_argument("--out")
+    parser.add_argument("--bulk", action="store_true", help=f"pub: also Truth at 100 Hz on {BULK_KEY}")
     add_bus_arguments(parser)
     args = parser.parse_args(argv)
     bus = bus_config_from_args(args)
     with Service(f"sensor-peer-{args.mode}", bus) as svc:
         if args.mode == "pub":
             print("ready", flush=True)
-            print(json.dumps(publish(svc, bus.prefix, bus.unit, args.seconds)), flush=True)
+            print(json.dumps(publish(svc, bus.prefix, bus.unit, args.seconds, args.bulk)), flush=True)
             svc.sleep(1.0)
             return 0
         subs = [svc.subscriber(f"{bus.prefix}/{bus.unit}/{kind}/**") for kind in ("sensor", "nav")]
+        subs.append(svc.subscriber(keys.truth(bus.prefix, bus.unit)))
         print("ready", flush=True)
         got = collections.Counter()
         first = collections.defaultdict(lambda: None)
         last = {}
+        gap = collections.defaultdict(float)
         deadline = time.monotonic() + args.seconds
         while time.monotonic() < deadline and not svc.stopping:
             items = [i for sub in subs for i in sub.drain()]
@@ -83,9 +96,11 @@ def main(argv=None):
                 name = item.key.split("/", 2)[2]
                 got[name] += 1
                 now = time.monotonic()
+                if name in last:
+                    gap[name] = max(gap[name], now - last[name])
                 first[name] = first[name] or now
                 last[name] = now
-        Path(args.out).write_text(json.dumps({"got": dict(got),
+        Path(args.out).write_text(json.dumps({"got": dict(got), "max_gap_s": dict(gap),
                                               "span_s": {k: last[k] - first[k] for k in last}}))
         print("done", flush=True)
     return 0

@@ -4,10 +4,10 @@ Takes zenohd's JSON5 config format (``--config``), plus ``--listen`` and
 ``--connect`` endpoints that are applied on top of it. Multicast scouting is
 always off: routers are linked by explicit endpoints.
 
-Downsampling is for the radio, never for the services of this host: a
-``downsampling`` item of the config that names no ``interfaces`` is applied to
-every network interface of the host except loopback (the interfaces present
-when the router starts). Services of the host reach their router on loopback
+Downsampling and QoS overrides are for the radio, never for the services of
+this host: a ``downsampling`` or ``qos/network`` item of the config that names
+no ``interfaces`` is applied to every network interface of the host except
+loopback (the interfaces present when the router starts). Services of the host reach their router on loopback
 and get every message; the link toward the other host is throttled, whatever
 the radio's interface is called in this deployment. An item that names its
 ``interfaces`` is taken as written.
@@ -80,19 +80,26 @@ def link_interfaces() -> list[str]:
     return sorted(name for _, name in socket.if_nameindex() if not _is_loopback(name))
 
 
-def limit_downsampling_to_links(conf: zenoh.Config, interfaces: list[str]) -> int:
-    """Give every downsampling item without ``interfaces`` the list ``interfaces``; returns how many changed."""
-    items = json.loads(conf.get_json("downsampling") or "null") or []
+LINK_LISTS = ("downsampling", "qos/network")   # config lists whose items may be limited to the links
+
+
+def limit_to_links(conf: zenoh.Config, interfaces: list[str]) -> int:
+    """Give every ``downsampling`` and ``qos/network`` item without ``interfaces`` the list
+    ``interfaces``; returns how many changed."""
     changed = 0
-    for item in items:
-        if item.get("interfaces") is None:
-            item["interfaces"] = list(interfaces)
-            changed += 1
-    if changed:
-        for item in items:  # zenoh's own nulls are "absent", and not every field accepts null on insert
-            for name in [k for k, v in item.items() if v is None]:
-                del item[name]
-        conf.insert_json5("downsampling", json.dumps(items))
+    for path in LINK_LISTS:
+        items = json.loads(conf.get_json(path) or "null") or []
+        n = 0
+        for item in items:
+            if item.get("interfaces") is None:
+                item["interfaces"] = list(interfaces)
+                n += 1
+        if n:
+            for item in items:  # zenoh's own nulls are "absent", and not every field accepts null on insert
+                for name in [k for k, v in item.items() if v is None]:
+                    del item[name]
+            conf.insert_json5(path, json.dumps(items))
+        changed += n
     return changed
 
 
@@ -101,8 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     conf = build_config(args)
     interfaces = link_interfaces()
-    if limit_downsampling_to_links(conf, interfaces):
-        print(f"d2s2-router downsampling applies to the links on {', '.join(interfaces) or 'no interface'}"
+    if limit_to_links(conf, interfaces):
+        print(f"d2s2-router downsampling and QoS rules apply to the links on {', '.join(interfaces) or 'no interface'}"
               " (not loopback)", flush=True)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
