@@ -144,3 +144,28 @@ def test_a_weak_field_that_misleads_the_compass_is_not_learnt(walk):
     assert engine.counters["compass_field_relearnt"] == 0
     err = yaw_errors_deg(navs, truth, t0, 40.0, 108.0)
     assert err.max() < 15.0, err.max()                    # the 25 deg lie never reached the yaw
+
+
+@pytest.mark.parametrize("mount_yaw_deg", [8.0, -6.0])
+def test_a_box_strapped_off_the_walking_direction_has_its_offset_estimated(mount_yaw_deg):
+    """The chest box sits ``mount_yaw_deg`` off the walking direction: with GPS the mounting state
+    learns it (walking direction minus the box's x axis = -offset); a handheld profile does not try."""
+    import json as _json
+    from pathlib import Path
+
+    data = _json.loads((Path(scenario.__file__).parent / "scenarios" / "test2.json").read_text())
+    data.setdefault("gait", {})["mount_yaw_deg"] = mount_yaw_deg
+    sc = scenario.parse(data)
+    msgs = batch.messages(devices.simulate(sc, 7, 200.0))
+    for profile in ("imu-6dof-v4", "imu-consumer-mems"):
+        engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg, imu_profile=profile))
+        for topic, msg in msgs:
+            key = keys.parse(topic)
+            if key.kind != "truth":
+                engine.push(key.name, msg)
+        engine.finish()
+        estimate = math.degrees(engine.mount_offset)
+        if profile == "imu-6dof-v4":
+            assert abs(estimate + mount_yaw_deg) < 3.0, estimate
+        else:
+            assert estimate == 0.0

@@ -33,6 +33,7 @@ from .strapdown import Strapdown, dcm_to_euler
 RANK = {"imu": 0, "gps": 1, "compass": 2}
 UNKNOWN_STD = 1.0e4   # reported sigma while a quantity is not initialised yet
 DEG = math.pi / 180.0
+MAX_MOUNT_RAD = 30 * DEG   # beyond this the unit is not strapped on facing forward
 
 
 @dataclass
@@ -238,17 +239,18 @@ class FusionEngine:
         self._course_diffs: deque = deque()   # (t_ns, course - yaw) while walking with GNSS
         self.mount_offset = 0.0               # walking direction minus the unit's x axis, rad (state "mount")
         self._mount_cs = (1.0, 0.0)
-
         self.t_ns: int | None = None          # time of the INS state (last IMU sample)
         self._last_imu_t: int | None = None
         self._n_in_block = 0
         self._align_blocks: deque = deque(maxlen=max(1, int(round(cfg.align_s * 10))))
         self._align_acc = [0.0] * 12          # sums: f (3), w (3), n, |f|, |f|^2, w^2 (3)
         self._align_first_t: int | None = None
-        self._pos_candidate: tuple[float, float, float, float] | None = None   # lat, lon, h, sigma
+        # lat, lon, h, sigma, share of the variance that is the GPS bias
+        self._pos_candidate: tuple[float, float, float, float, float] | None = None
         if cfg.initial_position is not None:
             lat, lon, h = cfg.initial_position
-            self._pos_candidate = (lat * DEG, lon * DEG, float(h), cfg.initial_position_sigma_m, 0.85)
+            self._pos_candidate = (lat * DEG, lon * DEG, float(h), cfg.initial_position_sigma_m,
+                                   self.aid_gps_pos.correlated_fraction)
         self._yaw_candidate: float | None = None
         self._last_fused: dict[str, int] = {}
         self._gps_rejects: list = []
@@ -265,7 +267,6 @@ class FusionEngine:
         self._mag_samples: list = []
         self._mag_ref = (cfg.mag_ref_ut, cfg.mag_dip_deg)
         self._off_field: deque = deque()      # (t, norm, dip, innovation) of samples refused for their field
-        self._last_field = (0.0, 0.0)
         self._step_sum = [0.0] * 6           # fwd, lat, vd, cos, sin, n over the current step
         self._step_start_cs = None
         self._pending_step: tuple | None = None
@@ -697,7 +698,8 @@ class FusionEngine:
             self._last_gps_pos_fused_t = t
 
     def _set_mount(self, offset: float) -> None:
-        self.mount_offset = max(-0.5, min(0.5, offset))
+        """Feed back the mounting offset (rad), within what a strapped unit can be off."""
+        self.mount_offset = max(-MAX_MOUNT_RAD, min(MAX_MOUNT_RAD, offset))
         self._mount_cs = (math.cos(self.mount_offset), math.sin(self.mount_offset))
 
     def _heading_from_course(self, t: int, speed: float, course: float) -> None:
@@ -708,7 +710,9 @@ class FusionEngine:
         course with the chest's heading over ``heading_check_s``: a steady
         offset larger than ``heading_reset_deg`` (and than 3 sigma) is a wrong
         heading (a compass that misled the alignment, a filter that
-        diverged), and the heading starts again from the course.
+        diverged), and the heading starts again from the course. Without a
+        compass lately, a straight walk's course is also fused as a loose
+        heading measurement (``course``).
         """
         cfg = self.cfg
         if not self.full or speed < cfg.heading_min_speed_mps or self.stationary.stationary:
@@ -793,7 +797,7 @@ class FusionEngine:
         self._last_compass_fuse_t = t
         self._propagate_cov()
         C = self.ins.C_nb()
-        closeness = self._field_closeness(msg.mag_ut, C)
+        closeness, field = self._field_closeness(msg.mag_ut, C)
         z, H, R = self.aid_heading.matrices(C, yaw_obs)
         # a field a little off the reference is a little disturbed: widen R with it
         R = R + (closeness * self.cfg.compass_field_deg * DEG) ** 2
@@ -807,7 +811,7 @@ class FusionEngine:
             self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], refuse="field")
             # ... unless the whole building is like that: judged by the heading's agreement with
             # the gyro-propagated yaw, not by distance from the outdoor field alone
-            self._maybe_relearn_field(t, innov)
+            self._maybe_relearn_field(t, field, innov)
             return
         self._off_field.clear()
         hist = self._compass_hist
@@ -826,23 +830,18 @@ class FusionEngine:
         if len(reacq) == reacq.maxlen and float(np.std(reacq)) < self.cfg.compass_reacquire_spread_deg * DEG:
             # a clean field and a steady offset for seconds: the filter's heading drifted, not the compass
             mean = float(np.mean(reacq))
-            k = S.index("att", DOWN)          # yaw
-            P = self.ekf.P
-            P[k, :] = 0.0
-            P[:, k] = 0.0
-            P[k, k] = mean ** 2 + (self.cfg.compass_sigma_deg * DEG) ** 2
+            self.ekf.reset_block([S.index("att", DOWN)], mean ** 2 + (self.cfg.compass_sigma_deg * DEG) ** 2)
             self.counters["compass_reacquired"] += 1
             reacq.clear()
             self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], gate=False)
 
-    def _maybe_relearn_field(self, t: int, innov: float) -> None:
+    def _maybe_relearn_field(self, t: int, field: tuple[float, float], innov: float) -> None:
         """A field that is off the reference but steady, while the compass agrees with the gyros, is the
         building's own field: it becomes the reference (a local disturbance is neither steady nor
         in agreement with the gyro-propagated yaw)."""
         cfg = self.cfg
         off = self._off_field
-        norm, dip = self._last_field
-        off.append((t, norm, dip, innov))
+        off.append((t, field[0], field[1], innov))
         while off and t - off[0][0] > cfg.mag_relearn_s * 1e9:
             off.popleft()
         if len(off) < 20 or t - off[0][0] < 0.9 * cfg.mag_relearn_s * 1e9:
@@ -859,30 +858,30 @@ class FusionEngine:
             self.counters["compass_field_relearnt"] += 1
             off.clear()
 
-    def _field_closeness(self, mag_ut, C_nb: np.ndarray) -> float:
-        """How far field strength and dip are from the reference, in tolerances (<= 1: clean).
+    def _field_closeness(self, mag_ut, C_nb: np.ndarray) -> tuple[float, tuple[float, float]]:
+        """How far field strength and dip are from the reference, in tolerances (<= 1: clean),
+        and the measured (strength uT, dip deg).
 
         The reference is learnt over the first 20 samples unless configured.
         """
         if mag_ut is None:
-            return 0.0
+            return 0.0, (0.0, 0.0)
         m_n = C_nb @ np.asarray(mag_ut, float)
         norm = float(np.linalg.norm(m_n))
         if norm <= 0.0:
-            return math.inf
+            return math.inf, (0.0, 0.0)
         dip = math.degrees(math.atan2(m_n[2], math.hypot(m_n[0], m_n[1])))
-        self._last_field = (norm, dip)
         ref_norm, ref_dip = self._mag_ref
         if ref_norm is None or ref_dip is None:
             self._mag_samples.append((norm, dip))
             if len(self._mag_samples) < 20:
-                return 0.0
+                return 0.0, (norm, dip)
             arr = np.array(self._mag_samples)
             self._mag_ref = (ref_norm if ref_norm is not None else float(np.median(arr[:, 0])),
                              ref_dip if ref_dip is not None else float(np.median(arr[:, 1])))
             ref_norm, ref_dip = self._mag_ref
         return max(abs(norm - ref_norm) / (self.cfg.mag_norm_tol * ref_norm),
-                   abs(dip - ref_dip) / self.cfg.mag_dip_tol_deg)
+                   abs(dip - ref_dip) / self.cfg.mag_dip_tol_deg), (norm, dip)
 
     # ------------------------------------------------------------------ output
     def mode(self, t: int) -> str:
