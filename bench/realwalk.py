@@ -52,6 +52,7 @@ import numpy as np
 
 from bus_schema import GpsFix, ImuSample, keys
 from bus_schema.mcap import BusMcapWriter
+from services.fusion.earth import local_ne_m
 
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "realwalk"
 OUT = Path(__file__).resolve().parent / "out"
@@ -110,12 +111,6 @@ def gauss_markov(n: int, dt: float, tau: float, sigma: float, rng) -> np.ndarray
     for i in range(1, n):
         x[i] = a * x[i - 1] + rng.normal(0.0, q)
     return x
-
-
-def ne_m(lat, lon, lat0, lon0):
-    from services.fusion.earth import local_ne_m
-
-    return local_ne_m(np.asarray(lat), np.asarray(lon), lat0, lon0)
 
 
 def _tag_schedule(tag: Path) -> list[tuple[float, int]]:
@@ -277,8 +272,8 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
     inside = (fixed[:, 0] * 1e9 >= nav[0, 0]) & (fixed[:, 0] * 1e9 <= nav[-1, 0])
     fixed = fixed[inside]
     tf = fixed[:, 0] * 1e9
-    n_f, e_f = ne_m(np.interp(tf, nav[:, 0], nav[:, 1]), np.interp(tf, nav[:, 0], nav[:, 2]), lat0, lon0)
-    n_t, e_t = ne_m(fixed[:, 1], fixed[:, 2], lat0, lon0)
+    n_f, e_f = local_ne_m(np.interp(tf, nav[:, 0], nav[:, 1]), np.interp(tf, nav[:, 0], nav[:, 2]), lat0, lon0)
+    n_t, e_t = local_ne_m(fixed[:, 1], fixed[:, 2], lat0, lon0)
     err = np.hypot(n_f - n_t, e_f - e_t)
     sig_h = np.hypot(np.interp(tf, nav[:, 0], nav[:, 4]), np.interp(tf, nav[:, 0], nav[:, 5]))
     t_rel = walk.rel(fixed[:, 0])
@@ -298,7 +293,7 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
     res["max_outside_m"] = float(err[outside].max())
     if spec.get("degrade_sigma_m"):
         gi = (given[:, 0] >= fixed[0, 0]) & (given[:, 0] <= fixed[-1, 0])
-        n_g, e_g = ne_m(given[gi, 1], given[gi, 2], lat0, lon0)
+        n_g, e_g = local_ne_m(given[gi, 1], given[gi, 2], lat0, lon0)
         n_gt = np.interp(given[gi, 0], fixed[:, 0], n_t)
         e_gt = np.interp(given[gi, 0], fixed[:, 0], e_t)
         gnss_rms = float(np.sqrt(np.mean((n_g - n_gt) ** 2 + (e_g - e_gt) ** 2)))
