@@ -7,9 +7,12 @@ is published). A subscriber through the router receives nav/fused; for each
 NavState the latency is its arrival time minus the ``t_rx_ns`` of the IMU
 sample whose ``t_ns`` it carries. Reports median, p90, p99, max.
 
-The fusion output is deterministic (ordered by ``t_ns``), so a NavState waits
-until every stream has delivered past its time: the GPS fix of second k
-arrives ~0.7 s after its fix time at 4800 baud, which is the tail.
+Messages are published in their real arrival order (``t_rx_ns``): the GPS fix
+of second k arrives 0.4-0.7 s after its fix time at 4800 baud, while the IMU
+keeps flowing. The filter fuses it on its delayed horizon and the output
+predictor publishes nav/fused right after the IMU sample that crosses each
+output instant, so the latency is the cost of one IMU sample through the
+service and the router, not the GPS delay.
 
 Run ``python -m bench.latency`` (60 s) or ``--quick`` (20 s).
 """
@@ -88,6 +91,9 @@ def main(argv: list[str] | None = None) -> int:
         k = keys.parse(r.topic)
         if k.kind == "sensor":
             msgs.append((r.topic, k.name, codec.decode(keys.SENSOR_TYPES[k.name], r.data)))
+    # in their real arrival order: a GPS fix reaches the host 0.4-0.7 s after its fix time,
+    # while the IMU samples of that time are already flowing
+    msgs.sort(key=lambda item: item[2].t_rx_ns)
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     py = sys.executable
     router = _start([py, "-m", "services.router", "--listen", endpoint], "listening on")
@@ -110,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                                               lambda s: health.append(s.payload.to_bytes()))
             pubs = {}
             time.sleep(1.0)
-            t_first = msgs[0][2].t_ns
+            t_first = msgs[0][2].t_rx_ns
             wall0 = time.time_ns() + 200_000_000
             for topic, kind, m in msgs:
                 # the message as a reader would publish it now: same offsets, today's clock
@@ -142,13 +148,19 @@ def main(argv: list[str] | None = None) -> int:
     lat = lat[len(lat) // 10:]           # after the start-up hold and alignment
     res = {"nav_messages": int(len(lat)), "median_ms": float(np.median(lat)), "p90_ms": float(np.percentile(lat, 90)),
            "p99_ms": float(np.percentile(lat, 99)), "max_ms": float(lat.max()), "duration_s": args.duration}
+    # spacing of the arrivals: evenly at the configured rate (10 Hz), not in bursts
+    arr_ms = np.diff(np.array(sorted(a for _, a in arrivals))[len(arrivals) // 10:]) / 1e6
+    res.update(interval_median_ms=float(np.median(arr_ms)), interval_p1_ms=float(np.percentile(arr_ms, 1)),
+               interval_p99_ms=float(np.percentile(arr_ms, 99)))
     if health:
         from bus_schema.messages import Health
         counters = codec.decode(Health, health[-1]).counters
         res["late_or_dropped"] = {k: v for k, v in counters.items() if k.endswith("_late") or "bad" in k}
     print(f"nav/fused latency over {len(lat)} messages ({args.duration:.0f} s real time, loopback router): "
           f"median {res['median_ms']:.1f} ms, p90 {res['p90_ms']:.1f} ms, p99 {res['p99_ms']:.1f} ms, "
-          f"max {res['max_ms']:.1f} ms; late/bad messages: {res.get('late_or_dropped', {}) or 'none'}")
+          f"max {res['max_ms']:.1f} ms; interval between messages median {res['interval_median_ms']:.1f} ms "
+          f"(p1 {res['interval_p1_ms']:.1f}, p99 {res['interval_p99_ms']:.1f}); "
+          f"late/bad messages: {res.get('late_or_dropped', {}) or 'none'}")
     out = args.out / ("latency-quick.json" if args.quick else "latency.json")
     out.write_text(json.dumps(res, indent=1))
     print(f"wrote {out}")

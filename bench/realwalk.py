@@ -63,7 +63,8 @@ C_BODY_SENSOR = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 GEOID_SEP_M = -21.387          # from the receiver's own $GNGGA in gnss_1730.ubx
 FIX_OF_Q = {1: 4, 2: 5, 5: 1}  # RTKLIB Q (1 fixed, 2 float, 5 single) -> GGA quality
 UNIT = "walker"
-IMU_PROFILE = "imu-consumer-mems"   # the walk's IMU; the GNSS and the (absent) compass keep their defaults
+IMU_PROFILE = "imu-consumer-mems"   # the walk's IMU; the (absent) compass keeps its default
+GNSS_PROFILE = "gnss-ublox-rtk"     # the walk's receiver (its fixes arrive within 0.1 s: the filter's horizon)
 TUNE_SEEDS = (101, 102, 103)
 REPORT_SEEDS = (1, 2, 3, 4, 5)
 
@@ -263,7 +264,7 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
     rec = workdir / f"realwalk-{name}-s{seed}.mcap"
     out = workdir / f"realwalk-{name}-s{seed}-fused.mcap"
     given = write_recording(rec, walk, seed=seed, reader_fixes=reader_fixes, **spec)
-    result = run_offline(rec, out, FusionConfig(**{"imu_profile": IMU_PROFILE, **(overrides or {})}))
+    result = run_offline(rec, out, FusionConfig(**{"imu_profile": IMU_PROFILE, "gnss_profile": GNSS_PROFILE, **(overrides or {})}))
     nav = load(out).nav["fused"]
     g = walk.gnss
     fixed = g[g[:, 4] == 1]

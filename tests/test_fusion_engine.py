@@ -224,7 +224,8 @@ def test_bad_and_out_of_order_input_is_counted_not_fatal():
         engine.push("imu", NS(t_ns=t0 + k * 10_000_000, accel_mps2=[0.0, 0.0, -g], gyro_radps=[0.0] * 3))
     engine.finish()
     c = engine.counters
-    assert c["imu_out_of_order"] == 1 and c["imu_late"] == 1 and c["imu_absurd"] == 2
+    # an IMU sample at or before the newest one is out of order, whatever its age
+    assert c["imu_out_of_order"] == 2 and c["imu_late"] == 0 and c["imu_absurd"] == 2
     assert engine.latest_nav["mode"] == "stationary"
 
 
@@ -240,12 +241,12 @@ def test_one_sample_an_hour_ahead_is_refused_not_a_watermark(auto_release):
     for k in range(300):
         _still_imu(engine, t0 + k * 10_000_000, g)
         if not auto_release:
-            engine.release(t0 + k * 10_000_000)
+            engine.advance(t0 + k * 10_000_000)
     engine.push("imu", NS(t_ns=t0 + 3600 * 10**9, accel_mps2=[0.0, 0.0, -g], gyro_radps=[0.0] * 3))
     for k in range(300, 800):
         _still_imu(engine, t0 + k * 10_000_000, g)
         if not auto_release:
-            engine.release(t0 + k * 10_000_000)
+            engine.advance(t0 + k * 10_000_000)
     engine.finish()
     c = engine.counters
     assert c["imu_future"] == 1 and c["imu_late"] == 0 and c["imu"] == 800, c
@@ -283,3 +284,67 @@ def test_no_hand_written_offsets_into_the_state():
         if path.name != "state.py":
             hits = re.findall(r"S\.\w+\.(?:start|stop)\b", path.read_text())
             assert not hits, (path.name, hits)
+
+
+def _gps(t_ns, **kw):
+    fields = dict(t_ns=t_ns, t_rx_ns=t_ns + 500_000_000, t_utc_ns=None, fix=1, lat_deg=52.0, lon_deg=5.0,
+                  alt_msl_m=0.0, geoid_sep_m=0.0, num_sats=8, hdop=1.0, speed_mps=None, course_deg=None,
+                  pos_std_m=None)
+    fields.update(kw)
+    return NS(**fields)
+
+
+def _compass(t_ns, **kw):
+    fields = dict(t_ns=t_ns, t_rx_ns=t_ns + 40_000_000, heading_deg=10.0, true_north=True, pitch_deg=0.0,
+                  roll_deg=0.0, temp_c=None, mag_ut=None, accel_mps2=None)
+    fields.update(kw)
+    return NS(**fields)
+
+
+def test_every_refused_message_moves_one_counter():
+    """Each kind of bad message the engine can be given is refused and counted exactly once,
+    the very first message of all included; every good sample is still used."""
+    from services.fusion.engine import REFUSED
+    engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0)))
+    t0 = 1_700_000_000_000_000_000
+    g = earth.gravity(math.radians(52.0), 0.0)
+    hour = 3600 * 10**9
+
+    def imu(t, **kw):
+        return NS(**dict(dict(t_ns=t, t_rx_ns=t + 2_000_000, accel_mps2=[0.0, 0.0, -g], gyro_radps=[0.0] * 3), **kw))
+
+    bad = 0
+    assert not engine.push("imu", imu(t0 + hour, t_rx_ns=t0))     # first of all, an hour ahead of its receipt
+    bad += 1
+    good = 0
+    for k in range(1000):
+        t = t0 + k * 10_000_000
+        assert engine.push("imu", imu(t))
+        good += 1
+        if k % 100 == 50:
+            refused = [
+                ("imu", imu(t)),                                               # duplicate
+                ("imu", imu(t - 2_000_000_000)),                               # far out of order
+                ("imu", imu(t + 5_000_000, accel_mps2=[1e6, 0.0, -g])),        # absurd
+                ("imu", imu(t + 5_000_000, gyro_radps=[math.nan, 0.0, 0.0])),
+                ("imu", imu(t + hour, t_rx_ns=t + hour)),                      # an hour ahead of its stream
+                ("gps", _gps(t - 3_000_000_000)),                              # older than the horizon
+                ("gps", _gps(t, alt_msl_m=1e7)),                               # absurd
+                ("gps", _gps(t, hdop=-1.0)),
+                ("gps", _gps(t, t_rx_ns=t - hour)),                            # ahead of its receipt
+                ("compass", _compass(t - 3_000_000_000)),
+                ("compass", _compass(t, heading_deg=1e5)),
+            ]
+            for kind, msg in refused:
+                assert not engine.push(kind, msg), (kind, msg)
+            bad += len(refused)
+        if k == 700:      # two compass samples of one time: the second is out of order in the filter
+            assert engine.push("compass", _compass(t)) and engine.push("compass", _compass(t))
+            bad += 1
+    engine.finish()
+    c = engine.counters
+    assert sum(c[name] for name in REFUSED) == bad, {n: c[n] for n in REFUSED if c[n]}
+    assert c["imu"] == good
+    assert {n for n in REFUSED if c[n]} >= {"imu_future", "imu_out_of_order", "imu_absurd", "gps_late",
+                                             "gps_absurd", "gps_future", "compass_late", "compass_absurd",
+                                             "compass_out_of_order"}

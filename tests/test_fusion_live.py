@@ -4,13 +4,14 @@ import threading
 import time
 
 import pytest
+import zenoh
 
 from bus_schema import codec, keys
 from bus_schema.mcap import iter_records
-from bus_schema.messages import Health, ImuSample, NavState
+from bus_schema.messages import CompassSample, GpsFix, Health, ImuSample, NavState
 from services.common.bus import BusConfig, open_session
 from services.common.service import Publisher
-from services.fusion.engine import FusionConfig
+from services.fusion.engine import REFUSED, FusionConfig
 from services.fusion.offline import run_offline
 from services.fusion.service import LiveConfig
 from support import PYTHON, wait_for
@@ -70,15 +71,20 @@ def _assert_close(a, b, path=""):
         assert a == b, path
 
 
-def _replay(session, path, speed=None):
+def _replay(session, path, speed=None, arrival_order=False):
     """Publish a recording's sensor messages in t_ns order (bytes as recorded), paced at ``speed``
     times real time by their ``t_rx_ns`` (publish_time), or as fast as possible.
 
     ``recorder replay --speed`` does the same; publishing here keeps this test about fusion.
+    With ``arrival_order`` they go out in the order the readers published them (a GPS fix
+    0.4-0.7 s after the IMU samples of its time), as on the CIM.
     """
     pubs = {}
     start = None
-    for rec in iter_records(path):
+    records = list(iter_records(path))
+    if arrival_order:
+        records.sort(key=lambda r: r.publish_time_ns)
+    for rec in records:
         key = keys.parse(rec.topic)
         if key.kind != "sensor":
             continue
@@ -121,8 +127,17 @@ def recording(tmp_path_factory):
     return write_batch("demo", 3, tmp_path_factory.mktemp("rec"), duration_s=60.0)
 
 
-@pytest.mark.parametrize("speed", [None, 20.0], ids=["max", "x20"])
-def test_live_from_replay_equals_offline(procs, router, recording, tmp_path, speed):
+@pytest.fixture(scope="module")
+def short_recording(tmp_path_factory):
+    from simulator.batch import write_batch
+    return write_batch("demo", 4, tmp_path_factory.mktemp("rec"), duration_s=20.0)
+
+
+@pytest.mark.parametrize("speed", [None, 20.0, 1.0], ids=["max", "x20", "x1-arrival-order"])
+def test_live_from_replay_equals_offline(procs, router, recording, short_recording, tmp_path, speed):
+    real_time = speed == 1.0
+    if real_time:       # in real time and in the readers' own order: the GPS arrives late, within the horizon
+        recording = short_recording
     offline_out = tmp_path / "offline.mcap"
     run_offline(recording, offline_out, FusionConfig())
     expected = [codec.decode(NavState, r.data) for r in iter_records(offline_out)
@@ -133,7 +148,7 @@ def test_live_from_replay_equals_offline(procs, router, recording, tmp_path, spe
     with open_session(BusConfig(connect=(router,))) as session:
         col = Collector(session, keys.nav("d2s2", "unit1", "fused"))
         _wait_fusion_ready(session)
-        _replay(session, recording, speed)
+        _replay(session, recording, speed, arrival_order=real_time)
         _settled(col)
         live = list(col.items)
         # nav/last answers with the latest NavState
@@ -142,12 +157,16 @@ def test_live_from_replay_equals_offline(procs, router, recording, tmp_path, spe
         last = codec.decode(NavState, replies[0].ok.payload.to_bytes())
         assert last.t_ns == live[-1].t_ns
     assert len(live) == len(expected), (len(live), len(expected))
-    assert any(m.mode == "gps" for m in live) and any(m.mode == "dead_reckoning" for m in live)
+    assert any(m.mode == "gps" for m in live)
+    assert real_time or any(m.mode == "dead_reckoning" for m in live)
     for a, b in zip(live, expected):
         _assert_close(_fields(a), _fields(b))
 
 
 def test_live_survives_malformed_and_out_of_order(procs, router):
+    """Every kind of bad message, through the router: each one moves exactly one counter
+    (``bad_messages`` for what does not decode, the engine's refusals for the rest),
+    and every good sample is still used."""
     fusion = procs.start([PYTHON, "-m", "services.fusion", "--connect", router, "--initial-position", "52,5,0"])
     fusion.wait_line("running on", timeout=30)
     g = 9.81
@@ -159,12 +178,29 @@ def test_live_survives_malformed_and_out_of_order(procs, router):
         _wait_fusion_ready(session)
         imu_key = keys.sensor("d2s2", "unit1", "imu")
         pub = Publisher(session, imu_key, ImuSample, unit="unit1", src="test")
-        raw = session.declare_publisher(imu_key)
+        gps_pub = Publisher(session, keys.sensor("d2s2", "unit1", "gps"), GpsFix, unit="unit1", src="test")
+        compass_pub = Publisher(session, keys.sensor("d2s2", "unit1", "compass"), CompassSample,
+                                unit="unit1", src="test")
+        # raw bytes, as reliable as the Publisher's (a dropped one would go uncounted, rightly)
+        qos = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+        raw = session.declare_publisher(imu_key, **qos)
+        raw_gps = session.declare_publisher(keys.sensor("d2s2", "unit1", "gps"), **qos)
         t0 = 1_767_268_800_000_000_000
+        hour = 3600 * 10**9
 
         def counters():
             return codec.decode(Health, health[-1]).counters if health else {}
 
+        def gps(t, **kw):
+            return dict(dict(t_ns=t, t_rx_ns=t + 500_000_000, t_utc_ns=None, fix=1, lat_deg=52.0, lon_deg=5.0,
+                             alt_msl_m=0.0, geoid_sep_m=0.0, num_sats=8, hdop=1.0, speed_mps=None,
+                             course_deg=None, pos_std_m=None, sentences=[]), **kw)
+
+        def compass(t, **kw):
+            return dict(dict(t_ns=t, t_rx_ns=t + 40_000_000, heading_deg=10.0, true_north=True, pitch_deg=0.0,
+                             roll_deg=0.0, temp_c=None, mag_ut=None, accel_mps2=None), **kw)
+
+        undecodable = refused = 0
         for k in range(600):
             fields = dict(t_ns=t0 + k * 10_000_000, t_rx_ns=t0 + k * 10_000_000, count=k, accel_mps2=[0.0, 0.0, -g],
                           gyro_radps=[0.0, 0.0, 0.0], mag_ut=None, raw=None, temp_c=None)
@@ -172,27 +208,37 @@ def test_live_survives_malformed_and_out_of_order(procs, router):
             if k == 0:
                 t_first = time.monotonic()
             if k == 100:
-                # once the service releases samples as they come (its startup hold is over),
-                # one sample from a clock an hour ahead
+                # once the service processes samples as they come (its startup hold is over)
                 wait_for(lambda: counters().get("imu", 0) >= 100
                          and time.monotonic() - t_first > LiveConfig.startup_hold_s + 0.5,
                          20, what=f"100 IMU samples: {counters()}")
-                pub.put(**dict(fields, t_ns=t0 + 3600 * 10**9))
-            if k % 50 == 7:
-                raw.put(b"\x93garbage")                                   # not a message
-                raw.put(b"\x80")                                          # an empty map
-                pub.put(**dict(fields, t_ns=t0 + (k - 40) * 10_000_000))  # far out of order
-                pub.put(**dict(fields, t_ns=fields["t_ns"] + 5_000_000,   # absurd, in order
-                               accel_mps2=[1e9, 0.0, 0.0]))
+            if k >= 100 and k % 50 == 7:
+                t = fields["t_ns"]
+                for data in (b"\x93garbage", b"\x80", b"", b"\x91" * 100_000,   # not a message, nested 100k deep
+                             codec.encode(GpsFix(v=1, unit="unit1", src="test", seq=0, **gps(t)))):  # wrong type
+                    raw.put(data)
+                    undecodable += 1
+                raw_gps.put(b"\xc1")
+                undecodable += 1
+                pub.put(**dict(fields, t_ns=t - 400_000_000))                        # far out of order
+                pub.put(**dict(fields, t_ns=t + 5_000_000, accel_mps2=[1e9, 0.0, 0.0]))   # absurd, in order
+                pub.put(**dict(fields, t_ns=t + hour, t_rx_ns=t + hour))             # an hour ahead of its stream
+                pub.put(**dict(fields, t_ns=t + hour))                               # ... of its receipt
+                gps_pub.put(**gps(t - 3_000_000_000))                                # older than the horizon
+                gps_pub.put(**gps(t, alt_msl_m=1e7))                                 # absurd
+                compass_pub.put(**compass(t - 3_000_000_000))
+                compass_pub.put(**compass(t, heading_deg=1e5))
+                refused += 8
         _settled(col, quiet_s=1.5)
         assert fusion.popen.poll() is None, fusion.output
-        # every good sample after the one from the future is still processed
+        # every good sample is still processed, and the counters add up to what was sent
         wait_for(lambda: counters().get("imu", 0) >= 600, 10, what=f"600 IMU samples processed: {counters()}")
+        wait_for(lambda: sum(counters().get(n, 0) for n in REFUSED) + counters().get("bad_messages", 0)
+                 >= refused + undecodable, 10, what=f"every bad message counted: {counters()}")
         c = counters()
-        assert c.get("imu_future", 0) == 1, c
-        assert c.get("imu_absurd", 0) == 12, c
-        assert c.get("bad_messages", 0) >= 20, c
-        assert c.get("imu_late", 0) + c.get("imu_out_of_order", 0) >= 10, c
+        assert c.get("bad_messages", 0) == undecodable, c
+        assert sum(c.get(n, 0) for n in REFUSED) == refused, c
+        assert c["imu"] == 600 and c.get("imu_absurd") == 10 and c.get("imu_future") == 20, c
         assert col.items[-1].mode in ("stationary", "dead_reckoning")
         hsub.undeclare()
     assert fusion.stop(timeout=10) == 0

@@ -154,6 +154,10 @@ class Subscriber:
                 self.counters.inc("bad_messages")
                 log.debug("dropped bad message on %s: %s", key, exc)
                 return
+            except Exception as exc:  # e.g. RecursionError on a payload nested 100k deep: still just bad
+                self.counters.inc("bad_messages")
+                log.debug("dropped undecodable message on %s: %r", key, exc)
+                return
         self.counters.inc("messages_in")
         item = Received(key, msg, data, t_recv_ns)
         if self._callback is not None:

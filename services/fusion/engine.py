@@ -1,13 +1,25 @@
 """The fusion engine: one class for live and offline, ordered by sample time.
 
-Feed it decoded bus messages in any order with :meth:`FusionEngine.push`;
-it keeps a small reorder buffer (``reorder_ns`` of sample time), releases
-messages in ``(t_ns, kind, arrival)`` order, runs the strapdown
-mechanization on every IMU sample, propagates the covariance every
-``cov_every`` samples, applies each measurement at its own time, and
-collects outputs (NavState fields on a grid of IMU time, AidReport fields)
-in ``outputs``. The live service and ``fusion offline`` both drain those
-outputs, so for a given input the outputs are the same however it arrived.
+Feed it decoded bus messages with :meth:`FusionEngine.push`. Two clocks run
+in it (PX4 EKF2's design):
+
+- the **filter** (strapdown + error-state EKF) fuses on a horizon
+  ``horizon_s`` behind the newest IMU sample: IMU samples and measurements
+  wait in a :class:`~.reorder.DelayBuffer` and reach it in ``(t_ns, kind,
+  arrival)`` order, so a GPS fix that arrives 0.7 s after its fix time is
+  still applied at its own time; one older than the horizon is refused
+  (``{kind}_late``);
+- the **output predictor** (:mod:`.predictor`) integrates every IMU sample
+  as it arrives and is pulled toward the filter's state: NavState on a grid
+  of IMU time (``rate_hz``) comes from it, right after the IMU sample that
+  crosses each output instant, with the filter's covariance.
+
+Live, the service calls :meth:`advance` with the bound below which no GPS or
+compass message is still to come; offline every IMU sample is processed as
+it is pushed (the recording is sorted). The output is a function of the
+input in sample-time order, so live (any arrival order within the horizon),
+replay at any speed and ``fusion offline`` give the same NavStates and
+AidReports (``outputs``, drained by both).
 
 Modes: ``initializing`` (no alignment yet), ``stationary`` (the stationary
 detector fires), ``gps`` (a GPS position fused in the last
@@ -16,7 +28,6 @@ detector fires), ``gps`` (a GPS position fused in the last
 
 from __future__ import annotations
 
-import heapq
 import math
 from collections import Counter, deque
 from dataclasses import dataclass
@@ -27,13 +38,16 @@ from . import aids as A
 from . import profiles
 from .detectors import StationaryDetector, StepDetector
 from .ekf import CHI2, ErrorStateEKF, chi2_threshold
+from .predictor import OutputPredictor
+from .reorder import DelayBuffer, FutureGuard
 from .state import DOWN, EAST, NORTH, S
-from .strapdown import Strapdown, dcm_to_euler
-
-RANK = {"imu": 0, "gps": 1, "compass": 2}
+from .strapdown import Strapdown, dcm_to_euler, quat_to_dcm
 UNKNOWN_STD = 1.0e4   # reported sigma while a quantity is not initialised yet
 DEG = math.pi / 180.0
 MAX_MOUNT_RAD = 30 * DEG   # beyond this the unit is not strapped on facing forward
+# a filter correction this large is a jump (re-acquisition, restart): the output predictor starts
+# again from the filter instead of smoothing it in over its time constants
+PREDICTOR_JUMP_M, PREDICTOR_JUMP_MPS, PREDICTOR_JUMP_RAD = 2.0, 0.5, 2 * DEG
 
 
 @dataclass
@@ -55,7 +69,12 @@ class FusionConfig:
     initial_position_sigma_m: float = 3.0         # one-sigma of --initial-position, each axis
     declination_deg: float = 0.0                  # true = magnetic + declination
     cov_every: int = 10                           # IMU samples per covariance step
-    reorder_ns: int = 300_000_000                 # reorder buffer, sample time
+    horizon_s: float | None = None                # the filter runs this far behind the newest IMU sample:
+                                                  # the largest measurement delay (None: gps_max_delay_s)
+    gps_max_delay_s: float | None = None          # fix time to arrival, at most (GNSS profile)
+    predictor_tau_pos_s: float = 0.25             # output predictor time constants (PX4 EKF2_TAU_POS/VEL)
+    predictor_tau_vel_s: float = 0.25
+    predictor_tau_att_s: float = 0.5
     max_gap_s: float = 0.5                        # longer IMU gaps are not integrated
     future_s: float = 5.0                         # a sample this far ahead of its stream is held as suspect
     align_s: float = 1.0
@@ -141,42 +160,24 @@ class FusionConfig:
             for key, value in profiles.load(kind, name).items():
                 if getattr(self, key) is None:
                     setattr(self, key, value)
+        if self.horizon_s is None:
+            self.horizon_s = self.gps_max_delay_s
 
 
-class FutureGuard:
-    """Per stream: refuse a ``t_ns`` far ahead of the stream's newest accepted one.
+def _plausible(kind: str, msg) -> bool:
+    """Values no working GPS receiver or compass reports (the codec already checked types and finiteness)."""
+    if kind == "gps":
+        return ((msg.alt_msl_m is None or -1000.0 < msg.alt_msl_m < 20000.0)
+                and (msg.hdop is None or 0.0 <= msg.hdop < 100.0)
+                and (msg.speed_mps is None or 0.0 <= msg.speed_mps < 100.0)
+                and (msg.course_deg is None or -360.0 <= msg.course_deg <= 720.0)
+                and (msg.pos_std_m is None or all(0.0 <= s < 1e4 for s in msg.pos_std_m)))
+    return msg.heading_deg is None or -360.0 <= msg.heading_deg <= 720.0
 
-    One sample with a clock an hour ahead would otherwise lift the release
-    bound and turn every real sample after it into "late". A sample more than
-    ``ahead_ns`` ahead of its stream's newest accepted sample (for a stream's
-    first sample: of the newest of the other streams) is refused and kept as a
-    candidate; the next sample of that stream confirms a real jump (a gap, a
-    receiver plugged back in) when it follows the candidate within
-    ``ahead_ns``. The decision depends only on the stream's own order, which
-    the bus keeps per publisher, so live and offline decide alike.
-    Not caught: a future sample that is the very first message of all.
-    """
 
-    def __init__(self, ahead_ns: int):
-        self.ahead_ns = ahead_ns
-        self.newest: dict[str, int] = {}
-        self._candidate: dict[str, int] = {}
-
-    def admit(self, kind: str, t_ns: int) -> bool:
-        newest = self.newest.get(kind)
-        if newest is not None:
-            ref = newest
-        else:
-            ref = max((v for k, v in self.newest.items() if k != kind), default=None)
-        if ref is not None and t_ns - ref > self.ahead_ns:
-            cand = self._candidate.get(kind)
-            if cand is None or not 0 < t_ns - cand <= self.ahead_ns:
-                self._candidate[kind] = t_ns
-                return False
-        self._candidate.pop(kind, None)
-        if newest is None or t_ns > newest:
-            self.newest[kind] = t_ns
-        return True
+# Health counters of the messages the engine refuses (each refused message moves exactly one)
+REFUSED = tuple(f"{kind}_{why}" for kind in ("imu", "gps", "compass") for why in ("future", "late", "absurd")) + (
+    "imu_out_of_order", "gps_out_of_order", "compass_out_of_order")
 
 
 class FusionEngine:
@@ -197,11 +198,15 @@ class FusionEngine:
         self.counters: Counter = Counter()
         self.outputs: list = []
         self.latest_nav: dict | None = None
-        self._heap: list = []
-        self._arrival = 0
-        self._released_t = -(1 << 62)
-        self._newest_t = -(1 << 62)
+        if not 0.0 <= cfg.horizon_s <= 10.0:
+            raise ValueError(f"horizon_s must be within 0-10 s, not {cfg.horizon_s}")
         self._future = FutureGuard(int(cfg.future_s * 1e9))
+        self._horizon_ns = int(round(cfg.horizon_s * 1e9))
+        self._buffer = DelayBuffer()
+        self._arrived: deque = deque()        # admitted IMU samples not processed yet (live: waiting for advance)
+        self._newest_imu_t: int | None = None
+        self.predictor = OutputPredictor(cfg.predictor_tau_pos_s, cfg.predictor_tau_vel_s, cfg.predictor_tau_att_s)
+        self._predictor_reset = False
         self._period_ns = int(round(1e9 / cfg.rate_hz))
         self._next_out_ns: int | None = None
         # aids
@@ -276,62 +281,103 @@ class FusionEngine:
 
     # ------------------------------------------------------------------ input
     def push(self, kind: str, msg) -> bool:
-        """Queue one decoded sensor message (ImuSample / CompassSample / GpsFix).
+        """Take one decoded sensor message (ImuSample / CompassSample / GpsFix).
 
-        Returns False when the sample is refused as ``{kind}_future`` (see
-        :class:`FutureGuard`): it must not advance a watermark either.
+        Returns True when the message was taken, False when it was refused:
+        ``{kind}_future`` (ahead of its own receipt time or of its stream, see
+        :class:`~.reorder.FutureGuard`), ``{kind}_absurd``, ``{kind}_late``
+        (older than the filter's horizon), ``imu_out_of_order``; each refusal
+        moves exactly one of the :data:`REFUSED` counters. A refused message
+        must not advance a watermark either. (GPS and compass messages out of
+        order among themselves are counted when they reach the filter.)
         """
         t = msg.t_ns
-        if not self._future.admit(kind, t):
+        t_rx = getattr(msg, "t_rx_ns", None)
+        # ahead of its own receipt time (the very first message of all included), or of its stream
+        if (t_rx is not None and t - t_rx > self._future.ahead_ns) or not self._future.admit(kind, t):
             self.counters[f"{kind}_future"] += 1
             return False
-        if t < self._released_t:
-            self.counters[f"{kind}_late"] += 1
+        if kind != "imu":
+            if not _plausible(kind, msg):
+                self.counters[f"{kind}_absurd"] += 1
+                return False
+            if not self._buffer.add(kind, msg):
+                self.counters[f"{kind}_late"] += 1      # older than the filter's horizon
+                return False
             return True
-        self._arrival += 1
-        heapq.heappush(self._heap, (t, RANK[kind], self._arrival, kind, msg))
-        if t > self._newest_t:
-            self._newest_t = t
-            if self.auto_release:
-                self._release(t - self.cfg.reorder_ns)
-        return True
-
-    def finish(self) -> None:
-        """Process everything still buffered (end of a recording, or an idle live input)."""
-        self._release(self._newest_t)
-
-    def release(self, upto_t: int) -> None:
-        """Process every buffered message with ``t_ns <= upto_t`` (the live service's watermark)."""
-        self._release(upto_t)
-
-    def _release(self, upto_t: int) -> None:
-        heap = self._heap
-        while heap and heap[0][0] <= upto_t:
-            t, _, _, kind, msg = heapq.heappop(heap)
-            self._released_t = t
-            if kind == "imu":
-                a, g = msg.accel_mps2, msg.gyro_radps
-                self.on_imu(t, a[0], a[1], a[2], g[0], g[1], g[2])
-            elif kind == "gps":
-                self.on_gps(msg)
-            else:
-                self.on_compass(msg)
-
-    # ------------------------------------------------------------------ IMU
-    def on_imu(self, t: int, fx: float, fy: float, fz: float, wx: float, wy: float, wz: float) -> None:
-        last = self._last_imu_t
+        last = self._newest_imu_t
         if last is not None and t <= last:
             self.counters["imu_out_of_order"] += 1
-            return
+            return False
+        a, g = msg.accel_mps2, msg.gyro_radps
+        fx, fy, fz, wx, wy, wz = a[0], a[1], a[2], g[0], g[1], g[2]
         if not (abs(fx) < 200.0 and abs(fy) < 200.0 and abs(fz) < 200.0
                 and abs(wx) < 40.0 and abs(wy) < 40.0 and abs(wz) < 40.0):   # also false for NaN
             self.counters["imu_absurd"] += 1
-            return
+            return False
+        self._newest_imu_t = t
+        self._arrived.append((t, fx, fy, fz, wx, wy, wz))
+        if self.auto_release:
+            self.advance()
+        return True
+
+    def advance(self, bound_t: int | None = None) -> None:
+        """Process the IMU samples waiting, up to the one whose horizon passes ``bound_t``.
+
+        ``bound_t``: no GPS or compass message still to come is older (the live
+        service's watermark); None: no limit (offline, sorted input).
+        """
+        arrived = self._arrived
+        horizon = self._horizon_ns
+        while arrived and (bound_t is None or arrived[0][0] - horizon <= bound_t):
+            self._on_imu_sample(arrived.popleft())
+
+    def finish(self) -> None:
+        """Process everything still buffered (end of a recording, or an idle live input)."""
+        self.advance()
+        self._run_filter(self._buffer.newest_t())
+
+    def _run_filter(self, upto_t: int) -> None:
+        """Move the filter's horizon to ``upto_t``: every buffered sample up to it, in time order."""
+        for kind, item in self._buffer.pop_until(upto_t):
+            if kind == "imu":
+                self.on_imu(*item)
+            elif kind == "gps":
+                self.on_gps(item)
+            else:
+                self.on_compass(item)
+
+    def _on_imu_sample(self, sample: tuple) -> None:
+        """One IMU sample at the current time: the filter to its horizon, the predictor to now, the output."""
+        t = sample[0]
+        last = self._last_imu_t
         self._last_imu_t = t
         self.counters["imu"] += 1
-        if last is None:
+        dt = 0.0 if last is None else (t - last) * 1e-9
+        self._buffer.add_imu(sample + (dt,))
+        self._run_filter(t - self._horizon_ns)
+        pred = self.predictor
+        if self.ins is not None and (self._predictor_reset or not pred.active):
+            self._predictor_reset = False
+            max_gap = self.cfg.max_gap_s
+            pred.reset(self.ins, self.t_ns, [s[:7] + (s[7] if s[7] <= max_gap else 0.0,)
+                                             for s in self._buffer.imu])
+        elif pred.active:
+            pred.step(t, dt if dt <= self.cfg.max_gap_s else 0.0, *sample[1:])
+            if self._yaw_known:
+                pred.correct(self.ins, self.t_ns)
+            else:
+                pred.coast(self.ins, self.t_ns)
+        if self._next_out_ns is None:
+            self._next_out_ns = (t // self._period_ns + 1) * self._period_ns
+        if t >= self._next_out_ns:
+            self._emit_nav(t)
+
+    # ------------------------------------------------------------------ IMU
+    def on_imu(self, t: int, fx: float, fy: float, fz: float, wx: float, wy: float, wz: float, dt: float) -> None:
+        """The filter's IMU step at its horizon (``dt`` since the previous sample; 0 for the first)."""
+        if dt <= 0.0:
             return
-        dt = (t - last) * 1e-9
         ins = self.ins
         if dt > self.cfg.max_gap_s:
             self.counters["imu_gaps"] += 1
@@ -375,8 +421,6 @@ class FusionEngine:
         if self._n_in_block >= self.cfg.cov_every:
             self._n_in_block = 0
             self._block(t)
-        if t >= self._next_out_ns:
-            self._emit_nav(t)
 
     def _align_add(self, t, fx, fy, fz, wx, wy, wz) -> None:
         acc = self._align_acc
@@ -387,14 +431,11 @@ class FusionEngine:
         acc[9] += wx * wx; acc[10] += wy * wy; acc[11] += wz * wz
         if self._align_first_t is None:
             self._align_first_t = t
-            self._next_out_ns = (t // self._period_ns + 1) * self._period_ns
         if acc[6] >= self.cfg.cov_every:
             self._align_blocks.append(tuple(acc))
             for i in range(len(acc)):
                 acc[i] = 0.0
             self._try_align(t)
-        if t >= self._next_out_ns:
-            self._emit_nav(t)
 
     def _try_align(self, t: int) -> None:
         cfg = self.cfg
@@ -469,6 +510,7 @@ class FusionEngine:
         self._h_ref_var = float(P0[S.index("pos", DOWN)])
         self._block_start_t = t
         self.counters["aligned" if at_rest else "aligned_moving"] += 1
+        self._predictor_reset = True
 
     # ------------------------------------------------------------------ filter steps
     def _propagate_cov(self, extra_T: float = 0.0) -> None:
@@ -587,6 +629,9 @@ class FusionEngine:
         if res.fused:
             dx = res.dx
             self.ins.correct(dx[S.pos], dx[S.vel], dx[S.att], dx[S.ba], dx[S.bg])
+            if (abs(dx[S.att]).max() > PREDICTOR_JUMP_RAD or abs(dx[S.pos]).max() > PREDICTOR_JUMP_M
+                    or abs(dx[S.vel]).max() > PREDICTOR_JUMP_MPS):
+                self._predictor_reset = True    # a re-acquisition: the output jumps with the filter
             self.step_k -= float(dx[S.index("step")])
             self._set_mount(self.mount_offset - float(dx[S.index("mount")]))
             gb = self.gps_bias
@@ -770,6 +815,7 @@ class FusionEngine:
         ekf.reset_block([S.index("vel", NORTH), S.index("vel", EAST)], 0.3 ** 2)
         self._yaw_known = True
         self._course_diffs.clear()
+        self._predictor_reset = True        # a jump, not an error to smooth away
         # the step being summed was resolved in the old heading
         for i in range(len(self._step_sum)):
             self._step_sum[i] = 0.0
@@ -894,20 +940,22 @@ class FusionEngine:
         return "dead_reckoning"
 
     def _emit_nav(self, t: int) -> None:
+        """NavState at ``t`` (the newest IMU sample) from the output predictor, with the filter's sigmas."""
         self._next_out_ns = (t // self._period_ns + 1) * self._period_ns
-        ins = self.ins
-        aiding = sorted(name for name, tf in self._last_fused.items() if t - tf <= 1_000_000_000)
-        if ins is None:
+        pred = self.predictor
+        if not pred.active:
             nav = dict(t_ns=int(t), source=self.source, mode="initializing", aiding=[], lat_deg=None, lon_deg=None,
                        h_m=None, vel_ned_mps=[0.0, 0.0, 0.0], roll_deg=0.0, pitch_deg=0.0, yaw_deg=0.0,
                        pos_std_ned_m=[UNKNOWN_STD] * 3, vel_std_ned_mps=[UNKNOWN_STD] * 3,
                        att_std_deg=[180.0] * 3, gyro_bias_radps=[0.0] * 3, accel_bias_mps2=[0.0] * 3, dist_m=0.0)
         else:
-            roll, pitch, yaw = dcm_to_euler(ins.C_nb())
+            ins, t_f = self.ins, self.t_ns
+            aiding = sorted(name for name, tf in self._last_fused.items() if t_f - tf <= 1_000_000_000)
+            roll, pitch, yaw = dcm_to_euler(quat_to_dcm(pred.qa, pred.qb, pred.qc, pred.qd))
             d = np.sqrt(np.maximum(np.diag(self.ekf.P), 0.0))
-            nav = dict(t_ns=int(t), source=self.source, mode=self.mode(t), aiding=aiding,
-                       lat_deg=math.degrees(ins.lat), lon_deg=math.degrees(A.wrap_pi(ins.lon)), h_m=ins.h,
-                       vel_ned_mps=[ins.vn, ins.ve, ins.vd],
+            nav = dict(t_ns=int(t), source=self.source, mode=self.mode(t_f), aiding=aiding,
+                       lat_deg=math.degrees(pred.lat), lon_deg=math.degrees(A.wrap_pi(pred.lon)), h_m=pred.h,
+                       vel_ned_mps=[pred.vn, pred.ve, pred.vd],
                        roll_deg=math.degrees(roll), pitch_deg=math.degrees(pitch), yaw_deg=math.degrees(yaw) % 360.0,
                        pos_std_ned_m=d[S.pos].tolist(), vel_std_ned_mps=d[S.vel].tolist(),
                        att_std_deg=np.degrees(d[S.att]).tolist(), gyro_bias_radps=list(ins.bg),

@@ -4,7 +4,7 @@ A profile is a JSON file of one device kind (``imu``, ``gnss``, ``compass``)
 whose keys are :class:`~.engine.FusionConfig` fields of that kind, in the
 filter's units (the field names carry them). The shipped profiles are in
 ``services/fusion/profiles/`` (``imu-6dof-v4``, ``imu-consumer-mems``,
-``gnss-nmea-generic``, ``compass-os5000``); ``--imu-profile`` and friends take
+``gnss-nmea-generic``, ``gnss-ublox-rtk``, ``compass-os5000``); ``--imu-profile`` and friends take
 one of those names or a path. docs/devices.md documents every key.
 """
 
@@ -20,7 +20,7 @@ PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
 FIELDS: dict[str, frozenset[str]] = {
     "imu": frozenset({"accel_psd", "gyro_psd", "ba_psd", "bg_psd", "tau_ba_s", "tau_bg_s", "sigma_ba0",
                       "sigma_bg0", "sigma_bg_motion", "gyro_lsb_radps", "mount_sigma0_deg", "mount_psd"}),
-    "gnss": frozenset({"gps_uere_m", "tau_gps_s", "gps_gate_floor_m"}),
+    "gnss": frozenset({"gps_uere_m", "tau_gps_s", "gps_gate_floor_m", "gps_max_delay_s"}),
     "compass": frozenset({"compass_sigma_deg", "mag_norm_tol", "mag_dip_tol_deg"}),
 }
 DEFAULTS = {"imu": "imu-6dof-v4", "gnss": "gnss-nmea-generic", "compass": "compass-os5000"}

@@ -6,15 +6,19 @@ arrival order across devices is kept), feeds the same
 outputs: NavState on ``nav/fused`` (or ``nav/ins``), AidReports on
 ``nav/aid/{aid}``. ``nav/last`` is a queryable replying the latest NavState.
 
-Zenoh keeps each publisher's order but not the order across keys (a replay at
-full speed can deliver a second of GPS before the IMU samples of that
-second), so messages are released to the engine up to a *watermark*: the
-oldest of the newest ``t_ns`` of every live stream. Every message is then
-processed in the same ``(t_ns, kind)`` order as ``fusion offline`` gives it,
-so the outputs are identical. The wall clock is used only to decide that a
-stream is silent (no message for ``stale_s``, 3 s: unplugged, or no GPS
-receiver) and to flush the buffer when nothing at all arrives for
-``idle_flush_s`` (end of a replay).
+The engine's filter runs ``horizon_s`` (1 s) behind the newest IMU sample and
+its output predictor gives nav/fused at the newest sample, so each NavState
+is published right after the IMU sample that crosses its output instant.
+Zenoh keeps each publisher's order but not the order across keys: a replay
+faster than real time can deliver IMU samples seconds (of sample time) ahead
+of the GPS. An IMU sample is therefore processed once the other live streams
+(GPS, compass) have reached its horizon, a *watermark*: in real time they
+always have (a fix is at most 0.7 s late), so nothing waits; at replay speed
+the IMU waits for them. Every message then reaches the filter in the same
+``(t_ns, kind)`` order as in ``fusion offline``, so the outputs are
+identical. The wall clock is used only to decide that a stream is silent (no
+message for ``stale_s``, 3 s: unplugged, or no GPS receiver) and to flush the
+buffer when nothing at all arrives for ``idle_flush_s`` (end of a replay).
 """
 
 from __future__ import annotations
@@ -41,20 +45,21 @@ log = logging.getLogger("d2s2.fusion")
 class LiveConfig:
     bus: BusConfig
     fusion: FusionConfig
-    idle_flush_s: float = 0.5
+    idle_flush_s: float = 1.5    # nothing at all for this long: flush (longer than the horizon, or a
+                                 # hiccup of the IMU would turn the GPS fixes still on their way into "late")
     stale_s: float = 3.0        # > the slowest stream's period (1 Hz GPS) plus its delivery delay
     startup_hold_s: float = 2.0
 
 
 class Watermark:
-    """Release bound: no message still to come from a live stream is older than it.
+    """Release bound: no message still to come from a live measurement stream is older than it.
 
     A stream in order promises that its next message is at least its shortest
     interval so far (times 0.9) after its newest one: a 1 Hz GPS does not hold
     the IMU back for a second. The wall clock only decides "alive".
     """
 
-    def __init__(self, stale_s: float, startup_hold_s: float, streams=("imu", "compass", "gps")):
+    def __init__(self, stale_s: float, startup_hold_s: float, streams=("compass", "gps")):
         self.stale_s = stale_s
         self.startup_hold_s = startup_hold_s
         self.streams = streams
@@ -75,21 +80,20 @@ class Watermark:
         self.seen_wall[kind] = now
 
     def value(self, now: float) -> int | None:
-        """Release bound, or None to hold (a stream is expected but not heard yet)."""
-        if self.first_wall is None:
-            return None
-        starting = now - self.first_wall < self.startup_hold_s
-        bound = None
+        """Release bound; ``HOLD`` while a stream may still be starting, ``OPEN`` when none constrains."""
+        if self.first_wall is None or now - self.first_wall < self.startup_hold_s:
+            if any(kind not in self.latest for kind in self.streams):
+                return HOLD
+        bound = OPEN
         for kind in self.streams:
-            if kind not in self.latest:
-                if starting:
-                    return None
+            if kind not in self.latest or now - self.seen_wall[kind] > self.stale_s:
                 continue
-            if now - self.seen_wall[kind] > self.stale_s:
-                continue
-            t = self.latest[kind] + (self.min_gap.get(kind, 0) * 9) // 10
-            bound = t if bound is None else min(bound, t)
+            bound = min(bound, self.latest[kind] + (self.min_gap.get(kind, 0) * 9) // 10)
         return bound
+
+
+HOLD = -(1 << 62)     # no IMU sample may be processed yet
+OPEN = 1 << 62        # no measurement stream holds the IMU back
 
 
 def service_name(aiding: str) -> str:
@@ -159,9 +163,8 @@ def run(config: LiveConfig) -> int:
                     flushed = True
                     publish_outputs()
                 else:
-                    bound = mark.value(now)     # a stream may have gone silent
-                    if bound is not None:
-                        engine.release(bound)
+                    engine.advance(mark.value(now))     # a stream may have gone silent
+                    if engine.outputs:
                         publish_outputs()
                 continue
             now = last_rx = time.monotonic()
@@ -171,13 +174,11 @@ def run(config: LiveConfig) -> int:
                 # the engine refuses a t_ns far in the future; it must not lift the watermark
                 if engine.push(kind, item.msg):
                     mark.update(kind, item.msg.t_ns, now)
-                bound = mark.value(now)
-                if bound is not None:
-                    engine.release(bound)
+                engine.advance(mark.value(now))
             except Exception:  # a bug on one odd message must not stop navigation
                 svc.counters.inc("engine_errors")
                 log.exception("engine failed on a message from %s", item.key)
-            if inbox.empty() or len(engine.outputs) > 50:
+            if engine.outputs:          # a NavState leaves right after the IMU sample that made it
                 publish_outputs()
         engine.finish()
         publish_outputs()

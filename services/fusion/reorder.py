@@ -1,0 +1,98 @@
+"""What stands between arrival and the filter: the future guard and the delayed-horizon buffer.
+
+The filter fuses on a horizon ``horizon_ns`` behind the newest IMU sample.
+:class:`DelayBuffer` holds the IMU samples and the measurements (GPS,
+compass) newer than that horizon and gives them back in ``(t_ns, kind,
+arrival)`` order as the horizon moves; a measurement that arrives older than
+the horizon is refused (the filter has passed it), so a given input in
+sample-time order gives one output however it arrived, as long as nothing
+arrives later than the horizon.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections import deque
+
+RANK = {"imu": 0, "gps": 1, "compass": 2}
+
+
+class FutureGuard:
+    """Per stream: refuse a ``t_ns`` far ahead of the stream's newest accepted one.
+
+    One sample with a clock an hour ahead would otherwise lift the release
+    bound and turn every real sample after it into "late". A sample more than
+    ``ahead_ns`` ahead of its stream's newest accepted sample (for a stream's
+    first sample: of the newest of the other streams) is refused and kept as a
+    candidate; the next sample of that stream confirms a real jump (a gap, a
+    receiver plugged back in) when it follows the candidate within
+    ``ahead_ns``. The decision depends only on the stream's own order, which
+    the bus keeps per publisher, so live and offline decide alike.
+    Not caught: a future sample that is the very first message of all.
+    """
+
+    def __init__(self, ahead_ns: int):
+        self.ahead_ns = ahead_ns
+        self.newest: dict[str, int] = {}
+        self._candidate: dict[str, int] = {}
+
+    def admit(self, kind: str, t_ns: int) -> bool:
+        newest = self.newest.get(kind)
+        if newest is not None:
+            ref = newest
+        else:
+            ref = max((v for k, v in self.newest.items() if k != kind), default=None)
+        if ref is not None and t_ns - ref > self.ahead_ns:
+            cand = self._candidate.get(kind)
+            if cand is None or not 0 < t_ns - cand <= self.ahead_ns:
+                self._candidate[kind] = t_ns
+                return False
+        self._candidate.pop(kind, None)
+        if newest is None or t_ns > newest:
+            self.newest[kind] = t_ns
+        return True
+
+
+class DelayBuffer:
+    """IMU samples and measurements between the filter's horizon and now, merged in time order."""
+
+    def __init__(self):
+        self.imu: deque = deque()      # (t_ns, fx, fy, fz, wx, wy, wz, dt_s), in order
+        self._heap: list = []
+        self._arrival = 0
+        self.horizon_t = -(1 << 62)    # everything at or before this has gone to the filter
+
+    def add_imu(self, sample: tuple) -> None:
+        self.imu.append(sample)
+
+    def add(self, kind: str, msg) -> bool:
+        """Queue a measurement; False when it is older than the horizon (refused as late)."""
+        t = msg.t_ns
+        if t <= self.horizon_t:
+            return False
+        self._arrival += 1
+        heapq.heappush(self._heap, (t, RANK[kind], self._arrival, kind, msg))
+        return True
+
+    def newest_t(self) -> int:
+        t = self.imu[-1][0] if self.imu else self.horizon_t
+        return max([t] + [item[0] for item in self._heap])
+
+    def pop_until(self, upto_t: int):
+        """Yield ``("imu", sample)`` and ``(kind, msg)`` with ``t_ns <= upto_t``, oldest first
+        (an IMU sample before a measurement of the same time)."""
+        imu, heap = self.imu, self._heap
+        while True:
+            ti = imu[0][0] if imu else None
+            tm = heap[0][0] if heap else None
+            if ti is not None and (tm is None or ti <= tm):
+                if ti > upto_t:
+                    break
+                yield "imu", imu.popleft()
+            elif tm is not None and tm <= upto_t:
+                item = heapq.heappop(heap)
+                yield item[3], item[4]
+            else:
+                break
+        if upto_t > self.horizon_t:
+            self.horizon_t = upto_t
