@@ -138,6 +138,18 @@ class GpsPosition(Aid):
         """Share of the fix's variance carried by the GPS bias state."""
         return self.CORRELATED.get(fix, self.correlated_fraction)
 
+    @staticmethod
+    def innovation(ins, lat_rad: float, lon_rad: float, h_m: float | None, ahead_s: float,
+                   gps_bias_n_m) -> np.ndarray:
+        """Predicted (with the bias) minus GPS position, NED, m (3,), from the nav state ``ins``
+        (a :class:`~.strapdown.Strapdown`) ``ahead_s`` after the fix: the state is moved back to
+        the fix time by its velocity. Without a height the down component is the bias's alone."""
+        rn_h, re_h = ins.r_n + ins.h, ins.r_e + ins.h
+        b = gps_bias_n_m
+        return np.array([(ins.lat - lat_rad) * rn_h - ins.vn * ahead_s + b[0],
+                         (ins.lon - lon_rad) * re_h * ins.cos_lat - ins.ve * ahead_s + b[1],
+                         -(ins.h - (h_m if h_m is not None else ins.h)) - ins.vd * ahead_s + b[2]])
+
     def matrices(self, dpos_ned_m: np.ndarray, sigma_ned_m: np.ndarray, fix: int = 1):
         """``dpos_ned_m``: predicted (with the bias) minus GPS position, NED, m (3,)."""
         H = np.zeros((3, S.N))

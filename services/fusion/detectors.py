@@ -1,9 +1,10 @@
-"""Stationary and step detectors on the chest-worn IMU, per sample, plain floats."""
+"""Stationary and step detectors on the chest-worn IMU, per sample, plain floats; the step accumulator."""
 
 from __future__ import annotations
 
 import math
 from collections import deque
+from dataclasses import dataclass
 
 
 class StationaryDetector:
@@ -74,7 +75,8 @@ class StepDetector:
     """Steps from peaks of the low-passed specific-force magnitude (chest bounce).
 
     A step is a maximum of the filtered |f_b| above ``g + threshold``, at
-    least ``min_interval_s`` after the previous one. ``frequency_hz`` is the
+    least ``min_interval_s`` after the previous one. The low-pass follows the
+    sample interval of the data (``rate_hz`` only until the second sample). ``frequency_hz`` is the
     inverse of the mean of the last intervals (bounded to a walking range).
     """
 
@@ -85,7 +87,9 @@ class StepDetector:
         self.min_interval_ns = int(min_interval_s * 1e9)
         self.max_interval_ns = int(max_interval_s * 1e9)
         self.cutoff_hz = cutoff_hz
-        self._alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz / rate_hz)
+        self._alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz / rate_hz)   # until the data gives the rate
+        self._last_t: int | None = None
+        self._dt_ns = 0
         self._lp = g_mps2
         self._above = False
         self._peak = 0.0
@@ -99,6 +103,12 @@ class StepDetector:
 
     def add(self, t_ns: int, fx: float, fy: float, fz: float) -> bool:
         """Feed one sample; True when a step has just been completed."""
+        last = self._last_t
+        self._last_t = t_ns
+        if last is not None and t_ns - last != self._dt_ns:
+            # the low-pass's gain from the sample interval the data has (any IMU rate)
+            self._dt_ns = t_ns - last
+            self._alpha = 1.0 - math.exp(-2.0 * math.pi * self.cutoff_hz * self._dt_ns * 1e-9)
         a = math.sqrt(fx * fx + fy * fy + fz * fz)
         lp = self._lp + self._alpha * (a - self._lp)
         self._lp = lp
@@ -150,3 +160,60 @@ class StepDetector:
         if not self.intervals:
             return 0.0
         return 1e9 * len(self.intervals) / sum(self.intervals)
+
+
+@dataclass(frozen=True, slots=True)
+class StepSummary:
+    """The unit's velocity over one step, resolved along the walking direction (means over the step).
+
+    ``fwd_mps``, ``lat_mps``: along and across the walking direction; ``vd_mps``: down;
+    ``cos_mean``, ``sin_mean``: the walking direction's mean (a unit vector, NED north/east);
+    ``turn_rad``: how much it turned during the step.
+    """
+
+    fwd_mps: float
+    lat_mps: float
+    vd_mps: float
+    cos_mean: float
+    sin_mean: float
+    turn_rad: float
+
+
+class StepAccumulator:
+    """Sums, per IMU sample, the INS velocity in the walking direction until the step detector fires."""
+
+    __slots__ = ("_fwd", "_lat", "_vd", "_c", "_s", "_n", "_start")
+
+    def __init__(self):
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget the step being summed (its heading was wrong, or it is over)."""
+        self._fwd = self._lat = self._vd = self._c = self._s = 0.0
+        self._n = 0
+        self._start: tuple[float, float] | None = None
+
+    def add(self, c: float, s: float, vn: float, ve: float, vd: float) -> None:
+        """One sample: walking direction (``c``, ``s`` = cos, sin) and NED velocity."""
+        self._fwd += c * vn + s * ve
+        self._lat += c * ve - s * vn
+        self._vd += vd
+        self._c += c
+        self._s += s
+        self._n += 1
+        if self._start is None:
+            self._start = (c, s)
+
+    def close(self, c: float, s: float) -> StepSummary | None:
+        """The step just detected (None when nothing was summed); the next starts at (``c``, ``s``)."""
+        n = self._n
+        if not n:
+            return None
+        c0, s0 = self._start
+        turn = abs(math.atan2(c0 * s - s0 * c, c0 * c + s0 * s))
+        mc, ms = self._c / n, self._s / n
+        nm = math.hypot(mc, ms) or 1.0
+        step = StepSummary(self._fwd / n, self._lat / n, self._vd / n, mc / nm, ms / nm, turn)
+        self.clear()
+        self._start = (c, s)
+        return step

@@ -96,6 +96,38 @@ class ErrorStateEKF:
         self._F[S.gps, S.gps] = -np.eye(3) / noise["tau_gps_s"]
         self.gps_sigma = np.array([3.0, 3.0, 5.0])   # current GPS bias sigma (from the receiver's reports)
 
+    @classmethod
+    def aligned(cls, noise: dict, *, pos_sigma_m: float, pos_from_gps: bool, gps_bias_share: float,
+                vel_sigma_mps: float, att_sigma_rad, ba_sigma_mps2: float, bg_sigma_radps: float,
+                step_sigma_m: float, mount_sigma_rad: float) -> "ErrorStateEKF":
+        """The filter right after alignment, its initial covariance built from what is known.
+
+        ``pos_sigma_m``: one-sigma of the start position per horizontal axis (twice that
+        vertically when it is a GPS fix). A start position from a GPS fix carries the fix's
+        error, and ``gps_bias_share`` of its variance is the receiver's slow bias: the position
+        error and the GPS-bias error start correlated (-1), so the first fixes do not pull the
+        position toward a bias they share.
+        """
+        P0 = np.zeros(S.N)
+        P0[S.pos] = pos_sigma_m ** 2
+        P0[S.index("pos", 2)] = (2.0 * pos_sigma_m if pos_from_gps else pos_sigma_m) ** 2
+        P0[S.vel] = vel_sigma_mps ** 2
+        P0[S.att] = np.asarray(att_sigma_rad, float) ** 2
+        P0[S.ba] = ba_sigma_mps2 ** 2
+        P0[S.bg] = bg_sigma_radps ** 2
+        P0[S.step] = step_sigma_m ** 2
+        P0[S.mount] = mount_sigma_rad ** 2
+        ekf = cls(P0, noise)
+        sig_b = np.array([pos_sigma_m, pos_sigma_m, 2.0 * pos_sigma_m]) * math.sqrt(gps_bias_share)
+        P = ekf.P
+        for i in range(3):
+            g, p = S.index("gps", i), S.index("pos", i)
+            P[g, g] = sig_b[i] ** 2
+            if pos_from_gps:
+                P[p, g] = P[g, p] = -sig_b[i] ** 2
+        ekf.gps_sigma = sig_b
+        return ekf
+
     def propagate(self, T: float, f_n: np.ndarray, C_nb: np.ndarray, omega_in_n: np.ndarray,
                   coriolis_n: np.ndarray, extra_q: np.ndarray | None = None) -> None:
         """Propagate ``P`` over ``T`` s with the mean specific force ``f_n`` (3,)."""

@@ -36,8 +36,10 @@ import numpy as np
 
 from . import aids as A
 from . import profiles
-from .detectors import StationaryDetector, StepDetector
+from .align import Aligner
+from .detectors import StationaryDetector, StepAccumulator, StepDetector, StepSummary
 from .ekf import CHI2, ErrorStateEKF, chi2_threshold
+from .magfield import MagneticFieldMonitor
 from .predictor import OutputPredictor
 from .reorder import DelayBuffer, FutureGuard
 from .state import DOWN, EAST, NORTH, S
@@ -247,9 +249,10 @@ class FusionEngine:
         self.t_ns: int | None = None          # time of the INS state (last IMU sample)
         self._last_imu_t: int | None = None
         self._n_in_block = 0
-        self._align_blocks: deque = deque(maxlen=max(1, int(round(cfg.align_s * 10))))
-        self._align_acc = [0.0] * 12          # sums: f (3), w (3), n, |f|, |f|^2, w^2 (3)
-        self._align_first_t: int | None = None
+        self.aligner = Aligner(cfg.align_s, cfg.yaw_wait_s, cfg.align_rest_accel_std_mps2,
+                               cfg.align_rest_gyro_std_radps, cfg.align_rest_gyro_mean_radps,
+                               cfg.heading_min_speed_mps, cfg.heading_sigma_deg * DEG, cfg.sigma_att0[DOWN],
+                               block_n=cfg.cov_every)
         # lat, lon, h, sigma, share of the variance that is the GPS bias
         self._pos_candidate: tuple[float, float, float, float, float] | None = None
         if cfg.initial_position is not None:
@@ -269,12 +272,10 @@ class FusionEngine:
         self._last_compass_fuse_t = -(1 << 62)
         self._compass_hist: deque = deque(maxlen=10)
         self._compass_reacq: deque = deque(maxlen=cfg.compass_reacquire_n)
-        self._mag_samples: list = []
-        self._mag_ref = (cfg.mag_ref_ut, cfg.mag_dip_deg)
-        self._off_field: deque = deque()      # (t, norm, dip, innovation) of samples refused for their field
-        self._step_sum = [0.0] * 6           # fwd, lat, vd, cos, sin, n over the current step
-        self._step_start_cs = None
-        self._pending_step: tuple | None = None
+        self.field = MagneticFieldMonitor(cfg.mag_ref_ut, cfg.mag_dip_deg, cfg.mag_norm_tol, cfg.mag_dip_tol_deg,
+                                          cfg.mag_relearn_s)
+        self._step_acc = StepAccumulator()
+        self._pending_step: StepSummary | None = None
         self._last_nostep_t = 0
         self.dist_m = 0.0
         self._block_start_t: int | None = None
@@ -401,115 +402,49 @@ class FusionEngine:
             c *= inv; s_ *= inv
             mc_, ms_ = self._mount_cs
             c, s_ = c * mc_ - s_ * ms_, s_ * mc_ + c * ms_    # the walking direction, not the unit's x axis
-            vn, ve = ins.vn, ins.ve
-            ss = self._step_sum
-            ss[0] += c * vn + s_ * ve; ss[1] += c * ve - s_ * vn; ss[2] += ins.vd
-            ss[3] += c; ss[4] += s_; ss[5] += 1.0
-            if self._step_start_cs is None:
-                self._step_start_cs = (c, s_)
+            self._step_acc.add(c, s_, ins.vn, ins.ve, ins.vd)
             if self.steps.add(t, fx, fy, fz):
-                n = ss[5]
-                c0, s0 = self._step_start_cs
-                turn = abs(math.atan2(c0 * s_ - s0 * c, c0 * c + s0 * s_))
-                mc, ms = ss[3] / n, ss[4] / n
-                nm = math.hypot(mc, ms) or 1.0
-                self._pending_step = (ss[0] / n, ss[1] / n, ss[2] / n, mc / nm, ms / nm, turn)
-                for i in range(6):
-                    ss[i] = 0.0
-                self._step_start_cs = (c, s_)
+                self._pending_step = self._step_acc.close(c, s_)
         self._n_in_block += 1
         if self._n_in_block >= self.cfg.cov_every:
             self._n_in_block = 0
             self._block(t)
 
     def _align_add(self, t, fx, fy, fz, wx, wy, wz) -> None:
-        acc = self._align_acc
-        acc[0] += fx; acc[1] += fy; acc[2] += fz
-        acc[3] += wx; acc[4] += wy; acc[5] += wz; acc[6] += 1
-        ff = fx * fx + fy * fy + fz * fz
-        acc[7] += math.sqrt(ff); acc[8] += ff
-        acc[9] += wx * wx; acc[10] += wy * wy; acc[11] += wz * wz
-        if self._align_first_t is None:
-            self._align_first_t = t
-        if acc[6] >= self.cfg.cov_every:
-            self._align_blocks.append(tuple(acc))
-            for i in range(len(acc)):
-                acc[i] = 0.0
-            self._try_align(t)
-
-    def _try_align(self, t: int) -> None:
+        if not self.aligner.add(t, fx, fy, fz, wx, wy, wz):
+            return
+        al = self.aligner.try_align(t, self._pos_candidate is not None, self._yaw_candidate, self._vel_candidate)
+        if al is None:
+            if self.aligner.refused_moving:
+                # a moving window's mean rate is no gyro bias and its mean force no level: wait for
+                # rest, or for the GNSS velocity that lets the unit align on the move
+                self.counters["align_waiting"] += 1
+            return
         cfg = self.cfg
-        if len(self._align_blocks) < self._align_blocks.maxlen or self._pos_candidate is None:
-            return
-        waited = (t - self._align_first_t) * 1e-9
-        if self._yaw_candidate is None and waited < cfg.align_s + cfg.yaw_wait_s:
-            return
-        tot = [sum(b[i] for b in self._align_blocks) for i in range(len(self._align_acc))]
-        n = tot[6]
-        fx, fy, fz = tot[0] / n, tot[1] / n, tot[2] / n
-        w_mean = [tot[3] / n, tot[4] / n, tot[5] / n]
-        f_norm = tot[7] / n
-        f_std = math.sqrt(max(tot[8] / n - f_norm * f_norm, 0.0))
-        w_std = max(math.sqrt(max(tot[9 + i] / n - w_mean[i] ** 2, 0.0)) for i in range(3))
-        at_rest = (f_std < cfg.align_rest_accel_std_mps2 and w_std < cfg.align_rest_gyro_std_radps
-                   and math.sqrt(sum(w * w for w in w_mean)) < cfg.align_rest_gyro_mean_radps)
-        vel = self._vel_candidate
-        moving_with_gnss = (vel is not None and vel[1] >= cfg.heading_min_speed_mps
-                            and 0 <= t - vel[0] <= 1_500_000_000)
-        if not at_rest and not moving_with_gnss:
-            # a moving window's mean rate is no gyro bias and its mean force no level: wait for
-            # rest, or for the GNSS velocity that lets the unit align on the move
-            self.counters["align_waiting"] += 1
-            return
-        roll = math.atan2(-fy, -fz)
-        pitch = math.atan2(fx, math.hypot(fy, fz))
-        v0 = (0.0, 0.0, 0.0)
-        yaw_sigma = cfg.sigma_att0[DOWN]
-        if self._yaw_candidate is not None:
-            yaw, self._yaw_known = self._yaw_candidate, True
-        elif not at_rest:
-            yaw, self._yaw_known = vel[2], True          # walking: the chest faces the course
-            yaw_sigma = cfg.heading_sigma_deg * DEG
-        else:
-            yaw, self._yaw_known = 0.0, False            # at rest without a compass: unknown yet
-        if not at_rest:
-            v0 = (vel[1] * math.cos(vel[2]), vel[1] * math.sin(vel[2]), 0.0)
         lat, lon, h, sig_pos, frac = self._pos_candidate
-        ins = Strapdown(lat, lon, h, v_n=v0, rpy_rad=(roll, pitch, yaw))
+        ins = Strapdown(lat, lon, h, v_n=al.v_n_mps, rpy_rad=(al.roll_rad, al.pitch_rad, al.yaw_rad))
         # the gyro mean at rest is the first bias estimate (Earth rate is below one count);
         # on the move it is not, and the bias starts at zero with a wide sigma
-        ins.bg = w_mean if at_rest else [0.0, 0.0, 0.0]
+        ins.bg = list(al.gyro_bias_radps)
         self.ins = ins
-        P0 = np.zeros(S.N)
-        P0[S.pos] = sig_pos ** 2
-        P0[S.index("pos", DOWN)] = (2.0 * sig_pos if self._pos_from_gps else sig_pos) ** 2
-        P0[S.vel] = 0.3 ** 2
-        att0 = np.array(cfg.sigma_att0)
-        if not at_rest:
+        self._yaw_known = al.yaw_known
+        att0 = list(cfg.sigma_att0)
+        if not al.at_rest:
             att0[NORTH] = att0[EAST] = 5 * DEG           # level from a walking mean
-        att0[DOWN] = yaw_sigma if self._yaw_known else math.pi
-        P0[S.att] = att0 ** 2
-        P0[S.ba] = cfg.sigma_ba0 ** 2
-        P0[S.bg] = (cfg.sigma_bg0 if at_rest else cfg.sigma_bg_motion) ** 2
-        P0[S.step] = cfg.sigma_step_k0 ** 2
-        P0[S.mount] = (cfg.mount_sigma0_deg * DEG) ** 2
-        self.ekf = ErrorStateEKF(P0, dict(accel_psd=cfg.accel_psd, gyro_psd=cfg.gyro_psd, ba_psd=cfg.ba_psd,
-                                          bg_psd=cfg.bg_psd, tau_ba_s=cfg.tau_ba_s, tau_bg_s=cfg.tau_bg_s,
-                                          step_psd=cfg.step_psd, tau_gps_s=cfg.tau_gps_s,
-                                          mount_psd=cfg.mount_psd))
-        # the start position is a GPS fix: its error is the GPS bias (correlated), plus white noise
-        sig_b = np.array([sig_pos, sig_pos, 2.0 * sig_pos]) * math.sqrt(frac)
-        P = self.ekf.P
-        for i in range(3):
-            P[S.index("gps", i), S.index("gps", i)] = sig_b[i] ** 2
-            if self._pos_from_gps:
-                P[S.index("pos", i), S.index("gps", i)] = P[S.index("gps", i), S.index("pos", i)] = -sig_b[i] ** 2
-        self.ekf.gps_sigma = sig_b
+        att0[DOWN] = al.yaw_sigma_rad
+        self.ekf = ErrorStateEKF.aligned(
+            dict(accel_psd=cfg.accel_psd, gyro_psd=cfg.gyro_psd, ba_psd=cfg.ba_psd, bg_psd=cfg.bg_psd,
+                 tau_ba_s=cfg.tau_ba_s, tau_bg_s=cfg.tau_bg_s, step_psd=cfg.step_psd, tau_gps_s=cfg.tau_gps_s,
+                 mount_psd=cfg.mount_psd),
+            pos_sigma_m=sig_pos, pos_from_gps=self._pos_from_gps, gps_bias_share=frac, vel_sigma_mps=0.3,
+            att_sigma_rad=att0, ba_sigma_mps2=cfg.sigma_ba0,
+            bg_sigma_radps=cfg.sigma_bg0 if al.at_rest else cfg.sigma_bg_motion,
+            step_sigma_m=cfg.sigma_step_k0, mount_sigma_rad=cfg.mount_sigma0_deg * DEG)
         self.t_ns = t
-        self._h_ref, self._h_ref_t = h, t
-        self._h_ref_var = float(P0[S.index("pos", DOWN)])
+        k = S.index("pos", DOWN)
+        self._h_ref, self._h_ref_t, self._h_ref_var = h, t, float(self.ekf.P[k, k])
         self._block_start_t = t
-        self.counters["aligned" if at_rest else "aligned_moving"] += 1
+        self.counters["aligned" if al.at_rest else "aligned_moving"] += 1
         self._predictor_reset = True
 
     # ------------------------------------------------------------------ filter steps
@@ -553,15 +488,17 @@ class FusionEngine:
             # steps and the chest constraints act along the heading: not before it is known
             self._pending_step = None
         elif self._pending_step is not None:
-            fwd, lat, vd, mc, ms, turn = self._pending_step
+            step = self._pending_step
             self._pending_step = None
             if not stationary and self.steps.intervals:
                 f = self.steps.frequency_hz
                 root_h = min(max(self.steps.excursion_m(), 0.002), 0.25) ** self.cfg.step_exponent
                 speed = self.step_k * root_h * f
-                self.apply(self.aid_nhc, t, self.aid_nhc.matrices(lat, vd, mc, ms, turn, speed, fwd),
+                self.apply(self.aid_nhc, t, self.aid_nhc.matrices(step.lat_mps, step.vd_mps, step.cos_mean, step.sin_mean,
+                                                                  step.turn_rad, speed, step.fwd_mps),
                            observation=[0.0, 0.0])
-                self._step_update(t, self.aid_step.matrices(fwd, mc, ms, speed, root_h * f), speed)
+                self._step_update(t, self.aid_step.matrices(step.fwd_mps, step.cos_mean, step.sin_mean, speed, root_h * f),
+                                  speed)
         elif not stationary and self.steps.idle_s(t) > 2.0 and t - self._last_nostep_t >= 500_000_000:
             # not stepping and not quiet (standing, fidgeting, turning on the spot): not travelling
             self._last_nostep_t = t
@@ -591,9 +528,8 @@ class FusionEngine:
         if self._step_rejects >= 3:
             self._step_rejects = 0
             z = float(zHR[0][0])
-            P = self.ekf.P
-            for k in (S.index("vel", NORTH), S.index("vel", EAST)):
-                P[k, k] += z * z
+            vel = [S.index("vel", NORTH), S.index("vel", EAST)]
+            self.ekf.reset_block(vel, np.diag(self.ekf.P)[vel] + z * z)
             self.counters["step_reacquired"] += 1
             self.apply(self.aid_step, t, zHR, observation=[speed], gate=False)
 
@@ -681,12 +617,8 @@ class FusionEngine:
             return
         self._propagate_cov()
         ins = self.ins
-        dt_ex = (t - self.t_ns) * 1e-9         # measurement applied at its own time
-        rn_h, re_h = ins.r_n + ins.h, ins.r_e + ins.h
-        gb = self.gps_bias
-        d = np.array([(ins.lat - lat) * rn_h + ins.vn * dt_ex + gb[0],
-                      (ins.lon - lon) * re_h * ins.cos_lat + ins.ve * dt_ex + gb[1],
-                      -(ins.h - (h if h is not None else ins.h)) + ins.vd * dt_ex + gb[2]])
+        # the state is at the last IMU sample, at most one sample from the fix time
+        d = self.aid_gps_pos.innovation(ins, lat, lon, h, (self.t_ns - t) * 1e-9, self.gps_bias)
         self.ekf.gps_sigma = sigma * math.sqrt(self.aid_gps_pos.correlated(msg.fix))
         z, H, R = self.aid_gps_pos.matrices(d, sigma, msg.fix)
         obs = [msg.lat_deg, msg.lon_deg, h if h is not None else ins.h]
@@ -817,9 +749,7 @@ class FusionEngine:
         self._course_diffs.clear()
         self._predictor_reset = True        # a jump, not an error to smooth away
         # the step being summed was resolved in the old heading
-        for i in range(len(self._step_sum)):
-            self._step_sum[i] = 0.0
-        self._step_start_cs = None
+        self._step_acc.clear()
         self._pending_step = None
 
     # ------------------------------------------------------------------ compass
@@ -843,7 +773,7 @@ class FusionEngine:
         self._last_compass_fuse_t = t
         self._propagate_cov()
         C = self.ins.C_nb()
-        closeness, field = self._field_closeness(msg.mag_ut, C)
+        closeness, field = self.field.closeness(msg.mag_ut, C)
         z, H, R = self.aid_heading.matrices(C, yaw_obs)
         # a field a little off the reference is a little disturbed: widen R with it
         R = R + (closeness * self.cfg.compass_field_deg * DEG) ** 2
@@ -857,9 +787,12 @@ class FusionEngine:
             self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], refuse="field")
             # ... unless the whole building is like that: judged by the heading's agreement with
             # the gyro-propagated yaw, not by distance from the outdoor field alone
-            self._maybe_relearn_field(t, field, innov)
+            k = S.index("att", DOWN)
+            agree = max(self.cfg.compass_sigma_deg * DEG, 2.0 * math.sqrt(max(self.ekf.P[k, k], 0.0)))
+            if self.field.maybe_relearn(t, field, innov, agree, self.cfg.compass_reacquire_spread_deg * DEG):
+                self.counters["compass_field_relearnt"] += 1
             return
-        self._off_field.clear()
+        self.field.clean()
         hist = self._compass_hist
         hist.append(innov)
         spread = float(np.std(hist)) if len(hist) >= 5 else 0.0
@@ -880,54 +813,6 @@ class FusionEngine:
             self.counters["compass_reacquired"] += 1
             reacq.clear()
             self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], gate=False)
-
-    def _maybe_relearn_field(self, t: int, field: tuple[float, float], innov: float) -> None:
-        """A field that is off the reference but steady, while the compass agrees with the gyros, is the
-        building's own field: it becomes the reference (a local disturbance is neither steady nor
-        in agreement with the gyro-propagated yaw)."""
-        cfg = self.cfg
-        off = self._off_field
-        off.append((t, field[0], field[1], innov))
-        while off and t - off[0][0] > cfg.mag_relearn_s * 1e9:
-            off.popleft()
-        if len(off) < 20 or t - off[0][0] < 0.9 * cfg.mag_relearn_s * 1e9:
-            return
-        arr = np.array([(n, d, z) for _, n, d, z in off])
-        k = S.index("att", DOWN)
-        sig_yaw = math.sqrt(max(self.ekf.P[k, k], 0.0))
-        steady = (arr[:, 0].std() < 0.5 * cfg.mag_norm_tol * arr[:, 0].mean()
-                  and arr[:, 1].std() < 0.5 * cfg.mag_dip_tol_deg)
-        agrees = (abs(float(arr[:, 2].mean())) < max(cfg.compass_sigma_deg * DEG, 2.0 * sig_yaw)
-                  and float(arr[:, 2].std()) < cfg.compass_reacquire_spread_deg * DEG)
-        if steady and agrees:
-            self._mag_ref = (float(np.median(arr[:, 0])), float(np.median(arr[:, 1])))
-            self.counters["compass_field_relearnt"] += 1
-            off.clear()
-
-    def _field_closeness(self, mag_ut, C_nb: np.ndarray) -> tuple[float, tuple[float, float]]:
-        """How far field strength and dip are from the reference, in tolerances (<= 1: clean),
-        and the measured (strength uT, dip deg).
-
-        The reference is learnt over the first 20 samples unless configured.
-        """
-        if mag_ut is None:
-            return 0.0, (0.0, 0.0)
-        m_n = C_nb @ np.asarray(mag_ut, float)
-        norm = float(np.linalg.norm(m_n))
-        if norm <= 0.0:
-            return math.inf, (0.0, 0.0)
-        dip = math.degrees(math.atan2(m_n[2], math.hypot(m_n[0], m_n[1])))
-        ref_norm, ref_dip = self._mag_ref
-        if ref_norm is None or ref_dip is None:
-            self._mag_samples.append((norm, dip))
-            if len(self._mag_samples) < 20:
-                return 0.0, (norm, dip)
-            arr = np.array(self._mag_samples)
-            self._mag_ref = (ref_norm if ref_norm is not None else float(np.median(arr[:, 0])),
-                             ref_dip if ref_dip is not None else float(np.median(arr[:, 1])))
-            ref_norm, ref_dip = self._mag_ref
-        return max(abs(norm - ref_norm) / (self.cfg.mag_norm_tol * ref_norm),
-                   abs(dip - ref_dip) / self.cfg.mag_dip_tol_deg), (norm, dip)
 
     # ------------------------------------------------------------------ output
     def mode(self, t: int) -> str:
@@ -952,12 +837,16 @@ class FusionEngine:
             ins, t_f = self.ins, self.t_ns
             aiding = sorted(name for name, tf in self._last_fused.items() if t_f - tf <= 1_000_000_000)
             roll, pitch, yaw = dcm_to_euler(quat_to_dcm(pred.qa, pred.qb, pred.qc, pred.qd))
-            d = np.sqrt(np.maximum(np.diag(self.ekf.P), 0.0))
+            var = np.maximum(np.diag(self.ekf.P), 0.0)
+            d = np.sqrt(var)
+            # the filter's sigma is at its horizon; the prediction since carries its velocity error along
+            ahead = (t - t_f) * 1e-9
+            pos_std = np.sqrt(var[S.pos] + var[S.vel] * ahead * ahead)
             nav = dict(t_ns=int(t), source=self.source, mode=self.mode(t_f), aiding=aiding,
                        lat_deg=math.degrees(pred.lat), lon_deg=math.degrees(A.wrap_pi(pred.lon)), h_m=pred.h,
                        vel_ned_mps=[pred.vn, pred.ve, pred.vd],
                        roll_deg=math.degrees(roll), pitch_deg=math.degrees(pitch), yaw_deg=math.degrees(yaw) % 360.0,
-                       pos_std_ned_m=d[S.pos].tolist(), vel_std_ned_mps=d[S.vel].tolist(),
+                       pos_std_ned_m=pos_std.tolist(), vel_std_ned_mps=d[S.vel].tolist(),
                        att_std_deg=np.degrees(d[S.att]).tolist(), gyro_bias_radps=list(ins.bg),
                        accel_bias_mps2=list(ins.ba), dist_m=self.dist_m)
         self.latest_nav = nav

@@ -20,9 +20,10 @@ from mcap.reader import make_reader
 
 from bus_schema import codec, keys
 from bus_schema.mcap import MESSAGE_ENCODING, BusMcapWriter, read_metadata, topics
-from bus_schema.messages import AidReport, ImuSample, NavState
+from bus_schema.messages import ImuSample
 
 from .engine import FusionConfig, FusionEngine
+from .outputs import OutputStamper
 
 _Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
 
@@ -151,12 +152,10 @@ def run_offline(in_path, out_path, config: FusionConfig, *, unit: str | None = N
     prefix, unit, devs = sensor_channels(in_path, unit)
     engine = engine or FusionEngine(config)
     src = src or ("fusion-offline" if engine.full else "fusion-ins-offline")
-    nav_key = keys.nav(prefix, unit, engine.source)
+    stamper = OutputStamper(prefix, unit, src, engine.source)
     kind_of = {topic: dev for dev, topic in devs.items()}
     cls_of = {topic: keys.SENSOR_TYPES[dev] for dev, topic in devs.items()}
     result = OfflineResult(prefix, unit)
-    seq: dict[str, int] = {}
-    aid_keys: dict[str, str] = {}
     decode = codec.decode
     MessageError = codec.MessageError
     push = engine.push
@@ -167,21 +166,11 @@ def run_offline(in_path, out_path, config: FusionConfig, *, unit: str | None = N
         raise OutputError(f"{out_path}: cannot write ({exc.strerror or exc})") from None
     with out as writer:
         def write_outputs():
-            for item in engine.drain():
-                if item[0] == "nav":
-                    fields = item[1]
-                    n = seq.get(nav_key, 0)
-                    seq[nav_key] = n + 1
-                    writer.write(nav_key, NavState(v=1, unit=unit, src=src, seq=n, **fields))
+            for key, msg in stamper.messages(engine.drain()):
+                writer.write(key, msg)
+                if key == stamper.nav_key:
                     result.nav_messages += 1
                 else:
-                    name, fields = item[1], item[2]
-                    key = aid_keys.get(name)
-                    if key is None:
-                        key = aid_keys[name] = keys.aid(prefix, unit, name)
-                    n = seq.get(key, 0)
-                    seq[key] = n + 1
-                    writer.write(key, AidReport(v=1, unit=unit, src=src, seq=n, **fields))
                     result.aid_reports += 1
 
         count = 0

@@ -37,6 +37,7 @@ from services.common.bus import BusConfig
 from services.common.service import Service
 
 from .engine import FusionConfig, FusionEngine
+from .outputs import OutputStamper
 
 log = logging.getLogger("d2s2.fusion")
 
@@ -132,21 +133,21 @@ def run(config: LiveConfig) -> int:
 
         svc.status_fn = status
 
+        stamper = OutputStamper(prefix, unit, svc.src, engine.source)
+
         def publish_outputs():
-            for item in engine.drain():
-                if item[0] == "nav":
-                    msg = nav_pub.build(**item[1])
+            for key, msg in stamper.messages(engine.drain()):
+                if key == stamper.nav_key:
                     data = codec.encode(msg)
                     nav_pub.put_bytes(data)
                     with lock:
                         latest["data"] = data
                     svc.counters.inc("nav_out")
-                else:
-                    aid_name, fields = item[1], item[2]
-                    pub = aid_pubs.get(aid_name)
-                    if pub is None:
-                        pub = aid_pubs[aid_name] = svc.publisher(keys.aid(prefix, unit, aid_name), AidReport)
-                    pub.put(**fields)
+                    continue
+                pub = aid_pubs.get(key)
+                if pub is None:
+                    pub = aid_pubs[key] = svc.publisher(key, AidReport)
+                pub.put_message(msg)
             for k, v in engine.counters.items():
                 svc.counters.set(k, v)
 
