@@ -8,6 +8,7 @@ follows DESIGN.md section 9 the same way.
 from __future__ import annotations
 
 import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Iterable, Iterator
@@ -194,6 +195,66 @@ def iter_records(path, topics: Iterable[str] | None = None, *, log_time_order: b
                 type_name = cls.TYPE_NAME
             yield Record(channel.topic, type_name, message.data, message.log_time, message.publish_time,
                          message.sequence)
+
+
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_MSG_HEAD = struct.Struct("<HIQQ")       # channel id, sequence, log time, publish time
+_OP_CHANNEL, _OP_MESSAGE = 0x04, 0x05
+
+
+def _chunk_records(data: bytes, channels: dict[int, str]) -> Iterator[tuple[int, int, bytes]]:
+    """(channel id, log time, data) of the Message records in a chunk's uncompressed bytes;
+    Channel records met on the way are added to ``channels`` (id -> topic)."""
+    pos, end = 0, len(data)
+    unpack_op = _U64.unpack_from
+    while pos + 9 <= end:
+        op = data[pos]
+        (length,) = unpack_op(data, pos + 1)
+        body = pos + 9
+        pos = body + length
+        if op == _OP_MESSAGE:
+            ch, _, log_time, _ = _MSG_HEAD.unpack_from(data, body)
+            yield ch, log_time, data[body + 22:pos]
+        elif op == _OP_CHANNEL:
+            (ch,) = _U16.unpack_from(data, body)
+            (n,) = _U32.unpack_from(data, body + 4)
+            topic = data[body + 8:body + 8 + n].decode()
+            (m,) = _U32.unpack_from(data, body + 8 + n)
+            encoding = data[body + 12 + n:body + 12 + n + m].decode()
+            channels[ch] = topic if encoding == MESSAGE_ENCODING else ""
+
+
+def iter_message_data(path, topics: Iterable[str]) -> list[tuple[int, int, str, bytes]]:
+    """The fast path for ``fusion offline``: ``(log_time, file_index, topic, data)`` of the
+    msgpack messages on ``topics``, sorted by log time (then file order).
+
+    The same messages as :func:`iter_records` in the same order, without building a record
+    object per message: the file is read sequentially, each chunk decompressed and its
+    records parsed with :mod:`struct` (the library parses them one Python object at a time).
+    """
+    from mcap.records import Channel, Chunk, Message as McapMessage
+    from mcap.stream_reader import StreamReader, get_chunk_data_stream
+
+    wanted = set(topics)
+    channels: dict[int, str] = {}
+    out: list[tuple[int, int, str, bytes]] = []
+    with open(path, "rb") as stream:
+        for record in StreamReader(stream, emit_chunks=True).records:
+            if isinstance(record, Chunk):
+                data_stream, length = get_chunk_data_stream(record)
+                data = data_stream.read(length)
+                for ch, log_time, payload in _chunk_records(data, channels):
+                    topic = channels.get(ch)
+                    if topic in wanted:
+                        out.append((log_time, len(out), topic, payload))
+            elif isinstance(record, Channel):
+                channels[record.id] = record.topic if record.message_encoding == MESSAGE_ENCODING else ""
+            elif isinstance(record, McapMessage):
+                topic = channels.get(record.channel_id)
+                if topic in wanted:
+                    out.append((record.log_time, len(out), topic, record.data))
+    out.sort()
+    return out
 
 
 def read_metadata(path) -> dict[str, list[dict[str, str]]]:

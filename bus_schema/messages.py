@@ -44,7 +44,10 @@ def _finite(value: object) -> bool:
     if isinstance(value, float):
         return math.isfinite(value)
     if isinstance(value, list):
-        return all(_finite(item) for item in value)
+        try:        # a flat list of numbers, the common case, in one C loop
+            return all(map(math.isfinite, value))
+        except TypeError:
+            return all(_finite(item) for item in value)
     if isinstance(value, dict):
         return all(_finite(item) for item in value.values())
     return True

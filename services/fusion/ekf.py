@@ -51,6 +51,14 @@ def skew(v) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+def _set_skew(F: np.ndarray, row: int, col: int, v, sign: float) -> None:
+    """``F[row:row+3, col:col+3] = sign * [v x]``, element by element (no temporary array)."""
+    x, y, z = sign * float(v[0]), sign * float(v[1]), sign * float(v[2])
+    F[row, col + 1] = -z; F[row, col + 2] = y
+    F[row + 1, col] = z; F[row + 1, col + 2] = -x
+    F[row + 2, col] = -y; F[row + 2, col + 1] = x
+
+
 @dataclass
 class Correction:
     """The outcome of one gated measurement (what the AidReport carries)."""
@@ -95,6 +103,8 @@ class ErrorStateEKF:
         self._F[S.bg, S.bg] = -np.eye(3) / noise["tau_bg_s"]
         self._F[S.gps, S.gps] = -np.eye(3) / noise["tau_gps_s"]
         self.gps_sigma = np.array([3.0, 3.0, 5.0])   # current GPS bias sigma (from the receiver's reports)
+        self._diag = np.diag_indices(self.N)
+        self._vel, self._att = S.index("vel"), S.index("att")
 
     @classmethod
     def aligned(cls, noise: dict, *, pos_sigma_m: float, pos_from_gps: bool, gps_bias_share: float,
@@ -134,10 +144,10 @@ class ErrorStateEKF:
         if T <= 0.0:
             return
         F = self._F
-        F[S.vel, S.att] = skew(f_n)
+        _set_skew(F, self._vel, self._att, f_n, 1.0)
         F[S.vel, S.ba] = -C_nb
-        F[S.vel, S.vel] = -skew(coriolis_n)
-        F[S.att, S.att] = -skew(omega_in_n)
+        _set_skew(F, self._vel, self._vel, coriolis_n, -1.0)
+        _set_skew(F, self._att, self._att, omega_in_n, -1.0)
         F[S.att, S.bg] = C_nb
         FT = F * T
         Phi = self._I + FT + 0.5 * (FT @ FT)
@@ -146,9 +156,9 @@ class ErrorStateEKF:
         q[S.gps] = 2.0 * self.gps_sigma ** 2 / self.noise["tau_gps_s"] * T
         if extra_q is not None:
             q = q + extra_q * T
-        P[np.diag_indices_from(P)] += q
         # position picks up the integrated velocity noise (T^3/3 term)
-        P[S.pos, S.pos] += np.eye(3) * (self.noise["accel_psd"] * T ** 3 / 3.0)
+        q[S.pos] += self.noise["accel_psd"] * T ** 3 / 3.0
+        P[self._diag] += q
         self.P = 0.5 * (P + P.T)
 
     def correct(self, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float | None,

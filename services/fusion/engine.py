@@ -207,7 +207,8 @@ class FusionEngine:
         self._buffer = DelayBuffer()
         self._arrived: deque = deque()        # admitted IMU samples not processed yet (live: waiting for advance)
         self._newest_imu_t: int | None = None
-        self.predictor = OutputPredictor(cfg.predictor_tau_pos_s, cfg.predictor_tau_vel_s, cfg.predictor_tau_att_s)
+        self.predictor = OutputPredictor(cfg.predictor_tau_pos_s, cfg.predictor_tau_vel_s, cfg.predictor_tau_att_s,
+                                         correct_every=cfg.cov_every)
         self._predictor_reset = False
         self._period_ns = int(round(1e9 / cfg.rate_hz))
         self._next_out_ns: int | None = None
@@ -247,7 +248,6 @@ class FusionEngine:
         self.mount_offset = 0.0               # walking direction minus the unit's x axis, rad (state "mount")
         self._mount_cs = (1.0, 0.0)
         self.t_ns: int | None = None          # time of the INS state (last IMU sample)
-        self._last_imu_t: int | None = None
         self._n_in_block = 0
         self.aligner = Aligner(cfg.align_s, cfg.yaw_wait_s, cfg.align_rest_accel_std_mps2,
                                cfg.align_rest_gyro_std_radps, cfg.align_rest_gyro_mean_radps,
@@ -317,7 +317,7 @@ class FusionEngine:
             self.counters["imu_absurd"] += 1
             return False
         self._newest_imu_t = t
-        self._arrived.append((t, fx, fy, fz, wx, wy, wz))
+        self._arrived.append((t, fx, fy, fz, wx, wy, wz, 0.0 if last is None else (t - last) * 1e-9))
         if self.auto_release:
             self.advance()
         return True
@@ -340,7 +340,14 @@ class FusionEngine:
 
     def _run_filter(self, upto_t: int) -> None:
         """Move the filter's horizon to ``upto_t``: every buffered sample up to it, in time order."""
-        for kind, item in self._buffer.pop_until(upto_t):
+        buf = self._buffer
+        if buf.next_measurement_t() > upto_t:       # the common case: IMU samples only
+            imu = buf.imu
+            while imu and imu[0][0] <= upto_t:
+                self.on_imu(*imu.popleft())
+            buf.advance_horizon(upto_t)
+            return
+        for kind, item in buf.pop_until(upto_t):
             if kind == "imu":
                 self.on_imu(*item)
             elif kind == "gps":
@@ -350,12 +357,9 @@ class FusionEngine:
 
     def _on_imu_sample(self, sample: tuple) -> None:
         """One IMU sample at the current time: the filter to its horizon, the predictor to now, the output."""
-        t = sample[0]
-        last = self._last_imu_t
-        self._last_imu_t = t
+        t, dt = sample[0], sample[7]
         self.counters["imu"] += 1
-        dt = 0.0 if last is None else (t - last) * 1e-9
-        self._buffer.add_imu(sample + (dt,))
+        self._buffer.add_imu(sample)
         self._run_filter(t - self._horizon_ns)
         pred = self.predictor
         if self.ins is not None and (self._predictor_reset or not pred.active):
@@ -364,7 +368,8 @@ class FusionEngine:
             pred.reset(self.ins, self.t_ns, [s[:7] + (s[7] if s[7] <= max_gap else 0.0,)
                                              for s in self._buffer.imu])
         elif pred.active:
-            pred.step(t, dt if dt <= self.cfg.max_gap_s else 0.0, *sample[1:])
+            pred.step(t, dt if dt <= self.cfg.max_gap_s else 0.0, sample[1], sample[2], sample[3], sample[4],
+                      sample[5], sample[6])
             if self._yaw_known:
                 pred.correct(self.ins, self.t_ns)
             else:

@@ -16,10 +16,9 @@ from dataclasses import dataclass, field
 from typing import Annotated, Optional
 
 import msgspec
-from mcap.reader import make_reader
 
 from bus_schema import codec, keys
-from bus_schema.mcap import MESSAGE_ENCODING, BusMcapWriter, read_metadata, topics
+from bus_schema.mcap import BusMcapWriter, iter_message_data, read_metadata, topics
 from bus_schema.messages import ImuSample
 
 from .engine import FusionConfig, FusionEngine
@@ -64,25 +63,6 @@ def _decode_imu(data: bytes):
     if not ok:
         return codec.decode(ImuSample, data)
     return m
-
-
-def _sorted_records(path, wanted: dict[str, str]):
-    """(log_time, topic, data) of the wanted topics, sorted by log time (then file order).
-
-    Reading in file order and sorting once is much faster than the MCAP
-    library's log-time merge; acceptance follows :func:`bus_schema.mcap.iter_records`
-    (msgpack channels; a foreign schema name is fine when the key says the type).
-    """
-    out = []
-    with open(path, "rb") as stream:
-        reader = make_reader(stream)
-        for schema, channel, message in reader.iter_messages(topics=list(wanted), log_time_order=False):
-            if channel.message_encoding != MESSAGE_ENCODING:
-                continue
-            out.append((message.log_time, len(out), channel.topic, message.data))
-    out.sort()
-    return out
-
 
 
 @dataclass
@@ -175,7 +155,7 @@ def run_offline(in_path, out_path, config: FusionConfig, *, unit: str | None = N
 
         count = 0
         imu_topic = devs["imu"]
-        for _, _, topic, data in _sorted_records(in_path, kind_of):
+        for _, _, topic, data in iter_message_data(in_path, kind_of):
             try:
                 msg = _decode_imu(data) if topic == imu_topic else decode(cls_of[topic], data)
             except MessageError:

@@ -29,9 +29,10 @@ state and integrates the buffered samples up to now. While the filter does
 not know the heading (no compass, not walking with GNSS yet) the predictor
 only coasts (:meth:`coast`): the filter's position moved on by its velocity.
 
-No Coriolis or transport-rate terms: over a one-second horizon at walking
-speed they move the state by well under a millimetre, and the corrections
-pull it onto the filter (which has them) anyway.
+No Earth-rate, Coriolis or transport-rate terms: over a one-second horizon at
+walking speed they move the state by well under a millimetre (Earth rate
+turns it by 0.004 deg), and the corrections pull it onto the filter (which
+has them) anyway.
 """
 
 from __future__ import annotations
@@ -76,7 +77,8 @@ class OutputPredictor:
         self.qa, self.qb, self.qc, self.qd = ins.qa, ins.qb, ins.qc, ins.qd
         self._take_filter_terms(ins)
         self.t_ns = t_ns
-        self._cum = [0.0] * 9           # pos NED m, vel NED m/s, att NED rad applied so far
+        self._cum = (0.0,) * 9          # pos NED m, vel NED m/s, att NED rad applied so far (immutable:
+                                        # each history entry keeps the one of its time)
         self._hist.clear()
         self._last_corr_t = t_ns
         self._n = 0
@@ -89,11 +91,10 @@ class OutputPredictor:
         self.bg, self.ba = list(ins.bg), list(ins.ba)
         self.g = ins.g
         self.rn_h, self.re_h, self.cos_lat = ins.r_n + ins.h, ins.r_e + ins.h, ins.cos_lat
-        self.wie_n, self.wie_d = ins.wie_n, ins.wie_d
 
     def _record(self) -> None:
         self._hist.append((self.t_ns, self.lat, self.lon, self.h, self.vn, self.ve, self.vd,
-                           self.qa, self.qb, self.qc, self.qd, tuple(self._cum)))
+                           self.qa, self.qb, self.qc, self.qd, self._cum))
 
     def step(self, t_ns: int, dt: float, fx: float, fy: float, fz: float, wx: float, wy: float, wz: float) -> None:
         """Integrate one IMU sample (``dt`` 0: a gap, the state is only time-stamped, as in the filter)."""
@@ -109,11 +110,7 @@ class OutputPredictor:
                           a * hx + b * r0 + c * hz - d * hy,
                           a * hy - b * hz + c * r0 + d * hx,
                           a * hz + b * hy - c * hx + d * r0)
-            # Earth rate, navigation frame: q <- q(-omega_ie dt) * q
-            za, zc = -0.5 * self.wie_n * dt, -0.5 * self.wie_d * dt
-            a, b, c, d = (a - za * b - zc * d, b + za * a - zc * c, c - za * d + zc * b, d + za * c)
-            inv = 1.0 / math.sqrt(a * a + b * b + c * c + d * d)
-            a *= inv; b *= inv; c *= inv; d *= inv
+            # (the second-order update keeps |q| to 1e-8 per sample: normalised at each correction)
             self.qa, self.qb, self.qc, self.qd = a, b, c, d
             aa, bb, cc, dd = a * a, b * b, c * c, d * d
             an = (aa + bb - cc - dd) * fx + 2 * (b * c - a * d) * fy + 2 * (b * d + a * c) * fz
@@ -192,6 +189,6 @@ class OutputPredictor:
                       d + px * c - py * b + pz * a)
         inv = 1.0 / math.sqrt(a * a + b * b + c * c + d * d)
         self.qa, self.qb, self.qc, self.qd = a * inv, b * inv, c * inv, d * inv
-        for i, v in enumerate((cn, ce, cd, kv * e[3], kv * e[4], kv * e[5], 2 * px, 2 * py, 2 * pz)):
-            cum[i] += v
+        self._cum = tuple(c + v for c, v in zip(cum, (cn, ce, cd, kv * e[3], kv * e[4], kv * e[5],
+                                                      2 * px, 2 * py, 2 * pz)))
         self._take_filter_terms(ins)

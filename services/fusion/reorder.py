@@ -74,6 +74,14 @@ class DelayBuffer:
         heapq.heappush(self._heap, (t, RANK[kind], self._arrival, kind, msg))
         return True
 
+    def next_measurement_t(self) -> int:
+        """Time of the oldest measurement waiting (a far-future sentinel when there is none)."""
+        return self._heap[0][0] if self._heap else 1 << 62
+
+    def advance_horizon(self, upto_t: int) -> None:
+        if upto_t > self.horizon_t:
+            self.horizon_t = upto_t
+
     def newest_t(self) -> int:
         t = self.imu[-1][0] if self.imu else self.horizon_t
         return max([t] + [item[0] for item in self._heap])

@@ -1,0 +1,175 @@
+"""The fusion engine's parts on their own: output predictor, aligner, step detector, field monitor,
+delay buffer."""
+
+import math
+from types import SimpleNamespace as NS
+
+import numpy as np
+import pytest
+
+from services.fusion import earth
+from services.fusion.align import Aligner
+from services.fusion.detectors import StepDetector
+from services.fusion.engine import FusionConfig, FusionEngine
+from services.fusion.magfield import MagneticFieldMonitor
+from services.fusion.predictor import OutputPredictor
+from services.fusion.reorder import DelayBuffer
+from services.fusion.strapdown import Strapdown, dcm_to_euler, quat_to_dcm
+
+LAT, LON = math.radians(52.0), math.radians(5.0)
+
+
+def _angle_between(q1, q2) -> float:
+    w = abs(sum(a * b for a, b in zip(q1, q2)))
+    return 2.0 * math.acos(min(1.0, w))
+
+
+@pytest.mark.parametrize("rate_radps", [0.0, 2.0])
+def test_predictor_follows_the_filter_through_a_fast_turn(rate_radps):
+    """A 0.8 s horizon and a 2 rad/s turn: the body turns 1.6 rad between the filter's time and
+    now. The attitude correction is a navigation-frame rotation, so it still pulls the predictor
+    onto the filter (a correction taken in the body frame at the filter's time and applied to the
+    body now would act about an axis 90 deg off and not converge)."""
+    dt, horizon_n = 0.01, 80
+    g = earth.gravity(LAT, 0.0)
+    filt = Strapdown(LAT, LON, 0.0, rpy_rad=(math.radians(3.0), math.radians(-2.0), 0.0))   # the truth, to the predictor
+    start = Strapdown(LAT, LON, 0.0)
+    start.g = filt.g
+    pred = OutputPredictor(tau_pos_s=0.25, tau_vel_s=0.25, tau_att_s=0.5, correct_every=1)
+    samples = []
+    # the filter's body is tilted: the same specific force is what that tilt measures at rest
+    C = quat_to_dcm(filt.qa, filt.qb, filt.qc, filt.qd)
+    f_b = C.T @ np.array([0.0, 0.0, -g])
+    pred.reset(start, 0, [])
+    err0 = _angle_between((pred.qa, pred.qb, pred.qc, pred.qd), (filt.qa, filt.qb, filt.qc, filt.qd))
+    for k in range(1, 1000):
+        t = k * 10_000_000
+        # a yaw rate about the navigation vertical, in the tilted body
+        w_b = quat_to_dcm(filt.qa, filt.qb, filt.qc, filt.qd).T @ np.array([0.0, 0.0, rate_radps])
+        samples.append((t, *f_b, *w_b))
+        pred.step(t, dt, *f_b, *w_b)
+        if k > horizon_n:
+            s = samples[k - horizon_n - 1]
+            filt.step(dt, s[4], s[5], s[6], s[1], s[2], s[3])
+            pred.correct(filt, s[0])
+    hist = {h[0]: h for h in pred._hist}
+    h = hist[samples[-horizon_n - 1][0]]
+    err = _angle_between(h[7:11], (filt.qa, filt.qb, filt.qc, filt.qd))
+    assert err0 > math.radians(3.0)
+    assert err < 0.05 * err0, (math.degrees(err0), math.degrees(err))
+    assert pred.diff_n > 0
+
+
+def test_predictor_reset_integrates_the_buffered_samples_to_now():
+    ins = Strapdown(LAT, LON, 10.0, v_n=(1.0, 0.5, 0.0), rpy_rad=(0.0, 0.0, 1.0))
+    ref = Strapdown(LAT, LON, 10.0, v_n=(1.0, 0.5, 0.0), rpy_rad=(0.0, 0.0, 1.0))
+    g = ins.g
+    samples = [(k * 10_000_000, 0.3, 0.0, -g, 0.0, 0.0, 0.2, 0.01) for k in range(1, 101)]
+    pred = OutputPredictor()
+    pred.reset(ins, 0, samples)
+    for s in samples:
+        ref.step(0.01, s[4], s[5], s[6], s[1], s[2], s[3])
+    assert pred.t_ns == samples[-1][0]
+    r_n = ref.r_n
+    assert abs(pred.lat - ref.lat) * r_n < 1e-3 and abs(pred.lon - ref.lon) * r_n < 1e-3
+    assert abs(pred.vn - ref.vn) < 1e-3 and abs(pred.ve - ref.ve) < 1e-3
+    assert abs(dcm_to_euler(quat_to_dcm(pred.qa, pred.qb, pred.qc, pred.qd))[2] - ref.euler()[2]) < 1e-4
+
+
+@pytest.mark.parametrize("rate_hz", [50.0, 100.0, 200.0])
+def test_aligner_window_is_seconds_at_any_imu_rate(rate_hz):
+    al = Aligner(1.0, 0.0, 0.2, 0.05, 0.15, 0.6, 0.35, 0.17, block_n=10)
+    g = earth.gravity(LAT, 0.0)
+    period = int(round(1e9 / rate_hz))
+    t_align = None
+    for k in range(int(3 * rate_hz)):
+        t = k * period
+        if al.add(t, 0.0, 0.0, -g, 0.001, -0.002, 0.0005):
+            res = al.try_align(t, True, 0.5, None)
+            if res is not None:
+                t_align = t
+                break
+    assert t_align is not None and res.at_rest and res.yaw_known
+    # one second of samples, not ten blocks
+    assert 0.95 <= t_align * 1e-9 <= 1.0 + 10.0 / rate_hz
+    assert res.gyro_bias_radps == pytest.approx((0.001, -0.002, 0.0005))
+
+
+def test_aligner_waits_while_moving_without_gnss_and_aligns_on_the_move_with_it():
+    al = Aligner(1.0, 0.0, 0.2, 0.05, 0.15, 0.6, 0.35, 0.17)
+    g = earth.gravity(LAT, 0.0)
+    refused = 0
+    for k in range(300):
+        t = k * 10_000_000
+        ph = 2 * math.pi * 1.8 * k * 0.01          # walking: bounce and sway
+        if al.add(t, 0.5 * math.sin(ph), 0.3 * math.cos(ph), -g + 2.0 * math.sin(ph), 0.3 * math.sin(ph), 0.2, 0.4):
+            res = al.try_align(t, True, None, None)
+            assert res is None
+            refused += al.refused_moving
+    assert refused > 10
+    res = al.try_align(t, True, None, (t - 200_000_000, 1.3, 0.7))
+    assert res is not None and not res.at_rest and res.yaw_rad == 0.7 and res.gyro_bias_radps == (0.0, 0.0, 0.0)
+    assert res.v_n_mps[0] == pytest.approx(1.3 * math.cos(0.7))
+
+
+@pytest.mark.parametrize("rate_hz", [50.0, 100.0, 200.0])
+def test_step_detector_reads_its_rate_from_the_data(rate_hz):
+    """The same chest bounce at any IMU rate: the same steps and the same excursion."""
+    g = 9.81
+    det = StepDetector(g_mps2=g, threshold_mps2=0.35)
+    f_step, amp = 1.8, 2.0
+    steps = 0
+    for k in range(int(20 * rate_hz)):
+        t = int(round(k * 1e9 / rate_hz))
+        a = g + amp * math.sin(2 * math.pi * f_step * k / rate_hz)
+        steps += det.add(t, 0.0, 0.0, -a)
+    assert abs(steps - 20 * f_step) <= 2
+    expected = 2 * amp / (2 * math.pi * f_step) ** 2        # peak to peak
+    assert det.frequency_hz == pytest.approx(f_step, rel=0.02)
+    assert det.excursion_m() == pytest.approx(expected, rel=0.06), (det.excursion_m(), expected)
+
+
+def test_field_monitor_learns_the_reference_and_relearns_a_steady_building_field():
+    mon = MagneticFieldMonitor(None, None, 0.1, 5.0, relearn_s=20.0)
+    C = np.eye(3)
+    outdoor = [20.0, 0.0, 45.0]           # 49 uT, dip 66 deg
+    for _ in range(25):
+        close, _ = mon.closeness(outdoor, C)
+    assert close == pytest.approx(0.0, abs=1e-9) and mon.ref[0] == pytest.approx(math.hypot(20, 45))
+    weak = [12.0, 0.0, 27.0]              # the same dip, 40 % weaker: refused for its field ...
+    close, field = mon.closeness(weak, C)
+    assert close > 1.0
+    # ... unless it stays so while the heading agrees with the gyros: then it is the building's
+    learnt = False
+    for k in range(250):
+        learnt = mon.maybe_relearn(k * 100_000_000, field, 0.01, agree_rad=0.1, spread_rad=0.05) or learnt
+    assert learnt and mon.closeness(weak, C)[0] < 1.0
+    # a field whose heading disagrees with the gyros is a disturbance, never learnt
+    mon2 = MagneticFieldMonitor(math.hypot(20, 45), 66.0, 0.1, 5.0, relearn_s=20.0)
+    assert not any(mon2.maybe_relearn(k * 100_000_000, field, 0.5, agree_rad=0.1, spread_rad=0.05)
+                   for k in range(250))
+
+
+def test_delay_buffer_merges_in_time_order_and_refuses_what_the_horizon_passed():
+    buf = DelayBuffer()
+    for t in (10, 20, 30, 40):
+        buf.add_imu((t,))
+    assert buf.add("gps", NS(t_ns=20)) and buf.add("compass", NS(t_ns=5)) and buf.add("gps", NS(t_ns=35))
+    out = [(kind, item[0] if kind == "imu" else item.t_ns) for kind, item in buf.pop_until(30)]
+    assert out == [("compass", 5), ("imu", 10), ("imu", 20), ("gps", 20), ("imu", 30)]
+    assert not buf.add("gps", NS(t_ns=30)) and buf.add("gps", NS(t_ns=31))
+    assert buf.newest_t() == 40
+
+
+def test_engine_output_runs_ahead_of_its_filter_by_the_horizon():
+    """nav/fused is stamped at the newest IMU sample, while the filter is horizon_s behind."""
+    engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0), horizon_s=0.5))
+    g = earth.gravity(LAT, 0.0)
+    t0 = 1_700_000_000_000_000_000
+    for k in range(800):
+        engine.push("imu", NS(t_ns=t0 + k * 10_000_000, t_rx_ns=t0 + k * 10_000_000,
+                              accel_mps2=[0.0, 0.0, -g], gyro_radps=[0.0] * 3))
+    navs = [fields for kind, *rest in engine.drain() if kind == "nav" for fields in rest]
+    assert navs[-1]["t_ns"] == t0 + 790 * 10_000_000
+    assert engine.t_ns == t0 + 749 * 10_000_000          # 50 samples behind the newest
+    assert navs[-1]["mode"] == "stationary" and abs(navs[-1]["lat_deg"] - 52.0) < 1e-6
