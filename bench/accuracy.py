@@ -41,7 +41,7 @@ SCENARIOS = ("test1", "test2", "test3", "test4")
 
 def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overrides: dict | None = None,
              aidings: tuple[str, ...] = ("full", "ins")) -> dict:
-    from services.fusion.engine import FusionConfig
+    from services.fusion.engine import FusionConfig, FusionEngine
     from services.fusion.offline import run_offline, scenario_declination_deg
 
     tracks = load(batch)
@@ -67,13 +67,17 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
     for aiding in aidings:
         out = out_dir / f"{batch.stem}-{aiding}.mcap"
         t0 = time.perf_counter()
-        r = run_offline(batch, out, FusionConfig(aiding=aiding, declination_deg=dec or 0.0,
-                                                 initial_position=initial, **(overrides or {})))
+        engine = FusionEngine(FusionConfig(aiding=aiding, declination_deg=dec or 0.0,
+                                           initial_position=initial, **(overrides or {})))
+        r = run_offline(batch, out, engine.cfg, engine=engine)
         timing[aiding] = (r.imu_samples, time.perf_counter() - t0)
         nav = load(out).nav["fused" if aiding == "full" else "ins"]
         en, ee, ed = ned_errors(nav, truth)
         eh = np.hypot(en, ee)
         pre = "fused" if aiding == "full" else "ins"
+        # the output predictor against the delayed filter at the same time
+        res[f"{pre}_prediction_rms_m"] = engine.prediction_error.rms_m
+        res[f"{pre}_prediction_max_m"] = engine.prediction_error.max_m
         res[f"{pre}_rms_m"], res[f"{pre}_max_m"] = float(np.sqrt(np.mean(eh ** 2))), float(eh.max())
         sn, se, sd = nav[:, 4], nav[:, 5], nav[:, 6]
         res[f"{pre}_in_2sigma"] = float(np.mean(np.concatenate([np.abs(en) <= 2 * sn, np.abs(ee) <= 2 * se])))
@@ -172,13 +176,16 @@ def summarize(results: list[dict]) -> dict:
             "fused_median_sigma_axis_good_m": mean("fused_median_sigma_axis_good_m"),
             "fused_nees_rms_max": [float(np.max([r["fused_nees_rms"][i] for r in rs])) for i in range(3)],
             "fused_nees_rms_min": [float(np.min([r["fused_nees_rms"][i] for r in rs])) for i in range(3)],
+            "fused_prediction_rms_m": mean("fused_prediction_rms_m"),
+            "fused_prediction_max_m": mx("fused_prediction_max_m"),
         }
     return summary
 
 
 def print_summary(summary: dict) -> None:
     print("\nscenario | runs | GPS rms/max | INS rms/max | fused rms/max | fused/GPS rms | blunder fused/GPS max | "
-          "outage end m mean/max | % mean/max | in 2-sigma | 2DRMS | med sigma_h good | nees N/E/D range")
+          "outage end m mean/max | % mean/max | in 2-sigma | 2DRMS | med sigma_h good | nees N/E/D range | "
+          "predictor - filter rms/max")
     for name, s in summary.items():
         ratio = s["fused_rms_m"] / s["gps_rms_m"] if s["gps_rms_m"] else None
         print(" | ".join([name, str(s["runs"]), f"{_fmt(s['gps_rms_m'])}/{_fmt(s['gps_max_m'])}",
@@ -189,7 +196,8 @@ def print_summary(summary: dict) -> None:
                           f"{_fmt(s['outage_end_pct_mean'])}/{_fmt(s['outage_end_pct_max'])}",
                           _fmt(s["fused_in_2sigma"], 3), _fmt(s["fused_in_2drms"], 3),
                           _fmt(s["fused_median_sigma_h_good_m"], 2),
-                          "/".join(f"{a:.2f}-{b:.2f}" for a, b in zip(s["fused_nees_rms_min"], s["fused_nees_rms_max"]))]))
+                          "/".join(f"{a:.2f}-{b:.2f}" for a, b in zip(s["fused_nees_rms_min"], s["fused_nees_rms_max"])),
+                          f"{_fmt(s['fused_prediction_rms_m'], 2)}/{_fmt(s['fused_prediction_max_m'], 2)}"]))
 
 
 def main(argv: list[str] | None = None) -> int:

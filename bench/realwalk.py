@@ -257,14 +257,16 @@ CASES = {
 def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | None = None,
              reader_fixes: list[GpsFix] | None = None) -> dict:
     from bench.evaluate import load
-    from services.fusion.engine import FusionConfig
+    from services.fusion.engine import FusionConfig, FusionEngine
     from services.fusion.offline import run_offline
 
     spec = CASES[name]
     rec = workdir / f"realwalk-{name}-s{seed}.mcap"
     out = workdir / f"realwalk-{name}-s{seed}-fused.mcap"
     given = write_recording(rec, walk, seed=seed, reader_fixes=reader_fixes, **spec)
-    result = run_offline(rec, out, FusionConfig(**{"imu_profile": IMU_PROFILE, "gnss_profile": GNSS_PROFILE, **(overrides or {})}))
+    engine = FusionEngine(FusionConfig(**{"imu_profile": IMU_PROFILE, "gnss_profile": GNSS_PROFILE,
+                                          **(overrides or {})}))
+    result = run_offline(rec, out, engine.cfg, engine=engine)
     nav = load(out).nav["fused"]
     g = walk.gnss
     fixed = g[g[:, 4] == 1]
@@ -290,6 +292,7 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
         ends.append({"window_s": [a, b], "end_error_m": float(err[j]), "sigma_h_m": float(sig_h[j]),
                      "ratio": float(err[j] / max(sig_h[j], 1e-9))})
     res["window_ends"] = ends
+    res["prediction_rms_m"] = engine.prediction_error.rms_m      # output predictor - delayed filter
     res["rms_outside_m"] = float(np.sqrt(np.mean(err[outside] ** 2)))
     res["max_outside_m"] = float(err[outside].max())
     if spec.get("degrade_sigma_m"):
@@ -320,19 +323,22 @@ def summarise(results: list[dict]) -> dict[str, dict]:
             "rms_outside_max_m": max(r["rms_outside_m"] for r in rows),
             "fused_over_gnss_max": max((r["fused_over_gnss"] for r in rows if "fused_over_gnss" in r), default=None),
             "rejected_max": max(sum(v for k, v in r["counters"].items() if "gps_pos_rejected" in k) for r in rows),
+            "prediction_rms_max_m": max(r["prediction_rms_m"] for r in rows),
         }
     return table
 
 
 def print_table(table: dict[str, dict]) -> None:
     print("| case | seeds | error at window ends, m (worst seed) | err / sigma_h at ends (worst) "
-          "| RMS outside outages, m (worst) | fused / GNSS-only RMS (worst) | GNSS fixes rejected (worst) |")
-    print("|---|---|---|---|---|---|---|")
+          "| RMS outside outages, m (worst) | fused / GNSS-only RMS (worst) | GNSS fixes rejected (worst) "
+          "| predictor - filter RMS, m (worst) |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, row in table.items():
         fmt = lambda v, f="{:.2f}": "-" if v is None else f.format(v)  # noqa: E731
         ends = " / ".join(f"{v:.1f}" for v in row["window_end_max_m"]) or "-"
         print(f"| {name} | {len(row['seeds'])} | {ends} | {fmt(row['window_end_ratio_max'])} "
-              f"| {fmt(row['rms_outside_max_m'])} | {fmt(row['fused_over_gnss_max'])} | {row['rejected_max']} |")
+              f"| {fmt(row['rms_outside_max_m'])} | {fmt(row['fused_over_gnss_max'])} | {row['rejected_max']} "
+              f"| {fmt(row['prediction_rms_max_m'])} |")
 
 
 def run_source(walk: Walk, source: str, cases: list[str], seeds, overrides: dict, speed: float) -> dict:

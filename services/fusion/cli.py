@@ -37,6 +37,10 @@ def _common(parser: argparse.ArgumentParser) -> None:
                         help="magnetic declination, true = magnetic + declination (default 0; offline: "
                              "the recording's scenario metadata when present)")
     parser.add_argument("--rate", type=float, default=10.0, help="NavState rate, Hz (default 10)")
+    parser.add_argument("--horizon", type=float, default=None, metavar="S",
+                        help="the filter fuses this far behind the newest IMU sample: the largest delay of a "
+                             "measurement (default: the GNSS profile's gps_max_delay_s); live and offline must "
+                             "use the same value to give the same output")
     for kind in ("imu", "gnss", "compass"):
         parser.add_argument(f"--{kind}-profile", metavar="NAME|FILE.json", default=profiles.DEFAULTS[kind],
                             help=f"{kind} device profile: a shipped name or a JSON file (default {profiles.DEFAULTS[kind]})")
@@ -45,13 +49,16 @@ def _common(parser: argparse.ArgumentParser) -> None:
 def _fusion_config(args) -> FusionConfig:
     if not 0.1 <= args.rate <= 100.0:
         raise ConfigError(f"--rate {args.rate}: must be within 0.1..100 Hz")
+    if args.horizon is not None and not 0.0 <= args.horizon <= 10.0:
+        raise ConfigError(f"--horizon {args.horizon}: must be within 0..10 s")
     if args.declination_deg is not None and not -90 <= args.declination_deg <= 90:
         raise ConfigError(f"--declination-deg {args.declination_deg}: must be within -90..90")
     try:
         return FusionConfig(aiding=args.aiding, rate_hz=args.rate,
                             initial_position=_position(args.initial_position) if args.initial_position else None,
                             declination_deg=args.declination_deg or 0.0, imu_profile=args.imu_profile,
-                            gnss_profile=args.gnss_profile, compass_profile=args.compass_profile)
+                            gnss_profile=args.gnss_profile, compass_profile=args.compass_profile,
+                            horizon_s=args.horizon)
     except profiles.ProfileError as exc:
         raise ConfigError(str(exc)) from None
 

@@ -182,6 +182,24 @@ REFUSED = tuple(f"{kind}_{why}" for kind in ("imu", "gps", "compass") for why in
     "imu_out_of_order", "gps_out_of_order", "compass_out_of_order")
 
 
+class PredictionError:
+    """Horizontal distance of each NavState (from the predictor, at time t) from the filter's own
+    position at t, once the filter gets there: what publishing now instead of a horizon later costs."""
+
+    def __init__(self):
+        self.n, self.sum_sq_m2, self.max_m = 0, 0.0, 0.0
+
+    def add(self, dn_m: float, de_m: float) -> None:
+        d2 = dn_m * dn_m + de_m * de_m
+        self.n += 1
+        self.sum_sq_m2 += d2
+        self.max_m = max(self.max_m, math.sqrt(d2))
+
+    @property
+    def rms_m(self) -> float:
+        return math.sqrt(self.sum_sq_m2 / self.n) if self.n else 0.0
+
+
 class FusionEngine:
     """Strapdown INS + closed-loop error-state EKF with gated aids.
 
@@ -207,6 +225,9 @@ class FusionEngine:
         self._buffer = DelayBuffer()
         self._arrived: deque = deque()        # admitted IMU samples not processed yet (live: waiting for advance)
         self._newest_imu_t: int | None = None
+        # what the prediction costs: each output's position against the filter's when it gets there
+        self._emitted: deque = deque()        # (t_ns, lat, lon) of NavStates the filter has not reached yet
+        self.prediction_error = PredictionError()
         self.predictor = OutputPredictor(cfg.predictor_tau_pos_s, cfg.predictor_tau_vel_s, cfg.predictor_tau_att_s,
                                          correct_every=cfg.cov_every)
         self._predictor_reset = False
@@ -410,6 +431,14 @@ class FusionEngine:
             self._step_acc.add(c, s_, ins.vn, ins.ve, ins.vd)
             if self.steps.add(t, fx, fy, fz):
                 self._pending_step = self._step_acc.close(c, s_)
+        emitted = self._emitted
+        if emitted and emitted[0][0] <= t:
+            while emitted and emitted[0][0] < t:
+                emitted.popleft()               # an output instant the filter skipped (a gap)
+            if emitted:
+                _, lat, lon = emitted.popleft()
+                self.prediction_error.add((lat - ins.lat) * (ins.r_n + ins.h),
+                                          (lon - ins.lon) * (ins.r_e + ins.h) * ins.cos_lat)
         self._n_in_block += 1
         if self._n_in_block >= self.cfg.cov_every:
             self._n_in_block = 0
@@ -854,6 +883,8 @@ class FusionEngine:
                        pos_std_ned_m=pos_std.tolist(), vel_std_ned_mps=d[S.vel].tolist(),
                        att_std_deg=np.degrees(d[S.att]).tolist(), gyro_bias_radps=list(ins.bg),
                        accel_bias_mps2=list(ins.ba), dist_m=self.dist_m)
+        if pred.active and self._horizon_ns > 0:
+            self._emitted.append((t, pred.lat, pred.lon))
         self.latest_nav = nav
         self.outputs.append(("nav", nav))
 
