@@ -36,13 +36,14 @@ from bus_schema.mcap import read_metadata
 from .evaluate import load, ned_errors
 
 OUT = Path(__file__).resolve().parent / "out"
-SCENARIOS = ("test1", "test2", "test3", "test4")
+SCENARIOS = ("test1", "test2", "test3", "test4", "test5")
 
 
 def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overrides: dict | None = None,
              aidings: tuple[str, ...] = ("full", "ins")) -> dict:
     from services.fusion.engine import FusionConfig, FusionEngine
-    from services.fusion.offline import run_offline, scenario_declination_deg
+    from services.fusion.offline import run_offline, run_smooth, scenario_declination_deg
+    from services.fusion.smoother import SmootherLog
 
     tracks = load(batch)
     truth, gps = tracks.truth, tracks.gps
@@ -67,9 +68,15 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
     for aiding in aidings:
         out = out_dir / f"{batch.stem}-{aiding}.mcap"
         t0 = time.perf_counter()
-        engine = FusionEngine(FusionConfig(aiding=aiding, declination_deg=dec or 0.0,
-                                           initial_position=initial, **(overrides or {})))
-        r = run_offline(batch, out, engine.cfg, engine=engine)
+        cfg = FusionConfig(aiding=aiding, declination_deg=dec or 0.0, initial_position=initial, **(overrides or {}))
+        if aiding == "full":      # forward filter and smoother (fusion smooth): nav/fused and nav/smoothed
+            log = SmootherLog()
+            engine = FusionEngine(cfg, smoother_log=log)
+            r = run_smooth(batch, out, cfg, engines=[engine])[0]
+            res["smooth_s"], res["smooth_log_mb"] = r.backward_s, r.log_bytes / 1e6
+        else:
+            engine = FusionEngine(cfg)
+            r = run_offline(batch, out, cfg, engine=engine)
         timing[aiding] = (r.imu_samples, time.perf_counter() - t0)
         nav = load(out).nav["fused" if aiding == "full" else "ins"]
         en, ee, ed = ned_errors(nav, truth)
@@ -89,6 +96,12 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
                                                   if good.any() else None)
         # outages and blunders
         if aiding == "full":
+            sm = load(out).nav["smoothed"]
+            sn_, se_, _ = ned_errors(sm, truth)
+            sh = np.hypot(sn_, se_)
+            res["smoothed_rms_m"], res["smoothed_max_m"] = float(np.sqrt(np.mean(sh ** 2))), float(sh.max())
+            res["smoothed_in_2sigma"] = float(np.mean(np.concatenate([np.abs(sn_) <= 2 * sm[:, 4],
+                                                                      np.abs(se_) <= 2 * sm[:, 5]])))
             outages = []
             for w in json.loads(meta.get("gps_windows", "[]")):
                 if w["condition"] != "absent":
@@ -99,10 +112,17 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
                     continue
                 j = idx[-1]
                 walked = float(np.interp(b, truth[:, 0], truth[:, 4]) - np.interp(a, truth[:, 0], truth[:, 4]))
+                si = np.flatnonzero((sm[:, 0] >= a) & (sm[:, 0] <= b))
                 outages.append({"start_s": (a - truth[0, 0]) / 1e9, "duration_s": (b - a) / 1e9,
                                 "walked_m": walked, "end_error_m": float(eh[j]),
                                 "end_error_pct": float(100 * eh[j] / walked) if walked > 1 else None,
-                                "max_error_m": float(eh[idx].max())})
+                                "max_error_m": float(eh[idx].max()),
+                                # the smoother can only use GNSS that comes after the outage
+                                "gnss_after": bool(b < truth[-1, 0] - 5e9),
+                                "smoothed_max_m": float(sh[si].max()) if len(si) else None,
+                                "smoothed_in_2sigma": float(np.mean(np.concatenate(
+                                    [np.abs(sn_[si]) <= 2 * sm[si, 4], np.abs(se_[si]) <= 2 * sm[si, 5]])))
+                                if len(si) else None})
             res["outages"] = outages
             blunders = json.loads(meta.get("blunders", "[]"))
             bmax = 0.0
@@ -178,6 +198,13 @@ def summarize(results: list[dict]) -> dict:
             "fused_nees_rms_min": [float(np.min([r["fused_nees_rms"][i] for r in rs])) for i in range(3)],
             "fused_prediction_rms_m": mean("fused_prediction_rms_m"),
             "fused_prediction_max_m": mx("fused_prediction_max_m"),
+            "smoothed_rms_m": mean("smoothed_rms_m"), "smoothed_max_m": mx("smoothed_max_m"),
+            "smoothed_in_2sigma": mean("smoothed_in_2sigma"),
+            # outages with GNSS after them: the smoothed maximum inside against the forward end error
+            "smoothed_outages": [(o["end_error_m"], o["smoothed_max_m"], o["smoothed_in_2sigma"])
+                                 for o in outs if o.get("gnss_after") and o.get("smoothed_max_m") is not None],
+            "outages_to_the_end": sum(1 for o in outs if not o.get("gnss_after")),
+            "smooth_s_max": mx("smooth_s"), "smooth_log_mb_max": mx("smooth_log_mb"),
         }
     return summary
 
@@ -198,6 +225,22 @@ def print_summary(summary: dict) -> None:
                           _fmt(s["fused_median_sigma_h_good_m"], 2),
                           "/".join(f"{a:.2f}-{b:.2f}" for a, b in zip(s["fused_nees_rms_min"], s["fused_nees_rms_max"])),
                           f"{_fmt(s['fused_prediction_rms_m'], 2)}/{_fmt(s['fused_prediction_max_m'], 2)}"]))
+
+
+def print_smoothing(summary: dict) -> None:
+    print("\nsmoother (fusion smooth) | forward rms/max | smoothed rms/max | in 2-sigma forward / smoothed | "
+          "outages with GNSS after: forward end m / smoothed max inside m (worst ratio) | smoothed in 2-sigma "
+          "inside (min) | outages to the end | backward s, log MB (max)")
+    for name, s in summary.items():
+        so = s["smoothed_outages"]
+        worst = max((sm / max(end, 1e-9) for end, sm, _ in so), default=None)
+        pairs = ", ".join(f"{end:.1f}/{sm:.1f}" for end, sm, _ in so) or "-"
+        inside = min((i2 for _, _, i2 in so if i2 is not None), default=None)
+        print(" | ".join([name, f"{_fmt(s['fused_rms_m'])}/{_fmt(s['fused_max_m'])}",
+                          f"{_fmt(s['smoothed_rms_m'])}/{_fmt(s['smoothed_max_m'])}",
+                          f"{_fmt(s['fused_in_2sigma'], 3)} / {_fmt(s['smoothed_in_2sigma'], 3)}",
+                          f"{pairs} ({_fmt(worst, 2)})", _fmt(inside, 3), str(s["outages_to_the_end"]),
+                          f"{_fmt(s['smooth_s_max'], 2)}, {_fmt(s['smooth_log_mb_max'], 0)}"]))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -235,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print_table(results)
     print_summary(summary)
+    print_smoothing(summary)
     out = args.out / ("accuracy-quick.json" if args.quick else "accuracy.json")
     out.write_text(json.dumps({"runs": results, "summary": summary}, indent=1))
     print(f"\nwrote {out}")

@@ -28,8 +28,8 @@ class Tracks:
 
 def load(*paths: Path) -> Tracks:
     truth, gps = [], []
-    nav: dict[str, list] = {"fused": [], "ins": []}
-    modes: dict[str, list[str]] = {"fused": [], "ins": []}
+    nav: dict[str, list] = {"fused": [], "ins": [], "smoothed": []}
+    modes: dict[str, list[str]] = {"fused": [], "ins": [], "smoothed": []}
     for path in paths:
         for rec in iter_records(path):
             try:

@@ -4,7 +4,7 @@
 
     {prefix}/{unit}/sensor/{imu|compass|gps}   ImuSample / CompassSample / GpsFix
     {prefix}/{unit}/raw/{imu|compass|gps}      RawChunk
-    {prefix}/{unit}/nav/{fused|ins}            NavState
+    {prefix}/{unit}/nav/{fused|ins|smoothed}   NavState (smoothed: fusion smooth, after the fact)
     {prefix}/{unit}/nav/aid/{aid}              AidReport
     {prefix}/{unit}/nav/last                   queryable -> NavState
     {prefix}/{unit}/health/{service}           Health
@@ -30,7 +30,7 @@ from .messages import (
 )
 
 DEVICES = ("imu", "compass", "gps")
-NAV_SOURCES = ("fused", "ins")
+NAV_SOURCES = ("fused", "ins", "smoothed")
 SENSOR_TYPES: dict[str, type[Message]] = {"imu": ImuSample, "compass": CompassSample, "gps": GpsFix}
 
 _CHUNK = re.compile(r"^[A-Za-z0-9_\-.]+$")
@@ -130,7 +130,7 @@ _PATTERN = re.compile(
     r"sensor/(?P<sensor>imu|compass|gps)"
     r"|raw/(?P<raw>imu|compass|gps)"
     r"|nav/aid/(?P<aid>[^/]+)"
-    r"|nav/(?P<nav>fused|ins|last)"
+    r"|nav/(?P<nav>fused|ins|smoothed|last)"
     r"|health/(?P<health>[^/]+)"
     r"|alive/(?P<alive>[^/]+)"
     r"|(?P<truth>truth))$"

@@ -166,7 +166,7 @@ class NavState(Message, kw_only=True):
     are the filter's own one-sigma estimates.
     """
 
-    source: Literal["fused", "ins"]
+    source: Literal["fused", "ins", "smoothed"]
     mode: Literal["initializing", "gps", "dead_reckoning", "stationary"]
     aiding: list[str]
     lat_deg: Optional[Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)]]

@@ -69,7 +69,7 @@ def test_segments_break_at_gaps_and_at_reinitialisation(tmp_path):
     for i, mode in enumerate(modes):
         tracks.add(_nav(i, i * 0.1, mode))
     segs = {name: [len(s) for s in t.nonempty_segments] for name, t in tracks.tracks.items()}
-    assert segs == {"gps": [4, 3], "ins": [], "fused": [3, 2]}
+    assert segs == {"gps": [4, 3], "ins": [], "fused": [3, 2], "smoothed": []}
     assert nav_speed_course([0.0, 1.0, 0.0]) == pytest.approx((1.0, 90.0))
     assert nav_speed_course([-1.0, -1.0e-9, 0.0])[1] == pytest.approx(180.0)
     out = tmp_path / "t.gpx"

@@ -100,13 +100,52 @@ def offline_main(argv: list[str]) -> int:
     return 0
 
 
+def smooth_main(argv: list[str]) -> int:
+    from pathlib import Path
+
+    from services.recorder.cli import _check_readable_mcap
+
+    from .offline import NoImuError, OutputError, run_smooth, scenario_declination_deg
+
+    parser = ArgumentParser(prog="fusion smooth",
+                            description="After the mission: the forward filter and a fixed-interval (RTS) smoother "
+                                        "over a recording, for every unit in it; writes nav/fused and nav/smoothed.")
+    parser.add_argument("input", metavar="IN.mcap")
+    parser.add_argument("-o", "--output", metavar="OUT.mcap", required=True)
+    _common(parser)
+    args = parser.parse_args(argv)
+    if args.aiding != "full":
+        raise ConfigError("--aiding ins: the smoother runs over the full filter only")
+    src, out = Path(args.input), Path(args.output)
+    _check_readable_mcap(src)
+    if out.resolve() == src.resolve() or (out.exists() and os.path.samefile(out, src)):
+        raise ConfigError(f"-o {args.output}: is the input file; it would be overwritten before it is read")
+    if not out.resolve().parent.is_dir():
+        raise ConfigError(f"-o {args.output}: no such folder {out.resolve().parent}")
+    config = _fusion_config(args)
+    if args.declination_deg is None:
+        dec = scenario_declination_deg(args.input)
+        if dec is not None:
+            config.declination_deg = dec
+    try:
+        results = run_smooth(args.input, args.output, config)
+    except (NoImuError, OutputError) as exc:
+        raise ConfigError(str(exc)) from None
+    for r in results:
+        print(f"fusion smooth: {r.prefix}/{r.unit}: {r.imu_samples} IMU samples, forward {r.forward_s:.1f} s, "
+              f"backward {r.backward_s:.1f} s over {r.steps} steps ({r.log_bytes / 1e6:.0f} MB), "
+              f"{r.nav_messages} nav/fused, {r.smoothed_messages} nav/smoothed -> {args.output}")
+    return 0
+
+
 def live_main(argv: list[str]) -> int:
     from .service import LiveConfig, run
 
     parser = ArgumentParser(
         prog="fusion", description="Strapdown INS + error-state EKF: subscribes the unit's sensors, "
                                    "publishes nav/fused (or nav/ins), AidReports and nav/last. "
-                                   "Use 'fusion offline IN.mcap -o OUT.mcap' for recordings.")
+                                   "Use 'fusion offline IN.mcap -o OUT.mcap' for recordings, "
+                                   "'fusion smooth IN.mcap -o OUT.mcap' for the smoothed tracks after a mission.")
     _common(parser)
     add_bus_arguments(parser)
     args = parser.parse_args(argv)
@@ -118,4 +157,6 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "offline":
         return offline_main(argv[1:])
+    if argv and argv[0] == "smooth":
+        return smooth_main(argv[1:])
     return live_main(argv)

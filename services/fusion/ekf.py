@@ -104,6 +104,7 @@ class ErrorStateEKF:
         self._F[S.gps, S.gps] = -np.eye(3) / noise["tau_gps_s"]
         self.gps_sigma = np.array([3.0, 3.0, 5.0])   # current GPS bias sigma (from the receiver's reports)
         self._diag = np.diag_indices(self.N)
+        self.log = None          # a smoother.SmootherLog records what the backward pass needs
         self._vel, self._att = S.index("vel"), S.index("att")
 
     @classmethod
@@ -139,8 +140,8 @@ class ErrorStateEKF:
         return ekf
 
     def propagate(self, T: float, f_n: np.ndarray, C_nb: np.ndarray, omega_in_n: np.ndarray,
-                  coriolis_n: np.ndarray, extra_q: np.ndarray | None = None) -> None:
-        """Propagate ``P`` over ``T`` s with the mean specific force ``f_n`` (3,)."""
+                  coriolis_n: np.ndarray, extra_q: np.ndarray | None = None, t_ns: int = 0) -> None:
+        """Propagate ``P`` over ``T`` s with the mean specific force ``f_n`` (3,) (``t_ns``: for the log)."""
         if T <= 0.0:
             return
         F = self._F
@@ -159,6 +160,8 @@ class ErrorStateEKF:
         # position picks up the integrated velocity noise (T^3/3 term)
         q[S.pos] += self.noise["accel_psd"] * T ** 3 / 3.0
         P[self._diag] += q
+        if self.log is not None:
+            self.log.propagate(t_ns, self.P, Phi, q)
         self.P = 0.5 * (P + P.T)
 
     def correct(self, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float | None,
@@ -197,6 +200,8 @@ class ErrorStateEKF:
         IKH = self._I - K @ H
         P = IKH @ P @ IKH.T + K @ R @ K.T   # Joseph form: stays symmetric positive
         self.P = 0.5 * (P + P.T)
+        if self.log is not None:
+            self.log.feedback(dx)
         return Correction(z, np.diag(Sm).copy(), ratio, False, True, dx)
 
     def reset_block(self, indices, variances) -> None:
@@ -204,6 +209,8 @@ class ErrorStateEKF:
         are cleared and their variances set to ``variances`` (a re-initialisation, e.g. a
         heading taken from the GNSS course, or a position taken from a fix after divergence)."""
         idx = np.atleast_1d(np.asarray(indices, int))
+        if self.log is not None:
+            self.log.reset()
         P = self.P
         P[idx, :] = 0.0
         P[:, idx] = 0.0

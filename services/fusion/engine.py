@@ -208,7 +208,7 @@ class FusionEngine:
     ``v``/``unit``/``src``/``seq``. ``counters`` counts what was skipped.
     """
 
-    def __init__(self, config: FusionConfig | None = None, *, auto_release: bool = True):
+    def __init__(self, config: FusionConfig | None = None, *, auto_release: bool = True, smoother_log=None):
         self.cfg = cfg = config or FusionConfig()
         self.auto_release = auto_release
         if cfg.aiding not in ("full", "ins"):
@@ -228,6 +228,9 @@ class FusionEngine:
         # what the prediction costs: each output's position against the filter's when it gets there
         self._emitted: deque = deque()        # (t_ns, lat, lon) of NavStates the filter has not reached yet
         self.prediction_error = PredictionError()
+        # fusion smooth: the filter's own state at the output instants, for the backward pass
+        self.smoother_log = smoother_log
+        self._next_log_ns: int | None = None
         self.predictor = OutputPredictor(cfg.predictor_tau_pos_s, cfg.predictor_tau_vel_s, cfg.predictor_tau_att_s,
                                          correct_every=cfg.cov_every)
         self._predictor_reset = False
@@ -431,6 +434,9 @@ class FusionEngine:
             self._step_acc.add(c, s_, ins.vn, ins.ve, ins.vd)
             if self.steps.add(t, fx, fy, fz):
                 self._pending_step = self._step_acc.close(c, s_)
+        if self.smoother_log is not None and t >= self._next_log_ns:
+            self._next_log_ns = (t // self._period_ns + 1) * self._period_ns
+            self.smoother_log.nav(t, self._filter_nav(t))
         emitted = self._emitted
         if emitted and emitted[0][0] <= t:
             while emitted and emitted[0][0] < t:
@@ -480,6 +486,9 @@ class FusionEngine:
         self._block_start_t = t
         self.counters["aligned" if al.at_rest else "aligned_moving"] += 1
         self._predictor_reset = True
+        if self.smoother_log is not None:
+            self.ekf.log = self.smoother_log
+            self._next_log_ns = (t // self._period_ns + 1) * self._period_ns
 
     # ------------------------------------------------------------------ filter steps
     def _propagate_cov(self, extra_T: float = 0.0) -> None:
@@ -489,9 +498,10 @@ class FusionEngine:
             f_n = dv / T
             w_in = ins.omega_in_n()
             cor = w_in + np.array([ins.wie_n, 0.0, ins.wie_d])
-            self.ekf.propagate(T, f_n, ins.C_nb(), w_in, cor)
+            self.ekf.propagate(T, f_n, ins.C_nb(), w_in, cor, t_ns=self.t_ns)
         if extra_T > 0.0:
-            self.ekf.propagate(extra_T, np.array([0.0, 0.0, -ins.g]), ins.C_nb(), ins.omega_in_n(), np.zeros(3))
+            self.ekf.propagate(extra_T, np.array([0.0, 0.0, -ins.g]), ins.C_nb(), ins.omega_in_n(), np.zeros(3),
+                               t_ns=self.t_ns)
 
     def _block(self, t: int) -> None:
         """Every ``cov_every`` IMU samples: covariance step, detectors, periodic aids."""
@@ -857,6 +867,20 @@ class FusionEngine:
         if self._last_gps_pos_fused_t is not None and t - self._last_gps_pos_fused_t < self.cfg.gps_mode_s * 1e9:
             return "gps"
         return "dead_reckoning"
+
+    def _filter_nav(self, t: int) -> dict:
+        """NavState fields of the filter's own state at ``t`` (its time), with the radii for the smoother."""
+        ins = self.ins
+        roll, pitch, yaw = dcm_to_euler(ins.C_nb())
+        d = np.sqrt(np.maximum(np.diag(self.ekf.P), 0.0))
+        aiding = sorted(name for name, tf in self._last_fused.items() if t - tf <= 1_000_000_000)
+        return dict(t_ns=int(t), source=self.source, mode=self.mode(t), aiding=aiding,
+                    lat_deg=math.degrees(ins.lat), lon_deg=math.degrees(A.wrap_pi(ins.lon)), h_m=ins.h,
+                    vel_ned_mps=[ins.vn, ins.ve, ins.vd], roll_deg=math.degrees(roll),
+                    pitch_deg=math.degrees(pitch), yaw_deg=math.degrees(yaw) % 360.0,
+                    pos_std_ned_m=d[S.pos].tolist(), vel_std_ned_mps=d[S.vel].tolist(),
+                    att_std_deg=np.degrees(d[S.att]).tolist(), gyro_bias_radps=list(ins.bg),
+                    accel_bias_mps2=list(ins.ba), dist_m=self.dist_m, _radii=(ins.r_n + ins.h, ins.r_e + ins.h))
 
     def _emit_nav(self, t: int) -> None:
         """NavState at ``t`` (the newest IMU sample) from the output predictor, with the filter's sigmas."""

@@ -126,12 +126,16 @@ def scenario_declination_deg(path) -> float | None:
     return None
 
 
-def run_offline(in_path, out_path, config: FusionConfig, *, unit: str | None = None,
-                src: str | None = None, engine: FusionEngine | None = None) -> OfflineResult:
-    """Run the engine over ``in_path`` and write its outputs to ``out_path``."""
-    prefix, unit, devs = sensor_channels(in_path, unit)
-    engine = engine or FusionEngine(config)
-    src = src or ("fusion-offline" if engine.full else "fusion-ins-offline")
+def _open_writer(out_path) -> BusMcapWriter:
+    try:
+        return BusMcapWriter(out_path)
+    except OSError as exc:
+        raise OutputError(f"{out_path}: cannot write ({exc.strerror or exc})") from None
+
+
+def _forward(in_path, writer: BusMcapWriter, engine: FusionEngine, prefix: str, unit: str,
+             devs: dict[str, str], src: str) -> OfflineResult:
+    """One unit through the engine, its outputs written as they come."""
     stamper = OutputStamper(prefix, unit, src, engine.source)
     kind_of = {topic: dev for dev, topic in devs.items()}
     cls_of = {topic: keys.SENSOR_TYPES[dev] for dev, topic in devs.items()}
@@ -140,34 +144,104 @@ def run_offline(in_path, out_path, config: FusionConfig, *, unit: str | None = N
     MessageError = codec.MessageError
     push = engine.push
 
-    try:
-        out = BusMcapWriter(out_path)
-    except OSError as exc:
-        raise OutputError(f"{out_path}: cannot write ({exc.strerror or exc})") from None
-    with out as writer:
-        def write_outputs():
-            for key, msg in stamper.messages(engine.drain()):
-                writer.write(key, msg)
-                if key == stamper.nav_key:
-                    result.nav_messages += 1
-                else:
-                    result.aid_reports += 1
+    def write_outputs():
+        for key, msg in stamper.messages(engine.drain()):
+            writer.write(key, msg)
+            if key == stamper.nav_key:
+                result.nav_messages += 1
+            else:
+                result.aid_reports += 1
 
-        count = 0
-        imu_topic = devs["imu"]
-        for _, _, topic, data in iter_message_data(in_path, kind_of):
-            try:
-                msg = _decode_imu(data) if topic == imu_topic else decode(cls_of[topic], data)
-            except MessageError:
-                result.bad_messages += 1
-                continue
-            push(kind_of[topic], msg)
-            count += 1
-            if count >= 2000:
-                count = 0
-                write_outputs()
-        engine.finish()
-        write_outputs()
+    count = 0
+    imu_topic = devs["imu"]
+    for _, _, topic, data in iter_message_data(in_path, kind_of):
+        try:
+            msg = _decode_imu(data) if topic == imu_topic else decode(cls_of[topic], data)
+        except MessageError:
+            result.bad_messages += 1
+            continue
+        push(kind_of[topic], msg)
+        count += 1
+        if count >= 2000:
+            count = 0
+            write_outputs()
+    engine.finish()
+    write_outputs()
     result.imu_samples = engine.counters["imu"]
     result.counters = dict(engine.counters)
     return result
+
+
+def run_offline(in_path, out_path, config: FusionConfig, *, unit: str | None = None,
+                src: str | None = None, engine: FusionEngine | None = None) -> OfflineResult:
+    """Run the engine over ``in_path`` and write its outputs to ``out_path``."""
+    prefix, unit, devs = sensor_channels(in_path, unit)
+    engine = engine or FusionEngine(config)
+    src = src or ("fusion-offline" if engine.full else "fusion-ins-offline")
+    with _open_writer(out_path) as writer:
+        return _forward(in_path, writer, engine, prefix, unit, devs, src)
+
+
+@dataclass
+class SmoothResult(OfflineResult):
+    smoothed_messages: int = 0
+    steps: int = 0
+    log_bytes: int = 0
+    forward_s: float = 0.0
+    backward_s: float = 0.0
+
+
+def all_units(path) -> list[tuple[str, str, dict[str, str]]]:
+    """(prefix, unit, {device: topic}) of every unit with a sensor/imu channel."""
+    found: dict[tuple[str, str], dict[str, str]] = {}
+    for topic in topics(path):
+        try:
+            key = keys.parse(topic)
+        except ValueError:
+            continue
+        if key.kind == "sensor":
+            found.setdefault((key.prefix, key.unit), {})[key.name] = topic
+    units = [(p, u, devs) for (p, u), devs in sorted(found.items()) if "imu" in devs]
+    if not units:
+        raise NoImuError(f"{path}: no sensor/imu channel")
+    return units
+
+
+def run_smooth(in_path, out_path, config: FusionConfig, *, src: str = "fusion-smooth",
+               engines: list[FusionEngine] | None = None) -> list[SmoothResult]:
+    """Forward filter and fixed-interval smoother for every unit of ``in_path``.
+
+    Writes each unit's forward ``nav/fused`` and AidReports (as ``fusion offline``) and its
+    ``nav/smoothed`` (NavState, ``source`` "smoothed") to ``out_path``. ``engines``: one
+    per unit, each with a ``smoother_log`` (a benchmark that looks inside them).
+    """
+    import time
+
+    from .smoother import SmootherLog, smoothed_navs
+
+    if config.aiding != "full":
+        raise ValueError("smoothing needs the full aiding")
+    results = []
+    with _open_writer(out_path) as writer:
+        for i, (prefix, unit, devs) in enumerate(all_units(in_path)):
+            if engines is not None and i < len(engines):
+                engine = engines[i]
+                log = engine.smoother_log
+            else:
+                log = SmootherLog()
+                engine = FusionEngine(config, smoother_log=log)
+            t0 = time.perf_counter()
+            fwd = _forward(in_path, writer, engine, prefix, unit, devs, src)
+            t1 = time.perf_counter()
+            res = SmoothResult(**vars(fwd))
+            res.forward_s = t1 - t0
+            if engine.ekf is not None:
+                stamper = OutputStamper(prefix, unit, src, "smoothed")
+                navs = smoothed_navs(log, engine.ekf.P)
+                for key, msg in stamper.messages(("nav", nav) for nav in navs):
+                    writer.write(key, msg)
+                res.smoothed_messages = len(navs)
+            res.steps, res.log_bytes = log.steps, log.nbytes
+            res.backward_s = time.perf_counter() - t1
+            results.append(res)
+    return results

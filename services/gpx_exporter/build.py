@@ -4,7 +4,8 @@ Tracks, one per source:
 
 - ``gps``: ``sensor/gps`` fixes with ``fix > 0`` and a position;
 - ``ins``: ``nav/ins`` (fusion with ``--aiding ins``, the thesis's INS track);
-- ``fused``: ``nav/fused``.
+- ``fused``: ``nav/fused``;
+- ``smoothed``: ``nav/smoothed`` (``fusion smooth``: the after-action track).
 
 A track's segment is broken at a gap longer than ``gap_s`` between points
 and, for nav tracks, when the filter goes back to ``initializing`` (its
@@ -36,7 +37,7 @@ from bus_schema.messages import GpsFix, Message, NavState
 
 TPX_NS = "http://www.garmin.com/xmlschemas/TrackPointExtension/v2"
 TPX_XSD = "https://www8.garmin.com/xmlschemas/TrackPointExtensionv2.xsd"
-TRACK_NAMES = ("gps", "ins", "fused")
+TRACK_NAMES = ("gps", "ins", "fused", "smoothed")
 DEFAULT_GAP_S = 5.0
 
 
@@ -86,7 +87,7 @@ def nav_speed_course(vel_ned_mps) -> tuple[float, float]:
 
 
 class TrackSet:
-    """Builds the three tracks from messages fed in ``t_ns`` order (file or live bus)."""
+    """Builds the tracks from messages fed in ``t_ns`` order (file or live bus)."""
 
     def __init__(self, gap_s: float = DEFAULT_GAP_S):
         self.tracks = {name: Track(name, gap_s) for name in TRACK_NAMES}
@@ -164,7 +165,8 @@ def _tpx(point: Point) -> ET.Element | None:
 
 
 def build_gpx(tracks: TrackSet, *, unit: str | None = None, source: str = "") -> gpxpy.gpx.GPX:
-    """The GPX document: metadata (unit, source, time span), then the non-empty tracks gps, ins, fused."""
+    """The GPX document: metadata (unit, source, time span), then the non-empty tracks
+    gps, ins, fused, smoothed."""
     unit = unit or ",".join(sorted(tracks.units)) or "unknown"
     gpx = gpxpy.gpx.GPX()
     gpx.creator = "d2s2-nav gpx-exporter"
@@ -173,7 +175,8 @@ def build_gpx(tracks: TrackSet, *, unit: str | None = None, source: str = "") ->
                             TPX_NS, TPX_XSD]
     gpx.name = f"d2s2 {unit}"
     datum = "mean sea level" if tracks.geoid_sep_m is not None else "ellipsoidal height for nav tracks"
-    gpx.description = (f"unit {unit}; tracks gps (fixes with fix>0), ins (nav/ins), fused (nav/fused); "
+    gpx.description = (f"unit {unit}; tracks gps (fixes with fix>0), ins (nav/ins), fused (nav/fused), "
+                       f"smoothed (nav/smoothed); "
                        f"elevation {datum}; speed m/s and course deg (true) in gpxtpx:TrackPointExtension"
                        + (f"; source {source}" if source else ""))
     gpx.keywords = f"d2s2, unit={unit}"

@@ -1,4 +1,4 @@
-"""``gpx-exporter``: GPX 1.1 (tracks gps, ins, fused) from a recording or live from the bus.
+"""``gpx-exporter``: GPX 1.1 (tracks gps, ins, fused, smoothed) from a recording or live from the bus.
 
 ::
 
@@ -33,7 +33,7 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = ArgumentParser(
-        prog="gpx-exporter", description="GPX 1.1 (tracks gps, ins, fused) from a recording or live from the bus.",
+        prog="gpx-exporter", description="GPX 1.1 (tracks gps, ins, fused, smoothed) from a recording or live from the bus.",
         epilog="In file mode --unit picks the unit when the recording holds several; in live mode it is the unit "
                "to follow. Errors are one line, exit status 2.")
     parser.add_argument("input", nargs="*", metavar="IN.mcap",
@@ -77,7 +77,7 @@ def _wanted(topic: str) -> tuple[str, str] | None:
         return None
     if parsed.kind == "sensor" and parsed.name == "gps":
         return parsed.unit, "gps"
-    if parsed.kind == "nav" and parsed.name in ("fused", "ins"):
+    if parsed.kind == "nav" and parsed.name in ("fused", "ins", "smoothed"):
         return parsed.unit, parsed.name
     if parsed.kind == "truth":
         return parsed.unit, "truth"
@@ -125,7 +125,7 @@ def load(paths: list[Path], *, unit: str | None, gap_s: float):
             if what is not None:
                 by_unit.setdefault(what[0], {}).setdefault(what[1], []).append((path, topic))
     names = ", ".join(str(p) for p in paths)
-    units = sorted(u for u, kinds in by_unit.items() if set(kinds) & {"gps", "fused", "ins"})
+    units = sorted(u for u, kinds in by_unit.items() if set(kinds) & {"gps", "fused", "ins", "smoothed"})
     if unit is None:
         if not units:
             raise InputError(f"{names}: no sensor/gps, nav/fused or nav/ins channel in the recording")

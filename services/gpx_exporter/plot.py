@@ -35,6 +35,7 @@ STYLE = {
     "gps": dict(color="tab:blue", marker=".", ms=4, ls="none", alpha=0.8, zorder=4),
     "ins": dict(color="tab:red", lw=1.4, zorder=3),
     "fused": dict(color="tab:green", lw=1.8, zorder=5),
+    "smoothed": dict(color="tab:purple", lw=1.6, ls="--", zorder=6),
 }
 
 
@@ -100,7 +101,7 @@ def plot(tracks: TrackSet, out: Path, *, truth: list[TruthPoint] | None = None, 
     if truth:
         e, n = ne([p.lat_deg for p in truth], [p.lon_deg for p in truth])
         draw("truth", e, n)
-    for name in ("gps", "ins", "fused"):
+    for name in ("gps", "ins", "fused", "smoothed"):
         for seg in tracks.tracks[name].nonempty_segments:
             e, n = ne([p.lat_deg for p in seg], [p.lon_deg for p in seg])
             draw(name, e, n)
@@ -156,7 +157,7 @@ def _zoom(ax, extents: dict[str, list]) -> bool:
 
     Without this a kilometre of INS drift squeezes the walk into a dot.
     """
-    ref = [e for name in ("truth", "gps", "fused") for e in extents.get(name, [])]
+    ref = [e for name in ("truth", "gps", "fused", "smoothed") for e in extents.get(name, [])]
     if not ref:
         return False
     x0 = min(e[0] for e in ref); x1 = max(e[1] for e in ref)
@@ -168,7 +169,7 @@ def _zoom(ax, extents: dict[str, list]) -> bool:
     box = (cx - half, cx + half, cy - half, cy + half)
     zoomed = False
     for name, items in extents.items():
-        if name in ("truth", "gps", "fused"):
+        if name in ("truth", "gps", "fused", "smoothed"):
             continue
         far = max(max(box[0] - e[0], e[1] - box[1], box[2] - e[2], e[3] - box[3]) for e in items)
         if far > size:

@@ -1,0 +1,174 @@
+"""Fixed-interval (Rauch-Tung-Striebel) smoother over the forward closed-loop error-state filter.
+
+The forward filter (``fusion offline``) logs, per covariance step ``k`` (one
+:meth:`~.ekf.ErrorStateEKF.propagate`): the filtered covariance before it
+``P_k`` (after every update of step ``k-1``), the transition ``Phi_k``, the
+process noise ``q_k`` (diagonal), and ``u_k``, the sum of the error estimates
+fed back into the nominal state by the updates that follow it. It also logs
+the filter's own navigation state at the output instants.
+
+Closed loop, the filtered error after each feedback is zero, so the backward
+pass carries only the smoothed error ``s_k`` relative to the nominal state
+after step ``k``'s updates (RTS with the same resets, Groves 2013 sec. 3.4.2;
+Shin 2005 for the error-state form)::
+
+    P_pred = Phi_k+1 P_k+1 Phi_k+1' + Q       (the prior of step k+1, rebuilt)
+    C      = P_k+1 Phi_k+1' P_pred^-1          (P_k+1: filtered, before that propagate)
+    s_k    = C (s_k+1 + u_k+1)                  (u: what step k+1's updates fed back)
+    Ps_k   = P_k+1 + C (Ps_k+1 - P_pred) C'
+
+with ``s = 0`` and ``Ps`` = the filtered covariance at the end. A re-initialisation
+of some states (``reset_block``: a heading taken from the GNSS course, a
+restart after divergence) breaks the chain: what the filter knew before it is
+not a prior of what it knew after, so the backward pass starts again there
+(``s = 0``, ``Ps`` = the filtered covariance).
+
+Smoothed navigation state at an output instant ``t`` in step ``k``: the
+filter's state at ``t`` with ``s_k`` removed (position also by the velocity
+error times ``t - t_k``), sigmas from ``Ps_k``. Memory per step: two float32
+20 x 20 matrices and two float64 vectors (3.5 kB: 200 MB for an hour at the
+usual 16 steps a second).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .state import DOWN, EAST, NORTH, S
+
+_CHUNK = 4096
+DTYPE = np.float32
+
+
+class SmootherLog:
+    """What the backward pass needs from the forward run, in preallocated chunks."""
+
+    def __init__(self, n: int = S.N):
+        self.n = n
+        self._P: list[np.ndarray] = []
+        self._Phi: list[np.ndarray] = []
+        self._q: list[np.ndarray] = []
+        self._u: list[np.ndarray] = []
+        self._t: list[np.ndarray] = []
+        self._break: list[np.ndarray] = []
+        self.steps = 0
+        self.final_P: np.ndarray | None = None
+        self.navs: list[tuple[int, int, dict]] = []     # (t_ns, step index, filter nav fields)
+        self._pending_break = False
+
+    def _slot(self) -> tuple[int, int]:
+        k = self.steps
+        c, i = divmod(k, _CHUNK)
+        if c == len(self._P):
+            n = self.n
+            self._P.append(np.empty((_CHUNK, n, n), DTYPE))
+            self._Phi.append(np.empty((_CHUNK, n, n), DTYPE))
+            self._q.append(np.zeros((_CHUNK, n)))
+            self._u.append(np.zeros((_CHUNK, n)))
+            self._t.append(np.zeros(_CHUNK, np.int64))
+            self._break.append(np.zeros(_CHUNK, bool))
+        return c, i
+
+    def propagate(self, t_ns: int, P_before: np.ndarray, Phi: np.ndarray, q: np.ndarray) -> None:
+        c, i = self._slot()
+        self._P[c][i] = P_before
+        self._Phi[c][i] = Phi
+        self._q[c][i] = q
+        self._t[c][i] = t_ns
+        self._break[c][i] = self._pending_break
+        self._pending_break = False
+        self.steps += 1
+
+    def feedback(self, dx: np.ndarray) -> None:
+        """An update fed ``dx`` back into the nominal state (after the latest propagate)."""
+        if self.steps:
+            c, i = divmod(self.steps - 1, _CHUNK)
+            self._u[c][i] += dx
+
+    def reset(self) -> None:
+        """Some states were re-initialised: the next step starts a new chain."""
+        self._pending_break = True
+
+    def nav(self, t_ns: int, fields: dict) -> None:
+        self.navs.append((t_ns, self.steps - 1, fields))
+
+    def _get(self, arrs, k):
+        c, i = divmod(k, _CHUNK)
+        return arrs[c][i]
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for arrs in (self._P, self._Phi, self._q, self._u, self._t, self._break) for a in arrs)
+
+
+def smooth(log: SmootherLog, final_P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Backward pass: ``(s, Ps_diag)`` per step, shapes (steps, N) and (steps, N).
+
+    ``s[k]`` is the smoothed error (estimate minus truth) of the nominal state after
+    step ``k``'s updates; ``Ps_diag[k]`` its variances.
+    """
+    K, N = log.steps, log.n
+    s_out = np.zeros((K, N))
+    var_out = np.zeros((K, N))
+    if K == 0:
+        return s_out, var_out
+    s = np.zeros(N)
+    Ps = np.array(final_P, float)
+    var_out[K - 1] = np.diag(Ps)
+    for k in range(K - 2, -1, -1):
+        nxt = k + 1
+        P_f = log._get(log._P, nxt).astype(float)      # filtered covariance after step k's updates
+        if log._get(log._break, nxt):
+            s = np.zeros(N)                            # a re-initialisation between k and k+1
+            Ps = P_f
+        else:
+            Phi = log._get(log._Phi, nxt).astype(float)
+            P_pred = Phi @ P_f @ Phi.T
+            P_pred[np.diag_indices(N)] += log._get(log._q, nxt)
+            P_pred = 0.5 * (P_pred + P_pred.T)
+            try:
+                C = np.linalg.solve(P_pred, Phi @ P_f).T          # P_f Phi' P_pred^-1 (P symmetric)
+            except np.linalg.LinAlgError:
+                C = P_f @ Phi.T @ np.linalg.pinv(P_pred)
+            s = C @ (s + log._get(log._u, nxt))
+            Ps = P_f + C @ (Ps - P_pred) @ C.T
+            Ps = 0.5 * (Ps + Ps.T)
+        s_out[k] = s
+        var_out[k] = np.diag(Ps)
+    return s_out, var_out
+
+
+def smoothed_navs(log: SmootherLog, final_P: np.ndarray) -> list[dict]:
+    """The logged filter NavStates with the smoothed error removed (``source`` "smoothed")."""
+    s_all, var_all = smooth(log, final_P)
+    out = []
+    for t_ns, k, nav in log.navs:
+        nav = dict(nav, source="smoothed")
+        if k < 0 or nav.get("lat_deg") is None:
+            out.append(nav)
+            continue
+        s, var = s_all[k], np.maximum(var_all[k], 0.0)
+        ahead = (t_ns - int(log._get(log._t, k))) * 1e-9
+        dpos = s[S.pos] + s[S.vel] * ahead           # the step's error carried to t
+        lat = math.radians(nav["lat_deg"])
+        r_n, r_e = nav.pop("_radii")
+        nav["lat_deg"] = nav["lat_deg"] - math.degrees(dpos[NORTH] / r_n)
+        nav["lon_deg"] = nav["lon_deg"] - math.degrees(dpos[EAST] / (r_e * math.cos(lat)))
+        nav["h_m"] = nav["h_m"] + float(dpos[DOWN])
+        nav["vel_ned_mps"] = [float(v - d) for v, d in zip(nav["vel_ned_mps"], s[S.vel])]
+        # attitude error phi (NED): C_hat = (I - [phi x]) C; small-angle on the Euler angles
+        phi = s[S.att]
+        yaw = math.radians(nav["yaw_deg"])
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        nav["roll_deg"] -= math.degrees(cy * phi[NORTH] + sy * phi[EAST])
+        nav["pitch_deg"] -= math.degrees(-sy * phi[NORTH] + cy * phi[EAST])
+        nav["yaw_deg"] = (nav["yaw_deg"] - math.degrees(phi[DOWN])) % 360.0
+        nav["pos_std_ned_m"] = np.sqrt(var[S.pos] + var[S.vel] * ahead * ahead).tolist()
+        nav["vel_std_ned_mps"] = np.sqrt(var[S.vel]).tolist()
+        nav["att_std_deg"] = np.degrees(np.sqrt(var[S.att])).tolist()
+        out.append(nav)
+    for nav in out:
+        nav.pop("_radii", None)
+    return out

@@ -1,0 +1,158 @@
+"""The fixed-interval smoother: its backward pass against a textbook RTS smoother, and `fusion smooth`
+on a recording with two units."""
+
+import math
+import subprocess
+
+import numpy as np
+import pytest
+
+from bus_schema import codec, keys
+from bus_schema.mcap import BusMcapWriter, iter_records
+from bus_schema.messages import NavState
+from services.fusion.smoother import SmootherLog, smooth
+from support import PYTHON
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def _simulate_cv(rng, n=200, dt=0.1, gap=(80, 150)):
+    """A constant-velocity walker, position fixes (sigma 1 m) except inside ``gap``."""
+    x = np.zeros((n, 2))
+    x[0] = (0.0, 1.2)
+    for k in range(1, n):
+        x[k] = (x[k - 1, 0] + dt * x[k - 1, 1], x[k - 1, 1] + rng.normal(0, 0.05))
+    z = x[:, 0] + rng.normal(0, 1.0, n)
+    has = np.ones(n, bool)
+    has[gap[0]:gap[1]] = False
+    return x, z, has
+
+
+def test_backward_pass_equals_a_textbook_rts_smoother():
+    """The closed-loop error-state log (P before each propagate, Phi, q, fed-back dx) gives the
+    same smoothed states as the state-space RTS smoother on the same data."""
+    rng = np.random.default_rng(7)
+    dt, q_v, r = 0.1, 0.05 ** 2, 1.0
+    x_true, z, has = _simulate_cv(rng)
+    Phi = np.array([[1.0, dt], [0.0, 1.0]])
+    Q = np.diag([0.0, q_v])
+    H = np.array([[1.0, 0.0]])
+    # textbook forward filter and RTS
+    xf, Pf, xp, Pp = [], [], [], []
+    x, P = np.array([0.0, 1.0]), np.diag([4.0, 1.0])
+    for k in range(len(z)):
+        if k:
+            x, P = Phi @ x, Phi @ P @ Phi.T + Q
+        xp.append(x.copy()); Pp.append(P.copy())
+        if has[k]:
+            S_ = H @ P @ H.T + r
+            K = P @ H.T / S_
+            x = x + (K * (z[k] - H @ x)).ravel()
+            P = (np.eye(2) - K @ H) @ P
+        xf.append(x.copy()); Pf.append(P.copy())
+    xs = [xf[-1]]
+    Ps = [Pf[-1]]
+    for k in range(len(z) - 2, -1, -1):
+        C = Pf[k] @ Phi.T @ np.linalg.inv(Pp[k + 1])
+        xs.insert(0, xf[k] + C @ (xs[0] - xp[k + 1]))
+        Ps.insert(0, Pf[k] + C @ (Ps[0] - Pp[k + 1]) @ C.T)
+    # the same filter closed loop: nominal state, error estimate fed back after every update
+    log = SmootherLog(n=2)
+    nominal, P = np.array([0.0, 1.0]), np.diag([4.0, 1.0])
+    noms = []
+    for k in range(len(z)):
+        if k:
+            log.propagate(k, P, Phi, np.diag(Q))
+            nominal, P = Phi @ nominal, Phi @ P @ Phi.T + Q
+        else:
+            log.propagate(0, P, np.eye(2), np.zeros(2))
+        if has[k]:
+            innov = H @ nominal - z[k]                 # prediction minus observation
+            S_ = H @ P @ H.T + r
+            K = P @ H.T / S_
+            dx = (K * innov).ravel()                   # estimate minus truth
+            P = (np.eye(2) - K @ H) @ P
+            nominal = nominal - dx
+            log.feedback(dx)
+        noms.append(nominal.copy())
+    s, var = smooth(log, P)
+    smoothed = np.array(noms) - s
+    assert np.allclose(smoothed, np.array(xs), atol=1e-4), np.abs(smoothed - np.array(xs)).max()
+    assert np.allclose(var, np.array([np.diag(p) for p in Ps]), rtol=1e-3, atol=1e-6)
+    # and it is what a smoother is for: inside the gap far better than the forward filter
+    gap = slice(80, 150)
+    fwd_err = np.abs(np.array(xf)[gap, 0] - x_true[gap, 0])
+    sm_err = np.abs(smoothed[gap, 0] - x_true[gap, 0])
+    assert sm_err.max() < 0.6 * fwd_err.max()
+
+
+def test_a_reset_breaks_the_chain():
+    log = SmootherLog(n=1)
+    P = np.array([[1.0]])
+    for k in range(10):
+        if k == 5:
+            log.reset()
+        log.propagate(k, P, np.eye(1), np.array([0.1]))
+        log.feedback(np.array([0.5]))
+    s, _ = smooth(log, P)
+    assert s[4, 0] == 0.0 and s[3, 0] != 0.0 and s[-1, 0] == 0.0
+
+
+@pytest.fixture(scope="module")
+def two_units(tmp_path_factory):
+    from simulator.batch import write_batch
+    d = tmp_path_factory.mktemp("smooth")
+    parts = [write_batch("demo", 5, d / "a", duration_s=60.0, unit="alpha"),
+             write_batch("demo", 6, d / "b", duration_s=60.0, unit="bravo")]
+    path = d / "team.mcap"
+    with BusMcapWriter(path) as writer:
+        for part in parts:
+            for rec in iter_records(part):
+                writer.write_bytes(rec.topic, rec.data, log_time_ns=rec.log_time_ns,
+                                   publish_time_ns=rec.publish_time_ns, sequence=rec.sequence,
+                                   type_name=rec.type_name)
+    return path
+
+
+def test_fusion_smooth_writes_every_unit(two_units, tmp_path):
+    out = tmp_path / "smoothed.mcap"
+    run = subprocess.run([PYTHON, "-m", "services.fusion", "smooth", str(two_units), "-o", str(out)],
+                         capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.count("fusion smooth:") == 2
+    navs: dict = {}
+    for rec in iter_records(out):
+        key = keys.parse(rec.topic)
+        if key.kind == "nav":
+            m = codec.decode(NavState, rec.data)
+            navs.setdefault((key.unit, key.name), []).append(m)
+    for unit in ("alpha", "bravo"):
+        fused, smoothed = navs[(unit, "fused")], navs[(unit, "smoothed")]
+        assert len(smoothed) > 500 and all(m.source == "smoothed" and m.unit == unit for m in smoothed)
+        # smoothing moves the track, a little, and never leaves it
+        f = {m.t_ns: m for m in fused}
+        d = [math.hypot((m.lat_deg - f[m.t_ns].lat_deg) * 111e3, (m.lon_deg - f[m.t_ns].lon_deg) * 68e3)
+             for m in smoothed if m.t_ns in f and f[m.t_ns].lat_deg is not None]
+        assert d and max(d) < 10.0 and max(d) > 0.0
+
+
+def test_fusion_smooth_bad_input_is_one_line(tmp_path):
+    run = subprocess.run([PYTHON, "-m", "services.fusion", "smooth", str(tmp_path / "none.mcap"), "-o",
+                          str(tmp_path / "o.mcap")], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1 and "no such file" in run.stderr
+
+
+def test_gpx_and_plot_carry_the_smoothed_track(two_units, tmp_path):
+    from test_gpx_exporter import gpx_valid, tracks_of
+    out = tmp_path / "smoothed.mcap"
+    subprocess.run([PYTHON, "-m", "services.fusion", "smooth", str(two_units), "-o", str(out)],
+                   capture_output=True, text=True, timeout=240, check=True)
+    gpx, png = tmp_path / "bravo.gpx", tmp_path / "bravo.png"
+    run = subprocess.run([PYTHON, "-m", "services.gpx_exporter", str(out), "-o", str(gpx), "--unit", "bravo",
+                          "--plot", str(png)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    ok, why = gpx_valid(gpx)
+    assert ok, why
+    tracks = tracks_of(gpx)
+    assert sum(tracks["smoothed"]) > 500 and sum(tracks["fused"]) > 500
+    assert png.stat().st_size > 10_000
