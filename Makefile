@@ -17,10 +17,14 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python -m tools.demo
 
-# The two-host tests need `ip` (iproute2) and root; on Debian as root it is installed when missing.
+# What only Debian has, installed when missing (as root, with apt): `ip` (iproute2) for the two-host
+# tests, Chromium and its driver for the tests that open a page in a real browser.
+SYSTEM_PKGS = $(if $(shell command -v ip),,iproute2) \
+              $(if $(shell command -v chromium),,chromium) $(if $(shell command -v chromedriver),,chromium-driver)
 system-deps:
-	@command -v ip >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 \
-	  && apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq iproute2 >/dev/null; } || true
+	@[ -z "$(strip $(SYSTEM_PKGS))" ] || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 \
+	  && echo "installing $(strip $(SYSTEM_PKGS))" && apt-get update -qq \
+	  && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(SYSTEM_PKGS) >/dev/null; } || true
 
 test: $(STAMP) system-deps
 	$(BIN)/python -m pytest -q

@@ -3,6 +3,7 @@
 ::
 
     gpx-exporter IN.mcap -o OUT.gpx [--plot OUT.png] [--unit U] [--gap-s S]    (--unit: which unit of the file)
+    gpx-exporter IN.mcap [SMOOTHED.mcap ...] --report OUT.html                  (the whole team: mission report)
     gpx-exporter --live -o OUT.gpx [--interval-s S] [bus options]
 
 Live mode follows ``sensor/gps``, ``nav/fused`` and ``nav/ins`` of the unit
@@ -38,7 +39,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                "to follow. Errors are one line, exit status 2.")
     parser.add_argument("input", nargs="*", metavar="IN.mcap",
                         help="recording(s) to export, merged in t_ns order (not with --live)")
-    parser.add_argument("-o", "--output", required=True, metavar="OUT.gpx")
+    parser.add_argument("-o", "--output", metavar="OUT.gpx", help="the GPX file (one unit)")
+    parser.add_argument("--report", metavar="OUT.html",
+                        help="a mission report for the whole team: one self-contained HTML page (file mode)")
     parser.add_argument("--plot", metavar="OUT.png", help="also draw the tracks (file mode)")
     parser.add_argument("--live", action="store_true", help="follow the bus instead of reading a file")
     parser.add_argument("--interval-s", type=float, default=2.0, metavar="S",
@@ -263,11 +266,36 @@ def main(argv: list[str] | None = None) -> int:
     if args.live:
         if args.input:
             raise ConfigError("--live takes no input file")
-        if args.plot:
-            raise ConfigError("--plot is for file mode (draw it from the recording afterwards)")
+        if args.plot or args.report:
+            raise ConfigError("--plot and --report are for file mode (draw them from the recording afterwards)")
         return run_live(args)
     if not args.input:
         raise ConfigError("an input IN.mcap is needed (or --live)")
+    if args.report:
+        return report_file(args)
+    if not args.output:
+        raise ConfigError("-o OUT.gpx is needed (or --report OUT.html)")
     return export_file(args)
+
+
+def report_file(args: argparse.Namespace) -> int:
+    from .report import write_report
+
+    paths = [Path(p) for p in args.input]
+    out = Path(args.report)
+    _check_output(out, paths, "--report")
+    for path in paths:
+        _channels(path)            # missing, empty, damaged: one line
+    try:
+        info = write_report(paths, out)
+    except ValueError as exc:
+        raise InputError(f"{', '.join(map(str, paths))}: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot write {out}: {exc.strerror or exc}") from None
+    print(f"gpx-exporter: wrote {out}: mission report of {len(info['units'])} units "
+          f"({', '.join(info['units'])}), {info['bytes'] / 1e3:.0f} kB")
+    if args.output:
+        return export_file(args)
+    return 0
 
 

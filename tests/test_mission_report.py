@@ -1,0 +1,89 @@
+"""The mission report of a three-unit recording, opened in a real headless Chromium (selenium)."""
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from bus_schema.mcap import BusMcapWriter, iter_records
+from support import PYTHON
+
+pytestmark = pytest.mark.timeout(300)
+
+UNITS = ("alpha", "bravo", "charlie")
+SHOTS = Path(__file__).resolve().parent.parent / "bench" / "out" / "screenshots"
+
+
+def _browser():
+    """A headless Chromium through selenium, or a one-line skip reason (`make test` installs it on Debian)."""
+    chromium, driver = shutil.which("chromium"), shutil.which("chromedriver")
+    if not (chromium and driver):
+        pytest.skip("no chromium/chromedriver: `make test` installs Debian's chromium and chromium-driver as root")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = chromium
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1200,2000"):
+        opts.add_argument(arg)
+    return webdriver.Chrome(service=Service(driver), options=opts)
+
+
+@pytest.fixture(scope="module")
+def team(tmp_path_factory):
+    from simulator.batch import write_batch
+    d = tmp_path_factory.mktemp("team")
+    parts = [write_batch("demo", 11 + i, d / unit, duration_s=90.0, unit=unit) for i, unit in enumerate(UNITS)]
+    path = d / "team.mcap"
+    with BusMcapWriter(path) as writer:
+        for part in parts:
+            for rec in iter_records(part):
+                writer.write_bytes(rec.topic, rec.data, log_time_ns=rec.log_time_ns,
+                                   publish_time_ns=rec.publish_time_ns, sequence=rec.sequence,
+                                   type_name=rec.type_name)
+    smoothed = d / "smoothed.mcap"
+    subprocess.run([PYTHON, "-m", "services.fusion", "smooth", str(path), "-o", str(smoothed)],
+                   capture_output=True, text=True, timeout=240, check=True)
+    return path, smoothed
+
+
+def test_report_opens_in_a_browser_with_every_unit_and_section(team, tmp_path):
+    path, smoothed = team
+    out = tmp_path / "report.html"
+    run = subprocess.run([PYTHON, "-m", "services.gpx_exporter", str(path), str(smoothed), "--report", str(out)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert "3 units" in run.stdout
+    browser = _browser()
+    try:
+        browser.get(out.as_uri())
+        from selenium.webdriver.common.by import By
+        assert browser.title == "d2s2 mission report"
+        units = [el.get_attribute("data-unit") for el in browser.find_elements(By.CSS_SELECTOR, "section.unit")]
+        assert units == list(UNITS)
+        for unit in UNITS:
+            sec = browser.find_element(By.ID, f"unit-{unit}")
+            for part in ("distance", "indoors", "sigma", "modes", "aids", "alarms", "gaps"):
+                assert sec.find_elements(By.CLASS_NAME, part), (unit, part)
+            walked = float(sec.find_element(By.CSS_SELECTOR, ".distance b").text.split()[0])
+            assert 60 < walked < 120, walked
+            assert "gps_pos" in sec.find_element(By.CLASS_NAME, "aids").text
+            assert "dead_reckoning" in sec.find_element(By.CLASS_NAME, "modes").text
+        assert browser.find_element(By.ID, "team-map") and browser.find_element(By.ID, "recorder")
+        # every picture decoded by the browser (embedded, nothing fetched)
+        widths = browser.execute_script("return Array.from(document.images).map(i => i.naturalWidth)")
+        assert len(widths) == 1 + len(UNITS) and min(widths) > 300, widths
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        assert browser.save_screenshot(str(SHOTS / "mission-report.png"))
+    finally:
+        browser.quit()
+
+
+def test_report_of_a_recording_without_nav_is_one_line(tmp_path):
+    from simulator.batch import write_batch
+    rec = write_batch("demo", 3, tmp_path, duration_s=5.0)
+    run = subprocess.run([PYTHON, "-m", "services.gpx_exporter", str(rec), "--report", str(tmp_path / "r.html")],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1, run.stderr
+    assert "no unit with nav" in run.stderr
