@@ -258,16 +258,18 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
              reader_fixes: list[GpsFix] | None = None) -> dict:
     from bench.evaluate import load
     from services.fusion.engine import FusionConfig, FusionEngine
-    from services.fusion.offline import run_offline
+    from services.fusion.offline import run_smooth
+    from services.fusion.smoother import SmootherLog
 
     spec = CASES[name]
     rec = workdir / f"realwalk-{name}-s{seed}.mcap"
     out = workdir / f"realwalk-{name}-s{seed}-fused.mcap"
     given = write_recording(rec, walk, seed=seed, reader_fixes=reader_fixes, **spec)
     engine = FusionEngine(FusionConfig(**{"imu_profile": IMU_PROFILE, "gnss_profile": GNSS_PROFILE,
-                                          **(overrides or {})}))
-    result = run_offline(rec, out, engine.cfg, engine=engine)
-    nav = load(out).nav["fused"]
+                                          **(overrides or {})}), smoother_log=SmootherLog())
+    result = run_smooth(rec, out, engine.cfg, engines=[engine])[0]     # forward (nav/fused) and smoothed
+    tracks = load(out)
+    nav, smoothed = tracks.nav["fused"], tracks.nav["smoothed"]
     g = walk.gnss
     fixed = g[g[:, 4] == 1]
     lat0, lon0 = float(fixed[0, 1]), float(fixed[0, 2])
@@ -279,6 +281,10 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
     n_t, e_t = local_ne_m(fixed[:, 1], fixed[:, 2], lat0, lon0)
     err = np.hypot(n_f - n_t, e_f - e_t)
     sig_h = np.hypot(np.interp(tf, nav[:, 0], nav[:, 4]), np.interp(tf, nav[:, 0], nav[:, 5]))
+    n_s, e_s = local_ne_m(np.interp(tf, smoothed[:, 0], smoothed[:, 1]), np.interp(tf, smoothed[:, 0], smoothed[:, 2]),
+                          lat0, lon0)
+    err_s = np.hypot(n_s - n_t, e_s - e_t)
+    sig_s = np.hypot(np.interp(tf, smoothed[:, 0], smoothed[:, 4]), np.interp(tf, smoothed[:, 0], smoothed[:, 5]))
     t_rel = walk.rel(fixed[:, 0])
     res: dict = {"case": name, "seed": seed, "counters": {k: v for k, v in result.counters.items()
                                                            if "rejected" in k or "reacq" in k or "restart" in k
@@ -290,7 +296,10 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
         outside &= ~win
         j = int(np.flatnonzero(win)[-1])
         ends.append({"window_s": [a, b], "end_error_m": float(err[j]), "sigma_h_m": float(sig_h[j]),
-                     "ratio": float(err[j] / max(sig_h[j], 1e-9))})
+                     "ratio": float(err[j] / max(sig_h[j], 1e-9)),
+                     # after the fact: the smoothed track's worst inside the window, and its honesty there
+                     "smoothed_max_m": float(err_s[win].max()),
+                     "smoothed_in_2sigma": float(np.mean(err_s[win] <= 2.0 * sig_s[win]))})
     res["window_ends"] = ends
     res["prediction_rms_m"] = engine.prediction_error.rms_m      # output predictor - delayed filter
     res["rms_outside_m"] = float(np.sqrt(np.mean(err[outside] ** 2)))
@@ -324,6 +333,9 @@ def summarise(results: list[dict]) -> dict[str, dict]:
             "fused_over_gnss_max": max((r["fused_over_gnss"] for r in rows if "fused_over_gnss" in r), default=None),
             "rejected_max": max(sum(v for k, v in r["counters"].items() if "gps_pos_rejected" in k) for r in rows),
             "prediction_rms_max_m": max(r["prediction_rms_m"] for r in rows),
+            "smoothed_max_m": [max(r["window_ends"][k]["smoothed_max_m"] for r in rows) for k in range(n_ends)],
+            "smoothed_in_2sigma_min": min((e["smoothed_in_2sigma"] for r in rows for e in r["window_ends"]),
+                                          default=None),
         }
     return table
 
@@ -339,6 +351,13 @@ def print_table(table: dict[str, dict]) -> None:
         print(f"| {name} | {len(row['seeds'])} | {ends} | {fmt(row['window_end_ratio_max'])} "
               f"| {fmt(row['rms_outside_max_m'])} | {fmt(row['fused_over_gnss_max'])} | {row['rejected_max']} "
               f"| {fmt(row['prediction_rms_max_m'])} |")
+    print("\nsmoothed after the fact (fusion smooth), worst seed: | case | forward error at window end, m | "
+          "smoothed max inside the window, m | smoothed true error within 2 sigma_h inside (min) |")
+    for name, row in table.items():
+        if row["window_end_max_m"]:
+            print(f"| {name} | " + " / ".join(f"{v:.1f}" for v in row["window_end_max_m"]) + " | "
+                  + " / ".join(f"{v:.1f}" for v in row["smoothed_max_m"])
+                  + f" | {row['smoothed_in_2sigma_min']:.2f} |")
 
 
 def run_source(walk: Walk, source: str, cases: list[str], seeds, overrides: dict, speed: float) -> dict:

@@ -210,7 +210,14 @@ class ErrorStateEKF:
         heading taken from the GNSS course, or a position taken from a fix after divergence)."""
         idx = np.atleast_1d(np.asarray(indices, int))
         if self.log is not None:
-            self.log.reset()
+            # for the smoother a re-initialisation is a step x+ = Phi x + w with Phi's rows of those
+            # states zero and w their new variances: what was known of them does not carry across,
+            # what is known of the other states does
+            Phi = np.eye(self.N)
+            Phi[idx, idx] = 0.0
+            q = np.zeros(self.N)
+            q[idx] = np.broadcast_to(np.asarray(variances, float), idx.shape)
+            self.log.propagate(None, self.P, Phi, q)
         P = self.P
         P[idx, :] = 0.0
         P[:, idx] = 0.0

@@ -19,9 +19,11 @@ Shin 2005 for the error-state form)::
 
 with ``s = 0`` and ``Ps`` = the filtered covariance at the end. A re-initialisation
 of some states (``reset_block``: a heading taken from the GNSS course, a
-restart after divergence) breaks the chain: what the filter knew before it is
-not a prior of what it knew after, so the backward pass starts again there
-(``s = 0``, ``Ps`` = the filtered covariance).
+restart after divergence) is logged as a step of its own whose transition has
+those states' rows zero and whose noise is their new variance (exactly the
+covariance ``reset_block`` leaves): what was known of them does not carry
+back across it, what is known of the others does. (``reset`` breaks the
+whole chain, for a re-initialisation of everything.)
 
 Smoothed navigation state at an output instant ``t`` in step ``k``: the
 filter's state at ``t`` with ``s_k`` removed (position also by the velocity
@@ -71,7 +73,10 @@ class SmootherLog:
             self._break.append(np.zeros(_CHUNK, bool))
         return c, i
 
-    def propagate(self, t_ns: int, P_before: np.ndarray, Phi: np.ndarray, q: np.ndarray) -> None:
+    def propagate(self, t_ns: int | None, P_before: np.ndarray, Phi: np.ndarray, q: np.ndarray) -> None:
+        """One step ``P <- Phi P Phi' + diag(q)`` (``t_ns`` None: at the previous step's time)."""
+        if t_ns is None:
+            t_ns = int(self._get(self._t, self.steps - 1)) if self.steps else 0
         c, i = self._slot()
         self._P[c][i] = P_before
         self._Phi[c][i] = Phi
@@ -88,7 +93,7 @@ class SmootherLog:
             self._u[c][i] += dx
 
     def reset(self) -> None:
-        """Some states were re-initialised: the next step starts a new chain."""
+        """The whole state was re-initialised: the next step starts a new chain."""
         self._pending_break = True
 
     def nav(self, t_ns: int, fields: dict) -> None:
