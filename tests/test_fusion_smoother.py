@@ -86,16 +86,29 @@ def test_backward_pass_equals_a_textbook_rts_smoother():
     assert sm_err.max() < 0.6 * fwd_err.max()
 
 
-def test_a_reset_breaks_the_chain():
-    log = SmootherLog(n=1)
-    P = np.array([[1.0]])
-    for k in range(10):
-        if k == 5:
-            log.reset()
-        log.propagate(k, P, np.eye(1), np.array([0.1]))
-        log.feedback(np.array([0.5]))
-    s, _ = smooth(log, P)
-    assert s[4, 0] == 0.0 and s[3, 0] != 0.0 and s[-1, 0] == 0.0
+def test_a_reinitialised_state_forgets_its_past_and_the_others_do_not():
+    """ErrorStateEKF.reset_block is logged as a step that forgets only the states it resets: a later
+    fix of state 0 reaches back across it, one of state 1 (re-initialised) does not."""
+    from services.fusion.ekf import ErrorStateEKF
+
+    noise = dict(accel_psd=0.0, gyro_psd=0.0, ba_psd=0.0, bg_psd=0.0, tau_ba_s=1e9, tau_bg_s=1e9, step_psd=0.0,
+                 tau_gps_s=1e9)
+    ekf = ErrorStateEKF(np.full(20, 1.0), noise)
+    ekf.gps_sigma = np.zeros(3)
+    log = SmootherLog()
+    ekf.log = log
+    for k in range(3):
+        ekf.propagate(0.1, np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), t_ns=k)
+    ekf.reset_block([1], 4.0)
+    ekf.propagate(0.1, np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), t_ns=3)
+    H = np.zeros((2, 20))
+    H[0, 0] = H[1, 1] = 1.0
+    ekf.correct(np.array([0.8, 0.8]), H, np.eye(2) * 0.01, None)
+    s, var = smooth(log, ekf.P)
+    before = 1          # a step before the reset
+    assert s[-1, 0] == 0.0 and s[before, 0] > 0.5          # the fix of state 0 reaches back ...
+    assert abs(s[before, 1]) < 0.02     # ... the one of the re-initialised state does not (only via velocity)
+    assert var[before, 1] == pytest.approx(1.0, rel=0.05) and var[before, 0] < 0.05
 
 
 @pytest.fixture(scope="module")

@@ -22,8 +22,7 @@ of some states (``reset_block``: a heading taken from the GNSS course, a
 restart after divergence) is logged as a step of its own whose transition has
 those states' rows zero and whose noise is their new variance (exactly the
 covariance ``reset_block`` leaves): what was known of them does not carry
-back across it, what is known of the others does. (``reset`` breaks the
-whole chain, for a re-initialisation of everything.)
+back across it, what is known of the others does.
 
 Smoothed navigation state at an output instant ``t`` in step ``k``: the
 filter's state at ``t`` with ``s_k`` removed (position also by the velocity
@@ -54,11 +53,9 @@ class SmootherLog:
         self._q: list[np.ndarray] = []
         self._u: list[np.ndarray] = []
         self._t: list[np.ndarray] = []
-        self._break: list[np.ndarray] = []
         self.steps = 0
         self.final_P: np.ndarray | None = None
         self.navs: list[tuple[int, int, dict]] = []     # (t_ns, step index, filter nav fields)
-        self._pending_break = False
 
     def _slot(self) -> tuple[int, int]:
         k = self.steps
@@ -70,7 +67,6 @@ class SmootherLog:
             self._q.append(np.zeros((_CHUNK, n)))
             self._u.append(np.zeros((_CHUNK, n)))
             self._t.append(np.zeros(_CHUNK, np.int64))
-            self._break.append(np.zeros(_CHUNK, bool))
         return c, i
 
     def propagate(self, t_ns: int | None, P_before: np.ndarray, Phi: np.ndarray, q: np.ndarray) -> None:
@@ -82,8 +78,6 @@ class SmootherLog:
         self._Phi[c][i] = Phi
         self._q[c][i] = q
         self._t[c][i] = t_ns
-        self._break[c][i] = self._pending_break
-        self._pending_break = False
         self.steps += 1
 
     def feedback(self, dx: np.ndarray) -> None:
@@ -91,10 +85,6 @@ class SmootherLog:
         if self.steps:
             c, i = divmod(self.steps - 1, _CHUNK)
             self._u[c][i] += dx
-
-    def reset(self) -> None:
-        """The whole state was re-initialised: the next step starts a new chain."""
-        self._pending_break = True
 
     def nav(self, t_ns: int, fields: dict) -> None:
         self.navs.append((t_ns, self.steps - 1, fields))
@@ -105,7 +95,7 @@ class SmootherLog:
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for arrs in (self._P, self._Phi, self._q, self._u, self._t, self._break) for a in arrs)
+        return sum(a.nbytes for arrs in (self._P, self._Phi, self._q, self._u, self._t) for a in arrs)
 
 
 def smooth(log: SmootherLog, final_P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -125,21 +115,17 @@ def smooth(log: SmootherLog, final_P: np.ndarray) -> tuple[np.ndarray, np.ndarra
     for k in range(K - 2, -1, -1):
         nxt = k + 1
         P_f = log._get(log._P, nxt).astype(float)      # filtered covariance after step k's updates
-        if log._get(log._break, nxt):
-            s = np.zeros(N)                            # a re-initialisation between k and k+1
-            Ps = P_f
-        else:
-            Phi = log._get(log._Phi, nxt).astype(float)
-            P_pred = Phi @ P_f @ Phi.T
-            P_pred[np.diag_indices(N)] += log._get(log._q, nxt)
-            P_pred = 0.5 * (P_pred + P_pred.T)
-            try:
-                C = np.linalg.solve(P_pred, Phi @ P_f).T          # P_f Phi' P_pred^-1 (P symmetric)
-            except np.linalg.LinAlgError:
-                C = P_f @ Phi.T @ np.linalg.pinv(P_pred)
-            s = C @ (s + log._get(log._u, nxt))
-            Ps = P_f + C @ (Ps - P_pred) @ C.T
-            Ps = 0.5 * (Ps + Ps.T)
+        Phi = log._get(log._Phi, nxt).astype(float)
+        P_pred = Phi @ P_f @ Phi.T
+        P_pred[np.diag_indices(N)] += log._get(log._q, nxt)
+        P_pred = 0.5 * (P_pred + P_pred.T)
+        try:
+            C = np.linalg.solve(P_pred, Phi @ P_f).T          # P_f Phi' P_pred^-1 (P symmetric)
+        except np.linalg.LinAlgError:
+            C = P_f @ Phi.T @ np.linalg.pinv(P_pred)
+        s = C @ (s + log._get(log._u, nxt))
+        Ps = P_f + C @ (Ps - P_pred) @ C.T
+        Ps = 0.5 * (Ps + Ps.T)
         s_out[k] = s
         var_out[k] = np.diag(Ps)
     return s_out, var_out
