@@ -7,7 +7,7 @@ COPY services ./services
 COPY simulator ./simulator
 RUN pip install --no-cache-dir .
 COPY config ./config
-ENV D2S2_CONNECT=tcp/router:7447 PYTHONUNBUFFERED=1
+ENV D2S2_CONNECT=tcp/d2s2-router:7447 PYTHONUNBUFFERED=1
 # compose sends SIGTERM; every service ends cleanly on it.
 STOPSIGNAL SIGTERM
 CMD ["d2s2-router", "--help"]

@@ -1,73 +1,117 @@
-# The CIM stack on simulated devices plus a station, on one host.
-# `docker compose up` starts it; the device simulator shares its
-# pseudo-terminals with the readers through the /dev/pts of one container
-# namespace, so the simulator and readers run in one "cim-devices" service.
-# On a real CIM, drop device-sim and map /dev/ttyUSB* into the readers.
-version: "3.8"
+# d2s2-nav in containers: one image, one service per console script, named as the script.
+#
+# Profiles:
+#   cim      the chest-worn computer: its router, the three readers on the real serial devices,
+#            fusion, fusion-ins and the recorder of everything the unit produces
+#   sim      the same CIM stack on simulated devices: device-sim serves them on TCP ports as a
+#            ser2net serial server would, and each reader opens socket://device-sim:PORT
+#            (no pseudo-terminal is shared between containers)
+#   station  the base station: its router, bft (the team's web page on :8080), a recorder of the
+#            whole team and the live GPX exporter
+#
+#   docker compose --profile sim --profile station up     everything on one host, simulated
+#   docker compose --profile cim up                        on a CIM (see below)
+#   docker compose --profile station up                    on the station
+#
+# On a CIM, say where the station's router is and which serial devices the readers get, e.g.
+#   D2S2_UNIT=alpha D2S2_STATION=tls/station.example:7447 \
+#   D2S2_IMU_DEV=/dev/ttyUSB0 D2S2_IMU_PORT=/dev/d2s2-imu \
+#   D2S2_COMPASS_DEV=/dev/ttyUSB1 D2S2_COMPASS_PORT=/dev/d2s2-compass \
+#   D2S2_GPS_DEV=/dev/ttyACM0 D2S2_GPS_PORT=/dev/d2s2-gps docker compose --profile cim up
+# (the TLS variant of the router configs is in config/tls; README "Deploying the CIM and the station").
 
-x-service: &service
+x-cim: &cim
   image: d2s2-nav:latest
-  build: .
+  profiles: [cim, sim]
   environment:
-    D2S2_CONNECT: tcp/router:7447
-    D2S2_UNIT: unit1
-  depends_on: [router]
+    D2S2_CONNECT: tcp/d2s2-router:7447
+    D2S2_UNIT: ${D2S2_UNIT:-unit1}
+  depends_on:
+    d2s2-router: {condition: service_started}
+  restart: unless-stopped
+
+x-reader: &reader
+  <<: *cim
+  depends_on:
+    d2s2-router: {condition: service_started}
+    device-sim: {condition: service_started, required: false}    # only in the sim profile
+
+x-station: &station
+  image: d2s2-nav:latest
+  profiles: [station]
+  environment:
+    D2S2_CONNECT: tcp/d2s2-router-station:7447
+    D2S2_UNIT: station                 # the station services' own health id
+  depends_on:
+    d2s2-router-station: {condition: service_started}
   restart: unless-stopped
 
 services:
-  router:
+  d2s2-router:
     image: d2s2-nav:latest
     build: .
+    profiles: [cim, sim]
+    # downsampling and QoS toward the radio are in the config; they apply to every link but loopback
     command: ["d2s2-router", "--config", "config/router-cim.json5", "--listen", "tcp/0.0.0.0:7447",
-              "--connect", "tcp/station-router:7447"]
+              "--connect", "${D2S2_STATION:-tcp/d2s2-router-station:7447}"]
     restart: unless-stopped
 
-  station-router:
+  d2s2-router-station:
     image: d2s2-nav:latest
-    command: ["d2s2-router", "--config", "config/router-station.json5"]
+    build: .
+    profiles: [station]
+    command: ["d2s2-router", "--config", "config/router-station.json5", "--listen", "tcp/0.0.0.0:7447"]
+    ports: ["7447:7447"]
     restart: unless-stopped
 
-  cim-devices:
-    <<: *service
-    # device-sim writes the pty paths; the three readers open them.
-    command:
-      - sh
-      - -c
-      - >
-        device-sim --scenario demo --ports-file /tmp/ports.json &
-        while [ ! -s /tmp/ports.json ]; do sleep 0.2; done;
-        imu-reader --port $$(python -c 'import json;print(json.load(open("/tmp/ports.json"))["imu"])') &
-        compass-reader --port $$(python -c 'import json;print(json.load(open("/tmp/ports.json"))["compass"])') &
-        gps-reader --port $$(python -c 'import json;print(json.load(open("/tmp/ports.json"))["gps"])') &
-        wait
+  device-sim:
+    image: d2s2-nav:latest
+    profiles: [sim]
+    # imu on 4001, compass on 4002, gps on 4003; the demo walk, again whenever it ends
+    command: ["device-sim", "--scenario", "${D2S2_SCENARIO:-demo}", "--serve", "0.0.0.0:4001"]
+    restart: unless-stopped
+
+  imu-reader:
+    <<: *reader
+    command: ["imu-reader", "--port", "${D2S2_IMU_PORT:-socket://device-sim:4001}", "--baud", "115200"]
+    devices: ["${D2S2_IMU_DEV:-/dev/null}:/dev/d2s2-imu"]
+
+  compass-reader:
+    <<: *reader
+    command: ["compass-reader", "--port", "${D2S2_COMPASS_PORT:-socket://device-sim:4002}", "--baud", "19200"]
+    devices: ["${D2S2_COMPASS_DEV:-/dev/null}:/dev/d2s2-compass"]
+
+  gps-reader:
+    <<: *reader
+    command: ["gps-reader", "--port", "${D2S2_GPS_PORT:-socket://device-sim:4003}", "--baud", "4800"]
+    devices: ["${D2S2_GPS_DEV:-/dev/null}:/dev/d2s2-gps"]
 
   fusion:
-    <<: *service
+    <<: *cim
     command: ["fusion", "--aiding", "full"]
 
   fusion-ins:
-    <<: *service
+    <<: *cim
     command: ["fusion", "--aiding", "ins"]
 
   recorder:
-    <<: *service
-    command: ["recorder", "-o", "/data/cim.mcap"]
+    <<: *cim
+    command: ["recorder", "-o", "/data/cim.mcap", "--rotate-s", "3600"]
     volumes: ["recordings:/data"]
 
   bft:
-    <<: *service
-    environment:
-      D2S2_CONNECT: tcp/station-router:7447
-    depends_on: [station-router]
+    <<: *station
     command: ["bft", "--web", "0.0.0.0:8080"]
     ports: ["8080:8080"]
 
+  recorder-station:
+    <<: *station
+    command: ["recorder", "-o", "/data/station.mcap", "--rotate-s", "3600"]
+    volumes: ["recordings:/data"]
+
   gpx-exporter:
-    <<: *service
-    environment:
-      D2S2_CONNECT: tcp/station-router:7447
-    depends_on: [station-router]
-    command: ["gpx-exporter", "--live", "-o", "/data/team.gpx"]
+    <<: *station
+    command: ["gpx-exporter", "--live", "-o", "/data/team.gpx", "--unit", "${D2S2_FOLLOW:-unit1}"]
     volumes: ["recordings:/data"]
 
 volumes:

@@ -102,6 +102,73 @@ class Pty:
                 pass
 
 
+class TcpLine:
+    """A device served on a TCP port, as a ser2net serial server serves a real one: the reader opens
+    ``socket://HOST:PORT``. One client at a time (a new connection replaces the old one); bytes
+    written while no client is connected, or that the client's socket cannot take now, are dropped
+    and counted, as on a serial line nobody reads."""
+
+    def __init__(self, device: str, host: str, port: int, baud: int):
+        import socket
+
+        self.device, self.baud = device, baud
+        self.written = self.dropped = 0
+        self.stale_bytes = 0
+        self._server = socket.create_server((host, port), reuse_port=False)
+        self._server.setblocking(False)
+        self.port = self._server.getsockname()[1]
+        self.path = f"socket://{host if host not in ('', '0.0.0.0') else '127.0.0.1'}:{self.port}"
+        self._client = None
+
+    def _accept(self) -> None:
+        try:
+            conn, _ = self._server.accept()
+        except (BlockingIOError, OSError):
+            return
+        conn.setblocking(False)
+        if self._client is not None:
+            self._client.close()
+        self._client = conn
+
+    def write(self, data: bytes) -> None:
+        self._accept()
+        n = 0
+        if self._client is not None:
+            try:
+                n = self._client.send(data)
+            except BlockingIOError:
+                n = 0
+            except OSError:          # the reader went away
+                self._client.close()
+                self._client = None
+        self.written += n
+        self.dropped += len(data) - n
+
+    def drain_input(self) -> None:
+        if self._client is None:
+            return
+        try:
+            while True:
+                chunk = self._client.recv(4096)
+                if not chunk:                    # closed by the reader
+                    self._client.close()
+                    self._client = None
+                    return
+        except (BlockingIOError, OSError):
+            pass
+
+    def discard_stale(self) -> None:
+        """Nothing waits on a socket that nobody reads: the kernel refuses it and write() counts it."""
+
+    def close(self) -> None:
+        for sock in (self._client, self._server):
+            if sock is not None:
+                try:
+                    sock.close()
+                except OSError:
+                    pass
+
+
 _BAUD = {4800: termios.B4800, 9600: termios.B9600, 19200: termios.B19200, 38400: termios.B38400,
          57600: termios.B57600, 115200: termios.B115200, 230400: getattr(termios, "B230400", termios.B115200)}
 
@@ -163,15 +230,22 @@ def start_on_whole_second(lead_s: float, now_ns: int | None = None) -> int:
     return ((now + int(lead_s * 1e9)) // 1_000_000_000 + 1) * 1_000_000_000
 
 
-def run(sc: Scenario, seed: int, ports_file: Path, *, duration_s: float | None, stop: threading.Event,
-        truth_publisher=None, log=print, lead_s: float = 1.5) -> dict[str, dict[str, int]]:
-    """Open the ptys, write the ports file, stream until the end (or ``stop``); returns byte counters."""
-    ptys: dict[str, Pty] = {}
+def run(sc: Scenario, seed: int, ports_file: Path | None, *, duration_s: float | None, stop: threading.Event,
+        truth_publisher=None, log=print, lead_s: float = 1.5,
+        serve: tuple[str, int] | None = None) -> dict[str, dict[str, int]]:
+    """Open the ptys (or, with ``serve`` = (host, first port), TCP ports: imu, compass, gps on three
+    consecutive ports), write the ports file, stream until the end (or ``stop``); returns byte counters."""
+    ptys: dict = {}
     try:
         baud = {"imu": sc.imu.baud, "compass": sc.compass.baud, "gps": sc.gps.baud}
-        for dev in DEVICES:
-            ptys[dev] = open_pty(dev, baud[dev])
-        write_ports_file(ports_file, ptys)
+        for k, dev in enumerate(DEVICES):
+            if serve is None:
+                ptys[dev] = open_pty(dev, baud[dev])
+            else:
+                host, first = serve
+                ptys[dev] = TcpLine(dev, host, first + k if first else 0, baud[dev])
+        if ports_file is not None:
+            write_ports_file(ports_file, ptys)
         for dev, p in ptys.items():
             log(f"device-sim: {dev} on {p.path} ({p.baud} baud)")
         start_ns = start_on_whole_second(lead_s)

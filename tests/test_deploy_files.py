@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 
 import jsonschema
@@ -26,11 +27,50 @@ def compose_errors(document) -> list[str]:
 def test_compose_file_is_valid_and_uses_real_scripts():
     document = yaml.safe_load((ROOT / "compose.yaml").read_text())
     assert compose_errors(document) == []
-    text = json.dumps(document)
+    services = document["services"]
+    # one service per console script, named as the script (fusion twice: fused and ins)
     for script in ("d2s2-router", "device-sim", "imu-reader", "compass-reader", "gps-reader", "fusion", "recorder",
                    "bft", "gpx-exporter"):
-        assert script in SCRIPTS
-        assert script in text
+        assert script in SCRIPTS and script in services, script
+    assert "fusion-ins" in services
+    for name, svc in services.items():
+        assert svc["command"][0] in SCRIPTS, (name, svc["command"])
+        assert svc["image"] == "d2s2-nav:latest"      # one image
+
+
+def _env_default(value: str) -> str:
+    """``${NAME:-default}`` -> default (what the service gets when the variable is not set)."""
+    m = re.fullmatch(r"\$\{\w+:-(.*)\}", value)
+    return m.group(1) if m else value
+
+
+def test_compose_profiles_cim_station_sim():
+    document = yaml.safe_load((ROOT / "compose.yaml").read_text())
+    services = document["services"]
+    by_profile: dict[str, set[str]] = {}
+    for name, svc in services.items():
+        for profile in svc.get("profiles", []):
+            by_profile.setdefault(profile, set()).add(name)
+    cim = {"d2s2-router", "imu-reader", "compass-reader", "gps-reader", "fusion", "fusion-ins", "recorder"}
+    assert by_profile["cim"] == cim
+    assert by_profile["sim"] == cim | {"device-sim"}
+    assert by_profile["station"] == {"d2s2-router-station", "bft", "recorder-station", "gpx-exporter"}
+    # the CIM's services talk to the CIM's router, the station's to the station's
+    for name in cim - {"d2s2-router"}:
+        assert services[name]["environment"]["D2S2_CONNECT"] == "tcp/d2s2-router:7447", name
+    for name in by_profile["station"] - {"d2s2-router-station"}:
+        assert services[name]["environment"]["D2S2_CONNECT"] == "tcp/d2s2-router-station:7447", name
+    cmd = services["d2s2-router"]["command"]
+    assert _env_default(cmd[cmd.index("--connect") + 1]) == "tcp/d2s2-router-station:7447"
+    # sim: device-sim serves imu, compass, gps on consecutive TCP ports and each reader opens its own
+    serve = services["device-sim"]["command"]
+    base = int(serve[serve.index("--serve") + 1].rsplit(":", 1)[1])
+    for k, dev in enumerate(("imu", "compass", "gps")):
+        cmd = services[f"{dev}-reader"]["command"]
+        assert _env_default(cmd[cmd.index("--port") + 1]) == f"socket://device-sim:{base + k}", dev
+        assert services[f"{dev}-reader"]["depends_on"]["device-sim"]["required"] is False
+        # cim: the real serial device comes in through a variable (never hard-coded)
+        assert services[f"{dev}-reader"]["devices"][0].startswith(f"${{D2S2_{dev.upper()}_DEV:-")
 
 
 def test_the_compose_check_refuses_a_broken_file():

@@ -148,3 +148,29 @@ def _run(procs, router, bus, tmp_path):
     raw = b"".join(c.data for c in bus.of(RawChunk) if c.device == "gps")
     assert raw.count(b"$") >= 4 * len(fixes)
     print("\nend-to-end:", json.dumps(report, indent=1))
+
+
+def test_devices_served_on_tcp_ports_as_ser2net_does(procs, router, tmp_path):
+    """device-sim --serve: the three readers open socket://HOST:PORT (compose.yaml's sim profile) and
+    publish what the devices send, as from a pty."""
+    bus = Bus(router)
+    try:
+        urls_file = tmp_path / "urls.json"
+        sim = procs.start([PYTHON, "-m", "simulator", "--scenario", SCENARIO, "--seed", str(SEED),
+                           "--serve", "127.0.0.1:0", "--urls-file", str(urls_file), "--duration", "10"])
+        wait_for(urls_file.exists, 20, what="the URLs file")
+        urls = json.loads(urls_file.read_text())
+        assert all(u.startswith("socket://127.0.0.1:") for u in urls.values()), urls
+        sc = scenario_mod.load(SCENARIO)
+        procs.module("services.imu_reader", "--port", urls["imu"], "--baud", str(sc.imu.baud),
+                     "--format", sc.imu.format, "--connect", router)
+        procs.module("services.compass_reader", "--port", urls["compass"], "--baud", str(sc.compass.baud),
+                     "--connect", router)
+        procs.module("services.gps_reader", "--port", urls["gps"], "--baud", str(sc.gps.baud), "--connect", router)
+        wait_for(lambda: len(bus.of(ImuSample)) > 300 and len(bus.of(CompassSample)) > 20
+                 and any(g.fix for g in bus.of(GpsFix)), 30, what="samples of all three devices over TCP")
+        assert sim.wait(40) == 0
+        imu = bus.of(ImuSample)
+        assert all(abs(math.sqrt(sum(a * a for a in m.accel_mps2)) - 9.81) < 3.0 for m in imu[:50])
+    finally:
+        bus.close()
