@@ -70,6 +70,11 @@ def nav_last(prefix: str, unit: str) -> str:
     return f"{_check_prefix(prefix)}/{_check('unit', unit)}/nav/last"
 
 
+def nav_history(prefix: str, unit: str) -> str:
+    """Queryable of fusion's recent nav/fused: ``?since=T_NS;until=T_NS;period_s=S`` (station recovery)."""
+    return f"{_check_prefix(prefix)}/{_check('unit', unit)}/nav/history"
+
+
 def aid(prefix: str, unit: str, name: str) -> str:
     return f"{_check_prefix(prefix)}/{_check('unit', unit)}/nav/aid/{_check('aid', name)}"
 
@@ -130,7 +135,7 @@ _PATTERN = re.compile(
     r"sensor/(?P<sensor>imu|compass|gps)"
     r"|raw/(?P<raw>imu|compass|gps)"
     r"|nav/aid/(?P<aid>[^/]+)"
-    r"|nav/(?P<nav>fused|ins|smoothed|last)"
+    r"|nav/(?P<nav>fused|ins|smoothed|last|history)"
     r"|health/(?P<health>[^/]+)"
     r"|alive/(?P<alive>[^/]+)"
     r"|(?P<truth>truth))$"
@@ -150,8 +155,8 @@ def parse(key: str) -> Key:
     if match["aid"]:
         return Key(prefix, unit, "aid", match["aid"])
     if match["nav"]:
-        if match["nav"] == "last":
-            return Key(prefix, unit, "nav_last", None)
+        if match["nav"] in ("last", "history"):
+            return Key(prefix, unit, f"nav_{match['nav']}", None)
         return Key(prefix, unit, "nav", match["nav"])
     if match["health"]:
         return Key(prefix, unit, "health", match["health"])
@@ -170,6 +175,8 @@ def build(key: Key) -> str:
         return nav(key.prefix, key.unit, key.name)
     if key.kind == "nav_last":
         return nav_last(key.prefix, key.unit)
+    if key.kind == "nav_history":
+        return nav_history(key.prefix, key.unit)
     if key.kind == "aid":
         return aid(key.prefix, key.unit, key.name)
     if key.kind == "health":

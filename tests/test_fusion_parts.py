@@ -173,3 +173,14 @@ def test_engine_output_runs_ahead_of_its_filter_by_the_horizon():
     assert navs[-1]["t_ns"] == t0 + 790 * 10_000_000
     assert engine.t_ns == t0 + 749 * 10_000_000          # 50 samples behind the newest
     assert navs[-1]["mode"] == "stationary" and abs(navs[-1]["lat_deg"] - 52.0) < 1e-6
+
+
+def test_nav_history_keeps_its_window_and_answers_at_a_period():
+    from services.fusion.service import NavHistory
+    hist = NavHistory(keep_s=60.0)
+    for k in range(1000):                       # 100 s of nav at 10 Hz
+        hist.add(k * 100_000_000, bytes([k % 256]))
+    assert len(hist.between(0, 1 << 62)) == 601          # the last 60 s only (both ends)
+    got = hist.between(50_000_000_000, 60_000_000_000, period_s=1.0)
+    assert len(got) == 9 and got[0] == bytes([510 % 256])   # exclusive ends, one per second
+    assert hist.between(95_000_000_000, 96_000_000_000) == [bytes([k % 256]) for k in range(951, 960)]

@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import time
 
-from support import PYTHON, ROOT
+import pytest
+
+from support import PYTHON, ROOT, wait_for
 
 PEER = str(ROOT / "tests" / "sensor_peer.py")
 SECONDS = 5.0
@@ -69,3 +71,64 @@ def test_a_dead_radio_never_blocks_the_cims_own_services(procs, hosts, tmp_path)
     assert local["got"] == sent                                  # nothing lost on the CIM
     assert max(local["max_gap_s"].get(k, 0.0) for k in ("sensor/imu", "truth")) < 1.0, local["max_gap_s"]
     assert remote["got"].get("truth", 0) > 0                 # the bulk really went for the link
+
+
+@pytest.mark.timeout(300)
+def test_station_recovers_what_radio_cuts_lost(procs, hosts, tmp_path):
+    """A real CIM (fusion on a replayed walk) and a station recorder on two hosts; the radio is cut for
+    10 s and then for 60 s. The station's recording of nav/fused has no hole afterwards: on the first
+    message after each cut the recorder asks the unit's fusion (nav/history) for what it missed."""
+    from bus_schema.mcap import iter_records
+    from simulator.batch import write_batch
+
+    cim, station = hosts.host("cim"), hosts.host("station")
+    cim_if, _, _, station_addr = hosts.link(cim, station)
+    rec = write_batch("test2", 7, tmp_path / "walk", duration_s=125.0)
+    procs.start(hosts.run_in(station, [PYTHON, "-m", "services.router", "--config",
+                                       str(ROOT / "config" / "router-station.json5")])).wait_line("listening")
+    procs.start(hosts.run_in(cim, [PYTHON, "-m", "services.router", "--config", str(ROOT / "config" / "router-cim.json5"),
+                                   "--connect", f"tcp/{station_addr}:7447"])).wait_line("listening")
+    out = tmp_path / "station.mcap"
+    recorder = procs.start(hosts.run_in(station, [PYTHON, "-m", "services.recorder", "-o", str(out), "--unit", "station",
+                                                  "--keys", "d2s2/*/nav/fused"]))
+    recorder.wait_line("recording")
+    fusion = procs.start(hosts.run_in(cim, [PYTHON, "-m", "services.fusion"]))
+    fusion.wait_line("running on")
+    replay = procs.start(hosts.run_in(cim, [PYTHON, "-m", "services.recorder", "replay", str(rec), "--speed", "1",
+                                            "--no-progress", *[a for dev in ("imu", "compass", "gps")
+                                                               for a in ("--topics", f"d2s2/unit1/sensor/{dev}")]]))
+    cuts = []
+    time.sleep(20.0)
+    for seconds in (10.0, 60.0):
+        hosts.set_link(cim, cim_if, False)
+        down = time.time_ns()
+        time.sleep(seconds)
+        hosts.set_link(cim, cim_if, True)
+        cuts.append((down, time.time_ns()))
+        wait_for(lambda: sum("recorder: recovered" in line for line in recorder.stdout_lines) >= len(cuts), 40,
+                 what=f"recovery after cut {len(cuts)}")
+        time.sleep(8.0)
+    assert replay.wait(timeout=60) == 0
+    time.sleep(2.0)
+    assert recorder.stop(timeout=20) == 0, recorder.output
+    assert fusion.popen.poll() is None, fusion.output         # fusion never stopped for the radio
+    rows = sorted((r.log_time_ns, r.publish_time_ns) for r in iter_records(out, ["d2s2/unit1/nav/fused"]))
+    t = [a for a, _ in rows]
+    first, last = t[0], t[-1]
+    gaps = [(b - a) / 1e9 for a, b in zip(t, t[1:])]
+    report = {"messages": len(t), "span_s": (last - first) / 1e9, "max_gap_s": max(gaps)}
+    # the replay keeps the walk's own times: a message's receipt minus its t_ns is constant while live
+    offset = min(recv - t_ns for t_ns, recv in rows)
+    for down, up in cuts:
+        # live again: the first message received after the link came back that is not a recovered one
+        live = [recv for t_ns, recv in rows if recv > up and recv - t_ns < offset + 1_000_000_000]
+        report[f"seen_again_after_{(up - down) / 1e9:.0f}s_cut_s"] = (min(live) - up) / 1e9 if live else None
+    report["recovered"] = [line.split("recovered ", 1)[1].split(" ")[0]
+                           for line in recorder.output.splitlines() if "recorder: recovered" in line]
+    print(json.dumps(report))
+    # nav crosses at 1 Hz (the radio budget's rate): no hole longer than a period and a half
+    assert max(gaps) < 1.5, report
+    assert report["span_s"] > 100, report
+    got = [int(n) for n in report["recovered"]]
+    assert len(got) == 2 and got[0] >= 8 and got[1] >= 50, report            # one a second of each cut
+    assert all(report[k] is not None and report[k] < 5.0 for k in report if k.startswith("seen_again")), report

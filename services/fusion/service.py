@@ -27,6 +27,7 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import zenoh
@@ -50,6 +51,7 @@ class LiveConfig:
                                  # hiccup of the IMU would turn the GPS fixes still on their way into "late")
     stale_s: float = 3.0        # > the slowest stream's period (1 Hz GPS) plus its delivery delay
     startup_hold_s: float = 2.0
+    history_s: float = 900.0    # nav kept for the station to recover what a radio cut lost (nav/history)
 
 
 class Watermark:
@@ -97,6 +99,38 @@ HOLD = -(1 << 62)     # no IMU sample may be processed yet
 OPEN = 1 << 62        # no measurement stream holds the IMU back
 
 
+class NavHistory:
+    """The last ``keep_s`` of published NavStates (encoded), for ``nav/history`` queries: after a
+    radio cut the station asks for what it missed, at the rate its link carries (``period_s``)."""
+
+    def __init__(self, keep_s: float):
+        self.keep_ns = int(keep_s * 1e9)
+        self._items: deque = deque()       # (t_ns, bytes), in order
+        self._lock = threading.Lock()
+
+    def add(self, t_ns: int, data: bytes) -> None:
+        with self._lock:
+            items = self._items
+            items.append((t_ns, data))
+            while items and t_ns - items[0][0] > self.keep_ns:
+                items.popleft()
+
+    def between(self, since_ns: int, until_ns: int, period_s: float = 0.0) -> list[bytes]:
+        """Messages with ``since < t_ns < until``; with ``period_s`` at most one per period (the first
+        at or after each multiple of it from ``since``)."""
+        with self._lock:
+            items = [(t, d) for t, d in self._items if since_ns < t < until_ns]
+        if period_s <= 0.0:
+            return [d for _, d in items]
+        period = int(period_s * 1e9)
+        out, next_t = [], since_ns + period
+        for t, d in items:
+            if t >= next_t:
+                out.append(d)
+                next_t = t + period
+        return out
+
+
 def service_name(aiding: str) -> str:
     return "fusion" if aiding == "full" else "fusion-ins"
 
@@ -122,6 +156,25 @@ def run(config: LiveConfig) -> int:
                 query.reply(keys.nav_last(prefix, unit), data)
 
         queryable = svc.session.declare_queryable(keys.nav_last(prefix, unit), on_query)
+        history = NavHistory(config.history_s)
+        history_key = keys.nav_history(prefix, unit)
+
+        def on_history(query: zenoh.Query) -> None:
+            try:
+                params = query.parameters
+                since = int(params.get("since") or 0)
+                until = int(params.get("until") or (1 << 62))
+                period_s = float(params.get("period_s") or 0.0)
+            except (TypeError, ValueError):
+                svc.counters.inc("history_bad_queries")
+                return
+            replies = history.between(since, until, period_s)
+            for data in replies:
+                query.reply(history_key, data)
+            svc.counters.inc("history_replies", len(replies))
+
+        history_queryable = (svc.session.declare_queryable(history_key, on_history)
+                             if engine.source == "fused" else None)
 
         def status():
             nav = engine.latest_nav
@@ -140,6 +193,7 @@ def run(config: LiveConfig) -> int:
                 if key == stamper.nav_key:
                     data = codec.encode(msg)
                     nav_pub.put_bytes(data)
+                    history.add(msg.t_ns, data)
                     with lock:
                         latest["data"] = data
                     svc.counters.inc("nav_out")
@@ -183,8 +237,10 @@ def run(config: LiveConfig) -> int:
                 publish_outputs()
         engine.finish()
         publish_outputs()
-        try:
-            queryable.undeclare()
-        except zenoh.ZError:
-            pass
+        for q in (queryable, history_queryable):
+            try:
+                if q is not None:
+                    q.undeclare()
+            except zenoh.ZError:
+                pass
     return 0

@@ -41,6 +41,12 @@ def _record_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-fsync", action="store_true",
                         help="do not fsync at each flush (survives kill -9 but not power loss)")
     parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    parser.add_argument("--recover-gap-s", type=float, default=2.0, metavar="S",
+                        help="when a unit's nav/fused resumes after a silence longer than S (a radio cut), ask "
+                             "its fusion for what was missed (nav/history) and record that too; 0: never "
+                             "(default 2)")
+    parser.add_argument("--recover-period-s", type=float, default=1.0, metavar="S",
+                        help="... one NavState per S seconds of what was missed (the radio's nav rate; default 1)")
     add_bus_arguments(parser)
     return parser
 
@@ -127,7 +133,11 @@ def record_main(argv: list[str]) -> int:
                       fsync=not args.no_fsync, foxglove=args.foxglove, compression=args.compression,
                       session={"config": json.dumps(options, sort_keys=True), "unit": bus.unit,
                                "prefix": bus.prefix, "command": " ".join(["recorder", *argv])})
-    return run(RecorderConfig(bus=bus, sink=sink, keyexprs=keyexprs, options=options))
+    if not (math.isfinite(args.recover_gap_s) and args.recover_gap_s >= 0):
+        raise ConfigError(f"--recover-gap-s must be >= 0, got {args.recover_gap_s}")
+    _positive("--recover-period-s", args.recover_period_s)
+    return run(RecorderConfig(bus=bus, sink=sink, keyexprs=keyexprs, options=options,
+                              recover_gap_s=args.recover_gap_s, recover_period_s=args.recover_period_s))
 
 
 def _check_keyexpr(expr: str) -> None:

@@ -5,6 +5,13 @@ queue (nothing is dropped; a reliable, blocking publisher is slowed down by
 the router if the recorder ever falls behind). The main thread is the only
 writer: it drains the queue into the sink and ticks it so chunks are flushed
 at least every ``flush_s`` and segments rotate on time.
+
+Recovery after a radio cut: when a unit's ``nav/fused`` resumes after a silence
+longer than ``recover_gap_s``, a background query asks that unit's fusion
+(``nav/history``, answered on the CIM) for the NavStates of the silence, one per
+``recover_period_s``, and they go into the file like the rest (counted as
+``recovered``). The query and its replies are not puts, so the routers' radio
+throttling does not touch them; they cross once, after the cut.
 """
 
 from __future__ import annotations
@@ -18,7 +25,8 @@ from pathlib import Path
 
 import zenoh
 
-from bus_schema import keys
+from bus_schema import codec, keys
+from bus_schema.messages import NavState
 from services.common import BusConfig, ConfigError, Received, Service
 
 from .sink import RecordingSink, SinkConfig
@@ -33,6 +41,8 @@ class RecorderConfig:
     sink: SinkConfig
     keyexprs: tuple[str, ...] = ()
     options: dict = field(default_factory=dict)
+    recover_gap_s: float = 2.0
+    recover_period_s: float = 1.0
 
 
 def _covers_health(keyexprs: tuple[str, ...], prefix: str) -> bool:
@@ -41,7 +51,7 @@ def _covers_health(keyexprs: tuple[str, ...], prefix: str) -> bool:
 
 
 def run(config: RecorderConfig) -> int:
-    work: queue.SimpleQueue[tuple[bool, Received]] = queue.SimpleQueue()
+    work: queue.SimpleQueue[tuple[str, Received]] = queue.SimpleQueue()
     received = 0
     inflight = _InFlight()
     try:  # the file first: a path that cannot be written is a one-line error, before any session
@@ -54,10 +64,12 @@ def run(config: RecorderConfig) -> int:
 
             def record(item: Received) -> None:
                 svc.counters.inc("received")
-                work.put((True, item))
+                work.put(("record", item))
 
             def watch(item: Received) -> None:
-                work.put((False, item))
+                work.put(("watch", item))
+
+            recovery = Recovery(svc, work, config.recover_gap_s, config.recover_period_s)
 
             subs = [svc.subscriber(keyexpr, decode=False, callback=inflight.wrap(record))
                     for keyexpr in config.keyexprs]
@@ -67,7 +79,7 @@ def run(config: RecorderConfig) -> int:
                                            callback=inflight.wrap(watch)))
             print(f"recorder: recording {', '.join(config.keyexprs)} to {sink.current_file}", flush=True)
             try:
-                _loop(svc, sink, work)
+                _loop(svc, sink, work, recovery)
             finally:
                 # No new input first (a live bus would keep the queue full forever), then everything
                 # that already arrived goes into the file before it is finished. Whatever a deadline
@@ -86,7 +98,55 @@ def run(config: RecorderConfig) -> int:
     return 0
 
 
-def _loop(svc: Service, sink: RecordingSink, work: queue.SimpleQueue) -> None:
+class Recovery:
+    """Notices a unit's nav/fused resuming after a silence and asks its fusion for what was missed."""
+
+    def __init__(self, svc: Service, work: queue.SimpleQueue, gap_s: float, period_s: float):
+        self.svc, self.work = svc, work
+        self.gap_ns, self.period_s = int(gap_s * 1e9), period_s
+        self._last: dict[str, int] = {}
+
+    def seen(self, key: str, data: bytes) -> None:
+        """A recorded message (main thread): start a recovery when it ends a long silence."""
+        if not self.gap_ns:
+            return
+        try:
+            parsed = keys.parse(key)
+        except ValueError:
+            return
+        if parsed.kind != "nav" or parsed.name != "fused":
+            return
+        try:
+            t_ns = codec.decode(NavState, data).t_ns
+        except codec.MessageError:
+            return
+        last = self._last.get(key)
+        if last is None or t_ns > last:
+            self._last[key] = t_ns
+        if last is not None and t_ns - last > self.gap_ns:
+            selector = (f"{keys.nav_history(parsed.prefix, parsed.unit)}"
+                        f"?since={last};until={t_ns};period_s={self.period_s}")
+            threading.Thread(target=self._ask, args=(key, selector), daemon=True).start()
+
+    def _ask(self, key: str, selector: str) -> None:
+        got = 0
+        try:
+            # every reply has the same key: no consolidation (the default keeps the latest only)
+            for reply in self.svc.session.get(selector, timeout=30.0,
+                                              consolidation=zenoh.ConsolidationMode.NONE):
+                if reply.ok is None:
+                    continue
+                self.work.put(("recovered", Received(key, None, reply.ok.payload.to_bytes(), time.time_ns())))
+                got += 1
+        except zenoh.ZError:
+            self.svc.counters.inc("recovery_errors")
+            return
+        self.svc.counters.inc("recoveries")
+        log_line = f"recorder: recovered {got} messages of {key} ({selector.split('?', 1)[1]})"
+        print(log_line, flush=True)
+
+
+def _loop(svc: Service, sink: RecordingSink, work: queue.SimpleQueue, recovery: Recovery | None = None) -> None:
     last_counters = 0.0
     tick_s = min(0.1, sink.config.flush_s / 2)
     while not svc.stopping:
@@ -100,6 +160,8 @@ def _loop(svc: Service, sink: RecordingSink, work: queue.SimpleQueue) -> None:
             except queue.Empty:
                 break
             _add(sink, record, item)
+            if record == "record" and recovery is not None:
+                recovery.seen(item.key, item.data)
         sink.tick()
         now = time.monotonic()
         if now - last_counters >= 0.5:
@@ -107,9 +169,11 @@ def _loop(svc: Service, sink: RecordingSink, work: queue.SimpleQueue) -> None:
             last_counters = now
 
 
-def _add(sink: RecordingSink, record: bool, item: Received) -> None:
-    if record:
+def _add(sink: RecordingSink, kind: str, item: Received) -> None:
+    if kind == "record":
         sink.add(item.key, item.data, item.t_recv_ns)
+    elif kind == "recovered":
+        sink.add_recovered(item.key, item.data, item.t_recv_ns)
     else:
         sink.note_health(item.key, item.data)
 
@@ -147,10 +211,10 @@ def _drain(sink: RecordingSink, work: queue.SimpleQueue, inflight: _InFlight, de
     left = 0
     while True:
         try:
-            record, _ = work.get_nowait()
+            kind, _ = work.get_nowait()
         except queue.Empty:
             return left
-        left += record
+        left += kind != "watch"
 
 
 def _publish_counters(svc: Service, sink: RecordingSink, work: queue.SimpleQueue) -> None:
@@ -165,6 +229,7 @@ def _publish_counters(svc: Service, sink: RecordingSink, work: queue.SimpleQueue
     c.set("files", len(sink.files))
     c.set("queue_depth", work.qsize())
     c.set("publishers", len(sink.loss.publishers))
+    c.set("recovered", sink.recovered)
 
 
 def _status(sink: RecordingSink, work: queue.SimpleQueue) -> tuple[str, str]:

@@ -251,6 +251,7 @@ class RecordingSink:
         self.recorded = 0
         self.bad_messages = 0
         self.dropped = 0  # received but not written (queued past the shutdown deadline)
+        self.recovered = 0  # written from a nav/history reply after a radio cut
         self.flushed = 0  # of ``recorded``, how many are out of the process (flushed, fsynced unless disabled)
         self.files: list[Path] = []
         self.started_ns = time.time_ns()
@@ -389,6 +390,24 @@ class RecordingSink:
         elif parsed.kind == "nav" and parsed.name == "fused" and self.config.foxglove:
             self._add_foxglove(key, msg, t_recv_ns)
         return outcome
+
+    def add_recovered(self, key: str, data: bytes, t_recv_ns: int) -> str:
+        """Record a message recovered after a radio cut (a reply, not a live sample: its ``seq``
+        is not checked for losses, the gap it fills was counted already)."""
+        try:
+            parsed = keys.parse(key)
+            cls = parsed.message_type
+            if cls is None:
+                raise ValueError(f"key {key} carries no message type")
+            msg = codec.decode(cls, data)
+        except (codec.MessageError, ValueError) as exc:
+            self._add_invalid(key, data, t_recv_ns, str(exc))
+            return "bad"
+        self._writer.write_bytes(key, data, log_time_ns=msg.t_ns, publish_time_ns=t_recv_ns, sequence=msg.seq,
+                                 type_name=cls.TYPE_NAME)
+        self._count(key, msg.t_ns)
+        self.recovered += 1
+        return "recovered"
 
     def note_health(self, key: str, data: bytes) -> None:
         """A Health seen only to learn about devices (its key is not being recorded)."""
