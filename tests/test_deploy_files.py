@@ -90,7 +90,7 @@ def test_every_script_has_a_module_folder():
         assert (module / "__main__.py").exists(), script
 
 
-@pytest.mark.parametrize("config", ["router-cim.json5", "router-station.json5"])
+@pytest.mark.parametrize("config", ["router-cim.json5", "router-cim-wideband.json5", "router-station.json5"])
 def test_router_configs_start_a_real_router(procs, config):
     proc = procs.module("services.router", "--config", str(ROOT / "config" / config),
                         "--listen", f"tcp/127.0.0.1:{free_port()}")

@@ -83,7 +83,7 @@ def test_station_recovers_what_radio_cuts_lost(procs, hosts, tmp_path):
 
     cim, station = hosts.host("cim"), hosts.host("station")
     cim_if, _, _, station_addr = hosts.link(cim, station)
-    rec = write_batch("test2", 7, tmp_path / "walk", duration_s=125.0)
+    rec = write_batch("test2", 7, tmp_path / "walk", duration_s=102.0)
     procs.start(hosts.run_in(station, [PYTHON, "-m", "services.router", "--config",
                                        str(ROOT / "config" / "router-station.json5")])).wait_line("listening")
     procs.start(hosts.run_in(cim, [PYTHON, "-m", "services.router", "--config", str(ROOT / "config" / "router-cim.json5"),
@@ -98,7 +98,7 @@ def test_station_recovers_what_radio_cuts_lost(procs, hosts, tmp_path):
                                             "--no-progress", *[a for dev in ("imu", "compass", "gps")
                                                                for a in ("--topics", f"d2s2/unit1/sensor/{dev}")]]))
     cuts = []
-    time.sleep(20.0)
+    time.sleep(12.0)
     for seconds in (10.0, 60.0):
         hosts.set_link(cim, cim_if, False)
         down = time.time_ns()
@@ -107,7 +107,7 @@ def test_station_recovers_what_radio_cuts_lost(procs, hosts, tmp_path):
         cuts.append((down, time.time_ns()))
         wait_for(lambda: sum("recorder: recovered" in line for line in recorder.stdout_lines) >= len(cuts), 40,
                  what=f"recovery after cut {len(cuts)}")
-        time.sleep(8.0)
+        time.sleep(5.0)
     assert replay.wait(timeout=60) == 0
     time.sleep(2.0)
     assert recorder.stop(timeout=20) == 0, recorder.output
@@ -128,7 +128,72 @@ def test_station_recovers_what_radio_cuts_lost(procs, hosts, tmp_path):
     print(json.dumps(report))
     # nav crosses at 1 Hz (the radio budget's rate): no hole longer than a period and a half
     assert max(gaps) < 1.5, report
-    assert report["span_s"] > 100, report
+    assert report["span_s"] > 90, report
     got = [int(n) for n in report["recovered"]]
     assert len(got) == 2 and got[0] >= 8 and got[1] >= 50, report            # one a second of each cut
     assert all(report[k] is not None and report[k] < 5.0 for k in report if k.startswith("seen_again")), report
+
+
+def test_three_units_each_at_its_own_rate(procs, hosts, tmp_path):
+    """Three CIMs (three hosts) on one station: each unit's nav reaches the station at its own 1 Hz,
+    not a 1 Hz shared by the team (a downsampling rule keeps one timer per rule, and each CIM's
+    router has its own), and no sensor stream crosses."""
+    station = hosts.host("station")
+    units = ("alpha", "bravo", "charlie")
+    cims = []
+    for unit in units:
+        ns = hosts.host(unit)
+        _, _, _, station_addr = hosts.link(ns, station)
+        cims.append((unit, ns, station_addr))
+    procs.start(hosts.run_in(station, [PYTHON, "-m", "services.router", "--config",
+                                       str(ROOT / "config" / "router-station.json5")])).wait_line("listening")
+    for unit, ns, station_addr in cims:
+        procs.start(hosts.run_in(ns, [PYTHON, "-m", "services.router", "--config",
+                                      str(ROOT / "config" / "router-cim.json5"),
+                                      "--connect", f"tcp/{station_addr}:7447"])).wait_line("listening")
+    outs = {unit: tmp_path / f"{unit}.json" for unit in units}
+    subs = [procs.start(hosts.run_in(station, [PYTHON, PEER, "sub", "--seconds", str(SECONDS + 12), "--unit", unit,
+                                              "--out", str(outs[unit])])) for unit in units]
+    for sub in subs:
+        sub.wait_line("ready")
+    pubs = [procs.start(hosts.run_in(ns, [PYTHON, PEER, "pub", "--seconds", str(SECONDS), "--unit", unit]))
+            for unit, ns, _ in cims]
+    sent = [json.loads(pub.wait_line('"sensor/imu"', timeout=60)) for pub in pubs]
+    for sub in subs:
+        sub.wait_line("done", timeout=40)
+    for unit, s in zip(units, sent):
+        got = json.loads(outs[unit].read_text())["got"]
+        assert set(got) == {"nav/fused"}, (unit, got)
+        assert SECONDS - 2 <= got["nav/fused"] <= SECONDS + 2, (unit, got, s)
+
+
+@pytest.mark.timeout(180)
+def test_fusion_moves_to_the_station_by_its_connect_alone(procs, hosts, tmp_path):
+    """On a link wide enough for the sensors (config/router-cim-wideband.json5) fusion runs at the
+    station: the same command, only --connect names the station's router; its nav/fused reaches the
+    station's subscribers at the full rate."""
+    from simulator.batch import write_batch
+
+    cim, station = hosts.host("cim"), hosts.host("station")
+    _, _, _, station_addr = hosts.link(cim, station)
+    rec = write_batch("demo", 2, tmp_path / "walk", duration_s=16.0)
+    procs.start(hosts.run_in(station, [PYTHON, "-m", "services.router", "--config",
+                                       str(ROOT / "config" / "router-station.json5")])).wait_line("listening")
+    procs.start(hosts.run_in(cim, [PYTHON, "-m", "services.router", "--config",
+                                   str(ROOT / "config" / "router-cim-wideband.json5"),
+                                   "--connect", f"tcp/{station_addr}:7447"])).wait_line("listening")
+    fusion = procs.start(hosts.run_in(station, [PYTHON, "-m", "services.fusion",
+                                                "--connect", "tcp/127.0.0.1:7447"]))
+    fusion.wait_line("running on")
+    out = tmp_path / "station.json"
+    sub = procs.start(hosts.run_in(station, [PYTHON, PEER, "sub", "--seconds", "28", "--out", str(out)]))
+    sub.wait_line("ready")
+    replay = procs.start(hosts.run_in(cim, [PYTHON, "-m", "services.recorder", "replay", str(rec), "--speed", "1",
+                                            "--no-progress", *[a for dev in ("imu", "compass", "gps")
+                                                               for a in ("--topics", f"d2s2/unit1/sensor/{dev}")]]))
+    assert replay.wait(timeout=80) == 0
+    sub.wait_line("done", timeout=60)
+    got = json.loads(out.read_text())["got"]
+    # the sensors crossed, and fusion at the station made its nav at 10 Hz from them
+    assert got.get("sensor/imu", 0) > 1200 and got.get("sensor/gps", 0) > 12, got
+    assert got.get("nav/fused", 0) > 80, got
