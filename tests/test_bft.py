@@ -117,3 +117,14 @@ def test_team_picture_is_safe_across_threads():
     finally:
         sys.setswitchinterval(interval)
     assert not errors and len(team.units) == 20000
+
+
+def test_the_stations_own_id_is_not_a_row_of_the_team():
+    team = TeamPicture(own_unit="station")
+    team.on_alive("station", "recorder", True)
+    team.on_alive("alpha", "fusion", True)
+    assert [r["unit"] for r in team.rows(0)] == ["alpha"]
+    # a wearer that happens to share the id still shows once it navigates
+    plain = TeamPicture(own_unit="unit1")
+    plain.on_alive("unit1", "fusion", True)
+    assert [r["unit"] for r in plain.rows(0)] == []

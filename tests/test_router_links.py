@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
+from pathlib import Path
 
 import pytest
 
@@ -197,3 +199,40 @@ def test_fusion_moves_to_the_station_by_its_connect_alone(procs, hosts, tmp_path
     # the sensors crossed, and fusion at the station made its nav at 10 Hz from them
     assert got.get("sensor/imu", 0) > 1200 and got.get("sensor/gps", 0) > 12, got
     assert got.get("nav/fused", 0) > 80, got
+
+
+def test_one_host_radio_relay_throttles_only_the_link(procs, tmp_path):
+    """`make demo`'s split on one host: the CIM router's radio rules on the relay's link protocol only
+    (tools/radio.py). Its local subscriber gets every sample; across the relay only nav at 1 Hz."""
+    import tempfile
+
+    from tools.radio import Relay, radio_config, station_config
+    from tools.stack import free_port
+
+    sockets = Path(tempfile.mkdtemp(prefix="d2s2-t-"))
+    relay = None
+    try:
+        station_ep, cim_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+        procs.module("services.router", "--config", str(station_config(tmp_path / "st.json5", sockets / "st.sock")),
+                     "--listen", station_ep).wait_line("listening")
+        relay = Relay(sockets / "radio.sock", sockets / "st.sock")
+        procs.module("services.router", "--config", str(radio_config(tmp_path / "cim.json5")), "--listen", cim_ep,
+                     "--connect", relay.endpoint).wait_line("listening")
+        outs = {"local": tmp_path / "local.json", "station": tmp_path / "station.json"}
+        subs = [procs.start([PYTHON, PEER, "sub", "--seconds", str(SECONDS + 8), "--out", str(outs[name]),
+                             "--connect", ep]) for name, ep in (("local", cim_ep), ("station", station_ep))]
+        for sub in subs:
+            sub.wait_line("ready")
+        pub = procs.start([PYTHON, PEER, "pub", "--seconds", str(SECONDS), "--connect", cim_ep])
+        sent = json.loads(pub.wait_line('"sensor/imu"', timeout=40))
+        for sub in subs:
+            sub.wait_line("done", timeout=30)
+        local, station = (json.loads(outs[k].read_text())["got"] for k in ("local", "station"))
+        assert local == sent
+        assert set(station) == {"nav/fused"} and SECONDS - 2 <= station["nav/fused"] <= SECONDS + 2, station
+        up, _ = relay.counts()
+        assert 0 < up < 40_000, up            # the relay carried the link, and not the sensor streams
+    finally:
+        if relay is not None:
+            relay.close()
+        shutil.rmtree(sockets, ignore_errors=True)

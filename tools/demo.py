@@ -1,10 +1,14 @@
 """``make demo``: the whole system on simulated devices, end to end, in about two minutes.
 
-Router, device simulator on pseudo-terminals, the three readers, fusion (fused
-and INS-only), recorder and a station-side bft run as separate processes. When
-the simulated walk is over, the recording is exported to GPX and PNG and a
+Two routers, as on the CIM and at the station, linked by a "radio" (a relay
+on a unix socket that counts what crosses it; the CIM router's radio rules
+apply to that link only). On the CIM side: device simulator on
+pseudo-terminals, the three readers, fusion (fused and INS-only) and the
+recorder; on the station side: bft and a recorder of the team. When the
+simulated walk is over, the CIM's recording is exported to GPX and PNG and a
 summary is printed: distance walked, GPS-only / INS-only / fused error against
-the simulator's truth, and the files written.
+the simulator's truth, the bytes per second that crossed the radio, what the
+station recorded, and the files written.
 
     python -m tools.demo [--scenario demo] [--seed 1] [--out out/demo]
 """
@@ -16,10 +20,12 @@ import json
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 from bench.evaluate import error_stats, horizontal_error_m, load
+from tools.radio import Relay, radio_config, station_config
 from tools.stack import PYTHON, ROOT, Stack, start_system
 
 DEADLINE_S = 270  # the whole demo must end by itself in under 5 minutes
@@ -34,13 +40,26 @@ def run(scenario: str, seed: int, out: Path) -> int:
         shutil.rmtree(out)
     out.mkdir(parents=True)
     mcap, gpx, png, team = out / "demo.mcap", out / "demo.gpx", out / "demo.png", out / "team.json"
+    station_mcap = out / "station.mcap"
     t_start = time.monotonic()
     stack = Stack(out)
+    station = Stack(out / "station")
+    sockets = Path(tempfile.mkdtemp(prefix="d2s2-demo-"))      # unix socket paths must be short
+    relay = None
     _say(f"d2s2 demo: scenario {scenario!r}, seed {seed}; logs in {out / 'logs'}")
     try:
-        kids = start_system(stack, scenario=scenario, seed=seed, mcap=mcap, bft_snapshot=team)
-        _say(f"  router on {stack.endpoint}; simulator streaming to ptys; "
-             "imu/compass/gps readers, fusion (fused + ins), recorder and bft running")
+        station.router("--config", str(station_config(out / "router-station.json5", sockets / "station.sock")),
+                       name="station-router")
+        relay = Relay(sockets / "radio.sock", sockets / "station.sock")
+        station.start("recorder-station", "services.recorder", "-o", str(station_mcap), "--unit", "station")
+        kids = start_system(stack, scenario=scenario, seed=seed, mcap=mcap, bft_snapshot=team,
+                            router_args=("--config", str(radio_config(out / "router-cim.json5")),
+                                         "--connect", relay.endpoint),
+                            bft_endpoint=station.endpoint)
+        _say(f"  CIM router on {stack.endpoint}, linked by the radio relay to the station router on "
+             f"{station.endpoint}; simulator streaming to ptys; on the CIM: imu/compass/gps readers, fusion "
+             "(fused + ins), recorder; at the station: bft and a recorder")
+        radio_t0, radio_b0 = None, (0, 0)
         sim = kids["device-sim"]
         last = 0.0
         while sim.alive():
@@ -50,10 +69,17 @@ def run(scenario: str, seed: int, out: Path) -> int:
             for name in ("router", "imu-reader", "compass-reader", "gps-reader", "fusion", "fusion-ins", "recorder"):
                 if not kids[name].alive():
                     raise RuntimeError(f"{name} stopped: {kids[name].tail()}")
+            if radio_t0 is None and elapsed > 20:         # steady state: everything started and aligned
+                radio_t0, radio_b0 = time.monotonic(), relay.counts()
             if elapsed - last >= 15:
                 last = elapsed
                 _say(f"  … {elapsed:4.0f} s: {_team_line(team)}")
             time.sleep(0.5)
+        radio = None
+        if radio_t0 is not None:
+            up, down = relay.counts()
+            span = time.monotonic() - radio_t0
+            radio = ((up - radio_b0[0]) / span, (down - radio_b0[1]) / span, span)
         if sim.popen.returncode != 0:
             raise RuntimeError(f"device-sim failed: {sim.tail()}")
         time.sleep(1.5)  # the last samples reach fusion and the recorder
@@ -61,18 +87,25 @@ def run(scenario: str, seed: int, out: Path) -> int:
             code = stack.stop(kids[name])
             if code not in (0, None):
                 _say(f"  warning: {name} exited with status {code}: {kids[name].tail(3)}")
+        for child in station.children:
+            if child.name == "recorder-station":
+                station.stop(child)
     except (RuntimeError, OSError) as exc:
         _say(f"demo failed: {exc}")
         return 1
     finally:
         stack.close()
+        station.close()
+        if relay is not None:
+            relay.close()
+        shutil.rmtree(sockets, ignore_errors=True)
 
     export = subprocess.run([PYTHON, "-m", "services.gpx_exporter", str(mcap), "-o", str(gpx), "--plot", str(png)],
                             cwd=ROOT, capture_output=True, text=True, timeout=120)
     if export.returncode != 0:
         _say(f"gpx-exporter failed: {export.stderr.strip()}")
         return 1
-    _summary(mcap, [mcap, gpx, png, team], time.monotonic() - t_start)
+    _summary(mcap, [mcap, gpx, png, team, station_mcap], time.monotonic() - t_start, radio)
     return 0
 
 
@@ -99,7 +132,7 @@ def _size(n: int) -> str:
     return f"{n} B" if n < 1024 else f"{n / 1024:.0f} kB" if n < 1024 ** 2 else f"{n / 1024 ** 2:.1f} MB"
 
 
-def _summary(mcap: Path, files: list[Path], elapsed_s: float) -> None:
+def _summary(mcap: Path, files: list[Path], elapsed_s: float, radio=None) -> None:
     tracks = load(mcap)
     truth = tracks.truth
     walked = float(truth[-1, 4] - truth[0, 4]) if len(truth) else float("nan")
@@ -123,6 +156,14 @@ def _summary(mcap: Path, files: list[Path], elapsed_s: float) -> None:
         dr = sum(1 for m in tracks.modes["fused"] if m == "dead_reckoning")
         _say(f"Fused modes: {dr} of {len(tracks.modes['fused'])} nav messages in dead reckoning")
     _say(f"Station view at the end (bft): {_team_line(files[3])}")
+    if radio is not None:
+        up, down, span = radio
+        _say(f"Radio between the CIM and station routers, steady state over {span:.0f} s: {up:.0f} B/s CIM -> "
+             f"station, {down:.0f} B/s back (budget 1 kB/s per unit)")
+    if files[4].exists():
+        at_station = load(files[4])
+        _say(f"Station recording: {len(at_station.nav['fused'])} nav/fused (1 Hz over the radio; the CIM recorded "
+             f"{len(tracks.nav['fused'])}), no sensor stream")
     _say("")
     _say("Files written:")
     for path in files:

@@ -68,9 +68,11 @@ class Stack:
         self.children.append(child)
         return child
 
-    def router(self) -> Child:
+    def router(self, *args: str, name: str = "router") -> Child:
+        """A router for this stack's services on a free loopback port (``args``: e.g. its
+        --config and a --connect to another router)."""
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        child = self.start("router", "services.router", "--listen", self.endpoint, bus=False)
+        child = self.start(name, "services.router", "--listen", self.endpoint, *args, bus=False)
         self.wait_log(child, "listening on", 20)
         return child
 
@@ -128,20 +130,26 @@ class Stack:
 
 
 def start_system(stack: Stack, *, scenario: str, seed: int, mcap: Path, duration_s: float | None = None,
-                 bft_snapshot: Path | None = None, publish_truth: bool = True) -> dict[str, Child]:
+                 bft_snapshot: Path | None = None, publish_truth: bool = True,
+                 router_args: tuple[str, ...] = (), bft_endpoint: str | None = None) -> dict[str, Child]:
     """Router, device simulator on ptys, three readers, fusion (fused and ins), recorder, bft.
 
-    Returns the children by name; the simulator ("device-sim") ends by itself
-    when the scenario (or ``duration_s``) is over.
+    ``router_args``: more options of the router (a --config and a --connect to a station router);
+    ``bft_endpoint``: bft connects there instead (the station's router). Returns the children by
+    name; the simulator ("device-sim") ends by itself when the scenario (or ``duration_s``) is over.
     """
     from simulator.scenario import load as load_scenario
 
     # On a real CIM the declination is site configuration; here it is the scenario's.
     declination = f"{load_scenario(scenario).magnetic.declination_deg:g}"
-    kids: dict[str, Child] = {"router": stack.router()}
+    kids: dict[str, Child] = {"router": stack.router(*router_args)}
     kids["recorder"] = stack.start("recorder", "services.recorder", "-o", str(mcap), "--foxglove")
     bft_args = ["--table-period", "5"] + (["--snapshot", str(bft_snapshot)] if bft_snapshot else [])
-    kids["bft"] = stack.start("bft", "services.bft", *bft_args)
+    if bft_endpoint is None:
+        kids["bft"] = stack.start("bft", "services.bft", *bft_args)
+    else:
+        kids["bft"] = stack.start("bft", "services.bft", *bft_args, "--unit", "station", "--connect", bft_endpoint,
+                                  bus=False)
     kids["fusion"] = stack.start("fusion", "services.fusion", "--aiding", "full", "--declination-deg", declination)
     kids["fusion-ins"] = stack.start("fusion-ins", "services.fusion", "--aiding", "ins",
                                      "--declination-deg", declination)

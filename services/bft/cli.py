@@ -102,7 +102,7 @@ def _write_snapshot(path: Path | None, team: TeamPicture, svc: Service) -> None:
 
 
 def run(config: BftConfig) -> int:
-    team = TeamPicture()
+    team = TeamPicture(own_unit=config.bus.unit)   # the station's own services are not a wearer
     web = None
     if config.web:
         # Bind before joining the bus, so a taken or unknown address is a one-line start-up error.

@@ -44,8 +44,9 @@ class TeamPicture:
     read by the web server's threads: every access holds one lock.
     """
 
-    def __init__(self):
+    def __init__(self, own_unit: str | None = None):
         self.units: dict[str, UnitView] = {}
+        self.own_unit = own_unit          # the station's own id (--unit station): not a member of the team
         self._lock = threading.Lock()
 
     def _unit(self, unit: str) -> UnitView:
@@ -71,7 +72,8 @@ class TeamPicture:
 
     def rows(self, now_ns: int) -> list[dict]:
         with self._lock:
-            views = [(unit, self.units[unit], sorted(self.units[unit].alive)) for unit in sorted(self.units)]
+            views = [(unit, self.units[unit], sorted(self.units[unit].alive)) for unit in sorted(self.units)
+                     if not (unit == self.own_unit and self.units[unit].nav is None)]
         out = []
         for unit, view, alive in views:
             nav = view.nav

@@ -84,14 +84,14 @@ LINK_LISTS = ("downsampling", "qos/network")   # config lists whose items may be
 
 
 def limit_to_links(conf: zenoh.Config, interfaces: list[str]) -> int:
-    """Give every ``downsampling`` and ``qos/network`` item without ``interfaces`` the list
-    ``interfaces``; returns how many changed."""
+    """Give every ``downsampling`` and ``qos/network`` item that names neither ``interfaces`` nor
+    ``link_protocols`` the list ``interfaces``; returns how many changed."""
     changed = 0
     for path in LINK_LISTS:
         items = json.loads(conf.get_json(path) or "null") or []
         n = 0
         for item in items:
-            if item.get("interfaces") is None:
+            if item.get("interfaces") is None and item.get("link_protocols") is None:
                 item["interfaces"] = list(interfaces)
                 n += 1
         if n:
