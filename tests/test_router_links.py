@@ -128,11 +128,12 @@ def test_station_recovers_what_radio_cuts_lost(procs, hosts, tmp_path):
     report["recovered"] = [line.split("recovered ", 1)[1].split(" ")[0]
                            for line in recorder.output.splitlines() if "recorder: recovered" in line]
     print(json.dumps(report))
-    # nav crosses at 1 Hz (the radio budget's rate): no hole longer than a period and a half
-    assert max(gaps) < 1.5, report
+    # nav crosses at 1 Hz (the radio budget's rate): no hole longer than a second (and the few ms
+    # by which a NavState's time follows its IMU sample)
+    assert max(gaps) < 1.05, report
     assert report["span_s"] > 90, report
     got = [int(n) for n in report["recovered"]]
-    assert len(got) == 2 and got[0] >= 8 and got[1] >= 50, report            # one a second of each cut
+    assert len(got) == 2 and got[0] >= 9 and got[1] >= 58, report            # one a second of each cut
     assert all(report[k] is not None and report[k] < 5.0 for k in report if k.startswith("seen_again")), report
 
 

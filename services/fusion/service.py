@@ -116,18 +116,21 @@ class NavHistory:
                 items.popleft()
 
     def between(self, since_ns: int, until_ns: int, period_s: float = 0.0) -> list[bytes]:
-        """Messages with ``since < t_ns < until``; with ``period_s`` at most one per period (the first
-        at or after each multiple of it from ``since``)."""
+        """Messages with ``since < t_ns < until``; with ``period_s`` one per period: the first at or
+        after each multiple of it from ``since`` (less 5 % of a period, for the source's jitter)."""
         with self._lock:
             items = [(t, d) for t, d in self._items if since_ns < t < until_ns]
         if period_s <= 0.0:
             return [d for _, d in items]
+        # at most one per period, the first at or after each multiple of it from ``since``: the grid
+        # does not drift by a sample interval a period, as "a period after the last one" would
         period = int(period_s * 1e9)
-        out, next_t = [], since_ns + period
+        slack = period // 20           # a message a few ms before its grid point still counts for it
+        out, k = [], 1
         for t, d in items:
-            if t >= next_t:
+            if t >= since_ns + k * period - slack:
                 out.append(d)
-                next_t = t + period
+                k = (t - since_ns + slack) // period + 1
         return out
 
 
