@@ -17,21 +17,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bus_peer import nav_fields  # noqa: E402
 from bus_schema import GpsFix, ImuSample, NavState, keys  # noqa: E402
-from bus_schema.messages import Truth  # noqa: E402
 from services.common import Service, add_bus_arguments, bus_config_from_args, cli  # noqa: E402
 
 IMU_HZ = 100
 GPS_EVERY = 25  # one fix per 25 IMU samples: 4 Hz
 
 
-BULK_KEY = "truth"   # no CIM router rule limits it: 100 Hz of Truth crosses the link unthrottled
+BULK_KEY = "nav/smoothed"   # no CIM router rule limits it (it is made after the fact): 100 Hz of it crosses
+                            # the link unthrottled
 
 
 def publish(svc: Service, prefix: str, unit: str, seconds: float, bulk: bool = False) -> dict:
     imu = svc.publisher(keys.sensor(prefix, unit, "imu"), ImuSample)
     gps = svc.publisher(keys.sensor(prefix, unit, "gps"), GpsFix)
     nav = svc.publisher(keys.nav(prefix, unit, "fused"), NavState)
-    bulk_pub = svc.publisher(keys.truth(prefix, unit), Truth) if bulk else None
+    bulk_pub = svc.publisher(keys.nav(prefix, unit, "smoothed"), NavState) if bulk else None
     deadline = time.monotonic() + 20
     while not all(p._pub.matching_status.matching for p in (imu, gps, nav)):
         if time.monotonic() > deadline or svc.sleep(0.05):
@@ -46,9 +46,7 @@ def publish(svc: Service, prefix: str, unit: str, seconds: float, bulk: bool = F
                 mag_ut=None, raw=None, temp_c=None)
         sent["sensor/imu"] += 1
         if bulk_pub is not None:
-            bulk_pub.put(t_ns=t_ns, lat_deg=52.0, lon_deg=4.0, h_m=0.0, vel_ned_mps=[1.0, 0.0, 0.0], roll_deg=0.0,
-                         pitch_deg=0.0, yaw_deg=0.0, dist_m=float(i), gps="good", blunder=False,
-                         mag_disturbed=False)
+            bulk_pub.put(**dict(nav_fields(i), t_ns=t_ns, source="smoothed"))
             sent[BULK_KEY] += 1
         if i % 10 == 0:
             nav.put(**dict(nav_fields(i), t_ns=t_ns))
@@ -69,7 +67,7 @@ def main(argv=None):
     parser.add_argument("mode", choices=["pub", "sub"])
     parser.add_argument("--seconds", type=float, required=True)
     parser.add_argument("--out")
-    parser.add_argument("--bulk", action="store_true", help=f"pub: also Truth at 100 Hz on {BULK_KEY}")
+    parser.add_argument("--bulk", action="store_true", help=f"pub: also NavState at 100 Hz on {BULK_KEY}")
     add_bus_arguments(parser)
     args = parser.parse_args(argv)
     bus = bus_config_from_args(args)

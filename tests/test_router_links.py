@@ -71,8 +71,8 @@ def test_a_dead_radio_never_blocks_the_cims_own_services(procs, hosts, tmp_path)
         sub.wait_line("done", timeout=40)
     local, remote = json.loads(local_out.read_text()), json.loads(remote_out.read_text())
     assert local["got"] == sent                                  # nothing lost on the CIM
-    assert max(local["max_gap_s"].get(k, 0.0) for k in ("sensor/imu", "truth")) < 1.0, local["max_gap_s"]
-    assert remote["got"].get("truth", 0) > 0                 # the bulk really went for the link
+    assert max(local["max_gap_s"].get(k, 0.0) for k in ("sensor/imu", "nav/smoothed")) < 1.0, local["max_gap_s"]
+    assert remote["got"].get("nav/smoothed", 0) > 0          # the bulk really went for the link
 
 
 @pytest.mark.timeout(300)

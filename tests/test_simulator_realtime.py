@@ -100,7 +100,7 @@ def test_sigint_ends_cleanly(procs, tmp_path):
 
 @pytest.mark.parametrize("args, reason", [
     (["--scenario", "nope", "--batch", "x"], "unknown scenario 'nope'"),
-    (["--scenario", "demo"], "one of the arguments --ports-file --batch is required"),
+    (["--scenario", "demo"], "one of the arguments --ports-file --batch --serve is required"),
     (["--scenario", "demo", "--batch", "x", "--duration", "-1"], "--duration must be > 0"),
     (["--scenario", "demo", "--ports-file", "/nonexistent/dir/p.json"], "no such directory"),
     (["--scenario", "demo", "--ports-file", "p.json", "--raw"], "--raw needs --batch"),
