@@ -85,7 +85,7 @@ def test_station_recovers_what_radio_cuts_lost(procs, hosts, tmp_path):
 
     cim, station = hosts.host("cim"), hosts.host("station")
     cim_if, _, _, station_addr = hosts.link(cim, station)
-    rec = write_batch("test2", 7, tmp_path / "walk", duration_s=102.0)
+    rec = write_batch("test2", 7, tmp_path / "walk", duration_s=94.0)
     procs.start(hosts.run_in(station, [PYTHON, "-m", "services.router", "--config",
                                        str(ROOT / "config" / "router-station.json5")])).wait_line("listening")
     procs.start(hosts.run_in(cim, [PYTHON, "-m", "services.router", "--config", str(ROOT / "config" / "router-cim.json5"),
@@ -100,7 +100,7 @@ def test_station_recovers_what_radio_cuts_lost(procs, hosts, tmp_path):
                                             "--no-progress", *[a for dev in ("imu", "compass", "gps")
                                                                for a in ("--topics", f"d2s2/unit1/sensor/{dev}")]]))
     cuts = []
-    time.sleep(12.0)
+    time.sleep(9.0)
     for seconds in (10.0, 60.0):
         hosts.set_link(cim, cim_if, False)
         down = time.time_ns()
@@ -109,7 +109,7 @@ def test_station_recovers_what_radio_cuts_lost(procs, hosts, tmp_path):
         cuts.append((down, time.time_ns()))
         wait_for(lambda: sum("recorder: recovered" in line for line in recorder.stdout_lines) >= len(cuts), 40,
                  what=f"recovery after cut {len(cuts)}")
-        time.sleep(5.0)
+        time.sleep(3.0)
     assert replay.wait(timeout=60) == 0
     time.sleep(2.0)
     assert recorder.stop(timeout=20) == 0, recorder.output
@@ -131,7 +131,7 @@ def test_station_recovers_what_radio_cuts_lost(procs, hosts, tmp_path):
     # nav crosses at 1 Hz (the radio budget's rate): no hole longer than a second (and the few ms
     # by which a NavState's time follows its IMU sample)
     assert max(gaps) < 1.05, report
-    assert report["span_s"] > 90, report
+    assert report["span_s"] > 85, report
     got = [int(n) for n in report["recovered"]]
     assert len(got) == 2 and got[0] >= 9 and got[1] >= 58, report            # one a second of each cut
     assert all(report[k] is not None and report[k] < 5.0 for k in report if k.startswith("seen_again")), report

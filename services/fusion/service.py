@@ -82,7 +82,7 @@ class Watermark:
             self.latest[kind] = t_ns
         self.seen_wall[kind] = now
 
-    def value(self, now: float) -> int | None:
+    def value(self, now: float) -> int:
         """Release bound; ``HOLD`` while a stream may still be starting, ``OPEN`` when none constrains."""
         if self.first_wall is None or now - self.first_wall < self.startup_hold_s:
             if any(kind not in self.latest for kind in self.streams):
