@@ -127,3 +127,19 @@ class Procs:
     def close(self) -> None:
         for proc in reversed(self.items):
             proc.stop(timeout=5)
+
+
+def team_recording(path: Path, units, *, first_seed: int, duration_s: float, scenario: str = "demo") -> Path:
+    """One recording of several simulated units (each its own seed), as a station would hold."""
+    from bus_schema.mcap import BusMcapWriter, iter_records
+    from simulator.batch import write_batch
+
+    parts = [write_batch(scenario, first_seed + i, path.parent / f"{path.stem}-{unit}", duration_s=duration_s,
+                         unit=unit) for i, unit in enumerate(units)]
+    with BusMcapWriter(path) as writer:
+        for part in parts:
+            for rec in iter_records(part):
+                writer.write_bytes(rec.topic, rec.data, log_time_ns=rec.log_time_ns,
+                                   publish_time_ns=rec.publish_time_ns, sequence=rec.sequence,
+                                   type_name=rec.type_name)
+    return path

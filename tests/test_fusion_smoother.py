@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from bus_schema import codec, keys
-from bus_schema.mcap import BusMcapWriter, iter_records
+from bus_schema.mcap import iter_records
 from bus_schema.messages import NavState
 from services.fusion.smoother import SmootherLog, smooth
-from support import PYTHON
+from support import PYTHON, team_recording
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -113,18 +113,8 @@ def test_a_reinitialised_state_forgets_its_past_and_the_others_do_not():
 
 @pytest.fixture(scope="module")
 def two_units(tmp_path_factory):
-    from simulator.batch import write_batch
-    d = tmp_path_factory.mktemp("smooth")
-    parts = [write_batch("demo", 5, d / "a", duration_s=60.0, unit="alpha"),
-             write_batch("demo", 6, d / "b", duration_s=60.0, unit="bravo")]
-    path = d / "team.mcap"
-    with BusMcapWriter(path) as writer:
-        for part in parts:
-            for rec in iter_records(part):
-                writer.write_bytes(rec.topic, rec.data, log_time_ns=rec.log_time_ns,
-                                   publish_time_ns=rec.publish_time_ns, sequence=rec.sequence,
-                                   type_name=rec.type_name)
-    return path
+    return team_recording(tmp_path_factory.mktemp("smooth") / "team.mcap", ("alpha", "bravo"), first_seed=5,
+                          duration_s=60.0)
 
 
 def test_fusion_smooth_writes_every_unit(two_units, tmp_path):

@@ -6,8 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from bus_schema.mcap import BusMcapWriter, iter_records
-from support import PYTHON
+from support import PYTHON, team_recording
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -32,16 +31,8 @@ def _browser():
 
 @pytest.fixture(scope="module")
 def team(tmp_path_factory):
-    from simulator.batch import write_batch
     d = tmp_path_factory.mktemp("team")
-    parts = [write_batch("demo", 11 + i, d / unit, duration_s=90.0, unit=unit) for i, unit in enumerate(UNITS)]
-    path = d / "team.mcap"
-    with BusMcapWriter(path) as writer:
-        for part in parts:
-            for rec in iter_records(part):
-                writer.write_bytes(rec.topic, rec.data, log_time_ns=rec.log_time_ns,
-                                   publish_time_ns=rec.publish_time_ns, sequence=rec.sequence,
-                                   type_name=rec.type_name)
+    path = team_recording(d / "team.mcap", UNITS, first_seed=11, duration_s=90.0)
     smoothed = d / "smoothed.mcap"
     subprocess.run([PYTHON, "-m", "services.fusion", "smooth", str(path), "-o", str(smoothed)],
                    capture_output=True, text=True, timeout=240, check=True)

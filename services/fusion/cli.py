@@ -63,20 +63,15 @@ def _fusion_config(args) -> FusionConfig:
         raise ConfigError(str(exc)) from None
 
 
-def offline_main(argv: list[str]) -> int:
+def _file_config(args) -> FusionConfig:
+    """The checks of a file run (input readable, output not the input and in a folder that exists)
+    and its configuration, the declination from the recording's scenario when not given."""
     from pathlib import Path
 
     from services.recorder.cli import _check_readable_mcap
 
-    from .offline import NoImuError, OutputError, run_offline, scenario_declination_deg
+    from .offline import scenario_declination_deg
 
-    parser = ArgumentParser(prog="fusion offline",
-                                     description="Run the fusion engine on a recording as fast as possible.")
-    parser.add_argument("input", metavar="IN.mcap")
-    parser.add_argument("-o", "--output", metavar="OUT.mcap", required=True)
-    parser.add_argument("--unit", help="unit to navigate when the recording holds several (default: the first)")
-    _common(parser)
-    args = parser.parse_args(argv)
     src, out = Path(args.input), Path(args.output)
     _check_readable_mcap(src)       # missing, empty, not MCAP, truncated: one line, before any work
     if out.resolve() == src.resolve() or (out.exists() and os.path.samefile(out, src)):
@@ -88,6 +83,20 @@ def offline_main(argv: list[str]) -> int:
         dec = scenario_declination_deg(args.input)
         if dec is not None:
             config.declination_deg = dec
+    return config
+
+
+def offline_main(argv: list[str]) -> int:
+    from .offline import NoImuError, OutputError, run_offline
+
+    parser = ArgumentParser(prog="fusion offline",
+                                     description="Run the fusion engine on a recording as fast as possible.")
+    parser.add_argument("input", metavar="IN.mcap")
+    parser.add_argument("-o", "--output", metavar="OUT.mcap", required=True)
+    parser.add_argument("--unit", help="unit to navigate when the recording holds several (default: the first)")
+    _common(parser)
+    args = parser.parse_args(argv)
+    config = _file_config(args)
     t0 = time.perf_counter()
     try:
         res = run_offline(args.input, args.output, config, unit=args.unit)
@@ -101,11 +110,7 @@ def offline_main(argv: list[str]) -> int:
 
 
 def smooth_main(argv: list[str]) -> int:
-    from pathlib import Path
-
-    from services.recorder.cli import _check_readable_mcap
-
-    from .offline import NoImuError, OutputError, run_smooth, scenario_declination_deg
+    from .offline import NoImuError, OutputError, run_smooth
 
     parser = ArgumentParser(prog="fusion smooth",
                             description="After the mission: the forward filter and a fixed-interval (RTS) smoother "
@@ -116,17 +121,7 @@ def smooth_main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     if args.aiding != "full":
         raise ConfigError("--aiding ins: the smoother runs over the full filter only")
-    src, out = Path(args.input), Path(args.output)
-    _check_readable_mcap(src)
-    if out.resolve() == src.resolve() or (out.exists() and os.path.samefile(out, src)):
-        raise ConfigError(f"-o {args.output}: is the input file; it would be overwritten before it is read")
-    if not out.resolve().parent.is_dir():
-        raise ConfigError(f"-o {args.output}: no such folder {out.resolve().parent}")
-    config = _fusion_config(args)
-    if args.declination_deg is None:
-        dec = scenario_declination_deg(args.input)
-        if dec is not None:
-            config.declination_deg = dec
+    config = _file_config(args)
     try:
         results = run_smooth(args.input, args.output, config)
     except (NoImuError, OutputError) as exc:

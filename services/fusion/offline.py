@@ -85,20 +85,11 @@ class OutputError(ValueError):
 
 
 def sensor_channels(path, unit: str | None = None) -> tuple[str, str, dict[str, str]]:
-    """(prefix, unit, {device: topic}) of the recording's sensor channels."""
-    found: dict[tuple[str, str], dict[str, str]] = {}
-    for topic in topics(path):
-        try:
-            key = keys.parse(topic)
-        except ValueError:
-            continue
-        if key.kind == "sensor":
-            found.setdefault((key.prefix, key.unit), {})[key.name] = topic
-    candidates = [(pu, devs) for pu, devs in sorted(found.items()) if "imu" in devs and (unit is None or pu[1] == unit)]
+    """(prefix, unit, {device: topic}) of the recording's sensor channels (the first unit, or ``unit``)."""
+    candidates = [c for c in all_units(path, required=False) if unit is None or c[1] == unit]
     if not candidates:
         raise NoImuError(f"{path}: no sensor/imu channel" + (f" for unit {unit}" if unit else ""))
-    (prefix, unit_found), devs = candidates[0]
-    return prefix, unit_found, devs
+    return candidates[0]
 
 
 def scenario_declination_deg(path) -> float | None:
@@ -191,8 +182,8 @@ class SmoothResult(OfflineResult):
     backward_s: float = 0.0
 
 
-def all_units(path) -> list[tuple[str, str, dict[str, str]]]:
-    """(prefix, unit, {device: topic}) of every unit with a sensor/imu channel."""
+def all_units(path, required: bool = True) -> list[tuple[str, str, dict[str, str]]]:
+    """(prefix, unit, {device: topic}) of every unit with a sensor/imu channel (``required``: none is an error)."""
     found: dict[tuple[str, str], dict[str, str]] = {}
     for topic in topics(path):
         try:
@@ -202,7 +193,7 @@ def all_units(path) -> list[tuple[str, str, dict[str, str]]]:
         if key.kind == "sensor":
             found.setdefault((key.prefix, key.unit), {})[key.name] = topic
     units = [(p, u, devs) for (p, u), devs in sorted(found.items()) if "imu" in devs]
-    if not units:
+    if not units and required:
         raise NoImuError(f"{path}: no sensor/imu channel")
     return units
 

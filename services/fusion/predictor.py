@@ -40,7 +40,7 @@ from __future__ import annotations
 import math
 from collections import deque
 
-from .strapdown import Strapdown
+from .strapdown import Strapdown, rotate_nav
 
 
 class OutputPredictor:
@@ -181,14 +181,7 @@ class OutputPredictor:
         self.lon += ce / (self.re_h * self.cos_lat)
         self.h -= cd
         self.vn += kv * e[3]; self.ve += kv * e[4]; self.vd += kv * e[5]
-        px, py, pz = 0.5 * ka * ex, 0.5 * ka * ey, 0.5 * ka * ez
-        a, b, c, d = self.qa, self.qb, self.qc, self.qd
-        a, b, c, d = (a - px * b - py * c - pz * d,
-                      b + px * a + py * d - pz * c,
-                      c - px * d + py * a + pz * b,
-                      d + px * c - py * b + pz * a)
-        inv = 1.0 / math.sqrt(a * a + b * b + c * c + d * d)
-        self.qa, self.qb, self.qc, self.qd = a * inv, b * inv, c * inv, d * inv
-        self._cum = tuple(c + v for c, v in zip(cum, (cn, ce, cd, kv * e[3], kv * e[4], kv * e[5],
-                                                      2 * px, 2 * py, 2 * pz)))
+        ra, rb, rc = ka * ex, ka * ey, ka * ez
+        self.qa, self.qb, self.qc, self.qd = rotate_nav(self.qa, self.qb, self.qc, self.qd, ra, rb, rc)
+        self._cum = tuple(c + v for c, v in zip(cum, (cn, ce, cd, kv * e[3], kv * e[4], kv * e[5], ra, rb, rc)))
         self._take_filter_terms(ins)

@@ -49,6 +49,17 @@ def quat_to_dcm(a: float, b: float, c: float, d: float) -> np.ndarray:
     ])
 
 
+def rotate_nav(a: float, b: float, c: float, d: float, phi_n, phi_e, phi_d) -> tuple[float, float, float, float]:
+    """``q(phi) * q`` for a small navigation-frame rotation vector ``phi`` (rad), normalised."""
+    px, py, pz = 0.5 * phi_n, 0.5 * phi_e, 0.5 * phi_d
+    a, b, c, d = (a - px * b - py * c - pz * d,
+                  b + px * a + py * d - pz * c,
+                  c - px * d + py * a + pz * b,
+                  d + px * c - py * b + pz * a)
+    inv = 1.0 / math.sqrt(a * a + b * b + c * c + d * d)
+    return a * inv, b * inv, c * inv, d * inv
+
+
 def dcm_to_euler(C_nb: np.ndarray) -> tuple[float, float, float]:
     """(roll, pitch, yaw) in rad of ``C_nb``; yaw in (-pi, pi]."""
     roll = math.atan2(C_nb[2, 1], C_nb[2, 2])
@@ -207,14 +218,7 @@ class Strapdown:
         self.h += dpos_n[2]
         self.vn -= dvel_n[0]; self.ve -= dvel_n[1]; self.vd -= dvel_n[2]
         # C_nb = (I + [phi x]) C_nb_hat  ->  q <- q(phi) * q
-        px, py, pz = 0.5 * phi_n[0], 0.5 * phi_n[1], 0.5 * phi_n[2]
-        a, b, c, d = self.qa, self.qb, self.qc, self.qd
-        a, b, c, d = (a - px * b - py * c - pz * d,
-                      b + px * a + py * d - pz * c,
-                      c - px * d + py * a + pz * b,
-                      d + px * c - py * b + pz * a)
-        inv = 1.0 / math.sqrt(a * a + b * b + c * c + d * d)
-        self.qa, self.qb, self.qc, self.qd = a * inv, b * inv, c * inv, d * inv
+        self.qa, self.qb, self.qc, self.qd = rotate_nav(self.qa, self.qb, self.qc, self.qd, *phi_n)
         for i in range(3):
             self.ba[i] -= dba_b[i]
             self.bg[i] -= dbg_b[i]

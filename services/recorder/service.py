@@ -173,7 +173,7 @@ def _add(sink: RecordingSink, kind: str, item: Received) -> None:
     if kind == "record":
         sink.add(item.key, item.data, item.t_recv_ns)
     elif kind == "recovered":
-        sink.add_recovered(item.key, item.data, item.t_recv_ns)
+        sink.add(item.key, item.data, item.t_recv_ns, recovered=True)
     else:
         sink.note_health(item.key, item.data)
 

@@ -355,11 +355,14 @@ class RecordingSink:
 
     # -- messages ---------------------------------------------------------------------------------------------
 
-    def add(self, key: str, data: bytes, t_recv_ns: int) -> str:
+    def add(self, key: str, data: bytes, t_recv_ns: int, *, recovered: bool = False) -> str:
         """Record one payload as received on ``key``.
 
         Returns what happened: "ok", "gap", "reordered", "duplicate" (not
-        written again) or "bad" (written on the invalid channel).
+        written again), "bad" (written on the invalid channel) or, with
+        ``recovered`` (a reply after a radio cut, not a live sample: its ``seq``
+        is not checked for losses, the gap it fills was counted already),
+        "recovered".
         """
         try:
             parsed = keys.parse(key)
@@ -372,9 +375,13 @@ class RecordingSink:
         except (codec.MessageError, ValueError) as exc:
             self._add_invalid(key, data, t_recv_ns, str(exc))
             return "bad"
-        outcome = self.loss.see(key, msg.src, msg.seq)
-        if outcome == "duplicate":
-            return outcome
+        if recovered:
+            outcome = "recovered"
+            self.recovered += 1
+        else:
+            outcome = self.loss.see(key, msg.src, msg.seq)
+            if outcome == "duplicate":
+                return outcome
         writer = self._writer
         writer.write_bytes(key, data, log_time_ns=msg.t_ns, publish_time_ns=t_recv_ns, sequence=msg.seq,
                            type_name=cls.TYPE_NAME)
@@ -390,24 +397,6 @@ class RecordingSink:
         elif parsed.kind == "nav" and parsed.name == "fused" and self.config.foxglove:
             self._add_foxglove(key, msg, t_recv_ns)
         return outcome
-
-    def add_recovered(self, key: str, data: bytes, t_recv_ns: int) -> str:
-        """Record a message recovered after a radio cut (a reply, not a live sample: its ``seq``
-        is not checked for losses, the gap it fills was counted already)."""
-        try:
-            parsed = keys.parse(key)
-            cls = parsed.message_type
-            if cls is None:
-                raise ValueError(f"key {key} carries no message type")
-            msg = codec.decode(cls, data)
-        except (codec.MessageError, ValueError) as exc:
-            self._add_invalid(key, data, t_recv_ns, str(exc))
-            return "bad"
-        self._writer.write_bytes(key, data, log_time_ns=msg.t_ns, publish_time_ns=t_recv_ns, sequence=msg.seq,
-                                 type_name=cls.TYPE_NAME)
-        self._count(key, msg.t_ns)
-        self.recovered += 1
-        return "recovered"
 
     def note_health(self, key: str, data: bytes) -> None:
         """A Health seen only to learn about devices (its key is not being recorded)."""
