@@ -268,6 +268,27 @@ def test_a_real_gap_is_followed_after_one_refused_sample():
     assert engine.t_ns == t1 + 299 * 10_000_000
 
 
+def test_the_first_fix_after_a_gps_outage_is_fused():
+    """A GPS outage indoors is one stream's gap while the IMU goes on: the fix that ends it is
+    in line with the IMU and goes to the filter (it was once held as "future" and lost)."""
+    from services.fusion.engine import REFUSED
+    engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0)))
+    t0 = 1_700_000_000_000_000_000
+    g = earth.gravity(math.radians(52.0), 0.0)
+    seen = []
+    on_gps = engine.on_gps
+    engine.on_gps = lambda msg: (seen.append(msg.t_ns), on_gps(msg))
+    fixes = [s for s in range(1, 60) if not 10 < s <= 40]          # a 30 s outage
+    for k in range(6000):
+        t = t0 + k * 10_000_000
+        _still_imu(engine, t, g)
+        if k % 100 == 0 and k // 100 in fixes:
+            assert engine.push("gps", _gps(t, t_rx_ns=t + 300_000_000)), k
+    engine.finish()
+    assert not any(engine.counters[n] for n in REFUSED), {n: engine.counters[n] for n in REFUSED if engine.counters[n]}
+    assert seen == [t0 + s * 10**9 for s in fixes]
+
+
 def test_state_layout_named_blocks():
     assert S.N == 20
     assert (S.step, S.gps, S.mount) == (slice(15, 16), slice(16, 19), slice(19, 20))

@@ -18,38 +18,38 @@ RANK = {"imu": 0, "gps": 1, "compass": 2}
 
 
 class FutureGuard:
-    """Per stream: refuse a ``t_ns`` far ahead of the stream's newest accepted one.
+    """Refuse a ``t_ns`` far ahead of every stream's newest accepted sample.
 
     One sample with a clock an hour ahead would otherwise lift the release
     bound and turn every real sample after it into "late". A sample more than
-    ``ahead_ns`` ahead of its stream's newest accepted sample (for a stream's
-    first sample: of the newest of the other streams) is refused and kept as a
-    candidate; the next sample of that stream confirms a real jump (a gap, a
-    receiver plugged back in) when it follows the candidate within
-    ``ahead_ns``. The decision depends only on the stream's own order, which
-    the bus keeps per publisher, so live and offline decide alike.
+    ``ahead_ns`` ahead of the newest accepted sample of all streams (its own
+    included) is refused and kept as a candidate; the next sample of that
+    stream confirms a real jump (every stream stopped together and came back)
+    when it follows the candidate within ``ahead_ns``.
+
+    The reference is all streams, not the sample's own: one stream's gap is
+    normal (GPS indoors, a compass unplugged) and its first sample after the
+    gap is in line with the IMU that kept going; it must be fused, not held
+    as suspect. Live arrival order differs from sample-time order by less
+    than a second, far below ``ahead_ns``, so live and offline decide alike.
     Not caught: a future sample that is the very first message of all.
     """
 
     def __init__(self, ahead_ns: int):
         self.ahead_ns = ahead_ns
-        self.newest: dict[str, int] = {}
+        self._newest_all: int | None = None
         self._candidate: dict[str, int] = {}
 
     def admit(self, kind: str, t_ns: int) -> bool:
-        newest = self.newest.get(kind)
-        if newest is not None:
-            ref = newest
-        else:
-            ref = max((v for k, v in self.newest.items() if k != kind), default=None)
+        ref = self._newest_all
         if ref is not None and t_ns - ref > self.ahead_ns:
             cand = self._candidate.get(kind)
             if cand is None or not 0 < t_ns - cand <= self.ahead_ns:
                 self._candidate[kind] = t_ns
                 return False
         self._candidate.pop(kind, None)
-        if newest is None or t_ns > newest:
-            self.newest[kind] = t_ns
+        if ref is None or t_ns > ref:
+            self._newest_all = t_ns
         return True
 
 
