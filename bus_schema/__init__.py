@@ -9,6 +9,8 @@ from .messages import (
     MESSAGE_TYPES,
     SCHEMA_VERSION,
     AidReport,
+    Alert,
+    AlertCommand,
     CompassSample,
     GpsFix,
     Health,
@@ -21,6 +23,6 @@ from .messages import (
 
 __all__ = [
     "keys", "MessageError", "decode", "decode_any", "encode", "json_schema", "to_dict",
-    "MESSAGE_TYPES", "SCHEMA_VERSION", "AidReport", "CompassSample", "GpsFix", "Health",
+    "MESSAGE_TYPES", "SCHEMA_VERSION", "AidReport", "Alert", "AlertCommand", "CompassSample", "GpsFix", "Health",
     "ImuSample", "Message", "NavState", "RawChunk", "Truth",
 ]

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 
 from .codec import encode, to_dict
-from .messages import AidReport, CompassSample, GpsFix, Health, ImuSample, Message, NavState, RawChunk, Truth
+from .messages import AidReport, Alert, AlertCommand, CompassSample, GpsFix, Health, ImuSample, Message, NavState, RawChunk, Truth
 
 T0 = 1_765_650_000_000_000_000
 H = dict(v=1, unit="unit1", seq=1042)
@@ -43,6 +43,10 @@ EXAMPLES: dict[str, Message] = {
                      counters={"frames_ok": 10421, "frames_bad": 3, "frames_bad_framing": 3, "bytes": 229328,
                                "reconnects": 0, "dropped": 1},
                      rates_hz={"frames_ok": 100.02}),
+    "Alert": Alert(**H, src="pass-monitor-51c3e0", t_ns=T0 + 30_000_000_000, kind="alarm",
+                   reason="no motion for 30 s", lat_deg=52.07921, lon_deg=4.95361, h_m=46.6),
+    "AlertCommand": AlertCommand(**H, src="bft-a1b2c3", t_ns=T0 + 95_000_000_000, command="clear",
+                                 reason="cleared by the incident commander"),
     "Truth": Truth(**H, src="device-sim-5e21aa", t_ns=T0, lat_deg=52.07920, lon_deg=4.95360, h_m=46.5,
                    vel_ned_mps=[0.0, 1.3, 0.0], roll_deg=0.8, pitch_deg=2.9, yaw_deg=88.1, dist_m=152.9,
                    gps="good", blunder=False, mag_disturbed=False),

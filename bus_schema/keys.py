@@ -9,6 +9,8 @@
     {prefix}/{unit}/nav/last                   queryable -> NavState
     {prefix}/{unit}/health/{service}           Health
     {prefix}/{unit}/alive/{service}            liveliness token
+    {prefix}/{unit}/alert                      Alert (pass-monitor: man-down)
+    {prefix}/{unit}/alert/cmd                  AlertCommand (clear, manual alarm)
     {prefix}/{unit}/truth                      Truth (simulator recordings only)
 """
 
@@ -19,6 +21,8 @@ from dataclasses import dataclass
 
 from .messages import (
     AidReport,
+    Alert,
+    AlertCommand,
     CompassSample,
     GpsFix,
     Health,
@@ -87,6 +91,14 @@ def alive(prefix: str, unit: str, service: str) -> str:
     return f"{_check_prefix(prefix)}/{_check('unit', unit)}/alive/{_check('service', service)}"
 
 
+def alert(prefix: str, unit: str) -> str:
+    return f"{_check_prefix(prefix)}/{_check('unit', unit)}/alert"
+
+
+def alert_cmd(prefix: str, unit: str) -> str:
+    return f"{_check_prefix(prefix)}/{_check('unit', unit)}/alert/cmd"
+
+
 def truth(prefix: str, unit: str) -> str:
     return f"{_check_prefix(prefix)}/{_check('unit', unit)}/truth"
 
@@ -107,7 +119,7 @@ def everything(prefix: str) -> str:
 
 @dataclass(frozen=True)
 class Key:
-    """A parsed bus key. ``kind`` is sensor|raw|nav|aid|nav_last|health|alive|truth."""
+    """A parsed bus key. ``kind`` is sensor|raw|nav|aid|nav_last|nav_history|health|alive|alert|alert_cmd|truth."""
 
     prefix: str
     unit: str
@@ -128,6 +140,8 @@ _TYPE_OF_KIND: dict[str, type[Message] | None] = {
     "aid": AidReport,
     "health": Health,
     "truth": Truth,
+    "alert": Alert,
+    "alert_cmd": AlertCommand,
 }
 
 _PATTERN = re.compile(
@@ -138,6 +152,7 @@ _PATTERN = re.compile(
     r"|nav/(?P<nav>fused|ins|smoothed|last|history)"
     r"|health/(?P<health>[^/]+)"
     r"|alive/(?P<alive>[^/]+)"
+    r"|(?P<alert>alert)(?P<cmd>/cmd)?"
     r"|(?P<truth>truth))$"
 )
 
@@ -162,6 +177,8 @@ def parse(key: str) -> Key:
         return Key(prefix, unit, "health", match["health"])
     if match["alive"]:
         return Key(prefix, unit, "alive", match["alive"])
+    if match["alert"]:
+        return Key(prefix, unit, "alert_cmd" if match["cmd"] else "alert", None)
     return Key(prefix, unit, "truth", None)
 
 
@@ -185,6 +202,10 @@ def build(key: Key) -> str:
         return alive(key.prefix, key.unit, key.name)
     if key.kind == "truth":
         return truth(key.prefix, key.unit)
+    if key.kind == "alert":
+        return alert(key.prefix, key.unit)
+    if key.kind == "alert_cmd":
+        return alert_cmd(key.prefix, key.unit)
     raise ValueError(f"unknown key kind {key.kind!r}")
 
 

@@ -215,6 +215,31 @@ class Health(Message, kw_only=True):
     rates_hz: dict[str, float]
 
 
+class Alert(Message, kw_only=True):
+    """A man-down (PASS) alert of one unit, from ``pass-monitor`` on its CIM.
+
+    ``kind``: ``pre_alarm`` (no motion for the pre-alarm time), ``alarm`` (no
+    motion for the alarm time; stays until motion and an explicit clear),
+    ``manual`` (raised by hand), ``cleared`` (the alert is over). ``reason``
+    says why in words. The position is the unit's last fused position (nil
+    when it has none yet), so the station knows where the wearer is down.
+    """
+
+    kind: Literal["pre_alarm", "alarm", "manual", "cleared"]
+    reason: str
+    lat_deg: Optional[Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)]]
+    lon_deg: Optional[Annotated[float, msgspec.Meta(ge=-180.0, le=180.0)]]
+    h_m: Optional[float]
+
+
+class AlertCommand(Message, kw_only=True):
+    """A command to a unit's ``pass-monitor`` on ``{prefix}/{unit}/alert/cmd``: ``clear`` an alarm
+    (honoured once the wearer moves) or raise a ``manual`` one; ``reason`` is kept in the alert."""
+
+    command: Literal["clear", "manual"]
+    reason: str = ""
+
+
 class Truth(Message, kw_only=True):
     """Simulator ground truth (never on a live bus, never read by fusion).
 
@@ -239,5 +264,6 @@ class Truth(Message, kw_only=True):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.TYPE_NAME: cls
-    for cls in (ImuSample, CompassSample, GpsFix, RawChunk, NavState, AidReport, Health, Truth)
+    for cls in (ImuSample, CompassSample, GpsFix, RawChunk, NavState, AidReport, Health, Alert, AlertCommand,
+                Truth)
 }
