@@ -98,6 +98,21 @@ def test_router_configs_start_a_real_router(procs, config):
     assert "tcp/127.0.0.1" in line
 
 
+@pytest.mark.parametrize("config", ["router-cim.json5", "router-cim-wideband.json5", "tls/router-cim-tls.json5"])
+def test_cim_router_configs_send_alerts_first_and_never_throttle_them(config):
+    """Man-down alerts cross the radio at real-time priority and no downsampling rule holds them back."""
+    import zenoh
+
+    conf = zenoh.Config.from_file(str(ROOT / "config" / config))
+    qos = json.loads(conf.get_json("qos/network"))
+    first = [item for item in qos if "d2s2/*/alert" in (item.get("key_exprs") or [])]
+    assert first and first[0]["overwrite"]["priority"] == "real_time" and first[0]["overwrite"]["express"]
+    assert qos.index(first[0]) == 0
+    rules = [rule for item in json.loads(conf.get_json("downsampling")) for rule in item["rules"]]
+    alert = zenoh.KeyExpr("d2s2/unit1/alert")
+    assert not [rule for rule in rules if zenoh.KeyExpr(rule["key_expr"]).intersects(alert)]
+
+
 def test_both_cim_router_configs_throttle_the_radio_the_same_way():
     import zenoh
 

@@ -70,7 +70,7 @@ class Publisher:
     """
 
     def __init__(self, session: zenoh.Session, key: str, cls: type[Message], *, unit: str, src: str,
-                 block: bool = True, priority: zenoh.Priority | None = None):
+                 block: bool = True, priority: zenoh.Priority | None = None, express: bool = False):
         self.key = key
         self.cls = cls
         self.unit = unit
@@ -83,6 +83,7 @@ class Publisher:
             congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
             reliability=zenoh.Reliability.RELIABLE,
             priority=priority,
+            express=express,
         )
 
     def build(self, **fields) -> Message:
@@ -281,8 +282,10 @@ class Service:
             pass
         self.session.close()
 
-    def publisher(self, key: str, cls: type[Message], *, block: bool = True) -> Publisher:
-        pub = Publisher(self.session, key, cls, unit=self.unit, src=self.src, block=block)
+    def publisher(self, key: str, cls: type[Message], *, block: bool = True, priority: zenoh.Priority | None = None,
+                  express: bool = False) -> Publisher:
+        pub = Publisher(self.session, key, cls, unit=self.unit, src=self.src, block=block, priority=priority,
+                        express=express)
         self._closeables.append(pub)
         return pub
 

@@ -1,0 +1,174 @@
+"""``pass-monitor``: the man-down (PASS) alarm on the CIM, from the chest IMU, independent of fusion.
+
+Watches ``{prefix}/{unit}/sensor/imu`` and publishes ``{prefix}/{unit}/alert``
+(Alert: pre-alarm after 20 s without motion, alarm after 30 s, manual,
+cleared) with the unit's last fused position from ``nav/fused`` (nil when
+fusion has given none: the alarm does not wait for it). Takes ``clear`` and
+``manual`` commands on ``{prefix}/{unit}/alert/cmd``.
+
+    pass-monitor [--pre-alarm-s 20] [--alarm-s 30] ...        the monitor
+    pass-monitor --clear [--reason TEXT]                       send a clear, print the answer
+    pass-monitor --manual [--reason TEXT]                      raise a manual alarm
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from bus_schema import Alert, AlertCommand, keys
+from services.common import (ArgumentParser, BusConfig, ConfigError, Service, add_bus_arguments,
+                             bus_config_from_args, cli, open_session)
+from services.common.service import Publisher, Subscriber
+
+from .detector import PassConfig, PassMonitor
+
+IMU_SILENT_S = 3.0      # no IMU sample for this long: the monitor cannot judge motion (health error)
+
+
+@dataclass(frozen=True)
+class MonitorArgs:
+    bus: BusConfig
+    pass_cfg: PassConfig
+    command: str | None      # "clear" | "manual" | None (run the monitor)
+    reason: str
+    wait_s: float
+
+
+def parse_args(argv) -> MonitorArgs:
+    parser = ArgumentParser(prog="pass-monitor", description=__doc__.splitlines()[0])
+    d = PassConfig()
+    parser.add_argument("--pre-alarm-s", type=float, default=d.pre_alarm_s, metavar="S",
+                        help=f"seconds without motion before the pre-alarm (default {d.pre_alarm_s:g})")
+    parser.add_argument("--alarm-s", type=float, default=d.alarm_s, metavar="S",
+                        help=f"seconds without motion before the alarm (default {d.alarm_s:g})")
+    parser.add_argument("--motion-accel", type=float, default=d.accel_std_mps2, metavar="M/S2",
+                        help=f"motion: std of the specific force's magnitude over 1 s above this (default {d.accel_std_mps2:g})")
+    parser.add_argument("--motion-gyro", type=float, default=d.gyro_std_radps, metavar="RAD/S",
+                        help=f"motion: angular rate about its 1 s mean above this (default {d.gyro_std_radps:g})")
+    parser.add_argument("--motion-tilt", type=float, default=d.tilt_deg, metavar="DEG",
+                        help=f"motion: gravity turned in the body by more than this since the last stop (default {d.tilt_deg:g})")
+    parser.add_argument("--repeat-s", type=float, default=d.repeat_s, metavar="S",
+                        help=f"repeat an active alert this often (default {d.repeat_s:g})")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--clear", action="store_true", help="send a clear to the unit's monitor and print its answer")
+    mode.add_argument("--manual", action="store_true", help="raise a manual alarm on the unit's monitor")
+    parser.add_argument("--reason", default="", help="with --clear/--manual: words kept in the alert")
+    parser.add_argument("--wait", type=float, default=5.0, metavar="S",
+                        help="with --clear/--manual: wait this long for the monitor's answer (default 5)")
+    add_bus_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        pass_cfg = PassConfig(pre_alarm_s=args.pre_alarm_s, alarm_s=args.alarm_s, accel_std_mps2=args.motion_accel,
+                              gyro_std_radps=args.motion_gyro, tilt_deg=args.motion_tilt, repeat_s=args.repeat_s)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if args.wait <= 0:
+        raise ConfigError("--wait must be > 0")
+    return MonitorArgs(bus=bus_config_from_args(args), pass_cfg=pass_cfg,
+                       command="clear" if args.clear else "manual" if args.manual else None,
+                       reason=args.reason, wait_s=args.wait)
+
+
+class _LastFix:
+    """The unit's last fused position (from fusion's delivery thread, read by the loop)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.value: tuple[float | None, float | None, float | None] = (None, None, None)
+
+    def on_nav(self, item) -> None:
+        nav = item.msg
+        if nav.lat_deg is not None and nav.lon_deg is not None:
+            with self._lock:
+                self.value = (nav.lat_deg, nav.lon_deg, nav.h_m)
+
+    def get(self):
+        with self._lock:
+            return self.value
+
+
+def run_monitor(a: MonitorArgs) -> int:
+    monitor = PassMonitor(a.pass_cfg)
+    last_fix = _LastFix()
+    with Service("pass-monitor", a.bus) as svc:
+        imu = svc.subscriber(keys.sensor(svc.prefix, svc.unit, "imu"), maxsize=10_000)
+        cmds = svc.subscriber(keys.alert_cmd(svc.prefix, svc.unit))
+        svc.subscriber(keys.nav(svc.prefix, svc.unit, "fused"), callback=last_fix.on_nav)
+        # alerts go first: real-time priority, express (not batched); the CIM router keeps that priority
+        # across the radio (config/router-cim.json5)
+        out = svc.publisher(keys.alert(svc.prefix, svc.unit), Alert, priority=zenoh.Priority.REAL_TIME,
+                            express=True)
+        last_imu = [time.monotonic()]
+
+        def status():
+            silent = time.monotonic() - last_imu[0]
+            if silent > IMU_SILENT_S:
+                return "error", f"no IMU sample for {silent:.0f} s: motion cannot be judged"
+            if monitor.state != "ok":
+                return "degraded", f"{monitor.state}: {monitor.reason}"
+            return "ok", "watching for motion"
+
+        svc.status_fn = status
+        while not svc.stopping:
+            item = imu.get(timeout=0.2)
+            while item is not None:
+                msg = item.msg
+                monitor.on_imu(msg.t_ns, msg.accel_mps2, msg.gyro_radps)
+                svc.counters.inc("imu_in")
+                last_imu[0] = time.monotonic()
+                item = imu.get(timeout=0) if not imu.queue.empty() else None
+            for cmd in cmds.drain():
+                c = cmd.msg
+                svc.counters.inc(f"cmd_{c.command}")
+                who = c.src.rsplit("-", 1)[0] if c.src else ""
+                if c.command == "clear":
+                    monitor.clear(who)
+                else:
+                    monitor.manual(c.reason or f"manual alarm from {who}")
+            for ev in monitor.take():
+                lat, lon, h = last_fix.get()
+                out.put(t_ns=ev.t_ns, kind=ev.kind, reason=ev.reason, lat_deg=lat, lon_deg=lon, h_m=h)
+                svc.counters.inc(f"alert_{ev.kind}")
+                print(f"pass-monitor {svc.unit}: {ev.kind} ({ev.reason})", flush=True)
+    return 0
+
+
+def send_command(a: MonitorArgs) -> int:
+    """Publish one AlertCommand and print the monitor's answer (the Alert it publishes after it)."""
+    session = open_session(a.bus)
+    try:
+        answers = Subscriber(session, keys.alert(a.bus.prefix, a.bus.unit), _NoCounters())
+        pub = Publisher(session, keys.alert_cmd(a.bus.prefix, a.bus.unit), AlertCommand, unit=a.bus.unit,
+                        src=f"pass-monitor-cli-{int(time.time()) % 100000}", priority=zenoh.Priority.REAL_TIME)
+        time.sleep(0.3)        # let the subscription reach the router before the command can be answered
+        sent = time.time_ns()
+        pub.put(t_ns=sent, command=a.command, reason=a.reason)
+        deadline = time.monotonic() + a.wait_s
+        while time.monotonic() < deadline:
+            item = answers.get(timeout=0.1)
+            if item is None or item.msg is None:
+                continue
+            alert = item.msg
+            if a.command == "manual" and alert.kind not in ("manual", "alarm"):
+                continue
+            print(f"{a.bus.unit}: {alert.kind} ({alert.reason})")
+            return 0
+        print(f"pass-monitor: no monitor of unit {a.bus.unit!r} answered within {a.wait_s:g} s")
+        return 3
+    finally:
+        session.close()
+
+
+class _NoCounters:
+    def inc(self, name: str, n: int = 1) -> None:
+        pass
+
+
+@cli
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    return send_command(a) if a.command else run_monitor(a)

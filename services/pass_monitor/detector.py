@@ -1,0 +1,200 @@
+"""Man-down (PASS) logic: motion from the IMU, the pre-alarm and alarm timers, clears. Pure, no I/O.
+
+A firefighter's PASS device (Personal Alert Safety System, NFPA 1982; MSA's
+G1 SCBA for example) sounds a pre-alarm after 20 s without motion and the
+full alarm after 30 s. Here the motion sensor is the chest IMU the unit
+already carries: every second of samples (by sample time) is one block, and
+a block is *motion* when any of these holds:
+
+- the specific force's magnitude varies (standard deviation above
+  ``accel_std_mps2``): steps, crawling, a hand pushing the body;
+- the body turns (angular rate about its own block mean above
+  ``gyro_std_radps``, or the mean rate itself above ``gyro_mean_radps`` for a
+  slow steady roll that a gyro bias cannot explain);
+- gravity has turned in the body by more than ``tilt_deg`` since the
+  wearer last stopped (rolled over, sat up).
+
+Breathing moves a still chest by millimetres (far below 0.01 m/s^2 and a
+degree), the IMU's own noise is about 0.05 m/s^2 and 0.03 rad/s after
+10-bit quantization: both stay below the defaults, so a wearer standing or
+lying still is still, and one who moves at all is moving.
+
+States: ``ok`` -> ``pre_alarm`` (still for ``pre_alarm_s``) -> ``alarm``
+(still for ``alarm_s``). Motion ends a pre-alarm by itself. An alarm stays
+until the wearer has moved *and* someone cleared it (the wearer's own
+``pass-monitor --clear``, or the station on ``alert/cmd``), in either order:
+a clear while the wearer is still motionless is held until motion. A manual
+alarm (a panic button) stays until it is cleared; a manual alarm whose
+wearer then stops moving becomes the alarm. While an alert is active it is
+repeated every ``repeat_s``, so a station that joins late or lost a message
+over the radio learns it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+NS = 1_000_000_000
+ACTIVE = ("pre_alarm", "alarm", "manual")
+
+
+@dataclass(frozen=True)
+class PassConfig:
+    pre_alarm_s: float = 20.0
+    alarm_s: float = 30.0
+    accel_std_mps2: float = 0.3
+    gyro_std_radps: float = 0.3
+    gyro_mean_radps: float = 0.5
+    tilt_deg: float = 15.0
+    block_s: float = 1.0
+    repeat_s: float = 5.0
+
+    def __post_init__(self):
+        if not 0.0 < self.pre_alarm_s < self.alarm_s:
+            raise ValueError(f"the pre-alarm ({self.pre_alarm_s} s) must come before the alarm ({self.alarm_s} s)")
+        for name in ("accel_std_mps2", "gyro_std_radps", "gyro_mean_radps", "tilt_deg", "block_s", "repeat_s"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0, not {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class Event:
+    """An alert to publish: ``kind`` as in :class:`bus_schema.Alert`, at sample time ``t_ns``."""
+
+    t_ns: int
+    kind: str
+    reason: str
+
+
+@dataclass
+class _Block:
+    t0: int
+    n: int = 0
+    s_a: float = 0.0
+    s_aa: float = 0.0
+    s_w: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    s_ww: float = 0.0
+    s_f: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+class PassMonitor:
+    """Feed IMU samples (:meth:`on_imu`) and commands (:meth:`clear`, :meth:`manual`); collect events."""
+
+    def __init__(self, config: PassConfig | None = None):
+        self.cfg = config or PassConfig()
+        self.state = "ok"
+        self.reason = ""
+        self.t_ns: int | None = None            # newest sample time
+        self.last_motion_ns: int | None = None
+        self._block: _Block | None = None
+        self._rest_gravity: tuple[float, float, float] | None = None   # gravity direction since the last stop
+        self._moved_since_alarm = False
+        self._clear_pending: str | None = None
+        self._last_sent_ns = 0
+        self.events: list[Event] = []
+        self.blocks = 0
+        self.motion_blocks = 0
+
+    # ------------------------------------------------------------------ input
+    def on_imu(self, t_ns: int, accel_mps2, gyro_radps) -> None:
+        blk = self._block
+        if blk is None or t_ns - blk.t0 >= self.cfg.block_s * NS or t_ns < blk.t0:
+            if blk is not None and blk.n:
+                self._close_block(blk, t_ns)
+            blk = self._block = _Block(t_ns)
+        ax, ay, az = accel_mps2
+        wx, wy, wz = gyro_radps
+        a = math.sqrt(ax * ax + ay * ay + az * az)
+        blk.n += 1
+        blk.s_a += a
+        blk.s_aa += a * a
+        blk.s_w[0] += wx; blk.s_w[1] += wy; blk.s_w[2] += wz
+        blk.s_ww += wx * wx + wy * wy + wz * wz
+        blk.s_f[0] += ax; blk.s_f[1] += ay; blk.s_f[2] += az
+        self.t_ns = t_ns
+        if self.last_motion_ns is None:
+            self.last_motion_ns = t_ns          # the monitor starts counting when the samples start
+        self._tick(t_ns)
+
+    def clear(self, who: str = "") -> None:
+        """An explicit clear (the wearer's button, or the station)."""
+        t = self.t_ns or 0
+        by = f" by {who}" if who else ""
+        if self.state == "alarm":
+            if self._moved_since_alarm:
+                self._to("ok", t, "cleared", f"alarm cleared{by} after motion")
+            else:
+                self._clear_pending = who
+                self._emit(t, "alarm", f"{self.reason}; clear{by} held until the wearer moves")
+        elif self.state in ("manual", "pre_alarm"):
+            self.last_motion_ns = t             # the still timer starts again from the clear
+            self._to("ok", t, "cleared", f"{self.state.replace('_', '-')} cleared{by}")
+
+    def manual(self, reason: str = "") -> None:
+        """A manual alarm (a panic button)."""
+        t = self.t_ns or 0
+        if self.state != "alarm":
+            self._to("manual", t, "manual", reason or "manual alarm")
+
+    # ------------------------------------------------------------------ logic
+    def _close_block(self, blk: _Block, t_end: int) -> None:
+        cfg = self.cfg
+        n = blk.n
+        mean_a = blk.s_a / n
+        std_a = math.sqrt(max(blk.s_aa / n - mean_a * mean_a, 0.0))
+        mw = [s / n for s in blk.s_w]
+        mean_w2 = mw[0] ** 2 + mw[1] ** 2 + mw[2] ** 2
+        std_w = math.sqrt(max(blk.s_ww / n - mean_w2, 0.0))
+        f = [s / n for s in blk.s_f]
+        norm = math.sqrt(f[0] ** 2 + f[1] ** 2 + f[2] ** 2) or 1.0
+        g = (f[0] / norm, f[1] / norm, f[2] / norm)
+        moved = std_a > cfg.accel_std_mps2 or std_w > cfg.gyro_std_radps or math.sqrt(mean_w2) > cfg.gyro_mean_radps
+        if not moved and self._rest_gravity is not None:
+            r = self._rest_gravity
+            cos = max(-1.0, min(1.0, g[0] * r[0] + g[1] * r[1] + g[2] * r[2]))
+            moved = math.degrees(math.acos(cos)) > cfg.tilt_deg
+        self.blocks += 1
+        if moved:
+            self.motion_blocks += 1
+            self._rest_gravity = None
+            self.last_motion_ns = t_end
+            self._on_motion(t_end)
+        elif self._rest_gravity is None:
+            self._rest_gravity = g
+
+    def _on_motion(self, t: int) -> None:
+        if self.state == "pre_alarm":
+            self._to("ok", t, "cleared", "motion")
+        elif self.state == "alarm":
+            self._moved_since_alarm = True
+            if self._clear_pending is not None:
+                by = f" by {self._clear_pending}" if self._clear_pending else ""
+                self._to("ok", t, "cleared", f"alarm cleared{by}, then motion")
+
+    def _tick(self, t: int) -> None:
+        cfg = self.cfg
+        still_s = (t - self.last_motion_ns) / NS
+        if self.state in ("ok", "pre_alarm", "manual") and still_s >= cfg.alarm_s:
+            self._moved_since_alarm = False
+            self._clear_pending = None
+            self._to("alarm", t, "alarm", f"no motion for {cfg.alarm_s:g} s")
+        elif self.state == "ok" and still_s >= cfg.pre_alarm_s:
+            self._to("pre_alarm", t, "pre_alarm", f"no motion for {cfg.pre_alarm_s:g} s")
+        elif self.state in ACTIVE and t - self._last_sent_ns >= cfg.repeat_s * NS:
+            self._emit(t, self.state, self.reason)
+
+    def _to(self, state: str, t: int, kind: str, reason: str) -> None:
+        self.state = state
+        self.reason = reason if state in ACTIVE else ""
+        if state == "ok":
+            self._clear_pending = None
+        self._emit(t, kind, reason)
+
+    def _emit(self, t: int, kind: str, reason: str) -> None:
+        self._last_sent_ns = t
+        self.events.append(Event(t, kind, reason))
+
+    def take(self) -> list[Event]:
+        out, self.events = self.events, []
+        return out

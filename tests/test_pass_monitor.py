@@ -1,0 +1,160 @@
+"""pass-monitor: the man-down timers on a wearer's IMU (pure), on a real walk, and as a real process."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from bus_schema import Alert, codec, keys
+from services.common.bus import BusConfig, open_session
+from services.pass_monitor.detector import PassConfig, PassMonitor
+from support import PYTHON, ROOT, SHARED, wait_for
+from wearer import script_samples
+
+pytestmark = pytest.mark.timeout(90)
+
+
+def _run(script: str, monitor: PassMonitor | None = None, actions=None):
+    """Feed a wearer script; ``actions`` maps a second of the script to a call on the monitor."""
+    monitor = monitor or PassMonitor()
+    actions = dict(actions or {})
+    t0 = None
+    for t, f, w in script_samples(script):
+        t0 = t0 or t
+        while actions and min(actions) <= (t - t0) / 1e9:
+            actions.pop(min(actions))(monitor)
+        monitor.on_imu(t, f, w)
+    return [((e.t_ns - t0) / 1e9, e.kind, e.reason) for e in monitor.take()]
+
+
+def test_standing_still_breathing_for_15_s_raises_nothing():
+    assert _run("walk:5,stand:15,walk:5") == []
+
+
+def test_lying_still_raises_the_pre_alarm_at_20_s_and_the_alarm_at_30_s():
+    events = _run("walk:3,lie:32")
+    kinds = [(round(t), k) for t, k, _ in events]
+    assert kinds[0] == (23, "pre_alarm") and (33, "alarm") in kinds, events
+    assert {k for _, k, _ in events} == {"pre_alarm", "alarm"}
+    assert all(k == "pre_alarm" for t, k, _ in events if t < 33)       # repeated while active, nothing else
+
+
+def test_walking_never_alarms():
+    assert _run("walk:120") == []
+
+
+def test_motion_ends_a_pre_alarm_by_itself():
+    events = _run("walk:2,lie:25,walk:3,stand:10")
+    assert [k for _, k, _ in events if k != "pre_alarm"] == ["cleared"]
+    assert events[-1][1] == "cleared" and events[-1][2] == "motion" and 27 <= events[-1][0] <= 28.5
+
+
+def test_an_alarm_stays_until_motion_and_a_clear_in_either_order():
+    # a clear while the wearer is still motionless is held until motion
+    events = _run("walk:2,lie:40,walk:5", actions={36: lambda m: m.clear("bft")})
+    held = [e for e in events if "held" in e[2]]
+    assert held and held[0][1] == "alarm" and 35.9 <= held[0][0] < 37
+    cleared = [e for e in events if e[1] == "cleared"]
+    assert len(cleared) == 1 and 42 <= cleared[0][0] <= 43.5 and "then motion" in cleared[0][2]
+    # motion alone does not clear an alarm; the clear after it does
+    events = _run("walk:2,lie:35,walk:10", actions={45: lambda m: m.clear("unit1")})
+    assert [e[1] for e in events if e[1] == "cleared"] == ["cleared"]
+    assert next(e for e in events if e[1] == "cleared")[0] >= 44.9
+    assert [e[1] for e in events if 37 < e[0] < 44.9] and all(e[1] == "alarm" for e in events if 37 < e[0] < 44.9)
+
+
+def test_manual_alarm_until_cleared_and_a_still_one_becomes_the_alarm():
+    events = _run("walk:20", actions={5: lambda m: m.manual("trapped"), 12: lambda m: m.clear("unit1")})
+    assert [(round(t), k) for t, k, _ in events] == [(5, "manual"), (10, "manual"), (12, "cleared")]
+    assert events[0][2] == "trapped"
+    events = _run("walk:5,lie:31", actions={4: lambda m: m.manual("")})
+    assert events[0][1] == "manual" and events[-1][1] == "alarm" and round(events[-1][0]) == 35
+
+
+def test_thresholds_are_options_and_checked():
+    events = _run("walk:1,lie:5", PassMonitor(PassConfig(pre_alarm_s=2, alarm_s=4, repeat_s=10)))
+    assert [(round(t), k) for t, k, _ in events] == [(3, "pre_alarm"), (5, "alarm")]
+    with pytest.raises(ValueError, match="before the alarm"):
+        PassConfig(pre_alarm_s=30, alarm_s=20)
+
+
+def test_a_real_walk_raises_nothing():
+    """The real walk (consumer MEMS IMU at 83 Hz, handheld, 134 s) never stops for 20 s."""
+    import numpy as np
+
+    from bench.realwalk import DATA, load_walk
+    if not DATA.is_dir():
+        pytest.skip(f"{DATA} not present")
+    walk = load_walk()
+    monitor = PassMonitor()
+    for row in walk.imu:
+        monitor.on_imu(int(row[0] * 1e9), row[1:4].tolist(), row[4:7].tolist())
+    assert monitor.take() == []
+    assert monitor.blocks > 120 and 0.5 < monitor.motion_blocks / monitor.blocks < 1.0
+    assert np.isfinite(walk.imu).all()
+
+
+class _Alerts:
+    def __init__(self, session, unit="unit1"):
+        self.items: list[Alert] = []
+        self.lock = threading.Lock()
+        self.sub = session.declare_subscriber(keys.alert("d2s2", unit), self._on)
+
+    def _on(self, sample):
+        with self.lock:
+            self.items.append(codec.decode(Alert, sample.payload.to_bytes()))
+
+    def kinds(self):
+        with self.lock:
+            return [a.kind for a in self.items]
+
+    def first(self, kind):
+        with self.lock:
+            return next((a for a in self.items if a.kind == kind), None)
+
+
+def test_pass_monitor_process_alarm_clear_and_manual(procs, router):
+    """Real router, real pass-monitor, a wearer publishing its IMU at 100 Hz: pre-alarm and alarm with the
+    fused position, a clear from the command line held until the wearer moves, then a manual alarm."""
+    monitor = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router,
+                           "--pre-alarm-s", "2", "--alarm-s", "4", "--repeat-s", "1"])
+    with open_session(BusConfig(connect=(router,))) as session:
+        alerts = _Alerts(session)
+        probe = session.declare_publisher(keys.sensor("d2s2", "unit1", "imu"))
+        wait_for(lambda: probe.matching_status.matching, 20, what="pass-monitor's IMU subscriber")
+        probe.undeclare()
+        wearer = procs.start([PYTHON, str(ROOT / "tests" / "wearer.py"), "--connect", router, "--nav",
+                              "--script", "walk:2,lie:9,walk:3,walk:30"])
+        wearer.wait_line("ready", timeout=20)
+        wait_for(lambda: alerts.first("alarm"), 15, what=f"an alarm: {alerts.kinds()} {monitor.output}")
+        kinds = alerts.kinds()
+        assert kinds.index("pre_alarm") < kinds.index("alarm")
+        alarm = alerts.first("alarm")
+        assert alarm.reason == "no motion for 4 s" and alarm.lat_deg is not None and alarm.unit == "unit1"
+        # the wearer is still lying: the clear is held, and the command line says so
+        clear = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--clear", "--wait", "5"])
+        assert clear.wait(timeout=15) == 0, clear.output
+        assert "alarm" in clear.output and "held until the wearer moves" in clear.output
+        wait_for(lambda: alerts.first("cleared"), 15, what=f"cleared after motion: {alerts.kinds()}")
+        assert "then motion" in alerts.first("cleared").reason
+        manual = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--manual",
+                              "--reason", "trapped under debris"])
+        assert manual.wait(timeout=15) == 0, manual.output
+        assert "manual (trapped under debris)" in manual.output
+    assert monitor.stop(timeout=10) == 0
+    assert "alarm" in monitor.output
+
+
+def test_pass_monitor_command_without_a_monitor_says_so(procs, router):
+    cmd = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--clear", "--wait", "1"])
+    assert cmd.wait(timeout=15) == 3
+    assert "no monitor of unit 'unit1' answered" in cmd.output
+
+
+def test_pass_monitor_bad_options_one_line():
+    import subprocess
+    r = subprocess.run([PYTHON, "-m", "services.pass_monitor", "--pre-alarm-s", "40"], capture_output=True,
+                       text=True, timeout=20)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "before the alarm" in r.stderr
