@@ -2,7 +2,8 @@
 #
 # Profiles:
 #   cim      the chest-worn computer: its router, the three readers on the real serial devices,
-#            fusion, fusion-ins and the recorder of everything the unit produces
+#            fusion, fusion-ins, the man-down alarm (pass-monitor) and the recorder of everything
+#            the unit produces
 #   sim      the same CIM stack on simulated devices: device-sim serves them on TCP ports as a
 #            ser2net serial server would, and each reader opens socket://device-sim:PORT
 #            (no pseudo-terminal is shared between containers)
@@ -94,6 +95,10 @@ services:
     <<: *cim
     command: ["fusion", "--aiding", "ins"]
 
+  pass-monitor:
+    <<: *cim
+    command: ["pass-monitor"]
+
   recorder:
     <<: *cim
     command: ["recorder", "-o", "/data/cim.mcap", "--rotate-s", "3600"]
@@ -111,7 +116,7 @@ services:
 
   gpx-exporter:
     <<: *station
-    command: ["gpx-exporter", "--live", "-o", "/data/team.gpx", "--unit", "${D2S2_FOLLOW:-unit1}"]
+    command: ["gpx-exporter", "--live", "-o", "/data/team.gpx"]
     volumes: ["recordings:/data"]
 
 volumes:

@@ -30,7 +30,7 @@ def test_compose_file_is_valid_and_uses_real_scripts():
     services = document["services"]
     # one service per console script, named as the script (fusion twice: fused and ins)
     for script in ("d2s2-router", "device-sim", "imu-reader", "compass-reader", "gps-reader", "fusion", "recorder",
-                   "bft", "gpx-exporter"):
+                   "bft", "gpx-exporter", "pass-monitor"):
         assert script in SCRIPTS and script in services, script
     assert "fusion-ins" in services
     for name, svc in services.items():
@@ -51,7 +51,8 @@ def test_compose_profiles_cim_station_sim():
     for name, svc in services.items():
         for profile in svc.get("profiles", []):
             by_profile.setdefault(profile, set()).add(name)
-    cim = {"d2s2-router", "imu-reader", "compass-reader", "gps-reader", "fusion", "fusion-ins", "recorder"}
+    cim = {"d2s2-router", "imu-reader", "compass-reader", "gps-reader", "fusion", "fusion-ins", "pass-monitor",
+           "recorder"}
     assert by_profile["cim"] == cim
     assert by_profile["sim"] == cim | {"device-sim"}
     assert by_profile["station"] == {"d2s2-router-station", "bft", "recorder-station", "gpx-exporter"}

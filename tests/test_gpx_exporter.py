@@ -159,29 +159,37 @@ def test_malformed_or_empty_input_gives_one_line_errors(procs, simulated_run, tm
     assert not (tmp_path / "x.gpx").exists()
 
 
-def test_live_mode_keeps_a_valid_gpx_on_disk(procs, router, tmp_path):
+def test_live_mode_keeps_a_valid_gpx_of_the_team_on_disk(procs, router, tmp_path):
     gpx = tmp_path / "live.gpx"
+    one = tmp_path / "unit2.gpx"
     live = procs.module("services.gpx_exporter", "--live", "-o", str(gpx), "--interval-s", "0.5",
-                        "--connect", router)
-    live.wait_line("following", timeout=20)
+                        "--connect", router, "--unit", "station")
+    only = procs.module("services.gpx_exporter", "--live", "-o", str(one), "--follow", "unit2",
+                        "--connect", router, "--unit", "station2")
+    live.wait_line("following the team", timeout=20)
+    only.wait_line("following unit2", timeout=20)
     assert gpx_valid(gpx)[0]  # valid from the start, before any point
-    gen = procs.module("services.recorder.loadgen", "--connect", router, "--mode", "walk", "--duration-s", "40",
-                       "--speedup", "20", "--no-raw", "--wait-for", "gpx-exporter")
+    gens = [procs.module("services.recorder.loadgen", "--connect", router, "--mode", "walk", "--duration-s", "40",
+                         "--speedup", "20", "--no-raw", "--wait-for", "gpx-exporter", "--unit", unit)
+            for unit in ("unit1", "unit2")]
     checks = 0
     deadline = time.monotonic() + 30
-    while gen.popen.poll() is None and time.monotonic() < deadline:
+    while any(g.popen.poll() is None for g in gens) and time.monotonic() < deadline:
         ok, err = gpx_valid(gpx)  # whenever we look, the file is whole and valid
         assert ok, err
         checks += 1
         time.sleep(0.2)
-    assert gen.wait(timeout=20) == 0, gen.output
+    for gen in gens:
+        assert gen.wait(timeout=20) == 0, gen.output
     wait_for(lambda: sum(sum(n) for n in tracks_of(gpx).values()) > 0, 10, what="points in the live GPX")
-    live.signal(signal.SIGTERM)
-    assert live.wait(timeout=20) == 0, live.output
-    assert gpx_valid(gpx)[0]
+    for proc in (live, only):
+        proc.signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0, proc.output
+    assert gpx_valid(gpx)[0] and gpx_valid(one)[0]
     tracks = tracks_of(gpx)
-    assert set(tracks) == {"gps", "ins", "fused"}
-    assert tracks["gps"] == [20, 5]  # 40 fixes, 15 s outage from t=20
+    assert set(tracks) == {f"{u} {t}" for u in ("unit1", "unit2") for t in ("gps", "ins", "fused")}
+    assert tracks["unit1 gps"] == tracks["unit2 gps"] == [20, 5]  # 40 fixes, 15 s outage from t=20
+    assert set(tracks_of(one)) == {"unit2 gps", "unit2 ins", "unit2 fused"}
     assert checks >= 3
 
 

@@ -164,30 +164,26 @@ def _tpx(point: Point) -> ET.Element | None:
     return ext
 
 
-def build_gpx(tracks: TrackSet, *, unit: str | None = None, source: str = "") -> gpxpy.gpx.GPX:
-    """The GPX document: metadata (unit, source, time span), then the non-empty tracks
-    gps, ins, fused, smoothed."""
-    unit = unit or ",".join(sorted(tracks.units)) or "unknown"
+def _new_gpx(name: str, description: str, keywords: str, first_t_ns: int | None) -> gpxpy.gpx.GPX:
     gpx = gpxpy.gpx.GPX()
     gpx.creator = "d2s2-nav gpx-exporter"
     gpx.nsmap["gpxtpx"] = TPX_NS
     gpx.schema_locations = ["http://www.topografix.com/GPX/1/1", "http://www.topografix.com/GPX/1/1/gpx.xsd",
                             TPX_NS, TPX_XSD]
-    gpx.name = f"d2s2 {unit}"
-    datum = "mean sea level" if tracks.geoid_sep_m is not None else "ellipsoidal height for nav tracks"
-    gpx.description = (f"unit {unit}; tracks gps (fixes with fix>0), ins (nav/ins), fused (nav/fused), "
-                       f"smoothed (nav/smoothed); "
-                       f"elevation {datum}; speed m/s and course deg (true) in gpxtpx:TrackPointExtension"
-                       + (f"; source {source}" if source else ""))
-    gpx.keywords = f"d2s2, unit={unit}"
-    if tracks.first_t_ns is not None:
-        gpx.time = _time(tracks.first_t_ns)
+    gpx.name, gpx.description, gpx.keywords = name, description, keywords
+    if first_t_ns is not None:
+        gpx.time = _time(first_t_ns)
+    return gpx
+
+
+def _add_tracks(gpx: gpxpy.gpx.GPX, tracks: TrackSet, unit: str, *, named_by_unit: bool) -> None:
     for name in TRACK_NAMES:
         track = tracks.tracks[name]
         segments = track.nonempty_segments
         if not segments:
             continue
-        trk = gpxpy.gpx.GPXTrack(name=name)
+        trk = gpxpy.gpx.GPXTrack(name=f"{unit} {name}" if named_by_unit else name)
+        trk.type = name
         trk.description = f"{name} track of {unit}, {track.points} points in {len(segments)} segments"
         for segment in segments:
             seg = gpxpy.gpx.GPXTrackSegment()
@@ -200,6 +196,37 @@ def build_gpx(tracks: TrackSet, *, unit: str | None = None, source: str = "") ->
                 seg.points.append(pt)
             trk.segments.append(seg)
         gpx.tracks.append(trk)
+
+
+def _datum(geoid_known: bool) -> str:
+    return "mean sea level" if geoid_known else "ellipsoidal height for nav tracks"
+
+
+TRACKS_TEXT = ("tracks gps (fixes with fix>0), ins (nav/ins), fused (nav/fused), smoothed (nav/smoothed); "
+               "speed m/s and course deg (true) in gpxtpx:TrackPointExtension")
+
+
+def build_gpx(tracks: TrackSet, *, unit: str | None = None, source: str = "") -> gpxpy.gpx.GPX:
+    """The GPX document of one unit: metadata (unit, source, time span), then the non-empty tracks
+    gps, ins, fused, smoothed."""
+    unit = unit or ",".join(sorted(tracks.units)) or "unknown"
+    gpx = _new_gpx(f"d2s2 {unit}", f"unit {unit}; {TRACKS_TEXT}; elevation {_datum(tracks.geoid_sep_m is not None)}"
+                   + (f"; source {source}" if source else ""), f"d2s2, unit={unit}", tracks.first_t_ns)
+    _add_tracks(gpx, tracks, unit, named_by_unit=False)
+    return gpx
+
+
+def build_team_gpx(team: dict[str, TrackSet], *, source: str = "") -> gpxpy.gpx.GPX:
+    """The GPX document of a team: per unit (in unit order) its non-empty tracks, named
+    ``"{unit} {track}"`` with the track (gps, ins, fused, smoothed) as the GPX ``type``."""
+    units = sorted(team)
+    firsts = [t.first_t_ns for t in team.values() if t.first_t_ns is not None]
+    geoid = all(t.geoid_sep_m is not None for t in team.values() if t.points)
+    gpx = _new_gpx("d2s2 team", f"units {', '.join(units) or 'none yet'}; per unit the {TRACKS_TEXT}; "
+                   f"elevation {_datum(geoid and bool(firsts))}" + (f"; source {source}" if source else ""),
+                   "d2s2, team, " + ", ".join(f"unit={u}" for u in units), min(firsts) if firsts else None)
+    for unit in units:
+        _add_tracks(gpx, team[unit], unit, named_by_unit=True)
     return gpx
 
 

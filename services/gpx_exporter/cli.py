@@ -4,12 +4,13 @@
 
     gpx-exporter IN.mcap -o OUT.gpx [--plot OUT.png] [--unit U] [--gap-s S]    (--unit: which unit of the file)
     gpx-exporter IN.mcap [SMOOTHED.mcap ...] --report OUT.html                  (the whole team: mission report)
-    gpx-exporter --live -o OUT.gpx [--interval-s S] [bus options]
+    gpx-exporter --live -o OUT.gpx [--follow U ...] [--interval-s S] [bus options]
 
-Live mode follows ``sensor/gps``, ``nav/fused`` and ``nav/ins`` of the unit
-and keeps a valid GPX on disk: it is rewritten atomically (temporary file,
-then ``os.replace``) every ``--interval-s`` while something new arrived, and
-once more on SIGINT/SIGTERM.
+Live mode follows ``sensor/gps``, ``nav/fused`` and ``nav/ins`` of every unit
+of the team (or of the ``--follow`` units) and keeps one valid GPX on disk,
+each unit's tracks named ``"{unit} {track}"``: it is rewritten atomically
+(temporary file, then ``os.replace``) every ``--interval-s`` while something
+new arrived, and once more on SIGINT/SIGTERM.
 """
 
 from __future__ import annotations
@@ -35,8 +36,9 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = ArgumentParser(
         prog="gpx-exporter", description="GPX 1.1 (tracks gps, ins, fused, smoothed) from a recording or live from the bus.",
-        epilog="In file mode --unit picks the unit when the recording holds several; in live mode it is the unit "
-               "to follow. Errors are one line, exit status 2.")
+        epilog="In file mode --unit picks the unit when the recording holds several; in live mode the whole team "
+               "is followed (--follow to choose units; --unit is the exporter's own id on the bus). Errors are one "
+               "line, exit status 2.")
     parser.add_argument("input", nargs="*", metavar="IN.mcap",
                         help="recording(s) to export, merged in t_ns order (not with --live)")
     parser.add_argument("-o", "--output", metavar="OUT.gpx", help="the GPX file (one unit)")
@@ -44,6 +46,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="a mission report for the whole team: one self-contained HTML page (file mode)")
     parser.add_argument("--plot", metavar="OUT.png", help="also draw the tracks (file mode)")
     parser.add_argument("--live", action="store_true", help="follow the bus instead of reading a file")
+    parser.add_argument("--follow", action="append", default=[], metavar="U",
+                        help="live: follow only this unit (repeatable; default every unit of the team)")
     parser.add_argument("--interval-s", type=float, default=2.0, metavar="S",
                         help="live: rewrite the GPX at most this often (default 2)")
     parser.add_argument("--gap-s", type=float, default=DEFAULT_GAP_S, metavar="S",
@@ -220,41 +224,68 @@ def _check_seconds(option: str, value: float) -> None:
 def run_live(args: argparse.Namespace) -> int:
     from services.common import Service
 
+    from .build import build_team_gpx
+
     bus = bus_config_from_args(args)
     out = Path(args.output)
     _check_output(out)
+    for unit in args.follow:
+        try:
+            keys.nav(bus.prefix, unit, "fused")
+        except ValueError as exc:
+            raise ConfigError(f"--follow: {exc}") from None
+    follow = set(args.follow)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    tracks = TrackSet(gap_s=args.gap_s)
+    team: dict[str, TrackSet] = {}
+
+    def add(msg) -> bool:
+        if follow and msg.unit not in follow:
+            return False
+        tracks = team.get(msg.unit)
+        if tracks is None:
+            tracks = team[msg.unit] = TrackSet(gap_s=args.gap_s)
+        return tracks.add(msg)
+
+    def write() -> None:
+        write_atomic(out, to_xml(build_team_gpx(team, source="live")))
+
     with Service(SERVICE, bus, rates=("messages_in",)) as svc:
-        for key in (keys.sensor(svc.prefix, svc.unit, "gps"), keys.nav(svc.prefix, svc.unit, "fused"),
-                    keys.nav(svc.prefix, svc.unit, "ins")):
+        if follow:
+            wanted = [key for unit in sorted(follow) for key in (
+                keys.sensor(svc.prefix, unit, "gps"), keys.nav(svc.prefix, unit, "fused"), keys.nav(svc.prefix, unit, "ins"))]
+        else:
+            wanted = [keys.team(svc.prefix, what) for what in ("sensor/gps", "nav/fused", "nav/ins")]
+        for key in wanted:
             svc.subscriber(key, callback=inbox.put)
-        write_atomic(out, to_xml(build_gpx(tracks, unit=svc.unit, source="live")))
+        write()
         svc.counters.set("writes", 1)
-        print(f"gpx-exporter: following {keys.unit_all(svc.prefix, svc.unit)} into {out}", flush=True)
+        whom = ", ".join(sorted(follow)) if follow else "the team"
+        print(f"gpx-exporter: following {whom} ({keys.team(svc.prefix, '{sensor/gps,nav/fused,nav/ins}')}) "
+              f"into {out}", flush=True)
         last_write = time.monotonic()
         changed = False
         while not svc.stopping:
             try:
                 item = inbox.get(timeout=0.2)
-                changed |= tracks.add(item.msg)
+                changed |= add(item.msg)
                 while True:
-                    changed |= tracks.add(inbox.get_nowait().msg)
+                    changed |= add(inbox.get_nowait().msg)
             except queue.Empty:
                 pass
             if changed and time.monotonic() - last_write >= args.interval_s:
-                write_atomic(out, to_xml(build_gpx(tracks, unit=svc.unit, source="live")))
+                write()
                 svc.counters.inc("writes")
-                svc.counters.set("points", tracks.points)
+                svc.counters.set("points", sum(t.points for t in team.values()))
+                svc.counters.set("units", len(team))
                 last_write = time.monotonic()
                 changed = False
         while True:
             try:
-                tracks.add(inbox.get_nowait().msg)
+                add(inbox.get_nowait().msg)
             except queue.Empty:
                 break
-        write_atomic(out, to_xml(build_gpx(tracks, unit=svc.unit, source="live")))
-    print(f"gpx-exporter: wrote {out}: {tracks.points} points", flush=True)
+        write()
+    print(f"gpx-exporter: wrote {out}: {len(team)} units, {sum(t.points for t in team.values())} points", flush=True)
     return 0
 
 

@@ -247,7 +247,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _wait_alive(svc, service: str, timeout_s: float) -> None:
-    key = keys.alive(svc.prefix, svc.unit, service)
+    key = keys.team(svc.prefix, f"alive/{service}")     # the service may live under another unit id (a station)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not svc.stopping:
         replies = list(svc.session.liveliness().get(key, timeout=1.0))
