@@ -3,8 +3,8 @@
 Two routers, as on the CIM and at the station, linked by a "radio" (a relay
 on a unix socket that counts what crosses it; the CIM router's radio rules
 apply to that link only). On the CIM side: device simulator on
-pseudo-terminals, the three readers, fusion (fused and INS-only) and the
-recorder; on the station side: bft and a recorder of the team. When the
+pseudo-terminals, the three readers, fusion (fused and INS-only), the
+man-down alarm (pass-monitor) and the recorder; on the station side: bft and a recorder of the team. When the
 simulated walk is over, the CIM's recording is exported to GPX and PNG and a
 summary is printed: distance walked, GPS-only / INS-only / fused error against
 the simulator's truth, the bytes per second that crossed the radio, what the
@@ -58,7 +58,7 @@ def run(scenario: str, seed: int, out: Path) -> int:
                             bft_endpoint=station.endpoint)
         _say(f"  CIM router on {stack.endpoint}, linked by the radio relay to the station router on "
              f"{station.endpoint}; simulator streaming to ptys; on the CIM: imu/compass/gps readers, fusion "
-             "(fused + ins), recorder; at the station: bft and a recorder")
+             "(fused + ins), pass-monitor, recorder; at the station: bft and a recorder")
         radio_t0, radio_b0 = None, (0, 0)
         sim = kids["device-sim"]
         last = 0.0
@@ -66,7 +66,8 @@ def run(scenario: str, seed: int, out: Path) -> int:
             elapsed = time.monotonic() - t_start
             if elapsed > DEADLINE_S:
                 raise RuntimeError("the simulated walk did not end in time")
-            for name in ("router", "imu-reader", "compass-reader", "gps-reader", "fusion", "fusion-ins", "recorder"):
+            for name in ("router", "imu-reader", "compass-reader", "gps-reader", "fusion", "fusion-ins", "pass-monitor",
+                         "recorder"):
                 if not kids[name].alive():
                     raise RuntimeError(f"{name} stopped: {kids[name].tail()}")
             if radio_t0 is None and elapsed > 20:         # steady state: everything started and aligned
@@ -83,7 +84,8 @@ def run(scenario: str, seed: int, out: Path) -> int:
         if sim.popen.returncode != 0:
             raise RuntimeError(f"device-sim failed: {sim.tail()}")
         time.sleep(1.5)  # the last samples reach fusion and the recorder
-        for name in ("imu-reader", "compass-reader", "gps-reader", "fusion", "fusion-ins", "bft", "recorder"):
+        for name in ("imu-reader", "compass-reader", "gps-reader", "fusion", "fusion-ins", "pass-monitor", "bft",
+                     "recorder"):
             code = stack.stop(kids[name])
             if code not in (0, None):
                 _say(f"  warning: {name} exited with status {code}: {kids[name].tail(3)}")

@@ -132,7 +132,7 @@ class Stack:
 def start_system(stack: Stack, *, scenario: str, seed: int, mcap: Path, duration_s: float | None = None,
                  bft_snapshot: Path | None = None, publish_truth: bool = True,
                  router_args: tuple[str, ...] = (), bft_endpoint: str | None = None) -> dict[str, Child]:
-    """Router, device simulator on ptys, three readers, fusion (fused and ins), recorder, bft.
+    """Router, device simulator on ptys, three readers, fusion (fused and ins), pass-monitor, recorder, bft.
 
     ``router_args``: more options of the router (a --config and a --connect to a station router);
     ``bft_endpoint``: bft connects there instead (the station's router). Returns the children by
@@ -153,6 +153,7 @@ def start_system(stack: Stack, *, scenario: str, seed: int, mcap: Path, duration
     kids["fusion"] = stack.start("fusion", "services.fusion", "--aiding", "full", "--declination-deg", declination)
     kids["fusion-ins"] = stack.start("fusion-ins", "services.fusion", "--aiding", "ins",
                                      "--declination-deg", declination)
+    kids["pass-monitor"] = stack.start("pass-monitor", "services.pass_monitor")
     time.sleep(1.0)  # let subscribers declare before the first sample (the recorder must see everything)
     ports_file = stack.workdir / "ports.json"
     ports_file.unlink(missing_ok=True)
