@@ -1,42 +1,66 @@
-"""CIM router -> station router over mutual TLS (config/tls/), with certificates made by make-certs.sh."""
+"""CIM router -> station router over mutual TLS (config/tls/), with certificates made by make-certs.sh,
+and the station's access control by certificate name across that router link: the station's
+services connect with the shipped config/tls/client-station.json5."""
 
 from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 
 import pytest
 
-from support import PYTHON, ROOT, free_port
+from access import ACL, TLS, Probes, localise, make_pki, tls_client
+from support import ROOT, free_port
 
-PEER = str(ROOT / "tests" / "bus_peer.py")
+N_OWN, N_SPOOF, N_CMD = 50, 20, 5
 
 
+def _radio_rules(path):
+    import zenoh
+
+    conf = zenoh.Config.from_file(str(path))
+    return {name: json.loads(conf.get_json(name)) for name in ("downsampling", "qos/network")}
+
+
+@pytest.mark.parametrize("variant", [TLS / "router-station-tls.json5", ACL / "router-station-acl.json5"],
+                         ids=["tls", "usrpwd"])
+def test_secured_station_routers_treat_the_radio_as_the_plain_one(variant):
+    plain = _radio_rules(ROOT / "config" / "router-station.json5")
+    assert plain["downsampling"] and plain == _radio_rules(variant)
+
+
+@pytest.mark.timeout(120)
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
 def test_cim_to_station_over_mutual_tls(procs, tmp_path):
-    pki = tmp_path / "pki"
-    subprocess.run(["bash", str(ROOT / "config" / "tls" / "make-certs.sh"), str(pki), "unit1"], check=True,
-                   capture_output=True, timeout=60)
+    pki = make_pki(tmp_path / "pki", "unit1", "station-services")
+    tls_port, cim_port = free_port(), free_port()
+    station_conf = localise(TLS / "router-station-tls.json5", tmp_path / "station.json5",
+                            **{"config/tls/pki": str(pki), "tls/0.0.0.0:7448": f"tls/127.0.0.1:{tls_port}"})
+    cim_conf = localise(TLS / "router-cim-tls.json5", tmp_path / "cim.json5",
+                        **{"config/tls/pki": str(pki), "tls/station:7448": f"tls/127.0.0.1:{tls_port}",
+                           "tcp/127.0.0.1:7447": f"tcp/127.0.0.1:{cim_port}"})
+    procs.module("services.router", "--config", str(station_conf)).wait_line("listening on")
+    procs.module("services.router", "--config", str(cim_conf)).wait_line("listening on")
+    station_creds = tls_client(tmp_path / "client-station.json5", pki, "station-services")
+    station_ep, cim_ep = f"tls/127.0.0.1:{tls_port}", f"tcp/127.0.0.1:{cim_port}"
 
-    def localise(name, **replace):
-        text = (ROOT / "config" / "tls" / name).read_text().replace("config/tls/pki", str(pki))
-        for old, new in replace.items():
-            text = text.replace(old, new)
-        path = tmp_path / name
-        path.write_text(text)
-        return path
+    probes = Probes(procs, tmp_path)
+    # On unit1's CIM, a service of its own router (no credentials of its own: the CIM router's
+    # certificate, unit1, is its identity at the station), publishing its nav and, as a
+    # misconfigured or hostile service would, unit2's.
+    probes.start("cim", cim_ep, None, "unit1", [
+        "--sub", "d2s2/unit1/alert/cmd", "--sub", "d2s2/unit2/nav/fused",
+        "--pub", f"d2s2/unit1/nav/fused={N_OWN}", "--pub", f"d2s2/unit2/nav/fused={N_SPOOF}"])
+    probes.start("station", station_ep, station_creds, "station", [
+        "--sub", "d2s2/*/nav/fused", "--pub", f"d2s2/unit1/alert/cmd={N_CMD}"])
+    # The control for the spoof: unit2's nav from another station-side process reaches the same subscription.
+    probes.start("legit", station_ep, station_creds, "station", ["--pub", f"d2s2/unit2/nav/fused={N_SPOOF}"])
+    got = probes.run(["cim", "station", "legit"])
 
-    tls_port = free_port()
-    station_conf = localise("router-station-tls.json5", **{"tls/0.0.0.0:7448": f"tls/127.0.0.1:{tls_port}"})
-    cim_conf = localise("router-cim-tls.json5", **{"tls/station:7448": f"tls/127.0.0.1:{tls_port}",
-                                                   "tcp/127.0.0.1:7447": f"tcp/127.0.0.1:{free_port()}"})
-    _, station_local = procs.router("--config", str(station_conf))
-    cim_local = f"tcp/127.0.0.1:{free_port()}"
-    procs.module("services.router", "--config", str(cim_conf), "--listen", cim_local).wait_line("listening")
-    out = tmp_path / "sub.json"
-    sink = procs.start([PYTHON, PEER, "sub", "--connect", station_local, "--count", "50", "--out", str(out)])
-    sink.wait_line("ready")
-    procs.start([PYTHON, PEER, "pub", "--connect", cim_local, "--count", "50", "--wait-subscriber", "20"])
-    sink.wait_line("done", timeout=40)
-    assert json.loads(out.read_text())["seqs"] == list(range(50))
+    at_station = got["station"]["received"]["d2s2/*/nav/fused"]
+    own = [m["seq"] for m in at_station if m["src"] == "cim" and m["key"] == "d2s2/unit1/nav/fused"]
+    assert own == list(range(N_OWN))
+    assert [m["src"] for m in at_station if m["key"] == "d2s2/unit2/nav/fused"] == ["legit"] * N_SPOOF
+    # Back across the link: the station's commands to unit1, and nothing of unit2's.
+    assert [m["src"] for m in got["cim"]["received"]["d2s2/unit1/alert/cmd"]] == ["station"] * N_CMD
+    assert [m for m in got["cim"]["received"]["d2s2/unit2/nav/fused"] if m["src"] != "cim"] == []
