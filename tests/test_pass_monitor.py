@@ -10,8 +10,8 @@ import pytest
 from bus_schema import Alert, codec, keys
 from services.common.bus import BusConfig, open_session
 from services.pass_monitor.detector import PassConfig, PassMonitor
-from support import PYTHON, ROOT, SHARED, wait_for
-from wearer import script_samples
+from support import PYTHON, wait_for
+from simulator.wearer import script_samples
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -125,7 +125,7 @@ def test_pass_monitor_process_alarm_clear_and_manual(procs, router):
         probe = session.declare_publisher(keys.sensor("d2s2", "unit1", "imu"))
         wait_for(lambda: probe.matching_status.matching, 20, what="pass-monitor's IMU subscriber")
         probe.undeclare()
-        wearer = procs.start([PYTHON, str(ROOT / "tests" / "wearer.py"), "--connect", router, "--nav",
+        wearer = procs.start([PYTHON, "-m", "simulator.wearer", "--connect", router, "--nav",
                               "--script", "walk:2,lie:9,walk:3,walk:30"])
         wearer.wait_line("ready", timeout=20)
         wait_for(lambda: alerts.first("alarm"), 15, what=f"an alarm: {alerts.kinds()} {monitor.output}")

@@ -1,7 +1,9 @@
-"""A wearer's chest IMU for the man-down tests: walking, standing or lying still (breathing), with the
-6DOF v4's noise and 10-bit quantization. Also a bus peer that publishes it at 100 Hz in real time:
+"""A wearer's chest IMU for the man-down alarm: walking, standing or lying still (breathing), with the
+6DOF v4's noise and 10-bit quantization; and a bus peer that publishes it at 100 Hz in real time:
 
-    python tests/wearer.py --script walk:2,lie:8 [--nav] [bus options]   then reads more phases from stdin
+    python -m simulator.wearer --script walk:2,lie:30 [--nav] [bus options]
+
+(The scenario simulator has no lying wearer; this is the motion pass-monitor must tell apart.)
 """
 
 from __future__ import annotations
@@ -10,11 +12,8 @@ import argparse
 import math
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 G = 9.80665
 ACCEL_LSB = 0.0475          # m/s^2 per count (MMA7260Q at 1.5 g on a 10-bit ADC)
@@ -63,41 +62,46 @@ def script_samples(script: str, t0_ns: int = 1_700_000_000_000_000_000, seed: in
 
 
 def main(argv=None) -> int:
-    from bus_peer import nav_fields
     from bus_schema import ImuSample, NavState, keys
     from services.common import Service, add_bus_arguments, bus_config_from_args
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--script", required=True)
-    parser.add_argument("--nav", action="store_true", help="publish a fused position first (10 Hz while walking)")
+    parser.add_argument("--nav", action="store_true", help="also publish a fused position at 10 Hz (a fixed point)")
     add_bus_arguments(parser)
     args = parser.parse_args(argv)
     bus = bus_config_from_args(args)
     with Service("wearer", bus) as svc:
         imu = svc.publisher(keys.sensor(bus.prefix, bus.unit, "imu"), ImuSample)
         nav = svc.publisher(keys.nav(bus.prefix, bus.unit, "fused"), NavState)
-        print("ready", flush=True)
+        print(f"ready {time.time_ns()}", flush=True)
         rng = np.random.default_rng(1)
         seq = 0
-        script = args.script
-        while script and not svc.stopping:
-            for part in script.split(","):
-                kind, _, seconds = part.partition(":")
-                start = time.monotonic()
-                for i, (_, f, w) in enumerate(phase_samples(kind, float(seconds), 0, rng)):
-                    target = start + i / 100.0
-                    delay = target - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-                    t_ns = time.time_ns()
-                    imu.put(t_ns=t_ns, t_rx_ns=t_ns, count=seq % 65536, accel_mps2=f, gyro_radps=w,
-                            mag_ut=None, raw=None, temp_c=None)
-                    if args.nav and i % 10 == 0:
-                        nav.put(**dict(nav_fields(seq), t_ns=t_ns))
-                    seq += 1
-                print(f"done {part}", flush=True)
-            script = sys.stdin.readline().strip()      # the next phases, from the test
+        for part in args.script.split(","):
+            kind, _, seconds = part.partition(":")
+            print(f"phase {part} {time.time_ns()}", flush=True)      # when this phase starts (wall clock, ns)
+            start = time.monotonic()
+            for i, (_, f, w) in enumerate(phase_samples(kind, float(seconds), 0, rng)):
+                if svc.stopping:
+                    return 0
+                delay = start + i / 100.0 - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                t_ns = time.time_ns()
+                imu.put(t_ns=t_ns, t_rx_ns=t_ns, count=seq % 65536, accel_mps2=f, gyro_radps=w,
+                        mag_ut=None, raw=None, temp_c=None)
+                if args.nav and i % 10 == 0:
+                    nav.put(**_nav_fields(t_ns, seq))
+                seq += 1
+        print(f"done {time.time_ns()}", flush=True)
     return 0
+
+
+def _nav_fields(t_ns: int, i: int) -> dict:
+    return dict(t_ns=t_ns, source="fused", mode="dead_reckoning", aiding=["pedestrian"], lat_deg=52.2991,
+                lon_deg=5.2432, h_m=48.0, vel_ned_mps=[0.0, 0.0, 0.0], roll_deg=0.0, pitch_deg=0.0, yaw_deg=45.0,
+                pos_std_ned_m=[1.5, 1.5, 3.0], vel_std_ned_mps=[0.1, 0.1, 0.1], att_std_deg=[1.0, 1.0, 3.0],
+                gyro_bias_radps=[0.0] * 3, accel_bias_mps2=[0.0] * 3, dist_m=float(i) * 0.013)
 
 
 if __name__ == "__main__":
