@@ -26,8 +26,9 @@ system-deps:
 	  && echo "installing $(strip $(SYSTEM_PKGS))" && apt-get update -qq \
 	  && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(SYSTEM_PKGS) >/dev/null; } || true
 
+# Four workers: most tests wait on real processes, routers and pseudo-terminals, not on the CPU.
 test: $(STAMP) system-deps
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 4
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.run

@@ -8,7 +8,7 @@ import urllib.request
 import xml.etree.ElementTree as ET
 
 from bus_schema import NavState
-from services.bft.team import TeamPicture, cot_event
+from services.bft.team import TeamPicture
 from support import PYTHON, ROOT, free_port, wait_for
 
 
@@ -25,18 +25,11 @@ def test_team_picture_keeps_newest_and_marks_stale():
     team.on_nav(_nav(t_ns=1_000, lat=52.0), t_recv_ns=0)  # late duplicate
     team.on_nav(_nav(unit="unit2", mode="dead_reckoning"), t_recv_ns=9_000_000_000)
     rows = {r["unit"]: r for r in team.rows(now_ns=10_000_000_000)}
-    assert rows["unit1"]["lat_deg"] == 52.1 and rows["unit1"]["status"] == "STALE"
-    assert rows["unit2"]["status"] == "dead_reckoning" and rows["unit2"]["source"] == "dead reckoning"
+    assert rows["unit1"]["lat_deg"] == 52.1 and rows["unit1"]["state"] == "stale"
+    assert rows["unit2"]["state"] == "ok" and rows["unit2"]["mode"] == "dead_reckoning"
+    assert rows["unit2"]["source"] == "dead reckoning"
     assert rows["unit1"]["sigma_h_m"] == 5.0
     assert "unit2" in team.table(now_ns=10_000_000_000)
-
-
-def test_cot_event_is_valid_xml_with_errors():
-    event = ET.fromstring(cot_event(_nav(mode="dead_reckoning")))
-    assert event.get("uid") == "d2s2-unit1" and event.get("how") == "h-e"
-    point = event.find("point")
-    assert float(point.get("ce")) == 5.0 and float(point.get("lat")) == 52.0
-    assert float(event.find("detail/track").get("course")) == 270.0
 
 
 def test_bft_process_sees_a_unit(procs, router, tmp_path):

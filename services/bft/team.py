@@ -1,53 +1,138 @@
 """Team picture for blue-force tracking: pure logic, no I/O.
 
-Keeps, per unit, the latest fused NavState, whether its services are alive,
-and how old the position is, and renders it as table rows, JSON for the web
-map, and Cursor-on-Target events for TAK clients.
+Keeps, per unit, the newest fused position and a downsampled track of the
+positions before it, the unit's man-down alert, whether its services are
+alive, and when the station heard it; renders it as table rows and a feed
+for the web map (Cursor-on-Target events: cot.py).
+
+A unit's *state* is the age of its last position at the station (receipt
+time): ``ok`` up to ``STALE_S``, ``stale`` after, ``lost`` after ``LOST_S``;
+``no_fix`` while it has never had one. Its *alert* is its newest ``Alert``
+message until a ``cleared`` one ends it.
 """
 
 from __future__ import annotations
 
 import math
 import threading
-import xml.etree.ElementTree as ET
+from collections import deque
+from copy import copy
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta, timezone
+from typing import Mapping
 
-from bus_schema import NavState
+from bus_schema import Alert, NavState
 
-STALE_S = 5.0
-UNKNOWN_COT = "9999999.0"  # CoT's value for an unknown height or error
+STALE_S = 5.0                   # no position for this long: greyed, "stale"
+LOST_S = 60.0                   # ... and for this long: "lost"
+TRACK_PERIOD_NS = 1_000_000_000  # at most one track point per second of sample time
+TRACK_MAX_POINTS = 1800         # 30 min at one point per second
+ACTIVE_ALERTS = ("alarm", "manual", "pre_alarm")
+_ALERT_RANK = {"alarm": 0, "manual": 0, "pre_alarm": 1}  # rows: alarms first, then pre-alarms, then the rest
+ALERT_WORDS = {"alarm": "ALARM", "manual": "MANUAL", "pre_alarm": "PRE-ALARM"}
 
 
 @dataclass
 class UnitView:
+    """What the station knows of one unit.
+
+    ``fix`` is the newest NavState with a position, ``nav`` the newest of all
+    (it may be an ``initializing`` one without a position). ``track`` holds
+    ``(t_ns, lat_deg, lon_deg)`` of earlier fixes, one per ``TRACK_PERIOD_NS``;
+    ``track_n`` counts every point ever added, so that a point's number stays
+    the same after older ones fall off. ``alert_since`` is the first message of
+    the current alert kind (a repeated alarm keeps its start).
+    """
+
     unit: str
     nav: NavState | None = None
-    t_recv_ns: int = 0
-    alive: set[str] = field(default_factory=set)
+    fix: NavState | None = None
+    fix_t_recv_ns: int = 0
+    track: deque = field(default_factory=lambda: deque(maxlen=TRACK_MAX_POINTS))
+    track_n: int = 0
+    alert: Alert | None = None
+    alert_since: Alert | None = None
+    alert_since_recv_ns: int = 0
+    alive: frozenset[str] = frozenset()
     count: int = 0
+    version: int = 0
 
     def age_s(self, now_ns: int) -> float | None:
-        return None if self.nav is None else max(0.0, (now_ns - self.t_recv_ns) / 1e9)
+        """Seconds since the station received the unit's last position (None: never had one)."""
+        return None if self.fix is None else max(0.0, (now_ns - self.fix_t_recv_ns) / 1e9)
+
+    def state(self, now_ns: int) -> str:
+        age = self.age_s(now_ns)
+        if age is None:
+            return "no_fix"
+        return "lost" if age > LOST_S else "stale" if age > STALE_S else "ok"
+
+    def active_alert(self) -> Alert | None:
+        return self.alert if self.alert is not None and self.alert.kind in ACTIVE_ALERTS else None
 
     def horizontal_sigma_m(self) -> float | None:
-        if self.nav is None:
+        if self.fix is None:
             return None
-        n, e, _ = self.nav.pos_std_ned_m
+        n, e, _ = self.fix.pos_std_ned_m
         return math.hypot(n, e)
+
+    def track_points(self, first: int = 0) -> tuple[int, list[list[float]]]:
+        """Track points numbered ``first`` and on, as ``(number of the first one sent, [[lat_deg, lon_deg], ...])``."""
+        oldest = self.track_n - len(self.track)
+        start = max(first, oldest)
+        points = [[lat, lon] for _, lat, lon in list(self.track)[start - oldest:]]
+        return start, points
+
+
+def _rank(view: UnitView) -> tuple[int, str]:
+    alert = view.active_alert()
+    return (_ALERT_RANK[alert.kind] if alert else 2, view.unit)
+
+
+def _row(view: UnitView, now_ns: int) -> dict:
+    fix, nav, alert = view.fix, view.nav, view.active_alert()
+    return {
+        "unit": view.unit,
+        "alert": None if alert is None else {
+            "kind": alert.kind, "reason": alert.reason, "t_ns": view.alert_since.t_ns,
+            "lat_deg": alert.lat_deg, "lon_deg": alert.lon_deg,
+            "age_s": max(0.0, (now_ns - view.alert_since_recv_ns) / 1e9),
+        },
+        "state": view.state(now_ns),
+        "lat_deg": None if fix is None else fix.lat_deg,
+        "lon_deg": None if fix is None else fix.lon_deg,
+        "h_m": None if fix is None else fix.h_m,
+        "t_ns": None if fix is None else fix.t_ns,
+        "sigma_h_m": view.horizontal_sigma_m(),
+        "mode": (fix or nav).mode if (fix or nav) else None,
+        "source": "gps" if fix is not None and fix.mode == "gps" else "dead reckoning",
+        "speed_mps": None if fix is None else math.hypot(*fix.vel_ned_mps[:2]),
+        "yaw_deg": None if fix is None else fix.yaw_deg,
+        "dist_m": None if fix is None else fix.dist_m,
+        "age_s": view.age_s(now_ns),
+        "services": sorted(view.alive),
+        "messages": view.count,
+    }
 
 
 class TeamPicture:
     """The station's view of every unit it hears.
 
-    Fed from Zenoh's delivery threads (liveliness) and the service loop (nav),
-    read by the web server's threads: every access holds one lock.
+    Fed from Zenoh's delivery threads (liveliness, alerts, nav/last replies)
+    and the service loop (nav), read by the web server's threads: every access
+    holds one lock. ``version`` grows with every change, so that a reader can
+    ask for what changed since it last looked (:meth:`feed`).
     """
 
     def __init__(self, own_unit: str | None = None):
         self.units: dict[str, UnitView] = {}
         self.own_unit = own_unit          # the station's own id (--unit station): not a member of the team
+        self.origin: tuple[float, float] | None = None  # (lat_deg, lon_deg) of the first position ever heard
+        self.version = 0
         self._lock = threading.Lock()
+
+    def _changed(self, view: UnitView) -> None:
+        self.version += 1
+        view.version = self.version
 
     def _unit(self, unit: str) -> UnitView:
         return self.units.setdefault(unit, UnitView(unit))
@@ -55,84 +140,97 @@ class TeamPicture:
     def on_nav(self, nav: NavState, t_recv_ns: int) -> None:
         with self._lock:
             view = self._unit(nav.unit)
-            if view.nav is not None and nav.t_ns < view.nav.t_ns:
-                return  # late duplicate from a replay or a reconnect: keep the newest
-            view.nav, view.t_recv_ns = nav, t_recv_ns
+            if view.nav is not None and nav.t_ns <= view.nav.t_ns:
+                return  # late or repeated (replay, reconnect, a nav/last reply): keep the newest
+            view.nav = nav
             view.count += 1
+            if nav.lat_deg is not None and nav.lon_deg is not None:
+                if self.origin is None:
+                    self.origin = (nav.lat_deg, nav.lon_deg)
+                if not view.track or nav.t_ns - view.track[-1][0] >= TRACK_PERIOD_NS:
+                    view.track.append((nav.t_ns, nav.lat_deg, nav.lon_deg))
+                    view.track_n += 1
+                view.fix, view.fix_t_recv_ns = nav, t_recv_ns
+            self._changed(view)
+
+    def on_alert(self, alert: Alert, t_recv_ns: int) -> None:
+        """The unit's alert becomes ``alert`` unless an alert with a later sample time is already in."""
+        with self._lock:
+            view = self._unit(alert.unit)
+            if view.alert is not None and alert.t_ns < view.alert.t_ns:
+                return  # an older message arriving late must not revive or end an alert
+            if view.alert is None or view.alert.kind != alert.kind:
+                view.alert_since, view.alert_since_recv_ns = alert, t_recv_ns
+            view.alert = alert
+            self._changed(view)
 
     def on_alive(self, unit: str, service: str, present: bool) -> None:
         with self._lock:
             view = self._unit(unit)
-            (view.alive.add if present else view.alive.discard)(service)
+            alive = view.alive | {service} if present else view.alive - {service}
+            if alive != view.alive:
+                view.alive = alive
+                self._changed(view)
 
     def latest(self) -> list[NavState]:
         """The newest NavState of every unit that has a position."""
         with self._lock:
-            return [v.nav for v in self.units.values() if v.nav is not None and v.nav.lat_deg is not None]
+            return [v.fix for v in self.units.values() if v.fix is not None]
+
+    def alerts(self) -> dict[str, Alert]:
+        """The newest Alert message of every unit that sent one (``cleared`` included)."""
+        with self._lock:
+            return {unit: v.alert for unit, v in self.units.items() if v.alert is not None}
+
+    def _members(self) -> list[UnitView]:
+        """The team's units, alarms first; called with the lock held."""
+        views = [v for v in self.units.values()
+                 if not (v.unit == self.own_unit and v.fix is None and v.alert is None)]
+        return sorted(views, key=_rank)
 
     def rows(self, now_ns: int) -> list[dict]:
+        """One row per unit: units with an alarm (or manual alarm) first, then pre-alarms, then by unit id."""
         with self._lock:
-            views = [(unit, self.units[unit], sorted(self.units[unit].alive)) for unit in sorted(self.units)
-                     if not (unit == self.own_unit and self.units[unit].nav is None)]
-        out = []
-        for unit, view, alive in views:
-            nav = view.nav
-            age = view.age_s(now_ns)
-            status = "no fix" if nav is None or nav.lat_deg is None else (
-                "STALE" if age is not None and age > STALE_S else nav.mode)
-            out.append({
-                "unit": unit,
-                "status": status,
-                "lat_deg": None if nav is None else nav.lat_deg,
-                "lon_deg": None if nav is None else nav.lon_deg,
-                "h_m": None if nav is None else nav.h_m,
-                "sigma_h_m": view.horizontal_sigma_m(),
-                "mode": None if nav is None else nav.mode,
-                "source": "gps" if nav is not None and nav.mode == "gps" else "dead reckoning",
-                "speed_mps": None if nav is None else math.hypot(*nav.vel_ned_mps[:2]),
-                "yaw_deg": None if nav is None else nav.yaw_deg,
-                "dist_m": None if nav is None else nav.dist_m,
-                "age_s": age,
-                "services": alive,
-                "messages": view.count,
-            })
-        return out
+            views = [copy(v) for v in self._members()]  # fields are replaced, never mutated: a shallow copy holds
+        return [_row(view, now_ns) for view in views]
+
+    def feed(self, now_ns: int, since_version: int = 0, track_from: Mapping[str, int] | None = None) -> dict:
+        """What changed after ``since_version``, for the web map.
+
+        Returns ``{"version", "origin": [lat_deg, lon_deg] or None, "order": [unit, ...], "units": [...]}``,
+        ``units`` holding the row of every unit changed since then plus
+        ``track_from`` (number of its first point sent), ``track``
+        (``[[lat_deg, lon_deg], ...]`` from point ``track_from[unit]`` on, all
+        of it when absent) and ``track_n`` (the number of points ever added).
+        ``feed(now)`` is the whole picture.
+        """
+        track_from = track_from or {}
+        with self._lock:
+            members = self._members()
+            units = []
+            for view in members:
+                if view.version <= since_version:
+                    continue
+                first, points = view.track_points(track_from.get(view.unit, 0))
+                units.append({**_row(view, now_ns), "track_from": first, "track": points, "track_n": view.track_n})
+            return {"version": self.version, "origin": list(self.origin) if self.origin else None,
+                    "order": [v.unit for v in members], "units": units}
 
     def table(self, now_ns: int) -> str:
-        head = f"{'unit':10s} {'status':15s} {'lat':>11s} {'lon':>11s} {'±m':>6s} {'km/h':>5s} {'hdg':>4s} {'walked':>7s} {'age':>5s} services"
+        """The team as text, one line per unit, its alert in the first column."""
+        def f(value, fmt):
+            return format(value, fmt) if value is not None else "-"
+
+        head = (f"{'ALERT':9s} {'unit':10s} {'state':6s} {'mode':14s} {'lat':>11s} {'lon':>11s} {'±m':>6s} "
+                f"{'km/h':>5s} {'hdg':>4s} {'walked':>7s} {'age':>5s} services")
         lines = [head]
         for r in self.rows(now_ns):
-            def f(value, fmt):
-                return format(value, fmt) if value is not None else "-"
-            lines.append(f"{r['unit']:10s} {r['status']:15s} {f(r['lat_deg'], '11.6f'):>11s} {f(r['lon_deg'], '11.6f'):>11s} "
-                         f"{f(r['sigma_h_m'], '6.1f'):>6s} {f(None if r['speed_mps'] is None else r['speed_mps'] * 3.6, '5.1f'):>5s} "
+            alert = ALERT_WORDS[r["alert"]["kind"]] if r["alert"] else ""
+            state = r["state"].replace("_", " ")
+            mode = (r["mode"] or "-").replace("_", " ")
+            lines.append(f"{alert:9s} {r['unit']:10s} {state:6s} {mode:14s} {f(r['lat_deg'], '11.6f'):>11s} "
+                         f"{f(r['lon_deg'], '11.6f'):>11s} {f(r['sigma_h_m'], '6.1f'):>6s} "
+                         f"{f(None if r['speed_mps'] is None else r['speed_mps'] * 3.6, '5.1f'):>5s} "
                          f"{f(r['yaw_deg'] % 360 if r['yaw_deg'] is not None else None, '4.0f'):>4s} "
                          f"{f(r['dist_m'], '6.0f'):>6s}m {f(r['age_s'], '5.1f'):>5s} {','.join(r['services'])}")
         return "\n".join(lines)
-
-
-def cot_event(nav: NavState, *, stale_s: float = 30.0, callsign: str | None = None) -> bytes:
-    """A Cursor-on-Target event (MIL-STD-2525 friendly ground unit) for one NavState.
-
-    ``ce`` and ``le`` are the circular and linear error at one sigma in metres,
-    as CoT defines them; the how attribute says whether the position is GPS
-    derived (``m-g``) or dead reckoned (``h-e``, estimated).
-    """
-    t = datetime.fromtimestamp(nav.t_ns / 1e9, tz=timezone.utc)
-    iso = lambda d: d.strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"  # noqa: E731
-    n, e, d = nav.pos_std_ned_m
-    event = ET.Element("event", {
-        "version": "2.0", "uid": f"d2s2-{nav.unit}", "type": "a-f-G-U-C",
-        "how": "m-g" if nav.mode == "gps" else "h-e",
-        "time": iso(t), "start": iso(t), "stale": iso(t + timedelta(seconds=stale_s)),
-    })
-    ET.SubElement(event, "point", {
-        "lat": f"{nav.lat_deg:.7f}", "lon": f"{nav.lon_deg:.7f}", "hae": f"{nav.h_m:.1f}" if nav.h_m is not None else UNKNOWN_COT,
-        "ce": f"{math.hypot(n, e):.1f}", "le": f"{d:.1f}" if nav.h_m is not None else UNKNOWN_COT,
-    })
-    detail = ET.SubElement(event, "detail")
-    ET.SubElement(detail, "contact", {"callsign": callsign or nav.unit})
-    ET.SubElement(detail, "track", {"course": f"{nav.yaw_deg % 360:.1f}",
-                                    "speed": f"{math.hypot(*nav.vel_ned_mps[:2]):.2f}"})
-    ET.SubElement(detail, "remarks").text = f"d2s2 {nav.mode}; walked {nav.dist_m:.0f} m"
-    return ET.tostring(event, encoding="utf-8", xml_declaration=True)
