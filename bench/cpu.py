@@ -1,7 +1,7 @@
 """CPU benchmark: CPU seconds per hour of operation of the whole CIM stack at nominal rates.
 
 Runs the CIM processes (router, device simulator on ptys at IMU 100 Hz,
-compass 10 Hz, GPS 1 Hz, the three readers, fusion fused + ins, recorder) for
+compass 10 Hz, GPS 1 Hz, the three readers, fusion fused + ins, pass-monitor, recorder) for
 a fixed span of real time and reads each process's user + system CPU time
 from /proc. The simulator's own CPU is reported but not counted: on a real
 CIM the devices are hardware. The CIM runs on a battery, so this is the number
@@ -21,7 +21,7 @@ from pathlib import Path
 from tools.stack import Stack, start_system
 
 OUT = Path(__file__).resolve().parent / "out"
-CIM = ("router", "imu-reader", "compass-reader", "gps-reader", "fusion", "fusion-ins", "recorder")
+CIM = ("router", "imu-reader", "compass-reader", "gps-reader", "fusion", "fusion-ins", "pass-monitor", "recorder")
 
 
 def main(argv=None) -> int:

@@ -36,13 +36,31 @@ def team(tmp_path_factory):
     smoothed = d / "smoothed.mcap"
     subprocess.run([PYTHON, "-m", "services.fusion", "smooth", str(path), "-o", str(smoothed)],
                    capture_output=True, text=True, timeout=240, check=True)
-    return path, smoothed
+    return path, smoothed, _alerts(d / "alerts.mcap", path)
+
+
+def _alerts(out: Path, recording: Path) -> Path:
+    """bravo goes down 40 s in (pre-alarm, the alarm repeated, then cleared): pass-monitor's messages."""
+    from bus_schema import Alert, keys
+    from bus_schema.mcap import BusMcapWriter, iter_records
+
+    t0 = next(iter_records(recording)).log_time_ns
+    seq = 0
+    with BusMcapWriter(out) as writer:
+        for s, kind in [(40, "pre_alarm"), (45, "pre_alarm"), (50, "alarm"), (55, "alarm"), (60, "alarm"),
+                        (70, "cleared")]:
+            writer.write(keys.alert("d2s2", "bravo"), Alert(v=1, unit="bravo", src="pass-monitor-1", seq=seq,
+                                                            t_ns=t0 + s * 10**9, kind=kind, reason=f"{kind} at {s} s",
+                                                            lat_deg=52.3, lon_deg=5.243, h_m=48.0))
+            seq += 1
+    return out
 
 
 def test_report_opens_in_a_browser_with_every_unit_and_section(team, tmp_path):
-    path, smoothed = team
+    path, smoothed, alerts = team
     out = tmp_path / "report.html"
-    run = subprocess.run([PYTHON, "-m", "services.gpx_exporter", str(path), str(smoothed), "--report", str(out)],
+    run = subprocess.run([PYTHON, "-m", "services.gpx_exporter", str(path), str(smoothed), str(alerts),
+                          "--report", str(out)],
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert "3 units" in run.stdout
@@ -61,6 +79,13 @@ def test_report_opens_in_a_browser_with_every_unit_and_section(team, tmp_path):
             assert 60 < walked < 120, walked
             assert "gps_pos" in sec.find_element(By.CLASS_NAME, "aids").text
             assert "dead_reckoning" in sec.find_element(By.CLASS_NAME, "modes").text
+            alarms = sec.find_element(By.CLASS_NAME, "alarms").text
+            if unit == "bravo":       # each change once, with its position: pre-alarm, alarm, cleared
+                assert [k for k in ("pre_alarm", "alarm", "cleared") if k in alarms] == ["pre_alarm", "alarm", "cleared"]
+                assert "alarm at 50 s" in alarms and "alarm at 55 s" not in alarms      # not its repeats
+                assert "52.300000, 5.243000" in alarms
+            else:
+                assert "none recorded" in alarms
         assert browser.find_element(By.ID, "team-map") and browser.find_element(By.ID, "recorder")
         # every picture decoded by the browser (embedded, nothing fetched)
         widths = browser.execute_script("return Array.from(document.images).map(i => i.naturalWidth)")

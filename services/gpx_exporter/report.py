@@ -25,7 +25,7 @@ import numpy as np
 
 from bus_schema import codec, keys
 from bus_schema.mcap import iter_records, read_metadata
-from bus_schema.messages import AidReport, GpsFix, Health, NavState
+from bus_schema.messages import AidReport, Alert, GpsFix, Health, NavState
 
 LINK_GAP_S = 2.0
 
@@ -39,8 +39,8 @@ class UnitLog:
     smoothed: list = field(default_factory=list)    # (t_ns, lat, lon, sigma_h)
     gps: list = field(default_factory=list)         # (t_ns, lat, lon)
     aids: Counter = field(default_factory=Counter)  # (aid, outcome) -> n
-    alerts: list = field(default_factory=list)      # (t_ns, kind, reason, lat, lon): from the Alert
-                                                    # channel once the bus has one (pass-monitor)
+    alerts: list = field(default_factory=list)      # (t_ns, kind, reason, lat, lon): pass-monitor's Alerts,
+                                                    # each change of kind once (not its repeats)
     health: dict = field(default_factory=dict)      # service -> last counters
 
 
@@ -80,6 +80,9 @@ def read(paths: list[Path]) -> tuple[dict[str, UnitLog], dict]:
                     m = codec.decode(AidReport, rec.data)
                     outcome = "fused" if m.fused else f"refused ({m.reason or 'gate'})" if m.rejected else "skipped"
                     log.aids[(m.aid, outcome)] += 1
+                elif key.kind == "alert":
+                    m = codec.decode(Alert, rec.data)
+                    log.alerts.append((m.t_ns, m.kind, m.reason, m.lat_deg, m.lon_deg))
                 elif key.kind == "health":
                     m = codec.decode(Health, rec.data)
                     log.health[m.service] = m.counters
@@ -89,7 +92,17 @@ def read(paths: list[Path]) -> tuple[dict[str, UnitLog], dict]:
         log.fused.sort()
         log.smoothed.sort()
         log.gps.sort()
+        log.alerts = _changes(sorted(log.alerts, key=lambda a: a[0]))
     return {u: log for u, log in sorted(units.items()) if log.fused or log.smoothed}, dict(meta)
+
+
+def _changes(alerts: list) -> list:
+    """Each alert when its kind changes (an active alert is repeated every few seconds on the bus)."""
+    out = []
+    for a in alerts:
+        if not out or out[-1][1] != a[1]:
+            out.append(a)
+    return out
 
 
 # -- numbers ------------------------------------------------------------------------------------------------------
@@ -247,7 +260,7 @@ in {len(outages(log.fused))} stretches</p>
 <div class="aids">{_table(aid_rows, ("aid", "outcome", "count"))}</div>
 <h3>Alarms</h3>
 <div class="alarms">{_table(alarm_rows, ("time", "kind", "reason", "position")) if alarm_rows else
-                     '<p class="none">none recorded (the recording has no alert channel)</p>'}</div>
+                     '<p class="none">none recorded</p>'}</div>
 <h3>Link gaps (recorded nav stream silent more than {LINK_GAP_S:.0f} s)</h3>
 <div class="gaps">{_table([(_t(t), f"{s:.1f} s") for t, s in gaps], ("from", "length"))}</div>
 </section>""")
