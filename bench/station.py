@@ -82,10 +82,13 @@ class EventStream:
 
     def close(self) -> None:
         self._stop.set()
+        sock = self._conn.sock or getattr(self._resp.fp, "raw", None) and getattr(self._resp.fp.raw, "_sock", None)
         try:
-            self._conn.sock.shutdown(socket.SHUT_RDWR)
+            if sock is not None:
+                sock.shutdown(socket.SHUT_RDWR)
         except OSError:
             pass
+        self._resp.close()
         self._conn.close()
         self._thread.join(2)
 
@@ -177,13 +180,15 @@ def man_down(workdir: Path) -> dict:
                 "alarm_on_page_s": since("alarm", stream.alerts.get("unit1", [])),
                 "alarm_at_tak_client_s": None if tak is None else (tak[1] - still_ns) / 1e9}
     finally:
-        for item in (stream, viewer):
-            if item is not None:
-                item.close()
-        cim.close()
-        station.close()
-        if relay is not None:
-            relay.close()
+        try:
+            for item in (stream, viewer):
+                if item is not None:
+                    item.close()
+        finally:
+            cim.close()
+            station.close()
+            if relay is not None:
+                relay.close()
 
 
 # ------------------------------------------------------------------ 2. scale
@@ -265,10 +270,12 @@ def scale(workdir: Path, units: int, browsers: int, seconds: float) -> dict:
                 "cot_datagrams_per_s": (datagrams[0] - d0) / (t1 - t0)}
     finally:
         stop.set()
-        for s in streams:
-            s.close()
-        stack.close()
-        udp.close()
+        try:
+            for s in streams:
+                s.close()
+        finally:
+            stack.close()
+            udp.close()
 
 
 def main(argv=None) -> int:

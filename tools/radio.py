@@ -87,8 +87,11 @@ class Relay:
 
 
 def radio_config(out: Path, source: Path = ROOT / "config" / "router-cim.json5") -> Path:
-    """The CIM router config with its radio rules (downsampling, QoS) on the relay's link protocol only."""
+    """The CIM router config with its radio rules (downsampling, QoS) on the relay's link protocol only,
+    and without its own listen endpoint (the stack gives the router a free port: a router of this host on
+    7447 is left alone)."""
     text = source.read_text()
+    text = text.replace('listen: { endpoints: ["tcp/127.0.0.1:7447"] },', "listen: { endpoints: [] },")
     text = re.sub(r"^(\s*)flows: \[\"egress\"\],", rf'\1link_protocols: ["{PROTOCOL}"],\n\1flows: ["egress"],',
                   text, flags=re.M)
     out.write_text(text)
