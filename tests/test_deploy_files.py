@@ -114,6 +114,20 @@ def test_cim_router_configs_send_alerts_first_and_never_throttle_them(config):
     assert not [rule for rule in rules if zenoh.KeyExpr(rule["key_expr"]).intersects(alert)]
 
 
+@pytest.mark.parametrize("config", ["router-cim.json5", "router-cim-wideband.json5", "tls/router-cim-tls.json5"])
+def test_every_cim_service_health_is_throttled_on_the_radio(config):
+    """A CIM service whose 1 Hz Health had no rule would cross at full rate (pass-monitor's once took
+    a quarter of the radio budget): every service of compose's CIM profile has one."""
+    import zenoh
+
+    document = yaml.safe_load((ROOT / "compose.yaml").read_text())
+    cim = {name for name, svc in document["services"].items() if "cim" in svc.get("profiles", [])} - {"d2s2-router"}
+    conf = zenoh.Config.from_file(str(ROOT / "config" / config))
+    rules = {rule["key_expr"]: rule["freq"] for item in json.loads(conf.get_json("downsampling")) for rule in item["rules"]}
+    missing = [name for name in sorted(cim) if f"d2s2/*/health/{name}" not in rules]
+    assert not missing, missing
+
+
 def test_both_cim_router_configs_throttle_the_radio_the_same_way():
     import zenoh
 
