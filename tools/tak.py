@@ -30,12 +30,25 @@ def write_taky_config(root: Path, port: int, pki: Path | None = None) -> Path:
     return conf
 
 
+def _connect(host: str, port: int, timeout_s: float) -> socket.socket:
+    """Connect, retrying while refused: taky says it listens a moment before its socket does."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return socket.create_connection((host, port), timeout=timeout_s)
+        except ConnectionRefusedError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
 class TakClient:
     """A TAK client: a socket (TLS optional) reading the CoT the server relays, event by event,
     each kept with the time it arrived (``arrivals``, time.time_ns())."""
 
-    def __init__(self, port: int, context: ssl.SSLContext | None = None, host: str = "127.0.0.1"):
-        sock = socket.create_connection((host, port), timeout=10)
+    def __init__(self, port: int, context: ssl.SSLContext | None = None, host: str = "127.0.0.1",
+                 connect_timeout_s: float = 10.0):
+        sock = _connect(host, port, connect_timeout_s)
         self.sock = context.wrap_socket(sock, server_hostname=host) if context else sock
         self.sock.settimeout(0.5)
         self.events: list[ET.Element] = []
