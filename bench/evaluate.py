@@ -13,7 +13,7 @@ import numpy as np
 from bus_schema import codec, keys
 from bus_schema.mcap import iter_records
 from bus_schema.messages import GpsFix, NavState, Truth
-from services.fusion.earth import local_ne_m
+from geodesy import local_ne_m
 
 
 @dataclass

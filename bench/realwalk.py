@@ -52,7 +52,7 @@ import numpy as np
 
 from bus_schema import GpsFix, ImuSample, keys
 from bus_schema.mcap import BusMcapWriter
-from services.fusion.earth import local_ne_m
+from geodesy import local_ne_m
 
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "realwalk"
 OUT = Path(__file__).resolve().parent / "out"

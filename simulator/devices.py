@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common.framing import BITS_PER_BYTE, STANDARD_GRAVITY_MPS2
-from services.fusion import earth
+import geodesy
 from services.imu_reader.calibration import CHANNELS, Calibration
 
 from . import emitters
@@ -401,7 +401,7 @@ def simulate_gps(sc: Scenario, traj: Trajectory, seed: int, duration_s: float) -
             n_lo, n_hi = model.num_sats
             num = int(np.clip((num if num is not None else rng.integers(n_lo, n_hi + 1))
                               + rng.choice([-1, 0, 0, 0, 0, 0, 1]), n_lo, n_hi))
-            r_n, r_e = earth.radii(float(st.lat_rad[i]))
+            r_n, r_e = geodesy.radii_m(float(st.lat_rad[i]))
             h = float(st.h_m[i]) - err[2]
             lat = float(st.lat_deg[i]) + math.degrees(err[0] / (r_n + h))
             lon = float(st.lon_deg[i]) + math.degrees(err[1] / ((r_e + h) * math.cos(st.lat_rad[i])))

@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from services.fusion import earth
+import geodesy
 
 
 def _quat_mul(p, q):
@@ -82,13 +82,13 @@ def integrate(lat_rad: float, lon_rad: float, h_m: float, v_n, C_nb, f_b: np.nda
     def deriv(x, f, w):
         q, v, lat, h = x[0:4], x[4:7], x[7], x[9]
         C = quat_to_C(q)
-        w_ie = earth.omega_ie_n(lat) if earth_rate else np.zeros(3)
-        w_en = earth.omega_en_n(lat, h, v) if transport_rate else np.zeros(3)
+        w_ie = geodesy.omega_ie_n_radps(lat) if earth_rate else np.zeros(3)
+        w_en = geodesy.omega_en_n_radps(lat, h, v) if transport_rate else np.zeros(3)
         w_nb = w - C.T @ (w_ie + w_en)
         dq = 0.5 * _quat_mul(q, np.array([0.0, *w_nb]))
-        g = earth.gravity_n(lat, h if gravity_height else 0.0)
+        g = geodesy.gravity_n_mps2(lat, h if gravity_height else 0.0)
         dv = C @ f + g - (np.cross(2.0 * w_ie + w_en, v) if coriolis else 0.0)
-        r_n, r_e = earth.radii(lat)
+        r_n, r_e = geodesy.radii_m(lat)
         return np.concatenate([dq, dv, [v[0] / (r_n + h), v[1] / ((r_e + h) * math.cos(lat)), -v[2]]])
 
     x = np.concatenate([C_to_quat(np.asarray(C_nb, float)), np.asarray(v_n, float), [lat_rad, lon_rad, h_m]])

@@ -25,8 +25,8 @@ over the sample interval)::
     f_b        = C_bn (dv_n/dt + (2 omega_ie_n + omega_en_n) x v_n - g_n)
     omega_ib_b = omega_nb_b + C_bn (omega_ie_n + omega_en_n)
 
-with normal gravity and rates from :mod:`services.fusion.earth` (same
-constants, vectorised here). Integrating them with a WGS-84 strapdown
+with normal gravity and rates from :mod:`geodesy` (the model fusion uses).
+Integrating them with a WGS-84 strapdown
 mechanization reproduces the truth to millimetres over 60 s
 (:mod:`simulator.reference_ins`, tests/test_simulator_truth.py).
 
@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.fusion import earth
+import geodesy
 
 from .scenario import Scenario
 
@@ -51,35 +51,7 @@ GRID_HZ = 200.0
 _RAMP_S = 1.5  # speed changes take 1.5 s (or the whole segment when shorter)
 
 
-# --------------------------------------------------------------------------- vectorised WGS-84
-def radii(lat_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Meridian and transverse radii of curvature, m (vectorised :func:`earth.radii`)."""
-    s2 = np.sin(lat_rad) ** 2
-    d = 1.0 - earth.E2 * s2
-    return earth.A_M * (1.0 - earth.E2) / d ** 1.5, earth.A_M / np.sqrt(d)
-
-
-def gravity(lat_rad: np.ndarray, h_m: np.ndarray) -> np.ndarray:
-    """Normal gravity magnitude, m/s^2 (vectorised :func:`earth.gravity`)."""
-    s2 = np.sin(lat_rad) ** 2
-    g0 = earth.GAMMA_E_MPS2 * (1.0 + earth.K_SOMIGLIANA * s2) / np.sqrt(1.0 - earth.E2 * s2)
-    return g0 * (1.0 - 2.0 / earth.A_M * (1.0 + earth.F + earth.M_RATIO - 2.0 * earth.F * s2) * h_m
-                 + 3.0 * h_m ** 2 / earth.A_M ** 2)
-
-
-def omega_ie_n(lat_rad: np.ndarray) -> np.ndarray:
-    """Earth rate in NED, rad/s, shape (M, 3)."""
-    lat_rad = np.asarray(lat_rad, float)
-    return earth.OMEGA_IE_RADPS * np.stack([np.cos(lat_rad), np.zeros_like(lat_rad), -np.sin(lat_rad)], axis=-1)
-
-
-def omega_en_n(lat_rad: np.ndarray, h_m: np.ndarray, v_n: np.ndarray) -> np.ndarray:
-    """Transport rate in NED, rad/s, shape (M, 3)."""
-    r_n, r_e = radii(lat_rad)
-    return np.stack([v_n[..., 1] / (r_e + h_m), -v_n[..., 0] / (r_n + h_m),
-                     -v_n[..., 1] * np.tan(lat_rad) / (r_e + h_m)], axis=-1)
-
-
+# --------------------------------------------------------------------------- attitude
 def euler_to_C_nb(roll_rad, pitch_rad, yaw_rad) -> np.ndarray:
     """ZYX Euler angles -> ``C_nb``, shape (M, 3, 3)."""
     cr, sr = np.cos(roll_rad), np.sin(roll_rad)
@@ -276,10 +248,10 @@ class Trajectory:
         h = sc.h_m - cumtrapz(v[:, 2])
         lat = np.full(n, math.radians(sc.lat_deg))
         for _ in range(3):  # fixed point: radii depend (very weakly) on latitude
-            r_n, r_e = radii(lat)
+            r_n, r_e = geodesy.radii_m(lat)
             dlat = v[:, 0] / (r_n + h)
             lat = math.radians(sc.lat_deg) + cumtrapz(dlat)
-        r_n, r_e = radii(lat)
+        r_n, r_e = geodesy.radii_m(lat)
         dlat = v[:, 0] / (r_n + h)
         dlon = v[:, 1] / ((r_e + h) * np.cos(lat))
         lon = math.radians(sc.lon_deg) + cumtrapz(dlon)
@@ -309,10 +281,9 @@ class Trajectory:
     def ideal_imu(self, t_s, state: TruthState | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Instantaneous ideal specific force ``f_b`` (m/s^2) and rate ``omega_ib_b`` (rad/s), (M, 3) each."""
         st = state if state is not None else self.state(t_s)
-        w_ie = omega_ie_n(st.lat_rad)
-        w_en = omega_en_n(st.lat_rad, st.h_m, st.v_n)
-        g_n = np.zeros_like(st.v_n)
-        g_n[:, 2] = gravity(st.lat_rad, st.h_m)
+        w_ie = geodesy.omega_ie_n_radps(st.lat_rad)
+        w_en = geodesy.omega_en_n_radps(st.lat_rad, st.h_m, st.v_n)
+        g_n = geodesy.gravity_n_mps2(st.lat_rad, st.h_m)
         f_n = st.a_n + np.cross(2.0 * w_ie + w_en, st.v_n) - g_n
         C_bn = np.transpose(st.C_nb, (0, 2, 1))
         f_b = np.einsum("mij,mj->mi", C_bn, f_n)

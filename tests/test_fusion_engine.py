@@ -6,7 +6,7 @@ from types import SimpleNamespace as NS
 import numpy as np
 import pytest
 
-from services.fusion import earth
+import geodesy
 from services.fusion.engine import FusionConfig, FusionEngine
 from services.fusion.state import S
 from services.fusion.strapdown import Strapdown
@@ -14,7 +14,7 @@ from services.fusion.synth import SynthSpec, generate, truth_at
 
 
 def _ned_error(lat, lon, h, tlat, tlon, th):
-    r_n, r_e = earth.radii(tlat)
+    r_n, r_e = geodesy.radii_m(tlat)
     return np.array([(lat - tlat) * (r_n + th), (lon - tlon) * (r_e + th) * math.cos(tlat), -(h - th)])
 
 
@@ -176,7 +176,7 @@ def test_gps_blunder_rejected_then_reacquired(walking_engine, rate_hz):
     e = walking_engine
     ins = e.ins
     base = e.counters["aid_gps_pos_rejected"]
-    r_n, r_e = earth.radii(ins.lat)
+    r_n, r_e = geodesy.radii_m(ins.lat)
     lat0, lon0, h0, vn, ve = ins.lat, ins.lon, ins.h, ins.vn, ins.ve
     t0 = e.t_ns
 
@@ -213,7 +213,7 @@ def test_gps_blunder_rejected_then_reacquired(walking_engine, rate_hz):
 def test_bad_and_out_of_order_input_is_counted_not_fatal():
     engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0)))
     t0 = 1_700_000_000_000_000_000
-    g = earth.gravity(math.radians(52.0), 0.0)
+    g = geodesy.gravity_mps2(math.radians(52.0), 0.0)
     for k in range(300):
         engine.push("imu", NS(t_ns=t0 + k * 10_000_000, accel_mps2=[0.0, 0.0, -g], gyro_radps=[0.0, 0.0, 0.0]))
     engine.push("imu", NS(t_ns=t0 + 299 * 10_000_000, accel_mps2=[0.0, 0.0, -g], gyro_radps=[0.0] * 3))  # dup
@@ -237,7 +237,7 @@ def _still_imu(engine, t_ns, g):
 def test_one_sample_an_hour_ahead_is_refused_not_a_watermark(auto_release):
     engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0)), auto_release=auto_release)
     t0 = 1_700_000_000_000_000_000
-    g = earth.gravity(math.radians(52.0), 0.0)
+    g = geodesy.gravity_mps2(math.radians(52.0), 0.0)
     for k in range(300):
         _still_imu(engine, t0 + k * 10_000_000, g)
         if not auto_release:
@@ -256,7 +256,7 @@ def test_one_sample_an_hour_ahead_is_refused_not_a_watermark(auto_release):
 def test_a_real_gap_is_followed_after_one_refused_sample():
     engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0)))
     t0 = 1_700_000_000_000_000_000
-    g = earth.gravity(math.radians(52.0), 0.0)
+    g = geodesy.gravity_mps2(math.radians(52.0), 0.0)
     for k in range(300):
         _still_imu(engine, t0 + k * 10_000_000, g)
     t1 = t0 + 60 * 10**9              # unplugged for a minute
@@ -274,7 +274,7 @@ def test_the_first_fix_after_a_gps_outage_is_fused():
     from services.fusion.engine import REFUSED
     engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0)))
     t0 = 1_700_000_000_000_000_000
-    g = earth.gravity(math.radians(52.0), 0.0)
+    g = geodesy.gravity_mps2(math.radians(52.0), 0.0)
     seen = []
     on_gps = engine.on_gps
     engine.on_gps = lambda msg: (seen.append(msg.t_ns), on_gps(msg))
@@ -328,7 +328,7 @@ def test_every_refused_message_moves_one_counter():
     from services.fusion.engine import REFUSED
     engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0)))
     t0 = 1_700_000_000_000_000_000
-    g = earth.gravity(math.radians(52.0), 0.0)
+    g = geodesy.gravity_mps2(math.radians(52.0), 0.0)
     hour = 3600 * 10**9
 
     def imu(t, **kw):

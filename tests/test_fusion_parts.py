@@ -7,7 +7,7 @@ from types import SimpleNamespace as NS
 import numpy as np
 import pytest
 
-from services.fusion import earth
+import geodesy
 from services.fusion.align import Aligner
 from services.fusion.detectors import StepDetector
 from services.fusion.engine import FusionConfig, FusionEngine
@@ -31,7 +31,7 @@ def test_predictor_follows_the_filter_through_a_fast_turn(rate_radps):
     onto the filter (a correction taken in the body frame at the filter's time and applied to the
     body now would act about an axis 90 deg off and not converge)."""
     dt, horizon_n = 0.01, 80
-    g = earth.gravity(LAT, 0.0)
+    g = geodesy.gravity_mps2(LAT, 0.0)
     filt = Strapdown(LAT, LON, 0.0, rpy_rad=(math.radians(3.0), math.radians(-2.0), 0.0))   # the truth, to the predictor
     start = Strapdown(LAT, LON, 0.0)
     start.g = filt.g
@@ -79,7 +79,7 @@ def test_predictor_reset_integrates_the_buffered_samples_to_now():
 @pytest.mark.parametrize("rate_hz", [50.0, 100.0, 200.0])
 def test_aligner_window_is_seconds_at_any_imu_rate(rate_hz):
     al = Aligner(1.0, 0.0, 0.2, 0.05, 0.15, 0.6, 0.35, 0.17, block_n=10)
-    g = earth.gravity(LAT, 0.0)
+    g = geodesy.gravity_mps2(LAT, 0.0)
     period = int(round(1e9 / rate_hz))
     t_align = None
     for k in range(int(3 * rate_hz)):
@@ -97,7 +97,7 @@ def test_aligner_window_is_seconds_at_any_imu_rate(rate_hz):
 
 def test_aligner_waits_while_moving_without_gnss_and_aligns_on_the_move_with_it():
     al = Aligner(1.0, 0.0, 0.2, 0.05, 0.15, 0.6, 0.35, 0.17)
-    g = earth.gravity(LAT, 0.0)
+    g = geodesy.gravity_mps2(LAT, 0.0)
     refused = 0
     for k in range(300):
         t = k * 10_000_000
@@ -164,7 +164,7 @@ def test_delay_buffer_merges_in_time_order_and_refuses_what_the_horizon_passed()
 def test_engine_output_runs_ahead_of_its_filter_by_the_horizon():
     """nav/fused is stamped at the newest IMU sample, while the filter is horizon_s behind."""
     engine = FusionEngine(FusionConfig(initial_position=(52.0, 5.0, 0.0), horizon_s=0.5))
-    g = earth.gravity(LAT, 0.0)
+    g = geodesy.gravity_mps2(LAT, 0.0)
     t0 = 1_700_000_000_000_000_000
     for k in range(800):
         engine.push("imu", NS(t_ns=t0 + k * 10_000_000, t_rx_ns=t0 + k * 10_000_000,

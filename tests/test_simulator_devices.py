@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from services.fusion import earth
+import geodesy
 from services.imu_reader.calibration import Calibration
 from simulator import devices, scenario
 from simulator.devices import ImuErrorFigures, SiTables, counts_from_si
@@ -119,7 +119,7 @@ def _gps_errors(name, seeds):
             if ep.fix is None:
                 rows.append((ep.condition, ep.blunder, math.nan, None))
                 continue
-            n, e = earth.local_ne_m(ep.fix["lat_deg"], ep.fix["lon_deg"], st.lat_deg[k], st.lon_deg[k])
+            n, e = geodesy.local_ne_m(ep.fix["lat_deg"], ep.fix["lon_deg"], st.lat_deg[k], st.lon_deg[k])
             rows.append((ep.condition, ep.blunder, float(np.hypot(n, e)), ep.fix))
     return sim, rows
 

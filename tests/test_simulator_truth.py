@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from services.fusion import earth
+import geodesy
 from simulator import reference_ins, scenario, truth
 
 DT = 0.01
@@ -28,8 +28,8 @@ def _integrate_error(walk, **switches):
     out = reference_ins.integrate(st.lat_rad[0], st.lon_rad[0], st.h_m[0], st.v_n[0], st.C_nb[0], f_b, omega_ib_b,
                                   DT, **switches)
     k = np.arange(0, N, 2)
-    n, e = earth.local_ne_m(np.degrees(out["lat_rad"]), np.degrees(out["lon_rad"]), sc.lat_deg, sc.lon_deg)
-    n0, e0 = earth.local_ne_m(st.lat_deg[k], st.lon_deg[k], sc.lat_deg, sc.lon_deg)
+    n, e = geodesy.local_ne_m(np.degrees(out["lat_rad"]), np.degrees(out["lon_rad"]), sc.lat_deg, sc.lon_deg)
+    n0, e0 = geodesy.local_ne_m(st.lat_deg[k], st.lon_deg[k], sc.lat_deg, sc.lon_deg)
     horiz = np.hypot(n - n0, e - e0)
     vert = np.abs(out["h_m"] - st.h_m[k])
     vel = np.linalg.norm(out["v_n"] - st.v_n[k], axis=1)
@@ -48,17 +48,6 @@ def test_ideal_imu_integrates_back_to_the_truth_to_centimetres(walk):
 def test_the_check_fails_without_each_physical_term(walk, switch):
     horiz, vert, _, _ = _integrate_error(walk, **{switch: False})
     assert max(horiz, vert) > 0.04, f"dropping {switch} should break the centimetre agreement"
-
-
-def test_vectorised_earth_model_matches_the_fusion_earth_model():
-    lat = np.radians([-60.0, 0.0, 10.0, 52.3, 80.0])
-    h = np.array([0.0, 100.0, -20.0, 2000.0, 5.0])
-    v = np.array([[1.0, 2.0, 0.1]] * 5)
-    for i in range(5):
-        assert truth.gravity(lat, h)[i] == pytest.approx(earth.gravity(lat[i], h[i]), rel=1e-15)
-        assert truth.radii(lat)[0][i] == pytest.approx(earth.radii(lat[i])[0], rel=1e-15)
-        assert truth.omega_ie_n(lat)[i] == pytest.approx(earth.omega_ie_n(lat[i]), rel=1e-15)
-        assert truth.omega_en_n(lat, h, v)[i] == pytest.approx(earth.omega_en_n(lat[i], h[i], v[i]), rel=1e-15)
 
 
 def test_gait_steps_bob_and_sway_like_a_chest_worn_unit(walk):
@@ -84,9 +73,9 @@ def test_stops_are_still_and_level_at_rest():
     st = traj.state(t)
     f_b, omega_ib_b = traj.ideal_imu(t, st)
     assert np.abs(st.v_n).max() == 0.0
-    g = truth.gravity(st.lat_rad, st.h_m)
+    g = geodesy.gravity_mps2(st.lat_rad, st.h_m)
     assert np.linalg.norm(f_b, axis=1) == pytest.approx(g, abs=1e-6)  # only gravity (plus Earth-rate terms ~1e-9)
-    assert np.linalg.norm(omega_ib_b, axis=1) == pytest.approx(earth.OMEGA_IE_RADPS, rel=1e-9)
+    assert np.linalg.norm(omega_ib_b, axis=1) == pytest.approx(geodesy.OMEGA_IE_RADPS, rel=1e-9)
 
 
 def test_truth_arrays_and_distance():

@@ -18,6 +18,8 @@ References
 ----------
 P. D. Groves, "Principles of GNSS, Inertial, and Multisensor Integrated
 Navigation Systems", 2nd ed., 2013, sec. 5.4 (local-navigation-frame mechanization).
+
+Notation (frames, ``C_nb``, ``f_b``, ``v_n``, units): :mod:`geodesy`.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import math
 
 import numpy as np
 
-from . import earth
+import geodesy
 
 
 def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple[float, float, float, float]:
@@ -105,12 +107,12 @@ class Strapdown:
     def refresh_earth(self) -> None:
         """Recompute radii, gravity and Earth rate at the current position."""
         lat, h = self.lat, self.h
-        self.r_n, self.r_e = earth.radii(lat)
-        self.g = earth.gravity(lat, h)
+        self.r_n, self.r_e = geodesy.radii_m(lat)
+        self.g = geodesy.gravity_mps2(lat, h)
         self.sin_lat, self.cos_lat = math.sin(lat), math.cos(lat)
         self.tan_lat = self.sin_lat / self.cos_lat
-        self.wie_n = earth.OMEGA_IE_RADPS * self.cos_lat
-        self.wie_d = -earth.OMEGA_IE_RADPS * self.sin_lat
+        self.wie_n = geodesy.OMEGA_IE_RADPS * self.cos_lat
+        self.wie_d = -geodesy.OMEGA_IE_RADPS * self.sin_lat
 
     def step(self, dt: float, wx: float, wy: float, wz: float, fx: float, fy: float, fz: float) -> None:
         """Advance by one IMU sample of rates ``omega_ib_b`` (rad/s) and specific force ``f_b`` (m/s^2)."""

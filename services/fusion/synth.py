@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import geodesy
 from bus_schema.messages import CompassSample, GpsFix, ImuSample, Truth
 
-from . import earth
 from .strapdown import quat_from_euler, quat_to_dcm
 
 T0_NS = 1_767_268_800_000_000_000   # 2026-01-01T12:00:00Z
@@ -53,9 +53,9 @@ def truth_at(spec: SynthSpec, t_s: float) -> tuple[float, float, float]:
     dt = t_s / n
     for _ in range(n):
         for _k in range(1):
-            r_n, r_e = earth.radii(lat)
+            r_n, r_e = geodesy.radii_m(lat)
             lat_mid = lat + 0.5 * vn * dt / (r_n + hh)
-            r_n, r_e = earth.radii(lat_mid)
+            r_n, r_e = geodesy.radii_m(lat_mid)
             h_mid = hh - 0.5 * vd * dt
             lat += vn * dt / (r_n + h_mid)
             lon += ve * dt / ((r_e + h_mid) * math.cos(lat_mid))
@@ -82,9 +82,9 @@ def generate(spec: SynthSpec):
         t_ns = T0_NS + k * step_ns
         if k % 10 == 0:
             lat, lon, h = truth_at(spec, t_s)
-        w_ie = earth.omega_ie_n(lat)
-        w_en = earth.omega_en_n(lat, h, v_n)
-        f_n = np.cross(2 * w_ie + w_en, v_n) - earth.gravity_n(lat, h)
+        w_ie = geodesy.omega_ie_n_radps(lat)
+        w_en = geodesy.omega_en_n_radps(lat, h, v_n)
+        f_n = np.cross(2 * w_ie + w_en, v_n) - geodesy.gravity_n_mps2(lat, h)
         f_b = C_bn @ f_n + np.array(spec.accel_bias) + rng.normal(0, spec.accel_sigma, 3) * (spec.accel_sigma > 0)
         w_b = C_bn @ (w_ie + w_en) + np.array(spec.gyro_bias) + rng.normal(0, spec.gyro_sigma, 3) * (spec.gyro_sigma > 0)
         yield "imu", ImuSample(v=1, unit="unit1", src="synth", seq=k, t_ns=t_ns, t_rx_ns=t_ns, count=k % 65536,
@@ -97,7 +97,7 @@ def generate(spec: SynthSpec):
                                            roll_deg=0.0, temp_c=None, mag_ut=None, accel_mps2=None)
         if spec.gps_sigma_m is not None and k % gps_every == 50:
             tl, tn, th = truth_at(spec, t_s + 1e-9)
-            r_n, r_e = earth.radii(tl)
+            r_n, r_e = geodesy.radii_m(tl)
             gps_err = phi * gps_err + math.sqrt(1 - phi * phi) * rng.normal(0, spec.gps_sigma_m, 3)
             e = gps_err
             speed = float(math.hypot(v_n[0], v_n[1]))

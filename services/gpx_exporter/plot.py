@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.fusion.earth import local_ne_m
+from geodesy import local_ne_m
 
 from .build import TrackSet
 

@@ -108,7 +108,7 @@ def _changes(alerts: list) -> list:
 # -- numbers ------------------------------------------------------------------------------------------------------
 
 def _ne(lat, lon, lat0: float, lon0: float):
-    from services.fusion.earth import local_ne_m
+    from geodesy import local_ne_m
     return local_ne_m(np.asarray(lat, float), np.asarray(lon, float), lat0, lon0)
 
 

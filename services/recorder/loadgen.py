@@ -24,9 +24,10 @@ from typing import Iterator
 
 from bus_schema import keys
 from bus_schema.messages import (CompassSample, GpsFix, ImuSample, Message, NavState, RawChunk, Truth)
+from geodesy import radii_m
 
 ORIGIN = (52.2167, 4.9333, 2.0)  # lat_deg, lon_deg, h_m: a field near Huizen
-M_PER_DEG_LAT = 111_250.0
+M_PER_DEG_LAT = math.radians(radii_m(math.radians(ORIGIN[0]))[0])  # WGS-84 meridian arc of one degree there
 
 
 @dataclass(frozen=True)
