@@ -52,7 +52,7 @@ import numpy as np
 
 from bus_schema import GpsFix, ImuSample, keys
 from bus_schema.mcap import BusMcapWriter
-from geodesy import local_ne_m
+from geodesy import local_ne_m, radii_m
 
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "realwalk"
 OUT = Path(__file__).resolve().parent / "out"
@@ -197,9 +197,9 @@ def write_recording(path: Path, walk: Walk, *, outages=(), degrade_sigma_m: floa
         sig_w = degrade_sigma_m * math.sqrt(white_share)
         en = gauss_markov(len(g), dt, degrade_tau_s, sig_c, rng) + rng.normal(0.0, sig_w, len(g))
         ee = gauss_markov(len(g), dt, degrade_tau_s, sig_c, rng) + rng.normal(0.0, sig_w, len(g))
-        r_m = 6371000.0
-        lat = lat + np.degrees(en / r_m)
-        lon = lon + np.degrees(ee / (r_m * np.cos(np.radians(lat))))
+        r_n, r_e = radii_m(np.radians(lat))
+        lat = lat + np.degrees(en / r_n)
+        lon = lon + np.degrees(ee / (r_e * np.cos(np.radians(lat))))
         sd = np.column_stack([np.full(len(g), degrade_sigma_m)] * 2 + [np.full(len(g), 1.8 * degrade_sigma_m)])
         fix = np.ones(len(g), int)
     t_rel = walk.rel(g[:, 0])
