@@ -8,7 +8,8 @@ from __future__ import annotations
 import json
 
 from .codec import encode, to_dict
-from .messages import AidReport, Alert, AlertCommand, CompassSample, GpsFix, Health, ImuSample, Message, NavState, RawChunk, Truth
+from .messages import (AidReport, Alert, AlertCommand, CompassSample, DeviceInfo, GpsFix, Health, ImuSample, Message,
+                       NavState, RawChunk, Truth)
 
 T0 = 1_765_650_000_000_000_000
 H = dict(v=1, unit="unit1", seq=1042)
@@ -39,10 +40,14 @@ EXAMPLES: dict[str, Message] = {
                            observation=[52.0792, 4.9536, 46.6], innovation=[1.2, -0.8, 2.0],
                            innovation_var=[11.6, 9.3, 37.1], test_ratio=0.19, rejected=False, fused=True),
     "Health": Health(**H, src="imu-reader-3fa2c1", t_ns=T0 + 1_000_000_000, service="imu-reader", status="ok",
-                     detail="/dev/ttyUSB0 115200 binary",
+                     detail="reading /dev/ttyUSB0",
                      counters={"frames_ok": 10421, "frames_bad": 3, "frames_bad_framing": 3, "bytes": 229328,
                                "reconnects": 0, "dropped": 1},
                      rates_hz={"frames_ok": 100.02}),
+    "DeviceInfo": DeviceInfo(**H, src="imu-reader-3fa2c1", t_ns=T0 + 10_000_000_000, device="imu",
+                             model="sparkfun-imu-6dof-v4", port="/dev/ttyUSB0", baud=115200, gpsd=None,
+                             format="binary", calibration="/etc/d2s2/imu.json", channels=["mag", "accel", "gyro"],
+                             accel_range_g=1.5, mag_units=None, true_north=None),
     "Alert": Alert(**H, src="pass-monitor-51c3e0", t_ns=T0 + 30_000_000_000, kind="alarm",
                    reason="no motion for 30 s", lat_deg=52.07921, lon_deg=4.95361, h_m=46.6),
     "AlertCommand": AlertCommand(**H, src="bft-a1b2c3", t_ns=T0 + 95_000_000_000, command="clear",

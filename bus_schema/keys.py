@@ -8,6 +8,7 @@
     {prefix}/{unit}/nav/aid/{aid}              AidReport
     {prefix}/{unit}/nav/last                   queryable -> NavState
     {prefix}/{unit}/health/{service}           Health
+    {prefix}/{unit}/device/{imu|compass|gps}   DeviceInfo (the readers, at start and every 10 s)
     {prefix}/{unit}/alive/{service}            liveliness token
     {prefix}/{unit}/alert                      Alert (pass-monitor: man-down)
     {prefix}/{unit}/alert/cmd                  AlertCommand (clear, manual alarm)
@@ -24,6 +25,7 @@ from .messages import (
     Alert,
     AlertCommand,
     CompassSample,
+    DeviceInfo,
     GpsFix,
     Health,
     ImuSample,
@@ -62,6 +64,13 @@ def raw(prefix: str, unit: str, device: str) -> str:
     if device not in DEVICES:
         raise ValueError(f"unknown device {device!r}")
     return f"{_check_prefix(prefix)}/{_check('unit', unit)}/raw/{device}"
+
+
+def device(prefix: str, unit: str, device: str) -> str:
+    """Where a reader describes its device (DeviceInfo)."""
+    if device not in DEVICES:
+        raise ValueError(f"unknown device {device!r}")
+    return f"{_check_prefix(prefix)}/{_check('unit', unit)}/device/{device}"
 
 
 def nav(prefix: str, unit: str, source: str) -> str:
@@ -119,7 +128,7 @@ def everything(prefix: str) -> str:
 
 @dataclass(frozen=True)
 class Key:
-    """A parsed bus key. ``kind`` is sensor|raw|nav|aid|nav_last|nav_history|health|alive|alert|alert_cmd|truth."""
+    """A parsed bus key. ``kind`` is sensor|raw|device|nav|aid|nav_last|nav_history|health|alive|alert|alert_cmd|truth."""
 
     prefix: str
     unit: str
@@ -136,6 +145,7 @@ class Key:
 
 _TYPE_OF_KIND: dict[str, type[Message] | None] = {
     "raw": RawChunk,
+    "device": DeviceInfo,
     "nav": NavState,
     "aid": AidReport,
     "health": Health,
@@ -148,6 +158,7 @@ _PATTERN = re.compile(
     r"^(?P<prefix>.+)/(?P<unit>[^/]+)/(?:"
     r"sensor/(?P<sensor>imu|compass|gps)"
     r"|raw/(?P<raw>imu|compass|gps)"
+    r"|device/(?P<device>imu|compass|gps)"
     r"|nav/aid/(?P<aid>[^/]+)"
     r"|nav/(?P<nav>fused|ins|smoothed|last|history)"
     r"|health/(?P<health>[^/]+)"
@@ -167,6 +178,8 @@ def parse(key: str) -> Key:
         return Key(prefix, unit, "sensor", match["sensor"])
     if match["raw"]:
         return Key(prefix, unit, "raw", match["raw"])
+    if match["device"]:
+        return Key(prefix, unit, "device", match["device"])
     if match["aid"]:
         return Key(prefix, unit, "aid", match["aid"])
     if match["nav"]:
@@ -188,6 +201,8 @@ def build(key: Key) -> str:
         return sensor(key.prefix, key.unit, key.name)
     if key.kind == "raw":
         return raw(key.prefix, key.unit, key.name)
+    if key.kind == "device":
+        return device(key.prefix, key.unit, key.name)
     if key.kind == "nav":
         return nav(key.prefix, key.unit, key.name)
     if key.kind == "nav_last":

@@ -215,6 +215,56 @@ class Health(Message, kw_only=True):
     rates_hz: dict[str, float]
 
 
+class DeviceInfo(Message, kw_only=True):
+    """What a reader knows of its device: the model and how it is connected and configured.
+
+    Published by the reader on ``device/{device}`` when it starts and then
+    repeated (every 10 s once running), so a subscriber that joins late, like
+    a recorder started after the readers, learns it; the facts do not change
+    while the reader runs. A field that does not apply to the device or the
+    mode is nil.
+
+    Attributes
+    ----------
+    device : str
+        ``imu`` | ``compass`` | ``gps``.
+    model : str
+        ``sparkfun-imu-6dof-v4``, ``oceanserver-os5000``, ``nmea-0183`` or
+        ``gpsd`` (a gps-reader taking gpsd's reports).
+    port : str or None
+        The serial port as configured (anything ``serial_for_url`` accepts);
+        nil in gpsd mode.
+    baud : int or None
+        Line rate of ``port``, bit/s; nil in gpsd mode.
+    gpsd : str or None
+        ``HOST:PORT`` of the gpsd, in gpsd mode.
+    format : str or None
+        IMU frames: ``binary`` | ``ascii``.
+    calibration : str or None
+        IMU: the calibration file, or ``default`` (the thesis's values).
+    channels : list of str or None
+        IMU: the active channel groups in frame order (``mag``, ``accel``, ``gyro``).
+    accel_range_g : float or None
+        IMU: the accelerometer's range, g (1.5, 2, 4, 6).
+    mag_units : str or None
+        Compass: what its Mx/My/Mz are, ``mG`` or ``none`` (unknown: mag_ut nil).
+    true_north : bool or None
+        Compass: its heading is true (declination entered in the compass).
+    """
+
+    device: Literal["imu", "compass", "gps"]
+    model: str
+    port: Optional[str]
+    baud: Optional[Annotated[int, msgspec.Meta(gt=0)]]
+    gpsd: Optional[str]
+    format: Optional[Literal["binary", "ascii"]]
+    calibration: Optional[str]
+    channels: Optional[list[Literal["mag", "accel", "gyro"]]]
+    accel_range_g: Optional[float]
+    mag_units: Optional[Literal["mG", "none"]]
+    true_north: Optional[bool]
+
+
 class Alert(Message, kw_only=True):
     """A man-down (PASS) alert of one unit, from ``pass-monitor`` on its CIM.
 
@@ -264,6 +314,6 @@ class Truth(Message, kw_only=True):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.TYPE_NAME: cls
-    for cls in (ImuSample, CompassSample, GpsFix, RawChunk, NavState, AidReport, Health, Alert, AlertCommand,
-                Truth)
+    for cls in (ImuSample, CompassSample, GpsFix, RawChunk, NavState, AidReport, Health, DeviceInfo, Alert,
+                AlertCommand, Truth)
 }

@@ -4,7 +4,7 @@ The messages are what imu_reader, compass_reader and gps_reader publish from
 the simulated bytes: IMU values are the ADC counts converted back with the
 same :class:`Calibration` (bit-identical to the reader's conversion), the
 compass values are the numbers in the ``$C`` sentence, the GPS fix is decoded
-from the NMEA sentences by gps_reader's own decoder (:class:`NmeaDecoder`:
+from the NMEA sentences by gps_reader's own decoder (:class:`devices.nmea.NmeaDecoder`:
 the same parser and epoch assembler, so the same rules). ``t_ns`` is the sampling instant
 on the CIM clock (for GPS the receiver's fix time), ``t_rx_ns`` when the
 frame's last byte reached the host.
@@ -33,8 +33,8 @@ import numpy as np
 from bus_schema import keys
 from bus_schema.mcap import BusMcapWriter
 from bus_schema.messages import CompassSample, GpsFix, ImuSample, RawChunk, Truth
-from services.common.framing import STANDARD_GRAVITY_MPS2
-from services.gps_reader.nmea import NmeaDecoder
+from devices.constants import STANDARD_GRAVITY_MPS2
+from devices.nmea import NmeaDecoder
 
 from . import scenario as scenario_mod
 from .devices import Simulation, SiTables, disturbance_n, simulate

@@ -6,7 +6,7 @@
   (``rate_hz * (1 + clock_ppm 1e-6)``), ideal specific force / rate from the
   truth, then scale factor, axis misalignment, turn-on bias, bias drift with
   temperature, white noise, 10-bit quantization through
-  :class:`~services.imu_reader.calibration.Calibration`, the uint16 counter
+  :class:`~devices.sparkfun_6dof.Calibration`, the uint16 counter
   (wraps at 65536) and optional dropped frames;
 - compass (OS5000): magnetic heading from the (indoors disturbed) field with
   tilt from a 1 s average of the specific force (what a compass that levels
@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.common.framing import BITS_PER_BYTE, STANDARD_GRAVITY_MPS2
+from devices.constants import BITS_PER_BYTE, STANDARD_GRAVITY_MPS2
+from devices.sparkfun_6dof import CHANNELS, Calibration
 from services.fusion import earth
-from services.imu_reader.calibration import CHANNELS, Calibration
 
 from . import emitters
 from .scenario import Scenario
@@ -191,14 +191,8 @@ def _misalign(rng, scale_sigma: float, mis_sigma: float) -> np.ndarray:
 
 
 def counts_from_si(cal: Calibration, f_b: np.ndarray, omega_b: np.ndarray, mag_b: np.ndarray) -> np.ndarray:
-    """Vectorised :meth:`Calibration.accel_counts` / ``gyro_counts`` / ``mag_counts`` -> (N, 9) frame order."""
-    m_acc = cal._m_accel  # noqa: SLF001 - the same matrices the reader inverts
-    m_gyr = cal._m_gyro   # noqa: SLF001
-    quant = cal.counts_of  # the ADC, as the reader's conversion inverts it
-    acc = quant(np.asarray(cal.accel_zero_v) + (f_b / STANDARD_GRAVITY_MPS2) @ m_acc * cal.accel_v_per_g)
-    gyr = quant(np.asarray(cal.gyro_zero_v) + np.degrees(omega_b) @ m_gyr * cal.gyro_v_per_dps)
-    mag = quant(np.asarray(cal.mag_zero_v) + (mag_b / cal.mag_ut_per_v) @ m_acc)
-    return np.concatenate([mag, acc, gyr], axis=1)
+    """:meth:`Calibration.counts_from_si`: body SI (N, 3) each -> (N, 9) counts in frame order."""
+    return cal.counts_from_si(f_b, omega_b, mag_b)
 
 
 class SiTables:
@@ -215,8 +209,8 @@ class SiTables:
         self.accel = np.array([cal.accel_mps2([v, v, v]) for v in c])   # (1024, 3) body
         self.gyro = np.array([cal.gyro_radps([v, v, v]) for v in c])
         self.mag = np.array([cal.mag_ut([v, v, v]) for v in c])
-        self.acc_src = [int(np.flatnonzero(row)[0]) for row in cal._m_accel]  # noqa: SLF001
-        self.gyr_src = [int(np.flatnonzero(row)[0]) for row in cal._m_gyro]  # noqa: SLF001
+        self.acc_src = [int(np.flatnonzero(row)[0]) for row in cal.mat_bs_accel]
+        self.gyr_src = [int(np.flatnonzero(row)[0]) for row in cal.mat_bs_gyro]
 
     def convert(self, counts9: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         mag_c, acc_c, gyr_c = counts9[:, 0:3], counts9[:, 3:6], counts9[:, 6:9]

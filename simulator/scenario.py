@@ -382,7 +382,7 @@ def parse(data: dict, source: str = "") -> Scenario:
         errors=im.get("errors", bool, True),
     )
     im.done()
-    from services.imu_reader.calibration import Calibration, CalibrationError
+    from devices.sparkfun_6dof import Calibration, CalibrationError
     try:
         Calibration(accel_range_g=imu.accel_range_g, active=imu.active)
     except CalibrationError as exc:

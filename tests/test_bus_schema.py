@@ -51,6 +51,12 @@ STRATEGIES = {
     bs.Health: st.builds(bs.Health, **header, service=text, status=st.sampled_from(["ok", "degraded", "error"]),
                          detail=st.text(max_size=30), counters=st.dictionaries(text, ints, max_size=5),
                          rates_hz=st.dictionaries(text, finite, max_size=3)),
+    bs.DeviceInfo: st.builds(bs.DeviceInfo, **header, device=st.sampled_from(["imu", "compass", "gps"]), model=text,
+                             port=opt(text), baud=opt(st.integers(1, 4_000_000)), gpsd=opt(text),
+                             format=opt(st.sampled_from(["binary", "ascii"])), calibration=opt(text),
+                             channels=opt(st.lists(st.sampled_from(["mag", "accel", "gyro"]), max_size=3)),
+                             accel_range_g=opt(st.sampled_from([1.5, 2.0, 4.0, 6.0])),
+                             mag_units=opt(st.sampled_from(["mG", "none"])), true_north=opt(st.booleans())),
     bs.Alert: st.builds(bs.Alert, **header, kind=st.sampled_from(["pre_alarm", "alarm", "manual", "cleared"]),
                         reason=st.text(max_size=40), lat_deg=opt(st.floats(-90, 90)),
                         lon_deg=opt(st.floats(-180, 180)), h_m=opt(finite)),
@@ -156,6 +162,7 @@ KEY_CASES = [
     (keys.aid("d2s2", "unit1", "gps_pos"), "aid", "gps_pos", bs.AidReport),
     (keys.nav_last("d2s2", "unit1"), "nav_last", None, None),
     (keys.health("d2s2", "unit1", "imu-reader"), "health", "imu-reader", bs.Health),
+    (keys.device("d2s2", "unit1", "compass"), "device", "compass", bs.DeviceInfo),
     (keys.alive("d2s2", "unit1", "fusion"), "alive", "fusion", None),
     (keys.truth("d2s2", "unit1"), "truth", None, bs.Truth),
 ]
@@ -175,7 +182,7 @@ def test_key_layout_is_the_contract():
     assert keys.team("d2s2", "nav/fused") == "d2s2/*/nav/fused"
 
 
-@pytest.mark.parametrize("bad", ["d2s2/unit1/sensor/lidar", "d2s2/unit1", "unit1/nav/fused", "d2s2//nav/fused"])
+@pytest.mark.parametrize("bad", ["d2s2/unit1/sensor/lidar", "d2s2/unit1/device/lidar", "d2s2/unit1", "unit1/nav/fused", "d2s2//nav/fused"])
 def test_keys_outside_the_contract_are_refused(bad):
     with pytest.raises(ValueError):
         keys.parse(bad)

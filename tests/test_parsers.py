@@ -8,11 +8,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from services.common.framing import xor_checksum
-from services.compass_reader.parser import CompassParser, encode as encode_compass, to_fields
+from devices.nmea import NmeaDecoder, NmeaParser
+from devices.os5000 import CompassParser, encode as encode_compass, to_fields
+from devices.sentences import checked_body, frame, xor_checksum
+from devices.sparkfun_6dof import AsciiParser, BinaryParser, encode_ascii, encode_binary
 from services.gps_reader.gpsd import GpsdDecoder, parse_time
-from services.gps_reader.nmea import NmeaDecoder, NmeaParser
-from services.imu_reader.parser import AsciiParser, BinaryParser, encode_ascii, encode_binary
 
 PROPS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 THESIS = b"$C212.4P2.5R-14.0T28.4Mx107977.90My-79422.00Mz173.27Ax0.045Ay-0.245Az0.977*3A\r\n"
@@ -212,6 +212,30 @@ EPOCH = [
     "GNVTG,45.0,T,,M,2.0,N,3.7,K,A",
     "GNGST,101500.00,1.2,2.0,1.5,0.0,1.8,1.6,3.1",
 ]
+
+
+sentence_bodies = st.text(st.characters(min_codepoint=0x20, max_codepoint=0x7E, exclude_characters="$*"), max_size=80)
+
+
+@PROPS
+@given(sentence_bodies, st.integers(0, 7), st.data())
+def test_sentence_framing_round_trips_and_a_flipped_bit_fails_the_checksum(body, bit, data):
+    line = frame(body)
+    assert line.startswith(b"$") and line.endswith(b"\r\n") and line[-5:-4] == b"*"
+    assert checked_body(line[:-2]) == body.encode() == checked_body(line[:-2], strip_checksum=True)
+    if body:
+        pos = data.draw(st.integers(1, len(body)))
+        broken = bytearray(line[:-2])
+        broken[pos] ^= 1 << bit
+        assert checked_body(bytes(broken)) == "checksum"  # one flipped bit always changes the XOR
+
+
+def test_checked_body_reasons_and_the_blank_after_the_checksum():
+    assert checked_body(b"$GPGGA,1") == "no_checksum"
+    assert checked_body(b"$GPGGA,1*ZZ") == "checksum" and checked_body(b"$GPGGA,1*4") == "checksum"
+    line = frame("GPGGA,1")[:-2] + b" "
+    # NMEA receivers pad after the checksum; the OS5000 does not, and its parser keeps that strict
+    assert checked_body(line) == "checksum" and checked_body(line, strip_checksum=True) == b"GPGGA,1"
 
 
 def test_epoch_assembly_all_fields():

@@ -7,9 +7,9 @@ import pytest
 
 emitters = pytest.importorskip("simulator.emitters")
 
-from services.compass_reader.parser import CompassParser, to_fields  # noqa: E402
-from services.gps_reader.nmea import NmeaDecoder  # noqa: E402
-from services.imu_reader.parser import AsciiParser, BinaryParser  # noqa: E402
+from devices.os5000 import CompassParser, to_fields  # noqa: E402
+from devices.nmea import NmeaDecoder  # noqa: E402
+from devices.sparkfun_6dof import AsciiParser, BinaryParser  # noqa: E402
 
 T_UTC_NS = 1_767_270_600_000_000_000  # 2026-01-01T12:30:00Z
 

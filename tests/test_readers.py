@@ -18,12 +18,11 @@ from pathlib import Path
 import pytest
 
 from bus_schema import codec, keys
-from bus_schema.messages import CompassSample, GpsFix, Health, ImuSample, RawChunk
+from bus_schema.messages import CompassSample, DeviceInfo, GpsFix, Health, ImuSample, RawChunk
+from devices.os5000 import encode as encode_compass
+from devices.sparkfun_6dof import Calibration, encode_ascii, encode_binary
 from services.common.bus import BusConfig, open_session
-from services.compass_reader.parser import encode as encode_compass
 from services.gps_reader.corpus import receiver_lines
-from services.imu_reader.calibration import Calibration
-from services.imu_reader.parser import encode_ascii, encode_binary
 from support import SHARED, wait_for
 
 GPSD_DIR = SHARED / "data" / "gpsd"
@@ -151,11 +150,13 @@ def test_imu_reader_publishes_converted_samples(procs, router, bus, pty, fmt):
     assert health.counters["dropped"] == 1
     assert health.counters["frames_bad"] >= 1
     assert health.counters["bytes"] == len(stream)
-    # the device described for the recorder's "device" record
-    tokens = dict(w.split("=", 1) for w in health.detail.split() if "=" in w)
-    assert tokens == {"model": "sparkfun-imu-6dof-v4", "port": pty.path, "baud": "115200", "format": fmt,
-                      "calibration": "default", "channels": "mag,accel,gyro", "accel_range_g": "1.5"}
-    assert health.detail.startswith(f"reading {pty.path}")
+    # the device as declared fields on device/imu (the recorder's "device" record), not in Health's words
+    info = bus.of(DeviceInfo)[-1]
+    assert info.src == health.src and codec.to_dict(info) == dict(
+        codec.to_dict(info), device="imu", model="sparkfun-imu-6dof-v4", port=pty.path, baud=115200, gpsd=None,
+        format=fmt, calibration="default", channels=["mag", "accel", "gyro"], accel_range_g=1.5, mag_units=None,
+        true_north=None)
+    assert health.detail == f"reading {pty.path}"
     reader.signal(15)
     assert reader.wait(10) == 0
 
@@ -304,6 +305,9 @@ def test_gps_reader_gpsd_mode(procs, router, bus):
         assert not bus.of(RawChunk)
         health = bus.wait_health("gps-reader", lambda h: h.counters.get("fixes", 0) >= len(tpv))
         assert health.counters["frames_bad_parse"] == 1
+        info = bus.of(DeviceInfo)[-1]
+        assert (info.device, info.model, info.gpsd, info.port, info.baud) == \
+            ("gps", "gpsd", f"127.0.0.1:{server.port}", None, None)
         reader.stop()
         assert reader.popen.returncode == 0
     finally:
@@ -315,7 +319,13 @@ def test_missing_port_keeps_retrying_then_reads(procs, router, bus, tmp_path):
     link = tmp_path / "ttyCOMPASS"
     reader = _reader(procs, "services.compass_reader", "--port", str(link), router=router)
     h = bus.wait_health("compass-reader", lambda h: h.counters.get("open_failures", 0) >= 2)
-    assert h.status == "degraded" and h.detail.startswith(f"cannot open {link}") and f"port={link}" in h.detail
+    assert h.status == "degraded" and h.detail.startswith(f"cannot open {link}")
+    # the reader describes its device while the port is missing; repeated, so a late subscriber learns it
+    infos = wait_for(lambda: [i for i in bus.of(DeviceInfo) if i.src == h.src][1:] or None, 10,
+                     what="a repeated DeviceInfo")
+    assert (infos[0].device, infos[0].model, infos[0].port, infos[0].baud, infos[0].mag_units,
+            infos[0].true_north, infos[0].format) == ("compass", "oceanserver-os5000", str(link), 19200, "mG", False,
+                                                     None)
     dev = Pty()
     try:
         os.symlink(dev.path, link)

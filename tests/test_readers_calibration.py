@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.imu_reader.calibration import Calibration, CalibrationError
+from devices.sparkfun_6dof import Calibration, CalibrationError
 
 G = 9.80665  # written out on purpose: the test must not take the constant from the code under test
 COUNTS_PER_V = 1023 / 3.3  # = 310 exactly: the 10-bit ADC at 3.3 V
@@ -36,8 +36,8 @@ def test_accel_hand_computed_values():
 def test_gyro_handedness_of_the_default_mapping():
     """Yaw right and pitch up are positive rotations in FRD; a right-handed FLU sensor sees them negative."""
     cal = Calibration()
-    assert np.linalg.det(cal._m_gyro) == pytest.approx(1.0)  # noqa: SLF001 - a rotation, not a reflection
-    assert np.linalg.det(cal._m_accel) == pytest.approx(1.0)  # noqa: SLF001
+    assert np.linalg.det(cal.mat_bs_gyro) == pytest.approx(1.0)  # a rotation, not a reflection
+    assert np.linalg.det(cal.mat_bs_accel) == pytest.approx(1.0)
     ten_counts_dps = 10 / 310 / 0.002  # 10 counts below zero rate: 16.13 deg/s
     zero = np.array(GYRO_ZERO_COUNTS)
     # yaw right = clockwise seen from above = negative rate about the sensor's z (up)
@@ -64,7 +64,7 @@ def test_a_reflection_is_refused_unless_allowed(axes):
     with pytest.raises(CalibrationError, match="reflection"):
         Calibration.from_dict({"gyro_axes": axes})
     cal = Calibration.from_dict({"axes": axes, "gyro_axes": axes, "allow_reflection": True})
-    assert np.linalg.det(cal._m_accel) == pytest.approx(-1.0)  # noqa: SLF001
+    assert np.linalg.det(cal.mat_bs_accel) == pytest.approx(-1.0)
 
 
 @pytest.mark.parametrize("data, key", [
@@ -130,4 +130,4 @@ def test_any_json_calibration_is_accepted_or_a_calibration_error(data):
     assert all(math.isfinite(v) for v in cal.mag_ut([512, 512, 512]))
     assert cal.gyro_v_per_dps > 0 and cal.mag_ut_per_v > 0
     if not cal.allow_reflection:
-        assert np.linalg.det(cal._m_gyro) > 0 and np.linalg.det(cal._m_accel) > 0  # noqa: SLF001
+        assert np.linalg.det(cal.mat_bs_gyro) > 0 and np.linalg.det(cal.mat_bs_accel) > 0

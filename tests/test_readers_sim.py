@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from bus_schema.messages import CompassSample, GpsFix, ImuSample, RawChunk
-from services.imu_reader.calibration import STANDARD_GRAVITY_MPS2, Calibration
+from devices.constants import STANDARD_GRAVITY_MPS2
+from devices.sparkfun_6dof import Calibration
 from support import PYTHON, wait_for
 from test_readers import Bus
 

@@ -16,7 +16,7 @@ from mcap.reader import make_reader
 
 from bus_schema import codec, keys
 from bus_schema.mcap import BusMcapWriter, iter_records, read_metadata, topics
-from bus_schema.messages import Health, ImuSample, RawChunk
+from bus_schema.messages import DeviceInfo, GpsFix, Health, ImuSample, RawChunk
 from services.recorder import foxglove, loadgen
 from services.recorder.recover import NotMcapError, recover
 from services.recorder.sink import INVALID_ENCODING, RecordingSink, SinkConfig
@@ -58,9 +58,15 @@ def test_sink_accounts_gaps_keeps_bad_bytes_and_describes_devices(tmp_path):
     sink.add(key, b"\x93garbage", time.time_ns())
     sink.add("d2s2/unit1/not/a/bus/key", b"x", time.time_ns())
     health = Health(v=1, unit=UNIT, src="imu-reader-aaaaaa", seq=0, t_ns=1_700_000_000_500_000_000,
-                    service="imu-reader", status="ok", detail="reading /dev/pts/7 baud=115200 format=binary",
+                    service="imu-reader", status="ok", detail="reading /dev/pts/7 baud=9600 format=ascii",
                     counters={}, rates_hz={"frames_ok": 100.0})
     sink.add(keys.health("d2s2", UNIT, "imu-reader"), codec.encode(health), time.time_ns())
+    assert sink.devices.devices[("imu", "imu-reader-aaaaaa")].written is False  # no DeviceInfo yet
+    facts = DeviceInfo(v=1, unit=UNIT, src="imu-reader-aaaaaa", seq=0, t_ns=1_700_000_000_600_000_000, device="imu",
+                       model="sparkfun-imu-6dof-v4", port="/dev/pts/7", baud=115200, gpsd=None, format="binary",
+                       calibration="default", channels=["accel", "gyro"], accel_range_g=1.5, mag_units=None,
+                       true_north=None)
+    sink.add(keys.device("d2s2", UNIT, "imu"), codec.encode(facts), time.time_ns())
     nav = loadgen.build_messages(loadgen.walk(UNIT, 1_700_000_000_000_000_000,
                                               loadgen.WalkConfig(duration_s=3, raw=False)), UNIT, "fusion-bbbbbb")
     nav_count = 0
@@ -87,12 +93,41 @@ def test_sink_accounts_gaps_keeps_bad_bytes_and_describes_devices(tmp_path):
     assert all(r.decode() for r in iter_records(tmp_path / "a.mcap"))
     meta = read_metadata(tmp_path / "a.mcap")
     device = meta["device"][0]
+    # the facts are DeviceInfo's fields; Health's detail is kept as words, never parsed
     assert (device["device"], device["port"], device["baud"], device["format"], device["service"]) == \
         ("imu", "/dev/pts/7", "115200", "binary", "imu-reader")
+    assert (device["channels"], device["accel_range_g"], device["true_north"], device["gpsd"]) == \
+        ("accel,gyro", "1.5", "", "")
+    assert device["detail"] == "reading /dev/pts/7 baud=9600 format=ascii"
     summary = meta["summary"][0]
     assert summary["lost_total"] == "1" and summary["bad_messages"] == "2"
     assert json.loads(summary["messages_per_topic"])[key] == 6
     assert meta["session"][0]["schema_version"] == "1"
+
+
+def test_sink_learns_devices_from_device_info_seen_before_the_stream_and_unrecorded(tmp_path):
+    """DeviceInfo and Health only watched (not recorded), both before the device's first sample."""
+    sink = RecordingSink(SinkConfig(path=tmp_path / "d.mcap", fsync=False), clock=FakeClock())
+    src = "gps-reader-cccccc"
+    facts = DeviceInfo(v=1, unit=UNIT, src=src, seq=0, t_ns=1_700_000_000_000_000_000, device="gps", model="gpsd",
+                       port=None, baud=None, gpsd="127.0.0.1:2947", format=None, calibration=None, channels=None,
+                       accel_range_g=None, mag_units=None, true_north=None)
+    health = Health(v=1, unit=UNIT, src=src, seq=0, t_ns=1_700_000_000_100_000_000, service="gps-reader",
+                    status="ok", detail="reading socket://127.0.0.1:2947", counters={}, rates_hz={"fixes": 1.0})
+    sink.note(keys.device("d2s2", UNIT, "gps"), codec.encode(facts))
+    sink.note(keys.health("d2s2", UNIT, "gps-reader"), codec.encode(health))
+    sink.note(keys.device("d2s2", UNIT, "gps"), b"\x93not a DeviceInfo")  # ignored, not recorded
+    fix = GpsFix(v=1, unit=UNIT, src=src, seq=0, t_ns=1_700_000_001_000_000_000, t_rx_ns=1_700_000_001_000_000_000,
+                 t_utc_ns=None, fix=0, lat_deg=None, lon_deg=None, alt_msl_m=None, geoid_sep_m=None, num_sats=None,
+                 hdop=None, speed_mps=None, course_deg=None, pos_std_m=None, sentences=[])
+    sink.add(keys.sensor("d2s2", UNIT, "gps"), codec.encode(fix), time.time_ns())
+    assert sink.devices.devices[("gps", src)].written  # ready at the first sample: facts and Health known
+    sink.close()
+    meta = read_metadata(tmp_path / "d.mcap")
+    (device,) = meta["device"]
+    assert (device["model"], device["gpsd"], device["port"], device["baud"], device["service"],
+            device["rate_hz.fixes"]) == ("gpsd", "127.0.0.1:2947", "", "", "gps-reader", "1.000")
+    assert set(topics(tmp_path / "d.mcap")) == {keys.sensor("d2s2", UNIT, "gps")}
 
 
 def test_sink_rotates_by_size_and_time_and_flushes(tmp_path):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from bus_schema.mcap import iter_records, read_metadata, topics
-from services.imu_reader.calibration import Calibration
+from devices.sparkfun_6dof import Calibration
 from simulator import scenario
 from simulator.batch import write_batch
 

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
+from devices.sparkfun_6dof import Calibration
 from services.fusion import earth
-from services.imu_reader.calibration import Calibration
 from simulator import devices, scenario
 from simulator.devices import ImuErrorFigures, SiTables, counts_from_si
 from simulator.truth import Trajectory

@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pynmeagps import NMEAReader
 
-from services.common.framing import checksum_hex, xor_checksum
+from devices.sentences import checksum_hex, xor_checksum
 from simulator import emitters
 
 

@@ -10,7 +10,7 @@ import pytest
 import serial
 from pynmeagps import NMEAReader
 
-from services.common.framing import checksum_hex
+from devices.sentences import checksum_hex
 from support import PYTHON, wait_for
 
 SIM = [PYTHON, "-m", "simulator"]

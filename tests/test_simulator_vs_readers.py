@@ -8,10 +8,10 @@ pure parsers and checks the values agree field by field.
 import numpy as np
 import pytest
 
-from services.compass_reader.parser import CompassParser, to_fields
-from services.gps_reader.nmea import EpochAssembler, NmeaParser
+from devices.nmea import EpochAssembler, NmeaParser
+from devices.os5000 import CompassParser, to_fields
+from devices.sparkfun_6dof import make_parser
 from services.imu_reader.cli import ImuConverter
-from services.imu_reader.parser import make_parser
 from simulator import batch, devices, scenario
 
 

@@ -19,7 +19,10 @@ raised by the port or by the parser leaves the loop: a parser bug is counted
 (``parser_errors``) and logged, and the loop goes on with the next bytes.
 
 Health status is "degraded" while the port is not open (Bluetooth serial
-ports come and go), "ok" otherwise.
+ports come and go), "ok" otherwise; its ``detail`` says so in words for a
+person. What the reader knows of its device (model, port, baud, format, ...)
+is a typed :class:`~bus_schema.messages.DeviceInfo` on ``device/{device}``,
+published by :class:`ReaderService` at start and repeated (docs/bus.md).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import threading
 import time
 import urllib.parse
 from dataclasses import dataclass
@@ -34,16 +38,18 @@ from typing import Callable, Iterable, Mapping, TypeVar
 
 import serial
 
-from bus_schema import keys
-from bus_schema.messages import RawChunk
+from bus_schema import codec, keys
+from bus_schema.messages import DeviceInfo, RawChunk
+from devices.constants import BITS_PER_BYTE
 
 from .bus import ConfigError
-from .framing import BITS_PER_BYTE
 from .service import Service
 
 log = logging.getLogger("d2s2.reader")
 
 RECONNECT_PROOF_S = 1.0
+DEVICE_INFO_FIRST_S = 1.0  # the first repeats come soon: a subscriber's declaration may still be on its way
+DEVICE_INFO_PERIOD_S = 10.0  # then this often, for a subscriber that joins late
 NETWORK_SCHEMES = ("socket", "rfc2217")  # URL schemes that name a TCP host and port
 STANDARD_BAUDS = (300, 600, 1200, 2400, 4800, 9600, 14400, 19200, 28800, 38400, 57600, 115200, 230400,
                   460800, 500000, 921600, 1000000)
@@ -145,24 +151,33 @@ def _check_host_port(url: str, scheme: str) -> None:
         raise ConfigError(f"--port {url}: {'no port' if port is None else f'port {port}'}; {form}")
 
 
-def device_tokens(device: dict[str, object]) -> str:
-    """``name=value`` words describing the device, appended to Health ``detail``.
+def device_facts(device: str, model: str, *, port: PortConfig | None = None, gpsd: str | None = None,
+                 **fields: object) -> dict[str, object]:
+    """The fields of a :class:`~bus_schema.messages.DeviceInfo` (without the header), every one given.
 
-    The recorder reads them into its "device" metadata record (port, baud,
-    format, calibration, channels, gpsd, model); values never hold spaces.
+    ``port``: the serial port (its URL and baud), None in gpsd mode; ``fields``:
+    the device's own (``format``, ``calibration``, ``channels``,
+    ``accel_range_g``, ``mag_units``, ``true_north``); those not given are nil.
     """
-    return " ".join(f"{name}={str(value).replace(' ', '%20')}" for name, value in device.items()
-                    if value is not None and str(value) != "")
+    facts: dict[str, object] = dict(device=device, model=model, port=port.url if port else None,
+                                    baud=port.baud if port else None, gpsd=gpsd, format=None, calibration=None,
+                                    channels=None, accel_range_g=None, mag_units=None, true_north=None)
+    unknown = set(fields) - set(facts)
+    if unknown:
+        raise TypeError(f"not DeviceInfo fields: {sorted(unknown)}")
+    facts.update(fields)
+    return facts
 
 
 class ReaderService(Service):
-    """:class:`Service` whose Health ``rates_hz`` also carries rates measured by the reader.
+    """:class:`Service` of a device reader: measured rates in Health, its device on ``device/{device}``.
 
     ``extra_rates`` returns e.g. ``{"sample_rate_hz": 100.02}`` from the IMU
     clock model: the device's real rate, as opposed to counter rates that
-    follow the arrival of bytes. ``device`` describes the device in Health
-    ``detail`` (see :func:`device_tokens`). Status is "degraded" while the
-    port is not open.
+    follow the arrival of bytes. ``device`` (from :func:`device_facts`) is
+    published as a DeviceInfo when the service starts, again after
+    :data:`DEVICE_INFO_FIRST_S`, doubling up to every
+    :data:`DEVICE_INFO_PERIOD_S`. Status is "degraded" while the port is not open.
     """
 
     def __init__(self, *args, extra_rates: Callable[[], dict[str, float]] | None = None,
@@ -171,12 +186,42 @@ class ReaderService(Service):
         self.extra_rates = extra_rates
         self.port_open = False
         self.port_detail = "starting"
-        self.device_tokens = device_tokens(device or {})
+        self.device = device
         self.status_fn = self._status
+        self._device_thread: threading.Thread | None = None
+
+    def __enter__(self) -> "ReaderService":
+        super().__enter__()
+        if self.device is not None:
+            # refuse bad facts here, at start, rather than in the thread that repeats them
+            codec.decode(DeviceInfo, codec.encode(DeviceInfo(v=1, unit=self.unit, src=self.src, seq=0, t_ns=0,
+                                                             **self.device)))
+            pub = self.publisher(keys.device(self.prefix, self.unit, str(self.device["device"])), DeviceInfo,
+                                 block=False)
+            self._device_thread = threading.Thread(target=self._device_loop, args=(pub,), name="device-info",
+                                                   daemon=True)
+            self._device_thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        if self._device_thread is not None:
+            self._device_thread.join(timeout=2.0)
+        super().__exit__(*exc)
+
+    def _device_loop(self, pub) -> None:
+        wait_s = DEVICE_INFO_FIRST_S
+        while True:
+            try:
+                pub.put(t_ns=time.time_ns(), **self.device)
+            except Exception:  # the facts must never stop the reader
+                log.exception("device info not published")
+            if self.stop.wait(wait_s):
+                return
+            wait_s = min(2 * wait_s, DEVICE_INFO_PERIOD_S)
 
     def _status(self) -> tuple[str, str]:
-        detail = f"{self.port_detail} {self.device_tokens}".strip()
-        return ("ok", detail) if self.port_open else ("degraded", detail)
+        return ("ok", self.port_detail) if self.port_open else ("degraded", self.port_detail)
 
     def _rates_now(self, counters: dict[str, int]) -> dict[str, float]:
         rates = super()._rates_now(counters)

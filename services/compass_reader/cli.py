@@ -5,9 +5,10 @@ Inputs: ``$C...*cc`` sentences. Outputs: ``{prefix}/{unit}/sensor/compass``
 time at ``--baud``, 10 bits per byte), ``{prefix}/{unit}/raw/compass``
 (RawChunk), ``health/compass-reader`` (frames_ok, frames_bad and
 frames_bad_<reason>, ``invalid`` for a sentence that could not be
-published, bytes, reconnects; rates_hz: frames_ok) and the
-liveliness token ``alive/compass-reader``. Units and axes: see
-services/compass_reader/parser.py and docs/devices.md.
+published, bytes, reconnects; rates_hz: frames_ok), ``{prefix}/{unit}/device/compass``
+(DeviceInfo: model, port, baud, mag units, true north) and the liveliness
+token ``alive/compass-reader``. Units and axes: see
+devices/os5000.py and docs/devices.md.
 """
 
 from __future__ import annotations
@@ -17,12 +18,11 @@ from dataclasses import dataclass
 
 from bus_schema import keys
 from bus_schema.messages import CompassSample
+from devices.os5000 import CompassParser, to_fields
 from services.common import ArgumentParser, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
 from services.common.reader import (FrameBook, PortConfig, ReaderService, add_port_arguments,
-                                    byte_time_ns, port_config_from_args, read_loop)
-
-from .parser import CompassParser, to_fields
+                                    byte_time_ns, device_facts, port_config_from_args, read_loop)
 
 NAME = "compass-reader"
 
@@ -55,8 +55,8 @@ def config_from_args(args: argparse.Namespace) -> CompassConfig:
 def run(config: CompassConfig) -> int:
     byte_ns = byte_time_ns(config.port.baud)
     parser = CompassParser(byte_ns)
-    device = dict(model="oceanserver-os5000", port=config.port.url, baud=config.port.baud,
-                  mag_units=config.mag_units, true_north=str(config.true_north).lower())
+    device = device_facts("compass", "oceanserver-os5000", port=config.port, mag_units=config.mag_units,
+                          true_north=config.true_north)
     with ReaderService(NAME, config.bus, rates=("frames_ok",), device=device) as svc:
         pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "compass"), CompassSample)
         book = FrameBook(svc)

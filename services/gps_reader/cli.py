@@ -7,7 +7,8 @@ the host clock), ``{prefix}/{unit}/raw/gps`` (RawChunk, serial mode only:
 gpsd's JSON is not the device's byte stream), ``health/gps-reader``
 (frames_ok, frames_bad and frames_bad_<reason>, ``invalid`` for a fix that
 could not be published, sentences_ignored, fixes,
-bytes, reconnects; rates_hz: frames_ok, fixes) and the liveliness token
+bytes, reconnects; rates_hz: frames_ok, fixes), ``{prefix}/{unit}/device/gps``
+(DeviceInfo: model, port and baud or gpsd) and the liveliness token
 ``alive/gps-reader``.
 """
 
@@ -18,13 +19,13 @@ from dataclasses import dataclass
 
 from bus_schema import keys
 from bus_schema.messages import GpsFix
+from devices.nmea import NmeaDecoder
 from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
 from services.common.reader import (FrameBook, PortConfig, ReaderService, add_port_arguments,
-                                    byte_time_ns, port_config_from_args, read_loop)
+                                    byte_time_ns, device_facts, port_config_from_args, read_loop)
 
 from .gpsd import WATCH, GpsdDecoder
-from .nmea import NmeaDecoder
 from .timing import GpsClock
 
 NAME = "gps-reader"
@@ -64,9 +65,9 @@ def run(config: GpsConfig) -> int:
     nmea = NmeaDecoder(byte_ns)
     gpsd = GpsdDecoder()
     if config.gpsd:
-        device = dict(model="gpsd", gpsd=config.port.url.removeprefix("socket://"))
+        device = device_facts("gps", "gpsd", gpsd=config.port.url.removeprefix("socket://"))
     else:
-        device = dict(model="nmea-0183", port=config.port.url, baud=config.port.baud)
+        device = device_facts("gps", "nmea-0183", port=config.port)
     with ReaderService(NAME, config.bus, rates=("frames_ok", "fixes"), device=device) as svc:
         pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "gps"), GpsFix)
         book = FrameBook(svc)

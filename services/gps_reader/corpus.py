@@ -23,7 +23,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .nmea import Fix, NmeaDecoder
+from devices.nmea import Fix, NmeaDecoder
 
 TOLERANCE_DEG = 1e-6
 DEFAULT_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "gpsd"

@@ -7,7 +7,8 @@ z down, ``t_ns`` from the counter clock model), ``{prefix}/{unit}/raw/imu``
 and frames_bad_<reason>: the parser's reasons, and ``invalid`` for a frame
 that could not be published, bytes, reconnects, dropped, duplicates,
 clock_resets; rates_hz: frames_ok and sample_rate_hz, the device's measured
-rate) and the liveliness token ``alive/imu-reader``.
+rate), ``{prefix}/{unit}/device/imu`` (DeviceInfo: model, port, baud,
+format, calibration, channels) and the liveliness token ``alive/imu-reader``.
 """
 
 from __future__ import annotations
@@ -17,14 +18,13 @@ from dataclasses import dataclass, replace
 
 from bus_schema import keys
 from bus_schema.messages import ImuSample
+from devices.sparkfun_6dof import CHANNELS, Calibration, CalibrationError, ImuFrame, make_parser
 from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
 from services.common.reader import (FrameBook, PortConfig, ReaderService, add_port_arguments,
-                                    byte_time_ns, port_config_from_args, read_loop)
+                                    byte_time_ns, device_facts, port_config_from_args, read_loop)
 
-from .calibration import CHANNELS, Calibration, CalibrationError
 from .clock import CounterClock
-from .parser import ImuFrame, make_parser
 
 NAME = "imu-reader"
 GROUPS = ("mag", "accel", "gyro")
@@ -95,9 +95,9 @@ def run(config: ImuConfig) -> int:
     convert = ImuConverter(config.calibration)
     byte_ns = byte_time_ns(config.port.baud)
     cal = config.calibration
-    device = dict(model="sparkfun-imu-6dof-v4", port=config.port.url, baud=config.port.baud, format=config.fmt,
-                  calibration=config.calibration_file or "default",
-                  channels=",".join(g for g in GROUPS if cal.has(g)), accel_range_g=cal.accel_range_g)
+    device = device_facts("imu", "sparkfun-imu-6dof-v4", port=config.port, format=config.fmt,
+                          calibration=config.calibration_file or "default",
+                          channels=[g for g in GROUPS if cal.has(g)], accel_range_g=cal.accel_range_g)
     with ReaderService(NAME, config.bus, rates=("frames_ok",), device=device,
                        extra_rates=lambda: {"sample_rate_hz": clock.rate_hz}) as svc:
         pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "imu"), ImuSample)

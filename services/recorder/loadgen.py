@@ -24,6 +24,7 @@ from typing import Iterator
 
 from bus_schema import keys
 from bus_schema.messages import (CompassSample, GpsFix, ImuSample, Message, NavState, RawChunk, Truth)
+from devices import sentences
 
 ORIGIN = (52.2167, 4.9333, 2.0)  # lat_deg, lon_deg, h_m: a field near Huizen
 M_PER_DEG_LAT = 111_250.0
@@ -69,10 +70,7 @@ def _lla(north: float, east: float) -> tuple[float, float]:
 
 
 def _nmea(body: str) -> bytes:
-    cs = 0
-    for ch in body.encode():
-        cs ^= ch
-    return f"${body}*{cs:02X}\r\n".encode()
+    return sentences.frame(body)
 
 
 def _imu_frame(count: int) -> bytes:

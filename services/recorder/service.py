@@ -45,9 +45,10 @@ class RecorderConfig:
     recover_period_s: float = 1.0
 
 
-def _covers_health(keyexprs: tuple[str, ...], prefix: str) -> bool:
-    probe = zenoh.KeyExpr(keys.team(prefix, "health/*"))
-    return any(zenoh.KeyExpr(k).includes(probe) for k in keyexprs)
+def _unrecorded_device_facts(keyexprs: tuple[str, ...], prefix: str) -> list[str]:
+    """The key expressions of what describes the readers' devices (Health, DeviceInfo) that ``keyexprs`` leave out."""
+    wanted = [keys.team(prefix, "health/*"), keys.team(prefix, "device/*")]
+    return [w for w in wanted if not any(zenoh.KeyExpr(k).includes(zenoh.KeyExpr(w)) for k in keyexprs)]
 
 
 def run(config: RecorderConfig) -> int:
@@ -73,10 +74,9 @@ def run(config: RecorderConfig) -> int:
 
             subs = [svc.subscriber(keyexpr, decode=False, callback=inflight.wrap(record))
                     for keyexpr in config.keyexprs]
-            if not _covers_health(config.keyexprs, svc.prefix):
-                # Health is how readers describe their device; watch it without recording it.
-                subs.append(svc.subscriber(keys.team(svc.prefix, "health/*"), decode=False,
-                                           callback=inflight.wrap(watch)))
+            for keyexpr in _unrecorded_device_facts(config.keyexprs, svc.prefix):
+                # DeviceInfo and Health describe the readers' devices; watch them without recording them.
+                subs.append(svc.subscriber(keyexpr, decode=False, callback=inflight.wrap(watch)))
             print(f"recorder: recording {', '.join(config.keyexprs)} to {sink.current_file}", flush=True)
             try:
                 _loop(svc, sink, work, recovery)
@@ -175,7 +175,7 @@ def _add(sink: RecordingSink, kind: str, item: Received) -> None:
     elif kind == "recovered":
         sink.add(item.key, item.data, item.t_recv_ns, recovered=True)
     else:
-        sink.note_health(item.key, item.data)
+        sink.note(item.key, item.data)
 
 
 class _InFlight:

@@ -36,7 +36,7 @@ import msgspec
 
 from bus_schema import codec, keys
 from bus_schema.mcap import BusMcapWriter
-from bus_schema.messages import SCHEMA_VERSION, Health, NavState
+from bus_schema.messages import SCHEMA_VERSION, DeviceInfo, Health, Message, NavState
 
 from . import foxglove
 
@@ -134,83 +134,96 @@ class LossTracker:
                 for p in self.publishers.values()]
 
 
-# Health.detail tokens a reader uses to describe its device (docs/recording.md).
-DEVICE_FIELDS = ("port", "baud", "format", "calibration", "channels", "gpsd", "model")
+# The device record's fields from a reader's DeviceInfo (docs/recording.md): its own, not the header's.
+DEVICE_FIELDS = tuple(f.name for f in msgspec.structs.fields(DeviceInfo)
+                      if f.name not in {h.name for h in msgspec.structs.fields(Message)} | {"device"})
 
 
-def parse_detail(detail: str) -> dict[str, str]:
-    """The ``name=value`` tokens of a Health ``detail`` string (other words are ignored).
-
-    The shared read loop's "reading URL" also gives the port.
-    """
-    out = {}
-    words = detail.split()
-    if len(words) >= 2 and words[0] == "reading":
-        out["port"] = words[1]
-    for token in words:
-        name, sep, value = token.partition("=")
-        if sep and name and value:
-            out[name] = value
-    return out
+def _text(value: object) -> str:
+    """A DeviceInfo value as a metadata string (MCAP metadata holds strings only): nil is empty."""
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list):
+        return ",".join(str(item) for item in value)
+    return str(value)
 
 
 @dataclass
-class DeviceInfo:
+class DeviceRecord:
+    """What the recorder knows of one reader's device: its streams, its DeviceInfo, its last Health."""
+
     device: str
     unit: str
     src: str
     keys: set[str] = field(default_factory=set)
     first_t_ns: int = 0
+    facts: DeviceInfo | None = None
     health: Health | None = None
     written: bool = False
+
+    @property
+    def complete(self) -> bool:
+        return self.facts is not None and self.health is not None
 
     def record(self) -> dict[str, str]:
         out = {"device": self.device, "unit": self.unit, "src": self.src, "keys": ",".join(sorted(self.keys)),
                "first_t_ns": str(self.first_t_ns)}
+        for name in DEVICE_FIELDS:
+            out[name] = _text(getattr(self.facts, name)) if self.facts is not None else ""
         if self.health is not None:
             out["service"] = self.health.service
             out["detail"] = self.health.detail
-            for name, value in parse_detail(self.health.detail).items():
-                out[name] = value
             for name, rate in sorted(self.health.rates_hz.items()):
                 out[f"rate_hz.{name}"] = f"{rate:.3f}"
-        for name in DEVICE_FIELDS:
-            out.setdefault(name, "")
         return out
 
 
 class DeviceTracker:
     """Learns the readers from what they publish.
 
-    A reader publishes ``sensor/{device}`` and ``raw/{device}`` and a 1 Hz
-    Health with the same ``src`` (one Service, one src). Once both a device
-    stream and that Health have been seen, the "device" record is ready; a
-    device whose Health never came is written with what is known at the end of
-    the segment.
+    A reader publishes ``sensor/{device}`` and ``raw/{device}``, its
+    DeviceInfo on ``device/{device}`` and a 1 Hz Health, all with the same
+    ``src`` (one Service, one src). Once a device stream, that DeviceInfo and
+    that Health have been seen, the "device" record is ready; a device whose
+    DeviceInfo or Health never came is written with what is known at the end
+    of the segment.
     """
 
     def __init__(self):
-        self.devices: dict[tuple[str, str], DeviceInfo] = {}
+        self.devices: dict[tuple[str, str], DeviceRecord] = {}
         self.health_by_src: dict[str, Health] = {}
+        self.facts: dict[tuple[str, str], DeviceInfo] = {}
 
-    def see(self, parsed: keys.Key, key: str, src: str, t_ns: int) -> DeviceInfo | None:
+    def see(self, parsed: keys.Key, key: str, src: str, t_ns: int) -> DeviceRecord | None:
         """Note a sensor/raw message; returns the device if its record became ready."""
         info = self.devices.get((parsed.name, src))
         if info is None:
-            info = self.devices[(parsed.name, src)] = DeviceInfo(parsed.name, parsed.unit, src, first_t_ns=t_ns)
+            info = self.devices[(parsed.name, src)] = DeviceRecord(parsed.name, parsed.unit, src, first_t_ns=t_ns)
             info.health = self.health_by_src.get(src)
+            info.facts = self.facts.get((parsed.name, src))
         info.keys.add(key)
-        return info if (info.health is not None and not info.written) else None
+        return info if (info.complete and not info.written) else None
 
-    def see_health(self, health: Health) -> list[DeviceInfo]:
+    def see_health(self, health: Health) -> list[DeviceRecord]:
         self.health_by_src[health.src] = health
         ready = []
         for info in self.devices.values():
             if info.src == health.src:
                 info.health = health
-                if not info.written:
+                if info.complete and not info.written:
                     ready.append(info)
         return ready
+
+    def see_facts(self, facts: DeviceInfo) -> DeviceRecord | None:
+        """Note a DeviceInfo; returns the device if its record became ready."""
+        self.facts[(facts.device, facts.src)] = facts
+        info = self.devices.get((facts.device, facts.src))
+        if info is None:
+            return None
+        info.facts = facts
+        return info if (info.complete and not info.written) else None
 
 
 @dataclass(frozen=True)
@@ -391,23 +404,33 @@ class RecordingSink:
             ready = self.devices.see(parsed, key, msg.src, msg.t_ns)
             if ready is not None:
                 self._write_device(ready)
-        elif parsed.kind == "health":
-            for ready in self.devices.see_health(msg):
-                self._write_device(ready)
-        elif parsed.kind == "nav" and parsed.name == "fused" and self.config.foxglove:
+        else:
+            self._learn(parsed.kind, msg)
+        if parsed.kind == "nav" and parsed.name == "fused" and self.config.foxglove:
             self._add_foxglove(key, msg, t_recv_ns)
         return outcome
 
-    def note_health(self, key: str, data: bytes) -> None:
-        """A Health seen only to learn about devices (its key is not being recorded)."""
+    def note(self, key: str, data: bytes) -> None:
+        """A Health or DeviceInfo seen only to learn about devices (its key is not being recorded)."""
         try:
-            msg = codec.decode(Health, data)
-        except codec.MessageError:
+            kind = keys.parse(key).kind
+            cls = {"health": Health, "device": DeviceInfo}[kind]
+            msg = codec.decode(cls, data)
+        except (KeyError, ValueError, codec.MessageError):
             return
-        for ready in self.devices.see_health(msg):
-            self._write_device(ready)
+        self._learn(kind, msg)
 
-    def _write_device(self, info: DeviceInfo) -> None:
+    def _learn(self, kind: str, msg: Message) -> None:
+        if kind == "health":
+            ready = self.devices.see_health(msg)
+        elif kind == "device":
+            ready = [info for info in (self.devices.see_facts(msg),) if info is not None]
+        else:
+            return
+        for info in ready:
+            self._write_device(info)
+
+    def _write_device(self, info: DeviceRecord) -> None:
         self._writer.add_metadata("device", info.record())
         info.written = True
 

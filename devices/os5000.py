@@ -1,4 +1,4 @@
-"""Incremental parser of OceanServer OS5000 ``$C`` sentences (pure: bytes in, sentences out, no I/O).
+"""OceanServer OS5000 ``$C`` sentences: parser, encoder, device units and axes <-> the bus's (pure, no I/O).
 
 Format (OS5000 manual, "Format Type 0x01: $C format")::
 
@@ -40,7 +40,8 @@ import re
 from collections import Counter
 from dataclasses import dataclass
 
-from services.common.framing import STANDARD_GRAVITY_MPS2, LineSplitter, checksum_hex, xor_checksum
+from .constants import STANDARD_GRAVITY_MPS2
+from .sentences import LineSplitter, checked_body, frame
 
 UT_PER_MILLIGAUSS = 0.1
 MAX_SENTENCE = 200
@@ -117,17 +118,8 @@ class CompassParser:
 
     @staticmethod
     def _check(line: bytes) -> dict[str, float] | str:
-        star = line.rfind(b"*")
-        if star < 0:
-            return "no_checksum"
-        body, cc = line[1:star], line[star + 1:]
-        try:
-            given = int(cc, 16) if len(cc) == 2 else None
-        except ValueError:
-            given = None
-        if given is None or given != xor_checksum(body):
-            return "checksum"
-        return parse_body(body)
+        body = checked_body(line)
+        return body if isinstance(body, str) else parse_body(body)
 
 
 def to_fields(values: dict[str, float], *, mag_units: str = "mG", true_north: bool = False) -> dict:
@@ -144,10 +136,18 @@ def to_fields(values: dict[str, float], *, mag_units: str = "mG", true_north: bo
                 accel_mps2=vec("ax", "ay", "az", STANDARD_GRAVITY_MPS2))
 
 
-def encode(values: dict[str, float]) -> bytes:
-    """One sentence from values (tests and tools): the inverse of :class:`CompassParser`."""
+def body(values: dict[str, float | None]) -> str:
+    """The characters between ``$`` and ``*`` of the sentence of ``values`` (as the compass formats them).
+
+    ``values``: the names :func:`parse_body` gives (``heading``, ``pitch``,
+    ``roll``, ``temp``, ``mx`` ... ``az``); an absent or None value is left out.
+    """
     order = (("heading", "", 1), ("pitch", "P", 1), ("roll", "R", 1), ("temp", "T", 1), ("mx", "Mx", 2),
              ("my", "My", 2), ("mz", "Mz", 2), ("ax", "Ax", 3), ("ay", "Ay", 3), ("az", "Az", 3))
-    body = "".join(f"{tag}{values[name]:.{digits}f}" for name, tag, digits in order if name in values)
-    raw = ("C" + body).encode()
-    return b"$" + raw + b"*" + checksum_hex(raw).encode() + b"\r\n"
+    return "C" + "".join(f"{tag}{values[name]:.{digits}f}" for name, tag, digits in order
+                         if values.get(name) is not None)
+
+
+def encode(values: dict[str, float | None]) -> bytes:
+    """One sentence from values, with checksum and CR LF: the inverse of :class:`CompassParser`."""
+    return frame(body(values))

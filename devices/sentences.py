@@ -1,20 +1,19 @@
-"""What the device readers (and the simulator that imitates the devices) share about device bytes (pure).
+"""``$<body>*hh`` CR LF sentences, the framing NMEA-0183 and the OS5000 share (pure).
 
-- :data:`BITS_PER_BYTE`: a byte on an 8N1 line is 10 bits (start, 8 data, stop);
-- :func:`xor_checksum`: the NMEA-0183 checksum, also used by the OS5000 ``$C``
-  sentences: the XOR of the characters between ``$`` and ``*``;
-- :class:`LineSplitter`: splits a byte stream into ``$...`` CR LF lines, the
-  framing of both NMEA and OS5000, and counts what lies outside any line;
-- :data:`STANDARD_GRAVITY_MPS2`: the devices report acceleration in g
-  (the OS5000's ``A`` fields, the 6DOF v4's sensitivity in V/g).
+- :func:`xor_checksum`, :func:`checksum_hex`: the NMEA-0183 checksum, also
+  used by the OS5000 ``$C`` sentences: the XOR of the characters between
+  ``$`` and ``*``, written as two upper-case hex digits;
+- :func:`frame`: a body -> the complete sentence (the encoders' last step);
+- :func:`checked_body`: a line -> its body, or why its checksum is bad (the
+  parsers' first step);
+- :class:`LineSplitter`: splits a byte stream into ``$...`` CR LF lines and
+  counts what lies outside any line.
 """
 
 from __future__ import annotations
 
 from collections import Counter
 
-BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit
-STANDARD_GRAVITY_MPS2 = 9.80665  # 1 g (CGPM 1901), the unit of the devices' accelerations
 _BLANK = b"\r\n \t\x00"
 
 
@@ -30,6 +29,32 @@ def xor_checksum(body: bytes | str) -> int:
 def checksum_hex(body: bytes | str) -> str:
     """:func:`xor_checksum` as it is written after the ``*``: two upper-case hex digits."""
     return f"{xor_checksum(body):02X}"
+
+
+def frame(body: bytes | str) -> bytes:
+    """The sentence of ``body`` (the characters between ``$`` and ``*``): ``$body*hh`` CR LF."""
+    text = body.decode("ascii") if isinstance(body, bytes) else body
+    return f"${text}*{checksum_hex(text)}\r\n".encode("ascii")
+
+
+def checked_body(line: bytes, *, strip_checksum: bool = False) -> bytes | str:
+    """The body of a ``$body*hh`` line (CR LF already removed), or the reason it is bad.
+
+    Reasons: ``no_checksum`` (no ``*``), ``checksum`` (``hh`` is not two hex
+    digits, or not the XOR of the body). ``strip_checksum``: blanks around
+    ``hh`` are tolerated (NMEA receivers send them; the OS5000 does not).
+    """
+    star = line.rfind(b"*")
+    if star < 0:
+        return "no_checksum"
+    body, cc = line[1:star], line[star + 1:]
+    if strip_checksum:
+        cc = cc.strip()
+    try:
+        good = len(cc) == 2 and int(cc, 16) == xor_checksum(body)
+    except ValueError:
+        good = False
+    return body if good else "checksum"
 
 
 class LineSplitter:

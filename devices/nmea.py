@@ -1,4 +1,4 @@
-"""NMEA-0183 to GpsFix: sentence splitting and checking, and the epoch assembler (pure, no I/O).
+"""NMEA-0183 to GpsFix fields: sentence splitting and checking, and the epoch assembler (pure, no I/O).
 
 :class:`NmeaParser` splits a byte stream into ``$...*hh`` sentences, checks
 the checksum itself (so that "no checksum" and "bad checksum" are counted
@@ -29,6 +29,9 @@ one cycle late). Every field the receiver did not give is None:
 - ``t_utc_ns``: the epoch's time of day on the date from RMC or ZDA of the
   same epoch, else the last date seen (rolled over at midnight), else None:
   a time of day without a date is not a time.
+
+:func:`encode_epoch` is the other way: the sentences a receiver sends for one
+fix (the simulator's receiver; tests).
 """
 
 from __future__ import annotations
@@ -38,9 +41,9 @@ import math
 from collections import Counter
 from dataclasses import dataclass, field
 
-from pynmeagps import NMEAReader, VALCKSUM
+from pynmeagps import GET, VALCKSUM, NMEAMessage, NMEAReader
 
-from services.common.framing import LineSplitter, xor_checksum
+from .sentences import LineSplitter, checked_body
 
 KNOT_MPS = 1852.0 / 3600.0
 MAX_SENTENCE = 120  # NMEA says 82 characters; receivers exceed it, nothing sane exceeds this
@@ -108,17 +111,9 @@ class NmeaParser:
         return False
 
     def _line(self, line: bytes, t_rx_ns: int, size: int, out: list[Sentence]) -> None:
-        star = line.rfind(b"*")
-        if star < 0:
-            self.bad["no_checksum"] += 1
-            return
-        body, cc = line[1:star], line[star + 1:].strip()
-        try:
-            good = len(cc) == 2 and int(cc, 16) == xor_checksum(body)
-        except ValueError:
-            good = False
-        if not good:
-            self.bad["checksum"] += 1
+        body = checked_body(line, strip_checksum=True)
+        if isinstance(body, str):
+            self.bad[body] += 1
             return
         address = body.split(b",", 1)[0]
         if address[:1] == b"P" or len(address) != 5:
@@ -334,3 +329,62 @@ class NmeaDecoder:
 
     def flush(self) -> list[Fix]:
         return self.assembler.flush()
+
+
+# --------------------------------------------------------------------------- encoder
+def _utc(t_utc_ns: int) -> dt.datetime:
+    return dt.datetime(1970, 1, 1, tzinfo=dt.timezone.utc) + dt.timedelta(microseconds=t_utc_ns // 1000)
+
+
+def _svids(prns) -> dict:
+    # unused slots must be empty fields, not 0 (pynmeagps fills missing ones with 0)
+    return {f"svid_{i + 1:02d}": (int(prns[i]) if i < len(prns) else "") for i in range(12)}
+
+
+def encode_epoch(talker: str, t_utc_ns: int, fix: dict | None, *, gst: bool) -> list[bytes]:
+    """The sentences a receiver sends for one epoch (GGA, RMC, GSA, VTG and optionally GST), built with pynmeagps.
+
+    Parameters
+    ----------
+    fix : dict or None
+        None for no fix. Otherwise ``lat_deg``, ``lon_deg``, ``alt_msl_m``,
+        ``geoid_sep_m``, ``num_sats``, ``hdop``, ``pdop``, ``vdop``, ``speed_mps``,
+        ``course_deg``, ``svs`` (list of PRNs) and, for GST, ``std_lat_m``,
+        ``std_lon_m``, ``std_alt_m``, ``range_rms_m``.
+    """
+    when = _utc(t_utc_ns)
+    tm, date = when.time().replace(tzinfo=None), when.date()
+    out = []
+    if fix is None:
+        out.append(NMEAMessage(talker, "GGA", GET, time=tm, lat="", NS="", lon="", EW="", quality=0, numSV=0,
+                               HDOP="", alt="", altUnit="M", sep="", sepUnit="M", diffAge="", diffStation=""))
+        out.append(NMEAMessage(talker, "RMC", GET, time=tm, status="V", lat="", NS="", lon="", EW="", spd="",
+                               cog="", date=date, mv="", mvEW="", posMode="N"))
+        out.append(NMEAMessage(talker, "GSA", GET, opMode="A", navMode=1, **_svids([]), PDOP="", HDOP="", VDOP="",
+                               systemId=""))
+        out.append(NMEAMessage(talker, "VTG", GET, cogt="", cogtUnit="T", cogm="", cogmUnit="M", sogn="",
+                               sognUnit="N", sogk="", sogkUnit="K", posMode="N"))
+        return [m.serialize() for m in out]
+    lat, lon = fix["lat_deg"], fix["lon_deg"]
+    knots = round(fix["speed_mps"] / KNOT_MPS, 3)
+    kmh = round(fix["speed_mps"] * 3.6, 3)
+    cog = round(fix["course_deg"], 1) % 360.0
+    out.append(NMEAMessage(talker, "GGA", GET, time=tm, lat=lat, NS="N" if lat >= 0 else "S", lon=lon,
+                           EW="E" if lon >= 0 else "W", quality=1, numSV=int(fix["num_sats"]),
+                           HDOP=round(fix["hdop"], 1), alt=round(fix["alt_msl_m"], 1), altUnit="M",
+                           sep=round(fix["geoid_sep_m"], 1), sepUnit="M", diffAge="", diffStation=""))
+    out.append(NMEAMessage(talker, "RMC", GET, time=tm, status="A", lat=lat, NS="N" if lat >= 0 else "S", lon=lon,
+                           EW="E" if lon >= 0 else "W", spd=knots, cog=cog, date=date, mv="", mvEW="",
+                           posMode="A"))
+    out.append(NMEAMessage(talker, "GSA", GET, opMode="A", navMode=3, **_svids(fix["svs"]),
+                           PDOP=round(fix["pdop"], 1), HDOP=round(fix["hdop"], 1), VDOP=round(fix["vdop"], 1),
+                           systemId=""))
+    out.append(NMEAMessage(talker, "VTG", GET, cogt=cog, cogtUnit="T", cogm="", cogmUnit="M", sogn=knots,
+                           sognUnit="N", sogk=kmh, sogkUnit="K", posMode="A"))
+    if gst:
+        out.append(NMEAMessage(talker, "GST", GET, time=tm, rangeRms=round(fix["range_rms_m"], 1),
+                               stdMajor=round(max(fix["std_lat_m"], fix["std_lon_m"]), 1),
+                               stdMinor=round(min(fix["std_lat_m"], fix["std_lon_m"]), 1), orient=0.0,
+                               stdLat=round(fix["std_lat_m"], 1), stdLong=round(fix["std_lon_m"], 1),
+                               stdAlt=round(fix["std_alt_m"], 1)))
+    return [m.serialize() for m in out]
