@@ -24,6 +24,6 @@ from .messages import (
 
 __all__ = [
     "keys", "MessageError", "decode", "decode_any", "encode", "json_schema", "to_dict",
-    "MESSAGE_TYPES", "SCHEMA_VERSION", "AidReport", "Alert", "AlertCommand", "CompassSample", "DeviceInfo", "GpsFix", "Health",
-    "ImuSample", "Message", "NavState", "RawChunk", "Truth",
+    "MESSAGE_TYPES", "SCHEMA_VERSION", "AidReport", "Alert", "AlertCommand", "CompassSample", "DeviceInfo", "GpsFix",
+    "Health", "ImuSample", "Message", "NavState", "RawChunk", "Truth",
 ]

@@ -128,7 +128,10 @@ def everything(prefix: str) -> str:
 
 @dataclass(frozen=True)
 class Key:
-    """A parsed bus key. ``kind`` is sensor|raw|device|nav|aid|nav_last|nav_history|health|alive|alert|alert_cmd|truth."""
+    """A parsed bus key.
+
+    ``kind`` is sensor|raw|device|nav|aid|nav_last|nav_history|health|alive|alert|alert_cmd|truth.
+    """
 
     prefix: str
     unit: str

@@ -1,4 +1,4 @@
-"""SparkFun IMU 6DOF v4: frames (parsers and encoders) and the counts <-> SI transfer function (pure, no I/O).
+"""SparkFun IMU 6DOF v4: frames (parsers, encoders) and the counts <-> SI transfer function (pure but for a file read).
 
 The board sends one frame per sample: a 16-bit counter and the active
 channels' 10-bit ADC counts. :class:`BinaryParser` / :class:`AsciiParser`

@@ -182,7 +182,8 @@ def test_key_layout_is_the_contract():
     assert keys.team("d2s2", "nav/fused") == "d2s2/*/nav/fused"
 
 
-@pytest.mark.parametrize("bad", ["d2s2/unit1/sensor/lidar", "d2s2/unit1/device/lidar", "d2s2/unit1", "unit1/nav/fused", "d2s2//nav/fused"])
+@pytest.mark.parametrize("bad", ["d2s2/unit1/sensor/lidar", "d2s2/unit1/device/lidar", "d2s2/unit1", "unit1/nav/fused",
+                                 "d2s2//nav/fused"])
 def test_keys_outside_the_contract_are_refused(bad):
     with pytest.raises(ValueError):
         keys.parse(bad)

@@ -193,9 +193,12 @@ class ReaderService(Service):
     def __enter__(self) -> "ReaderService":
         super().__enter__()
         if self.device is not None:
-            # refuse bad facts here, at start, rather than in the thread that repeats them
-            codec.decode(DeviceInfo, codec.encode(DeviceInfo(v=1, unit=self.unit, src=self.src, seq=0, t_ns=0,
-                                                             **self.device)))
+            try:  # refuse bad facts here, at start, rather than in the thread that repeats them
+                codec.decode(DeviceInfo, codec.encode(DeviceInfo(v=1, unit=self.unit, src=self.src, seq=0, t_ns=0,
+                                                                 **self.device)))
+            except BaseException:
+                super().__exit__(None, None, None)  # a failed __enter__ gets no __exit__: close the session here
+                raise
             pub = self.publisher(keys.device(self.prefix, self.unit, str(self.device["device"])), DeviceInfo,
                                  block=False)
             self._device_thread = threading.Thread(target=self._device_loop, args=(pub,), name="device-info",
