@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import geodesy
-from services.imu_reader.calibration import Calibration
+from devices.sparkfun_6dof import Calibration
 from simulator import devices, scenario
 from simulator.devices import ImuErrorFigures, SiTables, counts_from_si
 from simulator.truth import Trajectory
