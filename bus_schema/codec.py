@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import json
 import re
+import sys
+import types
+import typing
 from functools import lru_cache
-from typing import Callable, TypeVar
+from typing import Annotated, Callable, Literal, TypeVar, Union
 
 import msgspec
 
@@ -83,6 +86,75 @@ def decode(cls: type[M], data: bytes | bytearray | memoryview) -> M:
         raise error from None
     except (msgspec.DecodeError, UnicodeDecodeError) as exc:
         raise MessageError(cls.TYPE_NAME, None, f"not a msgpack message ({exc})") from None
+
+
+def decode_fast(cls: type[M], data: bytes | bytearray | memoryview) -> M:
+    """:func:`decode` for hot loops (``fusion offline``): the same messages accepted, the same errors.
+
+    The checks :class:`~bus_schema.messages.Message` makes in Python after
+    msgspec has decoded a message (the schema version, every float finite) are
+    made by msgspec itself, in C, on a subclass of ``cls`` derived from its one
+    declaration (:func:`_checked_type`). What it rejects goes through
+    :func:`decode`, which upgrades an older version or raises the
+    :class:`MessageError` that names the field.
+
+    The result is an instance of that subclass: ``isinstance(msg, cls)`` holds
+    and it encodes to the same bytes, but it does not compare equal to a
+    ``cls`` built directly (msgspec compares the exact type).
+    """
+    try:
+        return _decoder(_checked_type(cls)).decode(data)
+    except (msgspec.ValidationError, msgspec.DecodeError, UnicodeDecodeError):
+        return decode(cls, data)
+
+
+# Finite floats as a msgspec constraint: NaN fails every comparison, the infinities these bounds.
+_FINITE_LOW = msgspec.Meta(ge=-sys.float_info.max)
+_FINITE_HIGH = msgspec.Meta(le=sys.float_info.max)
+
+
+def _finite_type(tp):
+    """``tp`` with every float in it bounded to finite values (lists, dicts, unions, constraints kept)."""
+    if tp is float:
+        return Annotated[float, _FINITE_LOW, _FINITE_HIGH]
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Annotated:
+        base, metas = args[0], args[1:]
+        if base is not float:
+            return Annotated[(_finite_type(base), *metas)]
+        low = any(m.ge is not None or m.gt is not None for m in metas if isinstance(m, msgspec.Meta))
+        high = any(m.le is not None or m.lt is not None for m in metas if isinstance(m, msgspec.Meta))
+        extra = (() if low else (_FINITE_LOW,)) + (() if high else (_FINITE_HIGH,))
+        return Annotated[(float, *metas, *extra)]
+    if origin is list:
+        return list[_finite_type(args[0])]
+    if origin is dict:
+        return dict[args[0], _finite_type(args[1])]
+    if origin in (Union, types.UnionType):
+        return Union[tuple(_finite_type(a) for a in args)]
+    return tp
+
+
+@lru_cache(maxsize=None)
+def _checked_type(cls: type[M]) -> type[M]:
+    """A subclass of ``cls`` with the same fields, whose types make msgspec check what
+    ``Message.__post_init__`` checks (``v`` is the schema version, floats are finite)."""
+    annotations, namespace = {}, {}
+    for field in msgspec.structs.fields(cls):
+        checked = Literal[SCHEMA_VERSION] if field.name == "v" else _finite_type(field.type)
+        if checked == field.type:
+            continue
+        annotations[field.name] = checked
+        if field.default is not msgspec.NODEFAULT:
+            namespace[field.name] = field.default
+        elif field.default_factory is not msgspec.NODEFAULT:
+            namespace[field.name] = msgspec.field(default_factory=field.default_factory)
+
+    def body(ns: dict) -> None:
+        ns.update(namespace, __annotations__=annotations, __module__=cls.__module__,
+                  __post_init__=lambda self: None, __doc__=f"{cls.__name__}, checked by msgspec (decode_fast).")
+
+    return types.new_class(cls.__name__, (cls,), {"kw_only": True}, body)
 
 
 def _explain(cls: type[Message], data, exc: msgspec.ValidationError) -> MessageError:

@@ -7,6 +7,7 @@ follows DESIGN.md section 9 the same way.
 
 from __future__ import annotations
 
+import heapq
 import os
 import struct
 from dataclasses import dataclass
@@ -14,6 +15,7 @@ from pathlib import Path
 from typing import BinaryIO, Iterable, Iterator
 
 from mcap.reader import make_reader
+from mcap.summary import Summary
 from mcap.writer import CompressionType, Writer
 
 from . import codec, keys
@@ -156,6 +158,60 @@ class BusMcapWriter:
         self.close()
 
 
+class RecordingError(ValueError):
+    """A file that cannot be read as a bus recording; ``str()`` is the one-line reason.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+        The file.
+    reason : str
+        What is wrong with it, and what to do about it when something can be done.
+    """
+
+    def __init__(self, path, reason: str):
+        self.path = Path(path)
+        self.reason = reason
+        super().__init__(f"{path}: {reason}")
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def open_recording(path) -> Summary:
+    """The checked open of a recording: its summary, or a :class:`RecordingError` saying why not.
+
+    Every command that reads a recording calls this first, so a missing,
+    empty, foreign, damaged or unfinished file gets the same one-line message
+    before any work is done.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise RecordingError(path, "no such file")
+    if not path.is_file():
+        raise RecordingError(path, "not a file")
+    try:
+        with open(path, "rb") as stream:
+            head = stream.read(len(MCAP_MAGIC))
+            if not head:
+                raise RecordingError(path, "empty file")
+            if head != MCAP_MAGIC:
+                raise RecordingError(path, "not an MCAP file (no MCAP magic at the start)")
+            stream.seek(0)
+            summary = make_reader(stream).get_summary()
+    except OSError as exc:
+        raise RecordingError(path, f"cannot read ({exc.strerror or exc})") from None
+    except RecordingError:
+        raise
+    except Exception as exc:  # struct errors, truncated records: the library raises many kinds
+        raise RecordingError(path, f"damaged MCAP file ({type(exc).__name__}: {exc}); `recorder recover` "
+                                   "salvages an unfinished recording") from None
+    if summary is None:
+        raise RecordingError(path, "MCAP file without a summary (unfinished recording?); run `recorder recover` "
+                                   "on it first")
+    return summary
+
+
 @dataclass(frozen=True)
 class Record:
     """One message read back from an MCAP file."""
@@ -171,90 +227,223 @@ class Record:
         return codec.decode_any(self.type_name, self.data)
 
 
-def iter_records(path, topics: Iterable[str] | None = None, *, log_time_order: bool = True) -> Iterator[Record]:
-    """Every message of a bus MCAP file, in log-time (= ``t_ns``) order.
+def bus_type_name(topic: str, message_encoding: str, schema_name: str | None) -> str | None:
+    """The bus type a channel carries, or None for a channel that is not a bus channel.
 
-    Channels whose schema is not a bus type are skipped (other publishers'
-    extra channels). A channel recorded under another publisher's schema name
-    is accepted when its key says which bus type it carries.
+    A msgpack channel whose schema is a bus type carries that type; one recorded
+    under another publisher's schema name carries the type its key says.
     """
-    with open(path, "rb") as stream:
-        reader = make_reader(stream)
-        for schema, channel, message in reader.iter_messages(topics=list(topics) if topics else None,
-                                                             log_time_order=log_time_order):
-            if channel.message_encoding != MESSAGE_ENCODING:
-                continue
-            type_name = schema.name if schema is not None and schema.name in MESSAGE_TYPES else None
-            if type_name is None:
-                try:
-                    cls = keys.message_type(channel.topic)
-                except ValueError:
-                    continue
-                if cls is None:
-                    continue
-                type_name = cls.TYPE_NAME
-            yield Record(channel.topic, type_name, message.data, message.log_time, message.publish_time,
-                         message.sequence)
+    if message_encoding != MESSAGE_ENCODING:
+        return None
+    if schema_name in MESSAGE_TYPES:
+        return schema_name
+    try:
+        cls = keys.message_type(topic)
+    except ValueError:
+        return None
+    return cls.TYPE_NAME if cls is not None else None
 
+
+# A message as the reader passes it on: log time, position in the file (orders equal log
+# times), channel id, publish time, sequence, data. Tuples, not objects: ``fusion offline``
+# reads hundreds of thousands of them.
+_Item = tuple[int, int, int, int, int, bytes]
 
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _MSG_HEAD = struct.Struct("<HIQQ")       # channel id, sequence, log time, publish time
-_OP_CHANNEL, _OP_MESSAGE = 0x04, 0x05
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x03, 0x04, 0x05, 0x06
 
 
-def _chunk_records(data: bytes, channels: dict[int, str]) -> Iterator[tuple[int, int, bytes]]:
-    """(channel id, log time, data) of the Message records in a chunk's uncompressed bytes;
-    Channel records met on the way are added to ``channels`` (id -> topic)."""
+class _Channels:
+    """Channel id -> (topic, bus type name or None), from the summary or from records met on the way."""
+
+    def __init__(self):
+        self.schemas: dict[int, str] = {}
+        self.by_id: dict[int, tuple[str, str | None]] = {}
+
+    @classmethod
+    def of(cls, summary: Summary) -> "_Channels":
+        out = cls()
+        out.schemas = {sid: schema.name for sid, schema in summary.schemas.items()}
+        for cid, ch in summary.channels.items():
+            out.add(cid, ch.topic, ch.message_encoding, ch.schema_id)
+        return out
+
+    def add(self, cid: int, topic: str, encoding: str, schema_id: int) -> None:
+        self.by_id[cid] = (topic, bus_type_name(topic, encoding, self.schemas.get(schema_id)))
+
+    def wanted(self, topics: Iterable[str] | None) -> set[int]:
+        """Ids of the bus channels on ``topics`` (every bus channel when None)."""
+        chosen = None if topics is None else set(topics)
+        return {cid for cid, (topic, type_name) in self.by_id.items()
+                if type_name is not None and (chosen is None or topic in chosen)}
+
+
+def _string(data: bytes, pos: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(data, pos)
+    return data[pos + 4:pos + 4 + n].decode(), pos + 4 + n
+
+
+def _parse(data: bytes, base: int, channels: _Channels, topics: set[str] | None) -> list[_Item]:
+    """The bus messages in ``data`` (records, e.g. a chunk's uncompressed content), in record order.
+
+    Schema and Channel records met on the way are added to ``channels``;
+    ``base`` + the record's offset in ``data`` is each message's position.
+    Parsed with :mod:`struct`: the library builds a Python object per record.
+    """
+    out: list[_Item] = []
+    append = out.append
+    head = _MSG_HEAD.unpack_from
+    unpack_length = _U64.unpack_from
+    wanted = channels.wanted(topics)
     pos, end = 0, len(data)
-    unpack_op = _U64.unpack_from
     while pos + 9 <= end:
         op = data[pos]
-        (length,) = unpack_op(data, pos + 1)
+        (length,) = unpack_length(data, pos + 1)
         body = pos + 9
-        pos = body + length
         if op == _OP_MESSAGE:
-            ch, _, log_time, _ = _MSG_HEAD.unpack_from(data, body)
-            yield ch, log_time, data[body + 22:pos]
+            ch, seq, log_time, publish_time = head(data, body)
+            if ch in wanted:
+                append((log_time, base + pos, ch, publish_time, seq, data[body + 22:body + length]))
         elif op == _OP_CHANNEL:
-            (ch,) = _U16.unpack_from(data, body)
-            (n,) = _U32.unpack_from(data, body + 4)
-            topic = data[body + 8:body + 8 + n].decode()
-            (m,) = _U32.unpack_from(data, body + 8 + n)
-            encoding = data[body + 12 + n:body + 12 + n + m].decode()
-            channels[ch] = topic if encoding == MESSAGE_ENCODING else ""
-
-
-def iter_message_data(path, topics: Iterable[str]) -> list[tuple[int, int, str, bytes]]:
-    """The fast path for ``fusion offline``: ``(log_time, file_index, topic, data)`` of the
-    msgpack messages on ``topics``, sorted by log time (then file order).
-
-    The same messages as :func:`iter_records` in the same order, without building a record
-    object per message: the file is read sequentially, each chunk decompressed and its
-    records parsed with :mod:`struct` (the library parses them one Python object at a time).
-    """
-    from mcap.records import Channel, Chunk, Message as McapMessage
-    from mcap.stream_reader import StreamReader, get_chunk_data_stream
-
-    wanted = set(topics)
-    channels: dict[int, str] = {}
-    out: list[tuple[int, int, str, bytes]] = []
-    with open(path, "rb") as stream:
-        for record in StreamReader(stream, emit_chunks=True).records:
-            if isinstance(record, Chunk):
-                data_stream, length = get_chunk_data_stream(record)
-                data = data_stream.read(length)
-                for ch, log_time, payload in _chunk_records(data, channels):
-                    topic = channels.get(ch)
-                    if topic in wanted:
-                        out.append((log_time, len(out), topic, payload))
-            elif isinstance(record, Channel):
-                channels[record.id] = record.topic if record.message_encoding == MESSAGE_ENCODING else ""
-            elif isinstance(record, McapMessage):
-                topic = channels.get(record.channel_id)
-                if topic in wanted:
-                    out.append((record.log_time, len(out), topic, record.data))
-    out.sort()
+            (cid,) = _U16.unpack_from(data, body)
+            (sid,) = _U16.unpack_from(data, body + 2)
+            topic, at = _string(data, body + 4)
+            encoding, _ = _string(data, at)
+            channels.add(cid, topic, encoding, sid)
+            wanted = channels.wanted(topics)
+        elif op == _OP_SCHEMA:
+            (sid,) = _U16.unpack_from(data, body)
+            channels.schemas[sid], _ = _string(data, body + 2)
+        pos = body + length
     return out
+
+
+def _chunk_data(stream: BinaryIO, offset: int) -> bytes:
+    """The uncompressed records of the Chunk record at ``offset``."""
+    stream.seek(offset + 9)
+    (start, end, size, crc) = struct.unpack("<QQQI", stream.read(28))
+    (n,) = _U32.unpack(stream.read(4))
+    compression = stream.read(n).decode()
+    (length,) = _U64.unpack(stream.read(8))
+    return _decompress(compression, stream.read(length), size)
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.decompress(data, size)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(data)
+    if compression:
+        raise ValueError(f"unknown chunk compression {compression!r}")
+    return data
+
+
+def _items(path, topics: Iterable[str] | None, log_time_order: bool) -> Iterator[tuple[_Item, _Channels]]:
+    """The one reader of bus messages: ``(item, channels)`` in log-time (then file) order or file order.
+
+    An indexed file (every finished recording) is streamed chunk by chunk
+    through its chunk index, in log-time order with a heap holding only the
+    chunks whose times overlap, so an hour-long recording is never loaded
+    whole. A file without a summary (a recording still being written) is read
+    from the start; in log-time order it is then sorted in memory.
+    """
+    chosen = None if topics is None else set(topics)
+    with open(path, "rb") as stream:
+        try:
+            summary = make_reader(stream).get_summary()
+        except Exception:  # an unfinished file: no footer to find the summary from
+            summary = None
+        if summary is None or not summary.chunk_indexes:
+            stream.seek(0)
+            yield from _items_unindexed(stream, chosen, log_time_order)
+            return
+        channels = _Channels.of(summary)
+        wanted = channels.wanted(chosen)
+        chunks = [c for c in summary.chunk_indexes
+                  if not c.message_index_offsets or wanted.intersection(c.message_index_offsets)]
+        if not log_time_order:
+            for chunk in sorted(chunks, key=lambda c: c.chunk_start_offset):
+                for item in _parse(_chunk_data(stream, chunk.chunk_start_offset), chunk.chunk_start_offset << 32,
+                                   channels, chosen):
+                    yield item, channels
+            return
+        heap: list[_Item] = []
+        pop, push = heapq.heappop, heapq.heappush
+        for chunk in sorted(chunks, key=lambda c: (c.message_start_time, c.chunk_start_offset)):
+            base = chunk.chunk_start_offset << 32      # file order: chunk offset, then offset in the chunk
+            bound = (chunk.message_start_time, base)
+            while heap and heap[0] < bound:
+                yield pop(heap), channels
+            for item in _parse(_chunk_data(stream, chunk.chunk_start_offset), base, channels, chosen):
+                push(heap, item)
+        while heap:
+            yield pop(heap), channels
+
+
+def _items_unindexed(stream: BinaryIO, topics: set[str] | None, log_time_order: bool):
+    """:func:`_items` of a file without a chunk index: every record from the start, to the last complete one."""
+    from mcap.exceptions import EndOfFile
+    from mcap.records import Channel, Chunk, Message as McapMessage, Schema
+    from mcap.stream_reader import StreamReader
+
+    channels = _Channels()
+    found: list[_Item] = []
+    position = 0
+    records = StreamReader(stream, emit_chunks=True).records
+    while True:
+        try:
+            record = next(records)
+        except (StopIteration, EndOfFile):     # a file being written ends where its last flush did
+            break
+        position += 1
+        if isinstance(record, Chunk):
+            items = _parse(_decompress(record.compression, record.data, record.uncompressed_size),
+                           position << 32, channels, topics)
+        elif isinstance(record, Schema):
+            channels.schemas[record.id] = record.name
+            continue
+        elif isinstance(record, Channel):
+            channels.add(record.id, record.topic, record.message_encoding, record.schema_id)
+            continue
+        elif isinstance(record, McapMessage) and record.channel_id in channels.wanted(topics):
+            items = [(record.log_time, position << 32, record.channel_id, record.publish_time, record.sequence,
+                      record.data)]
+        else:
+            continue
+        if log_time_order:
+            found.extend(items)
+        else:
+            for item in items:
+                yield item, channels
+    found.sort()
+    for item in found:
+        yield item, channels
+
+
+def iter_records(path, topics: Iterable[str] | None = None, *, log_time_order: bool = True) -> Iterator[Record]:
+    """Every bus message of an MCAP file, streamed in log-time (= ``t_ns``) order or in file order.
+
+    Channels that are not bus channels (see :func:`bus_type_name`) are
+    skipped. Equal log times keep their file order.
+    """
+    for (log_time, _, cid, publish_time, sequence, data), channels in _items(path, topics, log_time_order):
+        topic, type_name = channels.by_id[cid]
+        yield Record(topic, type_name, data, log_time, publish_time, sequence)
+
+
+def iter_message_data(path, topics: Iterable[str]) -> Iterator[tuple[str, bytes]]:
+    """The fast path for ``fusion offline``: ``(topic, data)`` of the bus messages on ``topics``.
+
+    The messages of :func:`iter_records` in the same order, without building a
+    record object per message.
+    """
+    for item, channels in _items(path, topics, True):
+        yield channels.by_id[item[2]][0], item[5]
 
 
 def read_metadata(path) -> dict[str, list[dict[str, str]]]:

@@ -230,3 +230,53 @@ def test_an_older_version_with_an_upgrader_still_decodes(monkeypatch):
 
     monkeypatch.setitem(codec.UPGRADERS, ("ImuSample", 0), upgrade)
     assert bs.decode(bs.ImuSample, wire).accel_mps2 == [0.0, 0.0, -9.8]
+
+
+# -- decode_fast: the same acceptance as decode, the checks made by msgspec --------------------------------------
+
+def _spoil(plain: dict, name: str, how: str):
+    """``plain`` with field ``name`` (a float or a float list) made NaN, infinite or a wrong version."""
+    bad = {"nan": math.nan, "inf": math.inf, "-inf": -math.inf}[how]
+    value = plain[name]
+    if isinstance(value, list) and value:
+        plain[name] = [bad, *value[1:]]
+    elif isinstance(value, dict) and value:
+        plain[name] = {k: bad for k in value}
+    elif isinstance(value, float):
+        plain[name] = bad
+    return plain
+
+
+@pytest.mark.parametrize("cls", list(STRATEGIES), ids=lambda c: c.TYPE_NAME)
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_decode_fast_accepts_and_refuses_what_decode_does(cls, data):
+    from bus_schema import codec
+
+    msg = data.draw(STRATEGIES[cls])
+    plain = msgpack.unpackb(bs.encode(msg), raw=False)
+    fast = codec.decode_fast(cls, bs.encode(msg))
+    assert isinstance(fast, cls) and bs.encode(fast) == bs.encode(msg) and bs.to_dict(fast) == bs.to_dict(msg)
+    floats = [f.name for f in msgspec.structs.fields(cls) if "float" in repr(f.type)]
+    spoilt = dict(plain)
+    if floats:
+        spoilt = _spoil(spoilt, data.draw(st.sampled_from(floats)), data.draw(st.sampled_from(["nan", "inf", "-inf"])))
+    if data.draw(st.booleans()):
+        spoilt["v"] = data.draw(st.sampled_from([0, 2, "1", None]))
+    wire = msgpack.packb(spoilt)
+    outcomes = []
+    for decode in (bs.decode, codec.decode_fast):
+        try:
+            outcomes.append(("ok", bs.to_dict(decode(cls, wire))))
+        except bs.MessageError as exc:
+            outcomes.append(("error", str(exc)))
+    assert outcomes[0] == outcomes[1]
+
+
+def test_decode_fast_names_the_field_as_decode_does():
+    from bus_schema import codec
+
+    wire = _mutated(lambda m: m.update(accel_mps2=[0.0, math.nan, 1.0]))
+    with pytest.raises(bs.MessageError, match="non-finite") as info:
+        codec.decode_fast(bs.ImuSample, wire)
+    assert info.value.field == "accel_mps2"

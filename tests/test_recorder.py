@@ -228,14 +228,24 @@ def test_recover_and_replay_cli_give_one_line_errors(tmp_path, procs, small_reco
     assert not (tmp_path / "o.mcap").exists()
 
 
-def test_check_readable_mcap_is_public_and_keeps_its_old_name(tmp_path):
-    from services.common import ConfigError
-    from services.recorder.cli import _check_readable_mcap, check_readable_mcap
+def test_open_recording_raises_a_typed_error_naming_the_file(tmp_path, small_recording):
+    from bus_schema.mcap import RecordingError, open_recording
 
-    assert _check_readable_mcap is check_readable_mcap
-    (tmp_path / "junk.mcap").write_bytes(b"\x00" * 100)
-    with pytest.raises(ConfigError, match="not a readable MCAP"):
-        check_readable_mcap(tmp_path / "junk.mcap")
+    cases = {"missing.mcap": None, "empty.mcap": b"", "junk.mcap": b"\x00" * 100,
+             "cut.mcap": small_recording[: len(small_recording) // 2]}
+    reasons = {}
+    for name, data in cases.items():
+        if data is not None:
+            (tmp_path / name).write_bytes(data)
+        with pytest.raises(RecordingError) as info:
+            open_recording(tmp_path / name)
+        assert info.value.path == tmp_path / name and str(info.value).startswith(f"{tmp_path / name}: ")
+        assert "\n" not in str(info.value)
+        reasons[name] = info.value.reason
+    assert reasons["missing.mcap"] == "no such file" and reasons["empty.mcap"] == "empty file"
+    assert "no MCAP magic" in reasons["junk.mcap"] and "recorder recover" in reasons["cut.mcap"]
+    (tmp_path / "whole.mcap").write_bytes(small_recording)
+    assert open_recording(tmp_path / "whole.mcap").channels
 
 
 # -- real processes ------------------------------------------------------------------------------------------------

@@ -30,6 +30,7 @@ from typing import Callable, Iterable
 import zenoh
 
 from bus_schema import codec, keys
+from bus_schema.mcap import RecordingError
 from bus_schema.messages import Health, Message
 
 from .bus import BusConfig, ConfigError, open_session
@@ -330,7 +331,7 @@ def cli(main: Callable[[list[str] | None], int | None]) -> Callable[[list[str] |
             prog = {"router": "d2s2-router", "simulator": "device-sim"}.get(folder, folder.replace("_", "-"))
         try:
             code = main(argv)
-        except ConfigError as exc:
+        except (ConfigError, RecordingError) as exc:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             sys.exit(2)
         except KeyboardInterrupt:

@@ -68,12 +68,12 @@ def _file_config(args) -> FusionConfig:
     and its configuration, the declination from the recording's scenario when not given."""
     from pathlib import Path
 
-    from services.recorder.cli import _check_readable_mcap
+    from bus_schema.mcap import open_recording
 
     from .offline import scenario_declination_deg
 
     src, out = Path(args.input), Path(args.output)
-    _check_readable_mcap(src)       # missing, empty, not MCAP, truncated: one line, before any work
+    open_recording(src)       # missing, empty, not MCAP, truncated: one line, before any work
     if out.resolve() == src.resolve() or (out.exists() and os.path.samefile(out, src)):
         raise ConfigError(f"-o {args.output}: is the input file; it would be overwritten before it is read")
     if not out.resolve().parent.is_dir():

@@ -13,57 +13,12 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Annotated, Optional
-
-import msgspec
 
 from bus_schema import codec, keys
 from bus_schema.mcap import BusMcapWriter, iter_message_data, read_metadata, topics
-from bus_schema.messages import ImuSample
 
 from .engine import FusionConfig, FusionEngine
 from .outputs import OutputStamper
-
-_Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
-
-
-class _ImuFast(msgspec.Struct, kw_only=True):
-    """ImuSample's fields for the offline hot path: the same type checks, without the
-    per-field Python finiteness pass (done below on the few fields that can hold floats)."""
-
-    v: int
-    unit: str
-    src: str
-    seq: Annotated[int, msgspec.Meta(ge=0)]
-    t_ns: int
-    t_rx_ns: int
-    count: Annotated[int, msgspec.Meta(ge=0, le=65535)]
-    accel_mps2: _Vec3
-    gyro_radps: _Vec3
-    mag_ut: Optional[_Vec3]
-    raw: Optional[list[int]]
-    temp_c: Optional[float]
-
-
-_imu_fast = msgspec.msgpack.Decoder(_ImuFast)
-_isfinite = math.isfinite
-
-
-def _decode_imu(data: bytes):
-    """Decode an ImuSample as strictly as :func:`bus_schema.codec.decode`, faster."""
-    try:
-        m = _imu_fast.decode(data)
-    except (msgspec.ValidationError, msgspec.DecodeError):
-        return codec.decode(ImuSample, data)        # raises the MessageError that names the field
-    a, g = m.accel_mps2, m.gyro_radps
-    ok = (m.v == 1 and _isfinite(a[0]) and _isfinite(a[1]) and _isfinite(a[2])
-          and _isfinite(g[0]) and _isfinite(g[1]) and _isfinite(g[2])
-          and (m.temp_c is None or _isfinite(m.temp_c))
-          and (m.mag_ut is None or all(_isfinite(x) for x in m.mag_ut)))
-    if not ok:
-        return codec.decode(ImuSample, data)
-    return m
-
 
 @dataclass
 class OfflineResult:
@@ -131,7 +86,7 @@ def _forward(in_path, writer: BusMcapWriter, engine: FusionEngine, prefix: str, 
     kind_of = {topic: dev for dev, topic in devs.items()}
     cls_of = {topic: keys.SENSOR_TYPES[dev] for dev, topic in devs.items()}
     result = OfflineResult(prefix, unit)
-    decode = codec.decode
+    decode = codec.decode_fast
     MessageError = codec.MessageError
     push = engine.push
 
@@ -144,10 +99,9 @@ def _forward(in_path, writer: BusMcapWriter, engine: FusionEngine, prefix: str, 
                 result.aid_reports += 1
 
     count = 0
-    imu_topic = devs["imu"]
-    for _, _, topic, data in iter_message_data(in_path, kind_of):
+    for topic, data in iter_message_data(in_path, kind_of):
         try:
-            msg = _decode_imu(data) if topic == imu_topic else decode(cls_of[topic], data)
+            msg = decode(cls_of[topic], data)
         except MessageError:
             result.bad_messages += 1
             continue

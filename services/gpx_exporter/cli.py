@@ -30,7 +30,6 @@ from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_
 from .build import DEFAULT_GAP_S, TrackSet, build_gpx, to_xml
 
 SERVICE = "gpx-exporter"
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -92,28 +91,10 @@ def _wanted(topic: str) -> tuple[str, str] | None:
 
 
 def _channels(path: Path) -> list[str]:
-    """Topics of a recording, with one-line errors for a file that is not a usable MCAP."""
-    from mcap.reader import make_reader
+    """Topics of a recording (missing, empty, damaged, unfinished: a one-line RecordingError)."""
+    from bus_schema.mcap import open_recording
 
-    if not path.exists():
-        raise InputError(f"{path}: no such file")
-    if not path.is_file():
-        raise InputError(f"{path}: not a file")
-    if path.stat().st_size == 0:
-        raise InputError(f"{path}: empty file")
-    with open(path, "rb") as stream:
-        if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-            raise InputError(f"{path}: not an MCAP file (no MCAP magic at the start)")
-    try:
-        with open(path, "rb") as stream:
-            summary = make_reader(stream).get_summary()
-    except Exception as exc:  # struct errors, truncated records: not a usable file
-        raise InputError(f"{path}: damaged MCAP file ({type(exc).__name__}: {exc}); "
-                         "`recorder recover` salvages an unfinished recording") from None
-    if summary is None:
-        raise InputError(f"{path}: MCAP file without a summary (unfinished recording?); "
-                         "run `recorder recover` on it first")
-    return [channel.topic for channel in summary.channels.values()]
+    return [channel.topic for channel in open_recording(path).channels.values()]
 
 
 def load(paths: list[Path], *, unit: str | None, gap_s: float):

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from bus_schema import keys
+from bus_schema.mcap import open_recording
 from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli
 
 from .sink import DEFAULT_FLUSH_S, SinkConfig
@@ -183,7 +184,7 @@ def replay_main(argv: list[str]) -> int:
     args.new_unit = args.unit
     bus = bus_config_from_args(args)
     path = Path(args.input)
-    check_readable_mcap(path)
+    open_recording(path)     # missing, empty, damaged, unfinished: one line, before any session
     speed_text = str(args.speed).strip().lower()
     if speed_text == "max":
         speed = None
@@ -227,27 +228,6 @@ def _check_not_same(src: Path, dst: Path) -> None:
         same = False
     if same:
         raise ConfigError(f"-o {dst} is the input file; write the salvaged copy elsewhere")
-
-
-def check_readable_mcap(path: Path) -> None:
-    """One-line errors (ConfigError) for a file replay cannot read (before any session is opened)."""
-    from mcap.reader import make_reader
-
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such file")
-    if path.stat().st_size == 0:
-        raise ConfigError(f"{path}: empty file")
-    try:
-        with open(path, "rb") as stream:
-            summary = make_reader(stream).get_summary()
-    except Exception as exc:
-        raise ConfigError(f"{path}: not a readable MCAP file ({exc}); an unfinished recording can be "
-                          "salvaged with `recorder recover`") from None
-    if summary is None:
-        raise ConfigError(f"{path}: MCAP file without a summary (unfinished?); run `recorder recover` first")
-
-
-_check_readable_mcap = check_readable_mcap  # the old name, still imported elsewhere
 
 
 @cli
