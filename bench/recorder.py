@@ -1,7 +1,7 @@
 """Recorder benchmark: zero-loss throughput through a real router, MB per hour, recovery.
 
 1. throughput: a real ``d2s2-router``, the ``recorder`` as a real process, and
-   a publisher process (``services.recorder.loadgen``, reliable + blocking
+   a publisher process (``simulator.loadgen``, reliable + blocking
    Publishers) sending ImuSample messages (~230 B) at stepped rates for a few
    seconds each, then as fast as it can. A step counts as sustained when every
    message is in the file, the recorder's summary reports no seq gap and its
@@ -33,12 +33,10 @@ import time
 from pathlib import Path
 
 OUT = Path(__file__).resolve().parent / "out"
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
 
 
 def _procs():
-    from support import Procs  # the tests' process helper: own process groups, deadlines
+    from tools.procs import Procs  # own process groups, deadlines (the tests use the same)
 
     return Procs()
 
@@ -72,7 +70,7 @@ def throughput(rates: list[float], seconds: float, work: Path) -> list[dict]:
             rec.wait_line("recorder: recording", timeout=20)
             samples.clear()
             count = int(rate * seconds) if rate else 200_000
-            gen = procs.module("services.recorder.loadgen", "--connect", endpoint, "--wait-for", "recorder",
+            gen = procs.module("simulator.loadgen", "--connect", endpoint, "--wait-for", "recorder",
                                "--mode", "burst", "--count", str(count), "--rate", str(rate))
             line = gen.wait_line('"published"', timeout=seconds * 10 + 120)
             report = json.loads(line)
@@ -108,7 +106,7 @@ def _nominal_stream(duration_s: float, with_nav: bool):
     from bus_schema import codec, keys
     from bus_schema.mcap import iter_records
     from bus_schema.messages import Health
-    from services.recorder import loadgen
+    from simulator import loadgen
     from simulator.batch import write_batch
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-rec-"))
@@ -177,7 +175,7 @@ def recovery(work: Path) -> dict:
         broken = work / "killed.mcap"
         rec = procs.module("services.recorder", "-o", str(broken), "--connect", endpoint)
         rec.wait_line("recorder: recording", timeout=20)
-        gen = procs.module("services.recorder.loadgen", "--connect", endpoint, "--wait-for", "recorder",
+        gen = procs.module("simulator.loadgen", "--connect", endpoint, "--wait-for", "recorder",
                            "--mode", "burst", "--count", "1000000", "--rate", "2000", "--progress", "100")
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and sum('"progress"' in ln for ln in gen.stdout_lines) < 100:

@@ -10,7 +10,7 @@ from services.fusion import earth
 from services.fusion.engine import FusionConfig, FusionEngine
 from services.fusion.state import S
 from services.fusion.strapdown import Strapdown
-from services.fusion.synth import SynthSpec, generate, truth_at
+from simulator.synth import SynthSpec, generate, truth_at
 
 
 def _ned_error(lat, lon, h, tlat, tlon, th):

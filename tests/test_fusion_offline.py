@@ -7,7 +7,7 @@ import pytest
 from bus_schema import codec, keys
 from bus_schema.mcap import BusMcapWriter, iter_records, topics
 from bus_schema.messages import NavState
-from services.fusion.synth import SynthSpec, generate
+from simulator.synth import SynthSpec, generate
 from support import PYTHON, ROOT
 
 

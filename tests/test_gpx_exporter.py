@@ -15,7 +15,7 @@ import xmlschema
 from bus_schema.mcap import BusMcapWriter
 from bus_schema.messages import GpsFix, NavState
 from services.gpx_exporter.build import TPX_NS, TrackSet, build_gpx, nav_speed_course, to_xml
-from services.recorder import loadgen
+from simulator import loadgen
 from support import SHARED, wait_for
 
 XSD = SHARED / "schemas" / "gpx-1.1.xsd"
@@ -169,7 +169,7 @@ def test_live_mode_keeps_a_valid_gpx_of_the_team_on_disk(procs, router, tmp_path
     live.wait_line("following the team", timeout=20)
     only.wait_line("following unit2", timeout=20)
     assert gpx_valid(gpx)[0]  # valid from the start, before any point
-    gens = [procs.module("services.recorder.loadgen", "--connect", router, "--mode", "walk", "--duration-s", "40",
+    gens = [procs.module("simulator.loadgen", "--connect", router, "--mode", "walk", "--duration-s", "40",
                          "--speedup", "20", "--no-raw", "--wait-for", "gpx-exporter", "--unit", unit)
             for unit in ("unit1", "unit2")]
     checks = 0

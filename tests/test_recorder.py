@@ -17,7 +17,8 @@ from mcap.reader import make_reader
 from bus_schema import codec, keys
 from bus_schema.mcap import BusMcapWriter, iter_records, read_metadata, topics
 from bus_schema.messages import Health, ImuSample, RawChunk
-from services.recorder import foxglove, loadgen
+from services.recorder import foxglove
+from simulator import loadgen
 from services.recorder.recover import NotMcapError, recover
 from services.recorder.sink import INVALID_ENCODING, RecordingSink, SinkConfig
 from support import wait_for
@@ -257,7 +258,7 @@ def _recorder(procs, router, out: Path, *extra: str):
 
 
 def _loadgen(procs, router, *args: str):
-    return procs.module("services.recorder.loadgen", "--connect", router, "--wait-for", "recorder", *args)
+    return procs.module("simulator.loadgen", "--connect", router, "--wait-for", "recorder", *args)
 
 
 def _published(proc) -> dict:

@@ -1,4 +1,4 @@
-"""Synthetic sensor streams for tests and quick benchmarks (no simulator needed).
+"""Synthetic sensor streams for tests and quick benchmarks (no scenario, no device models).
 
 A level body moving at a constant NED velocity on WGS-84, with the exact
 specific force and rate that motion implies (so a perfect INS stays on the
@@ -16,8 +16,9 @@ import numpy as np
 
 from bus_schema.messages import CompassSample, GpsFix, ImuSample, Truth
 
-from . import earth
-from .strapdown import quat_from_euler, quat_to_dcm
+from services.fusion import earth
+
+from .truth import euler_to_C_nb
 
 T0_NS = 1_767_268_800_000_000_000   # 2026-01-01T12:00:00Z
 
@@ -67,7 +68,7 @@ def generate(spec: SynthSpec):
     """Yield ``(kind, message)`` in time order; kind is imu|gps|compass|truth."""
     rng = np.random.default_rng(spec.seed)
     v_n = np.array(spec.v_ned_mps, float)
-    C_nb = quat_to_dcm(*quat_from_euler(0.0, 0.0, math.radians(spec.yaw_deg)))
+    C_nb = euler_to_C_nb(0.0, 0.0, math.radians(spec.yaw_deg))
     C_bn = C_nb.T
     n_imu = int(round(spec.duration_s * spec.imu_hz))
     step_ns = int(round(1e9 / spec.imu_hz))

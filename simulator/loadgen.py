@@ -4,7 +4,7 @@ Not a simulator (that is ``device-sim``): the values are plausible and valid
 against bus_schema, the rates are the nominal CIM's, and the walk is simple
 enough to check by eye. Used by the recorder's tests and ``bench.recorder``.
 
-``python -m services.recorder.loadgen`` publishes through the bus with the
+``python -m simulator.loadgen`` publishes through the bus with the
 real :class:`services.common.Publisher` (reliable, blocking) and prints one
 JSON line with what it published::
 
