@@ -351,21 +351,21 @@ def simulate_compass(sc: Scenario, traj: Trajectory, seed: int, duration_s: floa
 
 # --------------------------------------------------------------------------- GPS
 def _blunders(sc: Scenario, rng, duration_s: float) -> list[Blunder]:
-    g = sc.gps
+    g, b = sc.gps, sc.gps.blunders
     out = []
-    if g.blunder_rate_per_min <= 0:
+    if b.rate_per_min <= 0:
         return out
     for w in g.windows:
         if w.kind != "degraded":
             continue
-        t = w.start_s + rng.exponential(60.0 / g.blunder_rate_per_min) * 0.5
+        t = w.start_s + rng.exponential(60.0 / b.rate_per_min) * 0.5
         while t < min(w.end_s, duration_s):
-            length = rng.uniform(*g.blunder_duration_s)
+            length = rng.uniform(*b.duration_s)
             end = min(t + length, w.end_s)
-            mag = rng.uniform(*g.blunder_magnitude_m)
+            mag = rng.uniform(*b.magnitude_m)
             ang = rng.uniform(0.0, 2 * math.pi)
             out.append(Blunder(float(t), float(end), (float(mag * math.cos(ang)), float(mag * math.sin(ang)))))
-            t = end + 2.0 + rng.exponential(60.0 / g.blunder_rate_per_min)
+            t = end + 2.0 + rng.exponential(60.0 / b.rate_per_min)
     return out
 
 

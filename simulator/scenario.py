@@ -15,9 +15,16 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
+import re
+import sys
+import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import Annotated, Literal, Union
+
+import msgspec
+from msgspec import UNSET, UnsetType
 
 GPS_CONDITIONS = ("good", "degraded", "absent")
 SEGMENT_TYPES = ("walk", "stop", "stairs", "turn")
@@ -25,116 +32,256 @@ IMU_FORMATS = ("binary", "ascii")
 DEFAULT_UTC = "2026-01-01T12:00:00Z"
 MAX_DURATION_S = 6 * 3600.0
 MIN_SEGMENT_S = 0.1
+SEGMENT_SPEED_MPS = {"walk": 1.3, "stairs": 0.5}      # a segment's speed when the file gives none (others: 0)
+ACCEL_RANGES_G = (1.5, 2.0, 4.0, 6.0)
+GPS_RATES_HZ = (1.0,)
+_BIG = sys.float_info.max
 
 
 class ScenarioError(ValueError):
     """A scenario file that cannot be used; the message is one line."""
 
 
-@dataclass(frozen=True)
-class Segment:
+def _num(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False):
+    """A finite number in [lo, hi] ((lo, hi] with ``lo_open``); an open end is bounded by the largest float,
+    which keeps NaN and the infinities out (JSON as Python reads it may hold them)."""
+    low = {"gt": lo} if lo_open else {"ge": -_BIG if lo is None else lo}
+    return Annotated[float, msgspec.Meta(**low, le=_BIG if hi is None else hi)]
+
+
+class _Unset:
+    """``_Unset[T]``: a field that may be left out of the file (then UNSET) but, when given, is a ``T``
+    (null is not a value for it)."""
+
+    def __class_getitem__(cls, tp):
+        return Union[tp, UnsetType]
+
+
+def _int(lo: int, hi: int):
+    return Annotated[int, msgspec.Meta(ge=lo, le=hi)]
+
+
+def _pair(lo: float, hi: float, kind=float):
+    """[low, high], each in [lo, hi]; low <= high is checked by the section (:func:`_ordered`)."""
+    item = _num(lo, hi) if kind is float else _int(lo, hi)
+    return tuple[item, item]
+
+
+def _ordered(name: str, pair: tuple) -> None:
+    if pair[0] > pair[1]:
+        raise ValueError(f"{name}: must be [low, high] numbers with low <= high, got {list(pair)}")
+
+
+class _Section(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """One object of a scenario file: its fields, their types, ranges and defaults, each stated once.
+
+    ``__post_init__`` checks what one field's type cannot say; a ``ValueError("field: ...")``
+    it raises is reported at that field's path.
+    """
+
+
+class Segment(_Section):
     """One piece of the walk. ``turn_deg`` is spread smoothly over the segment."""
 
-    kind: str
-    duration_s: float
-    speed_mps: float = 0.0
-    turn_deg: float = 0.0
-    rise_m: float = 0.0
+    kind: Literal["walk", "stop", "stairs", "turn"] = msgspec.field(name="type")
+    # a segment shorter than a few IMU samples has no meaning, and a vanishing one divides by ~0
+    duration_s: _num(MIN_SEGMENT_S, MAX_DURATION_S)
+    speed_mps: _Unset[_num(0.0, 3.0)] = UNSET       # not in the file: SEGMENT_SPEED_MPS
+    turn_deg: _num(-720.0, 720.0) = 0.0
+    rise_m: _Unset[_num(-30.0, 30.0)] = UNSET       # stairs only; 0 when not given
+
+    def __post_init__(self):
+        if self.speed_mps is UNSET:
+            msgspec.structs.force_setattr(self, "speed_mps", SEGMENT_SPEED_MPS.get(self.kind, 0.0))
+        elif self.kind in ("stop", "turn") and self.speed_mps != 0.0:
+            raise ValueError(f"speed_mps: a {self.kind} segment does not move")
+        if self.rise_m is UNSET:
+            msgspec.structs.force_setattr(self, "rise_m", 0.0)
+        elif self.kind != "stairs":
+            raise ValueError("unknown key(s) ['rise_m']")
 
 
-@dataclass(frozen=True)
-class Gait:
+class Gait(_Section):
     """Chest-worn unit motion per step, at ``reference_speed_mps`` (scaled with speed)."""
 
-    step_hz: float = 1.9
-    bob_m: float = 0.022
-    sway_m: float = 0.02
-    surge_m: float = 0.01
-    pitch_deg: float = 1.0
-    roll_deg: float = 1.5
-    yaw_deg: float = 2.0
-    mount_pitch_deg: float = 3.0
-    mount_yaw_deg: float = 0.0          # the box's x axis off the walking direction (+ to the right)
-    reference_speed_mps: float = 1.4
+    step_hz: _num(1.0, 3.0) = 1.9
+    bob_m: _num(0.0) = 0.022
+    sway_m: _num(0.0) = 0.02
+    surge_m: _num(0.0) = 0.01
+    pitch_deg: _num(0.0) = 1.0
+    roll_deg: _num(0.0) = 1.5
+    yaw_deg: _num(0.0) = 2.0
+    mount_pitch_deg: _num(0.0) = 3.0
+    mount_yaw_deg: _num(-45.0, 45.0) = 0.0          # the box's x axis off the walking direction (+ to the right)
+    reference_speed_mps: _num(0.0, lo_open=True) = 1.4
 
 
-@dataclass(frozen=True)
-class Window:
-    start_s: float
-    end_s: float
-    kind: str = ""
-    strength_ut: float = 0.0
-    wavelength_m: float = 6.0
+class _Interval(_Section):
+    start_s: _num(0.0)
+    end_s: _num(0.0)
+
+    def __post_init__(self):
+        if self.end_s <= self.start_s:
+            raise ValueError(f"end_s ({self.end_s}) must be after start_s ({self.start_s})")
 
 
-@dataclass(frozen=True)
-class GpsErrorModel:
+class GpsWindow(_Interval):
+    """A time when the GPS condition is ``kind``."""
+
+    kind: Literal["good", "degraded", "absent"] = msgspec.field(name="condition")
+
+
+class Disturbance(_Interval):
+    """A magnetic disturbance: a field of ``strength_ut`` varying over ``wavelength_m`` of walk."""
+
+    strength_ut: _num(0.0) = 0.0
+    wavelength_m: _num(0.5) = 6.0
+
+
+class GpsErrorModel(_Section):
     """First-order Gauss-Markov position error per axis, plus the reported quality."""
 
-    sigma_h_m: float
-    sigma_v_m: float
-    tau_s: float
-    speed_sigma_mps: float
-    hdop: tuple[float, float]
-    num_sats: tuple[int, int]
+    sigma_h_m: _num(0.0)
+    sigma_v_m: _num(0.0)
+    tau_s: _num(0.0, lo_open=True)
+    speed_sigma_mps: _num(0.0)
+    hdop: _pair(0.5, 99.0)
+    num_sats: _pair(4, 24, int)
+
+    def __post_init__(self):
+        _ordered("hdop", self.hdop)
+        _ordered("num_sats", self.num_sats)
 
 
-@dataclass(frozen=True)
-class GpsSettings:
-    windows: tuple[Window, ...]
-    good: GpsErrorModel
-    degraded: GpsErrorModel
-    blunder_rate_per_min: float = 4.0
-    blunder_duration_s: tuple[float, float] = (3.0, 10.0)
-    blunder_magnitude_m: tuple[float, float] = (25.0, 55.0)
+def _with_defaults(cls: type[_Section], name: str, **defaults) -> type[_Section]:
+    """``cls`` with these defaults: the fields and their checks are ``cls``'s, declared once."""
+    fields = [(f.name, f.type, defaults[f.name]) for f in msgspec.structs.fields(cls)]
+    return msgspec.defstruct(name, fields, bases=(cls,), module=__name__, frozen=True, kw_only=True)
+
+
+GoodGps = _with_defaults(GpsErrorModel, "GoodGps", sigma_h_m=3.0, sigma_v_m=5.0, tau_s=60.0, speed_sigma_mps=0.08,
+                         hdop=(0.8, 1.4), num_sats=(8, 11))
+DegradedGps = _with_defaults(GpsErrorModel, "DegradedGps", sigma_h_m=6.0, sigma_v_m=10.0, tau_s=30.0,
+                             speed_sigma_mps=0.3, hdop=(2.0, 4.5), num_sats=(4, 7))
+GOOD_DEFAULT, DEGRADED_DEFAULT = GoodGps(), DegradedGps()
+
+
+class Blunders(_Section):
+    """GPS blunders inside degraded windows: how often, how long, how far."""
+
+    rate_per_min: _num(0.0, 60.0) = 4.0
+    duration_s: _pair(1.0, 120.0) = (3.0, 10.0)
+    magnitude_m: _pair(0.0, 1000.0) = (25.0, 55.0)
+
+    def __post_init__(self):
+        _ordered("duration_s", self.duration_s)
+        _ordered("magnitude_m", self.magnitude_m)
+
+
+class GpsSettings(_Section):
+    windows: tuple[GpsWindow, ...] = ()             # in time order once parsed
+    good: GoodGps = GOOD_DEFAULT
+    degraded: DegradedGps = DEGRADED_DEFAULT
+    blunders: Blunders = Blunders()
     gst: bool = True
-    talker: str = "GP"
-    baud: int = 4800
-    rate_hz: float = 1.0
-    geoid_sep_m: float = 47.0
-    latency_s: float = 0.08
+    talker: Literal["GP", "GN", "GL", "GA", "BD", "GB"] = "GP"
+    baud: Literal[4800, 9600, 19200, 38400, 57600, 115200] = 4800
+    rate_hz: _num() = 1.0
+    geoid_sep_m: _num(-120.0, 120.0) = 47.0
+    latency_s: _num(0.0, 0.5) = 0.08
+
+    def __post_init__(self):
+        if self.rate_hz not in GPS_RATES_HZ:
+            raise ValueError(f"rate_hz: must be one of {list(GPS_RATES_HZ)}, got {self.rate_hz!r}")
+        ordered = tuple(sorted(self.windows, key=lambda w: w.start_s))
+        for a, b in zip(ordered, ordered[1:]):
+            if b.start_s < a.end_s:
+                raise ValueError(f"windows: windows overlap at t = {b.start_s} s")
+        msgspec.structs.force_setattr(self, "windows", ordered)
 
 
-@dataclass(frozen=True)
-class Magnetic:
-    declination_deg: float = 2.0
-    inclination_deg: float = 67.0
-    field_ut: float = 49.0
-    disturbances: tuple[Window, ...] = ()
+class Magnetic(_Section):
+    declination_deg: _num(-60.0, 60.0) = 2.0
+    inclination_deg: _num(-89.0, 89.0) = 67.0
+    field_ut: _num(20.0, 70.0) = 49.0
+    disturbances: tuple[Disturbance, ...] = ()
 
 
-@dataclass(frozen=True)
-class ImuSettings:
-    rate_hz: float = 100.0
-    format: str = "binary"
-    accel_range_g: float = 1.5
-    baud: int = 115200
-    clock_ppm: float = 0.0
-    drop_rate: float = 0.0
-    counter_start: int = 0
+class ImuSettings(_Section):
+    rate_hz: _num(1.0, 300.0) = 100.0
+    format: Literal["binary", "ascii"] = "binary"
+    accel_range_g: _num() = 1.5
+    baud: Literal[9600, 19200, 38400, 57600, 115200, 230400] = 115200
+    clock_ppm: _num(-5000.0, 5000.0) = 0.0
+    drop_rate: _num(0.0, 0.5) = 0.0
+    counter_start: _int(0, 65535) = 0
     active: tuple[str, ...] = ("mag_x", "mag_y", "mag_z", "accel_x", "accel_y", "accel_z",
                                "gyro_x", "gyro_y", "gyro_z")
     errors: bool = True
 
-
-@dataclass(frozen=True)
-class CompassSettings:
-    rate_hz: float = 10.0
-    baud: int = 19200
-    heading_sigma_deg: float = 0.4   # plus tilt noise through the dip: ~0.5 deg total at rest
-    tilt_sigma_deg: float = 0.1
+    def __post_init__(self):
+        if self.accel_range_g not in ACCEL_RANGES_G:
+            raise ValueError(f"accel_range_g: must be one of {list(ACCEL_RANGES_G)}, got {self.accel_range_g!r}")
 
 
-@dataclass(frozen=True)
-class Temperature:
-    start_c: float = 18.0
-    end_c: float = 28.0
-    tau_s: float = 300.0
+class CompassSettings(_Section):
+    rate_hz: _num(0.1, 40.0) = 10.0
+    baud: Literal[4800, 9600, 19200, 38400, 57600, 115200] = 19200
+    heading_sigma_deg: _num(0.0, 10.0) = 0.4   # plus tilt noise through the dip: ~0.5 deg total at rest
+    tilt_sigma_deg: _num(0.0, 10.0) = 0.1
+
+    def __post_init__(self):
+        if 80 * self.rate_hz > self.baud / 10.0:
+            raise ValueError(f"{self.rate_hz:g} Hz sentences do not fit in {self.baud} baud")
+
+
+class Temperature(_Section):
+    start_c: _num(-40.0, 85.0) = 18.0
+    end_c: _num(-40.0, 85.0) = 28.0
+    tau_s: _num(0.0, lo_open=True) = 300.0
+
+
+class Start(_Section):
+    lat_deg: _num(-85.0, 85.0)
+    lon_deg: _num(-180.0, 180.0)
+    h_m: _num(-500.0, 9000.0) = 0.0
+    heading_deg: _num(-360.0, 360.0) = 0.0
+    utc: str = DEFAULT_UTC
+
+    def __post_init__(self):
+        _parse_utc(self.utc)
+
+
+class ScenarioFile(_Section, kw_only=True):
+    """The whole file, as written (see docs/simulator.md)."""
+
+    name: str
+    description: str = ""
+    start: Start
+    walk: tuple[Segment, ...]
+    duration_s: _Unset[_num(0.0, lo_open=True)] = UNSET     # not in the file: the walk's
+    gait: Gait = Gait()
+    gps: GpsSettings = GpsSettings()
+    magnetic: Magnetic = Magnetic()
+    imu: ImuSettings = ImuSettings()
+    compass: CompassSettings = CompassSettings()
+    temperature: Temperature = Temperature()
+
+    def __post_init__(self):
+        if not self.walk:
+            raise ValueError("walk: needs at least one segment")
+        walk_s = sum(s.duration_s for s in self.walk)
+        if walk_s > MAX_DURATION_S:
+            raise ValueError(f"walk: {walk_s:g} s in all, more than {MAX_DURATION_S:g} s")
 
 
 @dataclass(frozen=True)
 class Scenario:
-    """A validated scenario. ``duration_s`` is the walk's total unless the file shortens it."""
+    """A validated scenario: the file's sections, the start flattened, times resolved.
+
+    ``duration_s`` is the walk's total unless the file shortens it; ``start_ns``
+    is ``start.utc`` in ns since the Unix epoch (a live run moves it to now).
+    """
 
     name: str
     description: str
@@ -163,225 +310,114 @@ class Scenario:
         return "absent"
 
 
-# --------------------------------------------------------------------------- validation helpers
-_MISSING = object()
-
-
-class _Obj:
-    """Reads one JSON object, remembering the path for error messages and unknown keys."""
-
-    def __init__(self, data, path: str):
-        if not isinstance(data, dict):
-            raise ScenarioError(f"{path or 'scenario'}: must be a JSON object")
-        self.data = data
-        self.path = path
-        self.used: set[str] = set()
-
-    def _where(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
-
-    def get(self, key: str, kind, default=_MISSING, *, lo=None, hi=None, choices=None, lo_open=False):
-        self.used.add(key)
-        if key not in self.data:
-            if default is _MISSING:
-                raise ScenarioError(f"{self._where(key)}: missing")
-            return default
-        value = self.data[key]
-        where = self._where(key)
-        if kind is float:
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ScenarioError(f"{where}: must be a finite number, got {value!r}")
-            value = float(value)
-        elif kind is int:
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ScenarioError(f"{where}: must be an integer, got {value!r}")
-        elif kind is bool:
-            if not isinstance(value, bool):
-                raise ScenarioError(f"{where}: must be true or false, got {value!r}")
-        elif kind == "names":
-            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-                raise ScenarioError(f"{where}: must be a list of names, got {value!r}")
-            value = tuple(value)
-        elif kind is str:
-            if not isinstance(value, str):
-                raise ScenarioError(f"{where}: must be a string, got {value!r}")
-        elif kind == "pair":
-            if (not isinstance(value, list) or len(value) != 2
-                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                               for v in value)
-                    or value[0] > value[1]):
-                raise ScenarioError(f"{where}: must be [low, high] numbers with low <= high, got {value!r}")
-            value = (float(value[0]), float(value[1]))
-            for v in value:
-                self._range(where, v, lo, hi, lo_open)
-            return value
-        if choices is not None and value not in choices:
-            raise ScenarioError(f"{where}: must be one of {list(choices)}, got {value!r}")
-        if kind in (int, float):
-            self._range(where, value, lo, hi, lo_open)
-        return value
-
-    @staticmethod
-    def _range(where, value, lo, hi, lo_open):
-        if lo is not None and (value <= lo if lo_open else value < lo):
-            raise ScenarioError(f"{where}: must be {'>' if lo_open else '>='} {lo}, got {value}")
-        if hi is not None and value > hi:
-            raise ScenarioError(f"{where}: must be <= {hi}, got {value}")
-
-    def sub(self, key: str) -> "_Obj":
-        self.used.add(key)
-        return _Obj(self.data.get(key, {}), self._where(key))
-
-    def items(self, key: str, required: bool = False) -> list["_Obj"]:
-        self.used.add(key)
-        value = self.data.get(key, _MISSING)
-        if value is _MISSING:
-            if required:
-                raise ScenarioError(f"{self._where(key)}: missing")
-            return []
-        if not isinstance(value, list):
-            raise ScenarioError(f"{self._where(key)}: must be a list")
-        return [_Obj(item, f"{self._where(key)}[{i}]") for i, item in enumerate(value)]
-
-    def done(self) -> None:
-        unknown = sorted(set(self.data) - self.used)
-        if unknown:
-            raise ScenarioError(f"{self.path or 'scenario'}: unknown key(s) {unknown}")
-
-
 def _parse_utc(text: str) -> int:
     try:
         when = _dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
     except ValueError:
-        raise ScenarioError(f"start.utc: not an ISO 8601 time: {text!r}") from None
+        raise ValueError(f"utc: not an ISO 8601 time: {text!r}") from None
     if when.tzinfo is None:
         when = when.replace(tzinfo=_dt.timezone.utc)
     epoch = _dt.datetime(1970, 1, 1, tzinfo=_dt.timezone.utc)
     return ((when - epoch) // _dt.timedelta(microseconds=1)) * 1000
 
 
-def _window(obj: _Obj, kinds=None) -> Window:
-    start = obj.get("start_s", float, lo=0.0)
-    end = obj.get("end_s", float, lo=0.0)
-    if end <= start:
-        raise ScenarioError(f"{obj.path}: end_s ({end}) must be after start_s ({start})")
-    kind = obj.get("condition", str, choices=kinds) if kinds else ""
-    strength = obj.get("strength_ut", float, 0.0, lo=0.0) if not kinds else 0.0
-    wavelength = obj.get("wavelength_m", float, 6.0, lo=0.5) if not kinds else 6.0
-    obj.done()
-    return Window(start, end, kind, strength, wavelength)
+# --------------------------------------------------------------------------- msgspec's errors, said as a path
+_AT = re.compile(r"(?P<problem>.*?)(?: - at `\$(?P<path>[^`]*)`)?", re.S)
+_TOKEN = re.compile(r"\.?([A-Za-z_]\w*)|\[(\d+)\]")
+_OWN = re.compile(r"(?P<field>[a-z_]+): (?P<rest>.*)", re.S)      # a __post_init__ ValueError("field: ...")
+_WHAT = {"float": "a finite number", "int": "an integer", "bool": "true or false", "str": "a string"}
 
 
-def _gps_model(obj: _Obj, defaults: GpsErrorModel) -> GpsErrorModel:
-    model = GpsErrorModel(
-        sigma_h_m=obj.get("sigma_h_m", float, defaults.sigma_h_m, lo=0.0),
-        sigma_v_m=obj.get("sigma_v_m", float, defaults.sigma_v_m, lo=0.0),
-        tau_s=obj.get("tau_s", float, defaults.tau_s, lo=0.0, lo_open=True),
-        speed_sigma_mps=obj.get("speed_sigma_mps", float, defaults.speed_sigma_mps, lo=0.0),
-        hdop=obj.get("hdop", "pair", defaults.hdop, lo=0.5, hi=99.0),
-        num_sats=tuple(int(v) for v in obj.get("num_sats", "pair", defaults.num_sats, lo=4, hi=24)),
-    )
-    obj.done()
-    return model
+def _tokens(path: str) -> list[str | int]:
+    return [name if name else int(index) for name, index in _TOKEN.findall(path)]
 
 
-GOOD_DEFAULT = GpsErrorModel(3.0, 5.0, 60.0, 0.08, (0.8, 1.4), (8, 11))
-DEGRADED_DEFAULT = GpsErrorModel(6.0, 10.0, 30.0, 0.3, (2.0, 4.5), (4, 7))
+def _unwrap(tp):
+    """The type under Annotated[...] and _Unset[...]."""
+    while True:
+        origin, args = typing.get_origin(tp), typing.get_args(tp)
+        if origin is Annotated:
+            tp = args[0]
+        elif origin is Union and UnsetType in args:
+            tp = next(a for a in args if a is not UnsetType)
+        else:
+            return tp
+
+
+def _type_at(tokens: list[str | int]):
+    """The declared type at a path of the file (ScenarioFile's fields down), or None."""
+    tp = ScenarioFile
+    for token in tokens:
+        tp = _unwrap(tp)
+        if isinstance(token, int):
+            args = typing.get_args(tp)
+            if typing.get_origin(tp) is not tuple or not args:
+                return None
+            tp = args[0] if args[-1] is Ellipsis else args[min(token, len(args) - 1)]
+        else:
+            fields = {f.encode_name: f.type for f in msgspec.structs.fields(tp)} if isinstance(tp, type) and \
+                issubclass(tp, msgspec.Struct) else {}
+            if token not in fields:
+                return None
+            tp = fields[token]
+    return _unwrap(tp)
+
+
+def _value_at(data, tokens: list[str | int]):
+    for token in tokens:
+        try:
+            data = data[token]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return data
+
+
+def _explain(exc: msgspec.ValidationError, data) -> str:
+    """msgspec's ValidationError as ``path: what is wrong, got value``."""
+    match = _AT.fullmatch(str(exc))
+    problem, path = match["problem"], (match["path"] or "").lstrip(".")
+    tokens = _tokens(path)
+    where = path or "scenario"
+    missing = re.fullmatch(r"Object missing required field `(.*)`", problem, re.S)
+    if missing:
+        return f"{_join(path, missing[1])}: missing"
+    if re.fullmatch(r"Object contains unknown field `.*`", problem, re.S):
+        known = {f.encode_name for f in msgspec.structs.fields(_type_at(tokens))}
+        return f"{where}: unknown key(s) {sorted(set(_value_at(data, tokens)) - known)}"
+    own = _OWN.fullmatch(problem)
+    if own:
+        return f"{_join(path, own['field'])}: {own['rest']}"
+    if not problem.startswith(("Expected", "Invalid")):
+        return f"{where}: {problem}"                 # a section's own check about the whole section
+    value, tp = _value_at(data, tokens), _type_at(tokens)
+    bound = re.fullmatch(r"Expected `(?:float|int)` (>=|<=|>|<) (\S+)", problem)
+    if bound and (abs(float(bound[2])) == _BIG or (isinstance(value, float) and not math.isfinite(value))):
+        return f"{where}: must be a finite number, got {value!r}"
+    if bound:
+        return f"{where}: must be {bound[1]} {bound[2]}, got {value!r}"
+    if problem.startswith("Invalid enum value"):
+        return f"{where}: must be one of {list(typing.get_args(tp))}, got {value!r}"
+    if typing.get_origin(tp) is tuple and typing.get_args(tp)[-1] is not Ellipsis:
+        return f"{where}: must be [low, high] numbers with low <= high, got {value!r}"
+    if problem.startswith("Expected `object"):
+        return f"{where}: must be a JSON object"
+    if problem.startswith("Expected `array"):
+        return f"{where}: must be a list of names, got {value!r}" if tp == tuple[str, ...] else f"{where}: must be a list"
+    expected = re.match(r"Expected `(\w+)", problem)
+    return f"{where}: must be {_WHAT.get(expected[1], expected[1])}, got {value!r}"
+
+
+def _join(path: str, name: str) -> str:
+    return f"{path}.{name}" if path else name
 
 
 def parse(data: dict, source: str = "") -> Scenario:
     """Validate a scenario given as parsed JSON; raises :class:`ScenarioError`."""
-    top = _Obj(data, "")
-    name = top.get("name", str)
-    description = top.get("description", str, "")
-    start = top.sub("start")
-    lat = start.get("lat_deg", float, lo=-85.0, hi=85.0)
-    lon = start.get("lon_deg", float, lo=-180.0, hi=180.0)
-    h = start.get("h_m", float, 0.0, lo=-500.0, hi=9000.0)
-    heading = start.get("heading_deg", float, 0.0, lo=-360.0, hi=360.0)
-    utc = start.get("utc", str, DEFAULT_UTC)
-    start.done()
-    start_ns = _parse_utc(utc)
-
-    segments = []
-    for seg in top.items("walk", required=True):
-        kind = seg.get("type", str, choices=SEGMENT_TYPES)
-        # a segment shorter than a few IMU samples has no meaning, and a vanishing one divides by ~0
-        duration = seg.get("duration_s", float, lo=MIN_SEGMENT_S, hi=MAX_DURATION_S)
-        speed = seg.get("speed_mps", float, 1.3 if kind in ("walk",) else (0.5 if kind == "stairs" else 0.0),
-                        lo=0.0, hi=3.0)
-        if kind in ("stop", "turn") and speed != 0.0:
-            raise ScenarioError(f"{seg.path}.speed_mps: a {kind} segment does not move")
-        turn = seg.get("turn_deg", float, 0.0, lo=-720.0, hi=720.0)
-        rise = seg.get("rise_m", float, 0.0, lo=-30.0, hi=30.0) if kind == "stairs" else 0.0
-        seg.done()
-        segments.append(Segment(kind, duration, speed, turn, rise))
-    if not segments:
-        raise ScenarioError("walk: needs at least one segment")
-    walk_s = sum(s.duration_s for s in segments)
-    if walk_s > MAX_DURATION_S:
-        raise ScenarioError(f"walk: {walk_s:g} s in all, more than {MAX_DURATION_S:g} s")
-    duration = top.get("duration_s", float, walk_s, lo=0.0, lo_open=True)
-    duration = min(duration, walk_s)
-
-    g = top.sub("gait")
-    d = Gait()
-    signed = {"mount_yaw_deg": 45.0}     # may be either side of zero, within this
-    gait = Gait(**{f: g.get(f, float, getattr(d, f), lo=-signed.get(f, 0.0), hi=signed.get(f))
-                   if f in signed else g.get(f, float, getattr(d, f), lo=0.0) for f in d.__dataclass_fields__})
-    g.done()
-    if not 1.0 <= gait.step_hz <= 3.0:
-        raise ScenarioError(f"gait.step_hz: must be in 1..3 Hz, got {gait.step_hz}")
-    if gait.reference_speed_mps <= 0:
-        raise ScenarioError("gait.reference_speed_mps: must be > 0")
-
-    gp = top.sub("gps")
-    windows = tuple(_window(w, GPS_CONDITIONS) for w in gp.items("windows"))
-    ordered = sorted(windows, key=lambda w: w.start_s)
-    for a, b in zip(ordered, ordered[1:]):
-        if b.start_s < a.end_s:
-            raise ScenarioError(f"gps.windows: windows overlap at t = {b.start_s} s")
-    bl = gp.sub("blunders")
-    gps = GpsSettings(
-        windows=tuple(ordered),
-        good=_gps_model(gp.sub("good"), GOOD_DEFAULT),
-        degraded=_gps_model(gp.sub("degraded"), DEGRADED_DEFAULT),
-        blunder_rate_per_min=bl.get("rate_per_min", float, 4.0, lo=0.0, hi=60.0),
-        blunder_duration_s=bl.get("duration_s", "pair", (3.0, 10.0), lo=1.0, hi=120.0),
-        blunder_magnitude_m=bl.get("magnitude_m", "pair", (25.0, 55.0), lo=0.0, hi=1000.0),
-        gst=gp.get("gst", bool, True),
-        talker=gp.get("talker", str, "GP", choices=("GP", "GN", "GL", "GA", "BD", "GB")),
-        baud=gp.get("baud", int, 4800, choices=(4800, 9600, 19200, 38400, 57600, 115200)),
-        rate_hz=gp.get("rate_hz", float, 1.0, choices=(1.0,)),
-        geoid_sep_m=gp.get("geoid_sep_m", float, 47.0, lo=-120.0, hi=120.0),
-        latency_s=gp.get("latency_s", float, 0.08, lo=0.0, hi=0.5),
-    )
-    bl.done()
-    gp.done()
-
-    mg = top.sub("magnetic")
-    magnetic = Magnetic(
-        declination_deg=mg.get("declination_deg", float, 2.0, lo=-60.0, hi=60.0),
-        inclination_deg=mg.get("inclination_deg", float, 67.0, lo=-89.0, hi=89.0),
-        field_ut=mg.get("field_ut", float, 49.0, lo=20.0, hi=70.0),
-        disturbances=tuple(_window(w) for w in mg.items("disturbances")),
-    )
-    mg.done()
-
-    im = top.sub("imu")
-    di = ImuSettings()
-    imu = ImuSettings(
-        rate_hz=im.get("rate_hz", float, di.rate_hz, lo=1.0, hi=300.0),
-        format=im.get("format", str, di.format, choices=IMU_FORMATS),
-        accel_range_g=im.get("accel_range_g", float, di.accel_range_g, choices=(1.5, 2.0, 4.0, 6.0)),
-        baud=im.get("baud", int, di.baud, choices=(9600, 19200, 38400, 57600, 115200, 230400)),
-        clock_ppm=im.get("clock_ppm", float, di.clock_ppm, lo=-5000.0, hi=5000.0),
-        drop_rate=im.get("drop_rate", float, di.drop_rate, lo=0.0, hi=0.5),
-        counter_start=im.get("counter_start", int, di.counter_start, lo=0, hi=65535),
-        active=im.get("active", "names", di.active),
-        errors=im.get("errors", bool, True),
-    )
-    im.done()
+    try:
+        f = msgspec.convert(data, ScenarioFile)
+    except msgspec.ValidationError as exc:
+        raise ScenarioError(_explain(exc, data)) from None
+    imu = f.imu
     from services.imu_reader.calibration import Calibration, CalibrationError
     try:
         Calibration(accel_range_g=imu.accel_range_g, active=imu.active)
@@ -394,28 +430,12 @@ def parse(data: dict, source: str = "") -> Scenario:
     if frame_bytes * imu.rate_hz > bits_per_s:
         raise ScenarioError(f"imu: {imu.rate_hz:g} Hz {imu.format} frames do not fit in {imu.baud} baud")
 
-    cp = top.sub("compass")
-    compass = CompassSettings(
-        rate_hz=cp.get("rate_hz", float, 10.0, lo=0.1, hi=40.0),
-        baud=cp.get("baud", int, 19200, choices=(4800, 9600, 19200, 38400, 57600, 115200)),
-        heading_sigma_deg=cp.get("heading_sigma_deg", float, 0.4, lo=0.0, hi=10.0),
-        tilt_sigma_deg=cp.get("tilt_sigma_deg", float, 0.1, lo=0.0, hi=10.0),
-    )
-    cp.done()
-    if 80 * compass.rate_hz > compass.baud / 10.0:
-        raise ScenarioError(f"compass: {compass.rate_hz:g} Hz sentences do not fit in {compass.baud} baud")
-
-    tp = top.sub("temperature")
-    temperature = Temperature(
-        start_c=tp.get("start_c", float, 18.0, lo=-40.0, hi=85.0),
-        end_c=tp.get("end_c", float, 28.0, lo=-40.0, hi=85.0),
-        tau_s=tp.get("tau_s", float, 300.0, lo=0.0, lo_open=True),
-    )
-    tp.done()
-    top.done()
-    return Scenario(name=name, description=description, lat_deg=lat, lon_deg=lon, h_m=h, heading_deg=heading,
-                    utc=utc, start_ns=start_ns, segments=tuple(segments), duration_s=duration, gait=gait,
-                    gps=gps, magnetic=magnetic, imu=imu, compass=compass, temperature=temperature,
+    walk_s = sum(s.duration_s for s in f.walk)
+    return Scenario(name=f.name, description=f.description, lat_deg=f.start.lat_deg, lon_deg=f.start.lon_deg,
+                    h_m=f.start.h_m, heading_deg=f.start.heading_deg, utc=f.start.utc,
+                    start_ns=_parse_utc(f.start.utc), segments=f.walk,
+                    duration_s=min(walk_s if f.duration_s is UNSET else f.duration_s, walk_s), gait=f.gait,
+                    gps=f.gps, magnetic=f.magnetic, imu=imu, compass=f.compass, temperature=f.temperature,
                     source=source, raw=data)
 
 

@@ -3,6 +3,7 @@
 import dataclasses
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -23,7 +24,7 @@ NO_GM = ImuErrorFigures(accel_bias_gm_mps2=0.0, gyro_bias_gm_radps=0.0)  # const
 
 def _imu(sc, seed=1, duration=40.0, figures=ImuErrorFigures(), **imu_changes):
     if imu_changes:
-        sc = dataclasses.replace(sc, imu=dataclasses.replace(sc.imu, **imu_changes))
+        sc = dataclasses.replace(sc, imu=msgspec.structs.replace(sc.imu, **imu_changes))
     traj = Trajectory(sc)
     return sc, traj, devices.simulate_imu(sc, traj, seed, duration, figures)
 
@@ -43,7 +44,7 @@ def test_imu_noise_bias_and_temperature_drift(test2):
 
 
 def test_bias_follows_the_temperature_profile(test2):
-    hot = dataclasses.replace(test2, temperature=dataclasses.replace(test2.temperature, start_c=0.0, end_c=40.0,
+    hot = dataclasses.replace(test2, temperature=msgspec.structs.replace(test2.temperature, start_c=0.0, end_c=40.0,
                                                                       tau_s=60.0))
     sc, traj, imu = _imu(hot, seed=2, duration=test2.duration_s, figures=NO_GM)
     temp = devices.temperature_c(sc, imu.t_s)

@@ -44,6 +44,19 @@ def _demo_data():
     (lambda d: d["imu"].update(active=["mag_x", "mag_y", "mag_z"]), "imu.active"),
     (lambda d: d["imu"].update(active=5), "imu.active: must be a list of names"),
     (lambda d: d["walk"][1].update(duration_s=1e9), "walk[1].duration_s: must be <= 21600"),
+    (lambda d: d["walk"][1].update(speed_mps=None), "walk[1].speed_mps: must be a finite number, got None"),
+    (lambda d: d["walk"][1].update(rise_m=1.0), "walk[1]: unknown key(s) ['rise_m']"),
+    (lambda d: d["walk"][0].pop("type"), "walk[0].type: missing"),
+    (lambda d: d["gps"].update(blunders={"duration_s": [10, 3]}), "gps.blunders.duration_s: must be [low, high]"),
+    (lambda d: d["gps"].update(good={"num_sats": [8.5, 11]}), "gps.good.num_sats[0]: must be an integer, got 8.5"),
+    (lambda d: d["gps"].update(rate_hz=2), "gps.rate_hz: must be one of [1.0], got 2.0"),
+    (lambda d: d["imu"].update(accel_range_g=3), "imu.accel_range_g: must be one of [1.5, 2.0, 4.0, 6.0], got 3.0"),
+    (lambda d: d["imu"].update(baud=1234), "imu.baud: must be one of [9600, 19200, 38400, 57600, 115200, 230400]"),
+    (lambda d: d["compass"].update(rate_hz=40, baud=4800), "compass: 40 Hz sentences do not fit in 4800 baud"),
+    (lambda d: d["start"].update(utc="noon"), "start.utc: not an ISO 8601 time: 'noon'"),
+    (lambda d: d.update(gait={"step_hz": float("nan")}), "gait.step_hz: must be a finite number, got nan"),
+    (lambda d: d["temperature"].update(tau_s=0), "temperature.tau_s: must be > 0.0, got 0"),
+    (lambda d: d["magnetic"]["disturbances"][0].update(condition="good"), "magnetic.disturbances[0]: unknown key(s)"),
 ])
 def test_bad_scenarios_name_the_field(tmp_path, mutate, needle):
     data = copy.deepcopy(_demo_data())
@@ -66,6 +79,17 @@ def test_unknown_name_and_bad_json(tmp_path):
         scenario.load(str(path))
     with pytest.raises(ScenarioError, match="No such file"):
         scenario.load(str(tmp_path / "missing.json"))
+
+
+def test_defaults_are_the_sections_own():
+    sc = scenario.parse({"name": "x", "start": {"lat_deg": 10, "lon_deg": 20},
+                         "walk": [{"type": "stairs", "duration_s": 5}], "gps": {"good": {"tau_s": 10}}})
+    assert (sc.gait, sc.imu, sc.compass, sc.magnetic) == (scenario.Gait(), scenario.ImuSettings(),
+                                                          scenario.CompassSettings(), scenario.Magnetic())
+    assert sc.gps.degraded == scenario.DEGRADED_DEFAULT and sc.gps.good.tau_s == 10.0
+    assert sc.gps.good.sigma_h_m == scenario.GOOD_DEFAULT.sigma_h_m != scenario.DEGRADED_DEFAULT.sigma_h_m
+    assert sc.segments[0].speed_mps == scenario.SEGMENT_SPEED_MPS["stairs"] and sc.segments[0].rise_m == 0.0
+    assert sc.utc == scenario.DEFAULT_UTC and sc.h_m == 0.0
 
 
 def test_start_time_and_defaults():

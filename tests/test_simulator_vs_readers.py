@@ -5,6 +5,7 @@ simulation's bytes through imu_reader's, compass_reader's and gps_reader's
 pure parsers and checks the values agree field by field.
 """
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -80,7 +81,7 @@ def test_ascii_frames_with_drops_and_partial_channels():
     import dataclasses
     sc = scenario.load("demo")
     active = ("accel_x", "accel_y", "accel_z", "gyro_x", "gyro_y", "gyro_z")
-    sc = dataclasses.replace(sc, imu=dataclasses.replace(sc.imu, format="ascii", drop_rate=0.03, active=active))
+    sc = dataclasses.replace(sc, imu=msgspec.structs.replace(sc.imu, format="ascii", drop_rate=0.03, active=active))
     sim = devices.simulate(sc, 5, duration_s=20.0)
     frames = sim.imu.frames()
     assert all(f.startswith(b"A ") and f.endswith(b" Z\r\n") and len(f.split()) == 2 + 6 + 1 for f in frames)
