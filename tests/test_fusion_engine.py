@@ -62,8 +62,8 @@ def _consistency_run(seed: int):
     spec = SynthSpec(v_ned_mps=(0.9, 0.8, 0.0), yaw_deg=math.degrees(math.atan2(0.8, 0.9)), duration_s=150.0,
                      accel_sigma=0.15, gyro_sigma=0.01, accel_bias=(0.05, -0.04, 0.03),
                      gyro_bias=(0.004, -0.003, 0.002), gps_sigma_m=3.0, compass_sigma_deg=2.0, seed=seed)
-    cfg = FusionConfig(pedestrian=False, accel_psd=0.15 ** 2 / 100, gyro_psd=0.01 ** 2 / 100,
-                       compass_sigma_deg=2.0, sigma_ba0=0.1, sigma_bg0=0.01,
+    cfg = FusionConfig(pedestrian=False, accel_psd_m2ps3=0.15 ** 2 / 100, gyro_psd_rad2ps=0.01 ** 2 / 100,
+                       compass_sigma_deg=2.0, sigma_ba0_mps2=0.1, sigma_bg0_radps=0.01,
                        stationary_accel_std_mps2=0.0)   # a constant-velocity body looks at rest to an IMU
     engine = FusionEngine(cfg)
     truth = {}

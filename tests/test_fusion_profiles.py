@@ -23,16 +23,16 @@ def test_every_shipped_profile_is_complete(path):
 def test_profiles_set_the_config_and_an_explicit_value_wins():
     default, consumer = FusionConfig(), FusionConfig(imu_profile="consumer-mems")
     assert default.gyro_lsb_radps == pytest.approx(0.02815) and consumer.gyro_lsb_radps == 0.0
-    assert consumer.bg_psd < default.bg_psd
-    assert FusionConfig(imu_profile="imu-consumer-mems", accel_psd=0.5).accel_psd == 0.5
+    assert consumer.bg_psd_rad2ps3 < default.bg_psd_rad2ps3
+    assert FusionConfig(imu_profile="imu-consumer-mems", accel_psd_m2ps3=0.5).accel_psd_m2ps3 == 0.5
 
 
 @pytest.mark.parametrize("content, needle", [
     ("{", "bad JSON"),
     ('{"kind": "gnss"}', "not 'imu'"),
-    ('{"kind": "imu", "accel_psd": "x"}', "accel_psd must be a finite number"),
+    ('{"kind": "imu", "accel_psd_m2ps3": "x"}', "accel_psd_m2ps3 must be a finite number"),
     ('{"kind": "imu", "warp_drive": 1}', "unknown key 'warp_drive'"),
-    ('{"kind": "imu", "accel_psd": 1e-3}', "missing"),
+    ('{"kind": "imu", "accel_psd_m2ps3": 1e-3}', "missing"),
 ])
 def test_a_bad_profile_stops_fusion_with_one_line(tmp_path, content, needle):
     import subprocess

@@ -91,7 +91,7 @@ def test_a_reinitialised_state_forgets_its_past_and_the_others_do_not():
     fix of state 0 reaches back across it, one of state 1 (re-initialised) does not."""
     from services.fusion.ekf import ErrorStateEKF
 
-    noise = dict(accel_psd=0.0, gyro_psd=0.0, ba_psd=0.0, bg_psd=0.0, tau_ba_s=1e9, tau_bg_s=1e9, step_psd=0.0,
+    noise = dict(accel_psd_m2ps3=0.0, gyro_psd_rad2ps=0.0, ba_psd_m2ps5=0.0, bg_psd_rad2ps3=0.0, tau_ba_s=1e9, tau_bg_s=1e9, step_psd_m2ps=0.0,
                  tau_gps_s=1e9)
     ekf = ErrorStateEKF(np.full(20, 1.0), noise)
     ekf.gps_sigma = np.zeros(3)

@@ -79,9 +79,10 @@ class ErrorStateEKF:
     P0 : ndarray (N,)
         Initial variances.
     noise : dict
-        ``accel_psd`` (m/s^2)^2/Hz, ``gyro_psd`` (rad/s)^2/Hz, ``ba_psd``,
-        ``bg_psd`` (bias random walks), ``tau_ba_s``, ``tau_bg_s`` (bias
-        correlation times), ``step_psd`` m^2/s, ``tau_gps_s`` (GPS error correlation time).
+        ``accel_psd_m2ps3`` (m/s^2)^2/Hz, ``gyro_psd_rad2ps`` (rad/s)^2/Hz, ``ba_psd_m2ps5``
+        (m/s^2)^2/s, ``bg_psd_rad2ps3`` (rad/s)^2/s (bias random walks), ``tau_ba_s``, ``tau_bg_s``
+        (bias correlation times), ``step_psd_m2ps`` m^2/s, ``mount_psd_rad2ps`` rad^2/s,
+        ``tau_gps_s`` (GPS error correlation time).
     """
 
     def __init__(self, P0: np.ndarray, noise: dict):
@@ -91,12 +92,12 @@ class ErrorStateEKF:
         self._I = np.eye(self.N)
         self._F = np.zeros((self.N, self.N))
         q = np.zeros(self.N)
-        q[S.vel] = noise["accel_psd"]
-        q[S.att] = noise["gyro_psd"]
-        q[S.ba] = noise["ba_psd"]
-        q[S.bg] = noise["bg_psd"]
-        q[S.step] = noise["step_psd"]
-        q[S.mount] = noise.get("mount_psd", 0.0)
+        q[S.vel] = noise["accel_psd_m2ps3"]
+        q[S.att] = noise["gyro_psd_rad2ps"]
+        q[S.ba] = noise["ba_psd_m2ps5"]
+        q[S.bg] = noise["bg_psd_rad2ps3"]
+        q[S.step] = noise["step_psd_m2ps"]
+        q[S.mount] = noise.get("mount_psd_rad2ps", 0.0)
         self._qc = q
         self._F[S.pos, S.vel] = np.eye(3)
         self._F[S.ba, S.ba] = -np.eye(3) / noise["tau_ba_s"]
@@ -158,7 +159,7 @@ class ErrorStateEKF:
         if extra_q is not None:
             q = q + extra_q * T
         # position picks up the integrated velocity noise (T^3/3 term)
-        q[S.pos] += self.noise["accel_psd"] * T ** 3 / 3.0
+        q[S.pos] += self.noise["accel_psd_m2ps3"] * T ** 3 / 3.0
         P[self._diag] += q
         if self.log is not None:
             self.log.propagate(t_ns, self.P, Phi, q)

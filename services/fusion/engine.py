@@ -85,7 +85,7 @@ class FusionConfig:
     align_rest_accel_std_mps2: float = 0.2        # std of |f|
     align_rest_gyro_std_radps: float = 0.05       # per-axis std of the rate
     align_rest_gyro_mean_radps: float = 0.15      # no gyro has a bias this large: it is turning
-    sigma_bg_motion: float | None = None  # gyro bias sigma when aligned in motion (no rest mean)
+    sigma_bg_motion_radps: float | None = None    # gyro bias sigma when aligned in motion (no rest mean)
     # heading from motion: GNSS course while walking (no compass, or a heading that went wrong)
     heading_min_speed_mps: float = 0.6            # course is trusted above this speed
     heading_sigma_deg: float = 20.0               # yaw from the course: chest vs walking direction, sway
@@ -99,16 +99,16 @@ class FusionConfig:
     course_without_compass_s: float = 10.0        # used only when no compass heading was fused this long
     heading_init_spread_deg: float = 15.0
     # process noise (PSDs) and initial sigmas
-    accel_psd: float | None = None  # (m/s^2)^2/Hz
-    gyro_psd: float | None = None  # (rad/s)^2/Hz
-    ba_psd: float | None = None
-    bg_psd: float | None = None  # tracks the gyro bias' temperature drift
+    accel_psd_m2ps3: float | None = None          # (m/s^2)^2/Hz
+    gyro_psd_rad2ps: float | None = None          # (rad/s)^2/Hz
+    ba_psd_m2ps5: float | None = None             # (m/s^2)^2/s
+    bg_psd_rad2ps3: float | None = None           # (rad/s)^2/s: tracks the gyro bias' temperature drift
     tau_ba_s: float | None = None
     tau_bg_s: float | None = None
-    step_psd: float = 1e-6
-    sigma_ba0: float | None = None
-    sigma_bg0: float | None = None  # rest mean is off by up to half a count
-    sigma_att0: tuple[float, float, float] = (2 * DEG, 2 * DEG, 10 * DEG)
+    step_psd_m2ps: float = 1e-6
+    sigma_ba0_mps2: float | None = None
+    sigma_bg0_radps: float | None = None          # rest mean is off by up to half a count
+    sigma_att0_rad: tuple[float, float, float] = (2 * DEG, 2 * DEG, 10 * DEG)
     # step length L = K h^p from the chest's vertical excursion h per step: p = 1/2 is the
     # inverted pendulum (Zijlstra & Hof 2003), K = 2 sqrt(2 * 0.95 m) * 1.25 = 3.45
     step_exponent: float = 0.5
@@ -149,7 +149,7 @@ class FusionConfig:
     step_threshold_mps2: float = 0.35
     adaptive_pedestrian_noise: bool = True        # step / nhc noise raised to what the innovations show
     mount_sigma0_deg: float | None = None         # the unit's offset from the walking direction, prior (0: not estimated)
-    mount_psd: float | None = None                # rad^2/s: how fast that offset changes
+    mount_psd_rad2ps: float | None = None         # how fast that offset changes
     adaptive_max_rho: float = 0.9                 # largest step-to-step correlation credited (R x (1+rho)/(1-rho))
 
     def __post_init__(self):
@@ -275,7 +275,7 @@ class FusionEngine:
         self._n_in_block = 0
         self.aligner = Aligner(cfg.align_s, cfg.yaw_wait_s, cfg.align_rest_accel_std_mps2,
                                cfg.align_rest_gyro_std_radps, cfg.align_rest_gyro_mean_radps,
-                               cfg.heading_min_speed_mps, cfg.heading_sigma_deg * DEG, cfg.sigma_att0[DOWN],
+                               cfg.heading_min_speed_mps, cfg.heading_sigma_deg * DEG, cfg.sigma_att0_rad[DOWN],
                                block_n=cfg.cov_every)
         # lat, lon, h, sigma, share of the variance that is the GPS bias
         self._pos_candidate: tuple[float, float, float, float, float] | None = None
@@ -468,17 +468,18 @@ class FusionEngine:
         ins.bg = list(al.gyro_bias_radps)
         self.ins = ins
         self._yaw_known = al.yaw_known
-        att0 = list(cfg.sigma_att0)
+        att0 = list(cfg.sigma_att0_rad)
         if not al.at_rest:
             att0[NORTH] = att0[EAST] = 5 * DEG           # level from a walking mean
         att0[DOWN] = al.yaw_sigma_rad
         self.ekf = ErrorStateEKF.aligned(
-            dict(accel_psd=cfg.accel_psd, gyro_psd=cfg.gyro_psd, ba_psd=cfg.ba_psd, bg_psd=cfg.bg_psd,
-                 tau_ba_s=cfg.tau_ba_s, tau_bg_s=cfg.tau_bg_s, step_psd=cfg.step_psd, tau_gps_s=cfg.tau_gps_s,
-                 mount_psd=cfg.mount_psd),
+            dict(accel_psd_m2ps3=cfg.accel_psd_m2ps3, gyro_psd_rad2ps=cfg.gyro_psd_rad2ps,
+                 ba_psd_m2ps5=cfg.ba_psd_m2ps5, bg_psd_rad2ps3=cfg.bg_psd_rad2ps3, tau_ba_s=cfg.tau_ba_s,
+                 tau_bg_s=cfg.tau_bg_s, step_psd_m2ps=cfg.step_psd_m2ps, tau_gps_s=cfg.tau_gps_s,
+                 mount_psd_rad2ps=cfg.mount_psd_rad2ps),
             pos_sigma_m=sig_pos, pos_from_gps=self._pos_from_gps, gps_bias_share=frac, vel_sigma_mps=0.3,
-            att_sigma_rad=att0, ba_sigma_mps2=cfg.sigma_ba0,
-            bg_sigma_radps=cfg.sigma_bg0 if al.at_rest else cfg.sigma_bg_motion,
+            att_sigma_rad=att0, ba_sigma_mps2=cfg.sigma_ba0_mps2,
+            bg_sigma_radps=cfg.sigma_bg0_radps if al.at_rest else cfg.sigma_bg_motion_radps,
             step_sigma_m=cfg.sigma_step_k0, mount_sigma_rad=cfg.mount_sigma0_deg * DEG)
         self.t_ns = t
         k = S.index("pos", DOWN)
