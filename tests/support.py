@@ -25,3 +25,27 @@ def team_recording(path: Path, units, *, first_seed: int, duration_s: float, sce
                                    publish_time_ns=rec.publish_time_ns, sequence=rec.sequence,
                                    type_name=rec.type_name)
     return path
+
+
+def headless_chromium(width: int = 1200, height: int = 2000):
+    """A headless Chromium through selenium, or a pytest skip where Debian's chromium and
+    chromium-driver are absent (`make test` installs them as root)."""
+    import shutil
+
+    import pytest
+
+    chromium, driver = shutil.which("chromium"), shutil.which("chromedriver")
+    if not (chromium and driver):
+        pytest.skip("no chromium/chromedriver: `make test` installs Debian's chromium and chromium-driver as root")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = chromium
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                f"--window-size={width},{height}"):
+        opts.add_argument(arg)
+    browser = webdriver.Chrome(service=Service(driver), options=opts)
+    browser.set_page_load_timeout(15)
+    browser.set_script_timeout(10)
+    return browser

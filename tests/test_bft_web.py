@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import time
 import urllib.request
 
@@ -14,7 +13,7 @@ import pytest
 from bus_schema import Alert, NavState
 from services.bft.team import LOST_S, STALE_S, TRACK_MAX_POINTS, TeamPicture
 from services.bft.web import KEEPALIVE, QUEUE_MAX, Broadcaster, serve
-from support import PYTHON, ROOT, free_port, wait_for
+from support import PYTHON, ROOT, free_port, headless_chromium, wait_for
 
 S = 1_000_000_000
 T0 = 1_800_000_000 * S
@@ -195,19 +194,7 @@ def test_events_stream_opens_with_a_snapshot_and_pushes_updates():
 @pytest.fixture(scope="module")
 def browser():
     """A headless Chromium through selenium; skipped where Debian's chromium and chromium-driver are absent."""
-    chromium, driver = shutil.which("chromium"), shutil.which("chromedriver")
-    if not (chromium and driver):
-        pytest.skip("no chromium/chromedriver: `make test` installs Debian's chromium and chromium-driver as root")
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = chromium
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1500,980"):
-        opts.add_argument(arg)
-    driver = webdriver.Chrome(service=Service(driver), options=opts)
-    driver.set_page_load_timeout(15)
-    driver.set_script_timeout(10)
+    driver = headless_chromium(1500, 980)
     try:
         yield driver
     finally:

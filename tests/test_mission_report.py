@@ -1,32 +1,16 @@
 """The mission report of a three-unit recording, opened in a real headless Chromium (selenium)."""
 
-import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
 
-from support import PYTHON, team_recording
+from support import PYTHON, headless_chromium, team_recording
 
 pytestmark = pytest.mark.timeout(300)
 
 UNITS = ("alpha", "bravo", "charlie")
 SHOTS = Path(__file__).resolve().parent.parent / "bench" / "out" / "screenshots"
-
-
-def _browser():
-    """A headless Chromium through selenium, or a one-line skip reason (`make test` installs it on Debian)."""
-    chromium, driver = shutil.which("chromium"), shutil.which("chromedriver")
-    if not (chromium and driver):
-        pytest.skip("no chromium/chromedriver: `make test` installs Debian's chromium and chromium-driver as root")
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = chromium
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1200,2000"):
-        opts.add_argument(arg)
-    return webdriver.Chrome(service=Service(driver), options=opts)
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +48,7 @@ def test_report_opens_in_a_browser_with_every_unit_and_section(team, tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert "3 units" in run.stdout
-    browser = _browser()
+    browser = headless_chromium()
     try:
         browser.get(out.as_uri())
         from selenium.webdriver.common.by import By
