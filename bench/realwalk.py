@@ -52,12 +52,12 @@ import numpy as np
 
 from bus_schema import GpsFix, ImuSample, keys
 from bus_schema.mcap import BusMcapWriter
+from devices.constants import STANDARD_GRAVITY_MPS2
 from geodesy import local_ne_m, radii_m
 
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "realwalk"
 OUT = Path(__file__).resolve().parent / "out"
 GPST_MINUS_UTC_S = 18
-STANDARD_GRAVITY = 9.80665
 # imu_misalign = [180, 0, -90] of the author's configuration: sensor axes -> forward-right-down
 C_BODY_SENSOR = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 GEOID_SEP_M = -21.387          # from the receiver's own $GNGGA in gnss_1730.ubx
@@ -88,7 +88,7 @@ def load_walk(data: Path = DATA) -> Walk:
     t = raw[:, 0] - GPST_MINUS_UTC_S
     order = np.argsort(t, kind="stable")
     raw, t = raw[order], t[order]
-    f = raw[:, 1:4] @ C_BODY_SENSOR.T * STANDARD_GRAVITY
+    f = raw[:, 1:4] @ C_BODY_SENSOR.T * STANDARD_GRAVITY_MPS2
     w = np.radians(raw[:, 4:7]) @ C_BODY_SENSOR.T
     rows = []
     for line in (data / "gnss_1730_sf.pos").read_text().splitlines():

@@ -44,6 +44,7 @@ from .constants import STANDARD_GRAVITY_MPS2
 from .sentences import LineSplitter, checked_body, frame
 
 UT_PER_MILLIGAUSS = 0.1
+TO_BODY = (1.0, -1.0, -1.0)     # the OS5000's axes are forward, left, up; the bus body frame forward, right, down
 MAX_SENTENCE = 200
 
 _TOKEN = re.compile(rb"([A-Za-z]{1,2})([-+]?(?:\d+\.?\d*|\.\d+))")
@@ -127,7 +128,7 @@ def to_fields(values: dict[str, float], *, mag_units: str = "mG", true_north: bo
 
     def vec(x: str, y: str, z: str, scale: float):
         if x in values and y in values and z in values:
-            return [values[x] * scale, -values[y] * scale, -values[z] * scale]
+            return [values[x] * scale * TO_BODY[0], values[y] * scale * TO_BODY[1], values[z] * scale * TO_BODY[2]]
         return None
 
     mag = vec("mx", "my", "mz", UT_PER_MILLIGAUSS) if mag_units == "mG" else None

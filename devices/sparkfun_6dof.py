@@ -105,12 +105,21 @@ class _Base:
             self._garbage()
 
 
+def frame_bytes_max(fmt: str, n_channels: int) -> int:
+    """Bytes of one frame with ``n_channels`` active channels: exact for ``binary`` (``A``, the
+    16-bit counter, 16 bits a channel, ``Z``), the longest for ``ascii`` (up to five digits each
+    for the counter and every channel, a separator, ``A`` ... ``Z`` and CR LF)."""
+    if fmt == "binary":
+        return 4 + 2 * n_channels
+    return 6 + 6 * (n_channels + 1)
+
+
 class BinaryParser(_Base):
     """Binary 6DOF v4 frames with ``n_channels`` active channels."""
 
     @property
     def frame_len(self) -> int:
-        return 3 + 2 * self.n_channels + 1
+        return frame_bytes_max("binary", self.n_channels)
 
     def _candidate(self, p: int) -> tuple[int, tuple[int, ...]] | str | None:
         """Frame at ``p``: (count, values), a reason it is not one, or None if more bytes are needed."""

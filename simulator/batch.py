@@ -34,6 +34,7 @@ from bus_schema import keys
 from bus_schema.mcap import BusMcapWriter
 from bus_schema.messages import CompassSample, GpsFix, ImuSample, RawChunk, Truth
 from devices.constants import STANDARD_GRAVITY_MPS2
+from devices import os5000
 from devices.nmea import NmeaDecoder
 
 from . import scenario as scenario_mod
@@ -41,9 +42,6 @@ from .devices import Simulation, SiTables, disturbance_n, simulate
 
 TRUTH_HZ = 10.0
 SRC = {"imu": "imu-reader-sim", "compass": "compass-reader-sim", "gps": "gps-reader-sim", "truth": "device-sim"}
-# OS5000 axes are forward, left, up; the bus body frame is forward, right, down
-OS5000_TO_BODY = (1.0, -1.0, -1.0)
-MG_TO_UT = 0.1
 
 
 def software_version() -> str:
@@ -158,13 +156,13 @@ def messages(sim: Simulation, *, raw: bool = False, prefix: str = "d2s2", unit: 
     # compass
     cp = sim.compass
     ct, crx = _ns(sc, cp.t_s), _ns(sc, cp.t_rx_s)
-    b = np.array(OS5000_TO_BODY)
+    b = np.array(os5000.TO_BODY)
     for i in range(cp.t_s.size):
         add("compass", ct[i], topic["compass"], CompassSample(
             v=1, unit=unit, src=SRC["compass"], seq=seq["compass"], t_ns=int(ct[i]), t_rx_ns=int(crx[i]),
             heading_deg=float(cp.heading_deg[i]), true_north=False, pitch_deg=float(cp.pitch_deg[i]),
             roll_deg=float(cp.roll_deg[i]), temp_c=float(cp.temp_c[i]),
-            mag_ut=(cp.mag_mg[i] * b * MG_TO_UT).tolist(),
+            mag_ut=(cp.mag_mg[i] * b * os5000.UT_PER_MILLIGAUSS).tolist(),
             accel_mps2=(cp.accel_g[i] * b * STANDARD_GRAVITY_MPS2).tolist()))
         seq["compass"] += 1
         if raw:

@@ -32,7 +32,7 @@ import numpy as np
 
 import geodesy
 from devices.constants import BITS_PER_BYTE, STANDARD_GRAVITY_MPS2
-from devices.sparkfun_6dof import CHANNELS, Calibration
+from devices.sparkfun_6dof import CHANNELS, Calibration, frame_bytes_max
 
 from . import emitters
 from .scenario import Scenario
@@ -281,7 +281,7 @@ def simulate_imu(sc: Scenario, traj: Trajectory, seed: int, duration_s: float,
     sent = rng.random(n) >= imu.drop_rate if imu.drop_rate > 0 else np.ones(n, bool)
     active_idx = np.array([CHANNELS.index(c) for c in cal.active])
     if imu.format == "binary":
-        nbytes = np.full(n, 4 + 2 * len(active_idx))
+        nbytes = np.full(n, frame_bytes_max("binary", len(active_idx)))
     else:
         nbytes = np.array([len(emitters.imu_ascii_frame(c, row)) for c, row in
                            zip(count.tolist(), counts[:, active_idx].tolist())])

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import struct
 import sys
 import time
 from dataclasses import dataclass
@@ -24,7 +23,7 @@ from typing import Iterator
 
 from bus_schema import keys
 from bus_schema.messages import (CompassSample, GpsFix, ImuSample, Message, NavState, RawChunk, Truth)
-from devices import sentences
+from devices import sentences, sparkfun_6dof
 from geodesy import radii_m
 
 ORIGIN = (52.2167, 4.9333, 2.0)  # lat_deg, lon_deg, h_m: a field near Huizen
@@ -74,9 +73,7 @@ def _nmea(body: str) -> bytes:
     return sentences.frame(body)
 
 
-def _imu_frame(count: int) -> bytes:
-    counts = [512, 500, 530, 512, 512, 310, 465, 460, 470]
-    return b"A" + struct.pack(">H", count & 0xFFFF) + struct.pack(">9H", *counts) + b"Z"
+IMU_COUNTS = [512, 500, 530, 512, 512, 310, 465, 460, 470]    # a level, still 6DOF v4, nine channels
 
 
 def walk(unit: str, t0_ns: int, config: WalkConfig = WalkConfig(), prefix: str = "d2s2"
@@ -103,11 +100,11 @@ def walk(unit: str, t0_ns: int, config: WalkConfig = WalkConfig(), prefix: str =
         lat, lon = _lla(north, east)
         absent = config.outage is not None and config.outage[0] <= t_s < config.outage[1]
         if name == "imu":
-            frame = _imu_frame(count)
+            frame = sparkfun_6dof.encode_binary(count, IMU_COUNTS)
             yield keys.sensor(prefix, unit, "imu"), ImuSample, dict(
                 t_ns=t_ns, t_rx_ns=t_ns + 300_000, count=count & 0xFFFF,
                 accel_mps2=[0.1 * math.sin(t_s * 12.0), 0.0, -9.81], gyro_radps=[0.0, 0.0, 0.001],
-                mag_ut=None, raw=list(struct.unpack(">9H", frame[3:21])), temp_c=None)
+                mag_ut=None, raw=list(IMU_COUNTS), temp_c=None)
             count += 1
             imu_raw += frame
             if config.raw and count % 10 == 0:

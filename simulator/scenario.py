@@ -418,7 +418,7 @@ def parse(data: dict, source: str = "") -> Scenario:
     except msgspec.ValidationError as exc:
         raise ScenarioError(_explain(exc, data)) from None
     imu = f.imu
-    from devices.sparkfun_6dof import Calibration, CalibrationError
+    from devices.sparkfun_6dof import Calibration, CalibrationError, frame_bytes_max
     try:
         Calibration(accel_range_g=imu.accel_range_g, active=imu.active)
     except CalibrationError as exc:
@@ -426,7 +426,7 @@ def parse(data: dict, source: str = "") -> Scenario:
     if not all(c in imu.active for c in ("accel_x", "gyro_x")):
         raise ScenarioError("imu.active: the accelerometer and gyro channels must be active")
     bits_per_s = imu.baud / 10.0
-    frame_bytes = 4 + 2 * len(imu.active) if imu.format == "binary" else 6 + 6 * (len(imu.active) + 1)
+    frame_bytes = frame_bytes_max(imu.format, len(imu.active))
     if frame_bytes * imu.rate_hz > bits_per_s:
         raise ScenarioError(f"imu: {imu.rate_hz:g} Hz {imu.format} frames do not fit in {imu.baud} baud")
 
