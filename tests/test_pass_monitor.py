@@ -133,6 +133,10 @@ def test_pass_monitor_process_alarm_clear_and_manual(procs, router):
         assert kinds.index("pre_alarm") < kinds.index("alarm")
         alarm = alerts.first("alarm")
         assert alarm.reason == "no motion for 4 s" and alarm.lat_deg is not None and alarm.unit == "unit1"
+        # a station that asks gets the newest alert at once
+        asked = [codec.decode(Alert, r.ok.payload.to_bytes()) for r in
+                 session.get(keys.alert("d2s2", "unit1"), timeout=3.0) if r.ok is not None]
+        assert [a.kind for a in asked] == ["alarm"]
         # the wearer is still lying: the clear is held, and the command line says so
         clear = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--clear", "--wait", "5"])
         assert clear.wait(timeout=15) == 0, clear.output
@@ -158,3 +162,31 @@ def test_pass_monitor_bad_options_one_line():
     r = subprocess.run([PYTHON, "-m", "services.pass_monitor", "--pre-alarm-s", "40"], capture_output=True,
                        text=True, timeout=20)
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "before the alarm" in r.stderr
+
+
+def test_a_station_that_starts_after_the_alarm_shows_it_at_once(procs, router, tmp_path):
+    """The alarm is repeated only every 60 s here: bft, started after it, learns it by asking pass-monitor."""
+    import json
+
+    procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--pre-alarm-s", "2", "--alarm-s", "3",
+                 "--repeat-s", "60"])
+    with open_session(BusConfig(connect=(router,))) as session:
+        alerts = _Alerts(session)
+        probe = session.declare_publisher(keys.sensor("d2s2", "unit1", "imu"))
+        wait_for(lambda: probe.matching_status.matching, 20, what="pass-monitor's IMU subscriber")
+        probe.undeclare()
+        procs.start([PYTHON, "-m", "simulator.wearer", "--connect", router, "--nav", "--script", "walk:1,lie:40"])
+        wait_for(lambda: alerts.first("alarm"), 20, what=f"the alarm: {alerts.kinds()}")
+    snapshot = tmp_path / "team.json"
+    procs.start([PYTHON, "-m", "services.bft", "--connect", router, "--unit", "station", "--snapshot", str(snapshot),
+                 "--table-period", "0.3"])
+
+    def alarm_shown():
+        try:
+            rows = json.loads(snapshot.read_text())
+        except (OSError, ValueError):
+            return None
+        return next((r for r in rows if r["unit"] == "unit1" and r["alert"] and r["alert"]["kind"] == "alarm"), None)
+
+    row = wait_for(alarm_shown, 15, what="the alarm in bft's table")
+    assert row["alert"]["reason"] == "no motion for 3 s"

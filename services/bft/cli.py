@@ -19,7 +19,7 @@ from pathlib import Path
 import msgspec
 import zenoh
 
-from bus_schema import MessageError, NavState, codec, keys
+from bus_schema import Alert, MessageError, NavState, codec, keys
 from services.common import (ArgumentParser, BusConfig, ConfigError, Service, add_bus_arguments,
                              bus_config_from_args, cli)
 
@@ -175,10 +175,22 @@ def run(config: BftConfig) -> int:
                     # A reply is not news: it is as old as its sample (capped at now for a CIM clock ahead of ours).
                     team.on_nav(nav, min(time.time_ns(), nav.t_ns))
                     svc.counters.inc("nav_last_in")
+                # and every unit's alert as it stands (pass-monitor answers with its newest)
+                for reply in svc.session.get(keys.team(svc.prefix, "alert"), timeout=LAST_QUERY_TIMEOUT_S):
+                    if reply.ok is None:
+                        continue
+                    try:
+                        alert = codec.decode(Alert, reply.ok.payload.to_bytes())
+                    except MessageError:
+                        svc.counters.inc("bad_messages")
+                        continue
+                    team.on_alert(alert, time.time_ns())
+                    svc.counters.inc("alerts_asked")
+                    alert_news.set()
             except zenoh.ZError:
                 svc.counters.inc("nav_last_errors")
 
-        # A late-joining station shows every unit's last position at once, not at its next fix.
+        # A late-joining station shows every unit's last position and alert at once, not at its next message.
         threading.Thread(target=ask_last_positions, name="nav-last", daemon=True).start()
 
         def on_token(sample):

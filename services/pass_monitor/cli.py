@@ -3,8 +3,9 @@
 Watches ``{prefix}/{unit}/sensor/imu`` and publishes ``{prefix}/{unit}/alert``
 (Alert: pre-alarm after 20 s without motion, alarm after 30 s, manual,
 cleared) with the unit's last fused position from ``nav/fused`` (nil when
-fusion has given none: the alarm does not wait for it). Takes ``clear`` and
-``manual`` commands on ``{prefix}/{unit}/alert/cmd``.
+fusion has given none: the alarm does not wait for it). Answers a query on
+that key with the newest alert (a station that starts late sees an alarm at
+once). Takes ``clear`` and ``manual`` commands on ``{prefix}/{unit}/alert/cmd``.
 
     pass-monitor [--pre-alarm-s 20] [--alarm-s 30] ...        the monitor
     pass-monitor --clear [--reason TEXT]                       send a clear, print the answer
@@ -19,7 +20,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from bus_schema import Alert, AlertCommand, keys
+from bus_schema import Alert, AlertCommand, codec, keys
 from services.common import (ArgumentParser, BusConfig, ConfigError, Service, add_bus_arguments,
                              bus_config_from_args, cli, open_session)
 from services.common.service import Publisher, Subscriber
@@ -103,6 +104,14 @@ def run_monitor(a: MonitorArgs) -> int:
         out = svc.publisher(keys.alert(svc.prefix, svc.unit), Alert, priority=zenoh.Priority.REAL_TIME,
                             express=True)
         last_imu = [time.monotonic()]
+        newest: dict = {"data": None}          # the newest alert as sent, for a station that asks
+
+        def on_query(query: zenoh.Query) -> None:
+            data = newest["data"]
+            if data is not None:
+                query.reply(keys.alert(svc.prefix, svc.unit), data)
+
+        queryable = svc.session.declare_queryable(keys.alert(svc.prefix, svc.unit), on_query)
 
         def status():
             silent = time.monotonic() - last_imu[0]
@@ -131,9 +140,11 @@ def run_monitor(a: MonitorArgs) -> int:
                     monitor.manual(c.reason or f"manual alarm from {who}")
             for ev in monitor.take():
                 lat, lon, h = last_fix.get()
-                out.put(t_ns=ev.t_ns, kind=ev.kind, reason=ev.reason, lat_deg=lat, lon_deg=lon, h_m=h)
+                msg = out.put(t_ns=ev.t_ns, kind=ev.kind, reason=ev.reason, lat_deg=lat, lon_deg=lon, h_m=h)
+                newest["data"] = codec.encode(msg)
                 svc.counters.inc(f"alert_{ev.kind}")
                 print(f"pass-monitor {svc.unit}: {ev.kind} ({ev.reason})", flush=True)
+        queryable.undeclare()
     return 0
 
 
