@@ -161,32 +161,30 @@ def run(config: BftConfig) -> int:
 
         svc.subscriber(keys.team(svc.prefix, "alert"), callback=on_alert)
 
+        def ask(what: str, cls, take) -> None:
+            """Query the team's ``what`` and hand every decodable reply to ``take``."""
+            for reply in svc.session.get(keys.team(svc.prefix, what), timeout=LAST_QUERY_TIMEOUT_S):
+                if reply.ok is None:
+                    continue
+                try:
+                    take(codec.decode(cls, reply.ok.payload.to_bytes()))
+                except MessageError:
+                    svc.counters.inc("bad_messages")
+
+        def on_last_nav(nav) -> None:
+            # A reply is not news: it is as old as its sample (capped at now for a CIM clock ahead of ours).
+            team.on_nav(nav, min(time.time_ns(), nav.t_ns))
+            svc.counters.inc("nav_last_in")
+
+        def on_asked_alert(alert) -> None:
+            team.on_alert(alert, time.time_ns())
+            svc.counters.inc("alerts_asked")
+            alert_news.set()
+
         def ask_last_positions():
             try:
-                replies = svc.session.get(keys.team(svc.prefix, "nav/last"), timeout=LAST_QUERY_TIMEOUT_S)
-                for reply in replies:
-                    if reply.ok is None:
-                        continue
-                    try:
-                        nav = codec.decode(NavState, reply.ok.payload.to_bytes())
-                    except MessageError:
-                        svc.counters.inc("bad_messages")
-                        continue
-                    # A reply is not news: it is as old as its sample (capped at now for a CIM clock ahead of ours).
-                    team.on_nav(nav, min(time.time_ns(), nav.t_ns))
-                    svc.counters.inc("nav_last_in")
-                # and every unit's alert as it stands (pass-monitor answers with its newest)
-                for reply in svc.session.get(keys.team(svc.prefix, "alert"), timeout=LAST_QUERY_TIMEOUT_S):
-                    if reply.ok is None:
-                        continue
-                    try:
-                        alert = codec.decode(Alert, reply.ok.payload.to_bytes())
-                    except MessageError:
-                        svc.counters.inc("bad_messages")
-                        continue
-                    team.on_alert(alert, time.time_ns())
-                    svc.counters.inc("alerts_asked")
-                    alert_news.set()
+                ask("nav/last", NavState, on_last_nav)
+                ask("alert", Alert, on_asked_alert)      # pass-monitor answers with its newest alert
             except zenoh.ZError:
                 svc.counters.inc("nav_last_errors")
 
