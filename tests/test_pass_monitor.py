@@ -73,6 +73,11 @@ def test_manual_alarm_until_cleared_and_a_still_one_becomes_the_alarm():
     assert events[0][1] == "manual" and events[-1][1] == "alarm" and round(events[-1][0]) == 35
 
 
+def test_a_clear_with_nothing_to_clear_is_answered():
+    events = _run("walk:5", actions={3: lambda m: m.clear("unit1")})
+    assert [(k, r) for _, k, r in events] == [("cleared", "nothing to clear by unit1")]
+
+
 def test_thresholds_are_options_and_checked():
     events = _run("walk:1,lie:5", PassMonitor(PassConfig(pre_alarm_s=2, alarm_s=4, repeat_s=10)))
     assert [(round(t), k) for t, k, _ in events] == [(3, "pre_alarm"), (5, "alarm")]

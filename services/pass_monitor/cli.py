@@ -23,7 +23,7 @@ import zenoh
 from bus_schema import Alert, AlertCommand, codec, keys
 from services.common import (ArgumentParser, BusConfig, ConfigError, Service, add_bus_arguments,
                              bus_config_from_args, cli, open_session)
-from services.common.service import Publisher, Subscriber
+from services.common.service import Counters, Publisher, Subscriber
 
 from .detector import PassConfig, PassMonitor
 
@@ -152,7 +152,7 @@ def send_command(a: MonitorArgs) -> int:
     """Publish one AlertCommand and print the monitor's answer (the Alert it publishes after it)."""
     session = open_session(a.bus)
     try:
-        answers = Subscriber(session, keys.alert(a.bus.prefix, a.bus.unit), _NoCounters())
+        answers = Subscriber(session, keys.alert(a.bus.prefix, a.bus.unit), Counters())
         pub = Publisher(session, keys.alert_cmd(a.bus.prefix, a.bus.unit), AlertCommand, unit=a.bus.unit,
                         src=f"pass-monitor-cli-{int(time.time()) % 100000}", priority=zenoh.Priority.REAL_TIME)
         time.sleep(0.3)        # let the subscription reach the router before the command can be answered
@@ -164,7 +164,10 @@ def send_command(a: MonitorArgs) -> int:
             if item is None or item.msg is None:
                 continue
             alert = item.msg
+            # the answer, not a repeat of the alert that was already on
             if a.command == "manual" and alert.kind not in ("manual", "alarm"):
+                continue
+            if a.command == "clear" and alert.kind != "cleared" and "held until" not in alert.reason:
                 continue
             print(f"{a.bus.unit}: {alert.kind} ({alert.reason})")
             return 0
@@ -172,11 +175,6 @@ def send_command(a: MonitorArgs) -> int:
         return 3
     finally:
         session.close()
-
-
-class _NoCounters:
-    def inc(self, name: str, n: int = 1) -> None:
-        pass
 
 
 @cli

@@ -130,6 +130,8 @@ class PassMonitor:
         elif self.state in ("manual", "pre_alarm"):
             self.last_motion_ns = t             # the still timer starts again from the clear
             self._to("ok", t, "cleared", f"{self.state.replace('_', '-')} cleared{by}")
+        else:
+            self._emit(t, "cleared", f"nothing to clear{by}")     # an answer for whoever asked
 
     def manual(self, reason: str = "") -> None:
         """A manual alarm (a panic button)."""
