@@ -35,6 +35,8 @@ import threading
 import time
 from pathlib import Path
 
+from tools.procs import wait_for
+
 OUT = Path(__file__).resolve().parent / "out"
 
 
@@ -101,16 +103,6 @@ def _percentiles(values: list[float]) -> dict:
             "max": s[-1]}
 
 
-def _wait(predicate, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise RuntimeError(f"timed out after {timeout:.0f} s waiting for {what}")
-
-
 def _web_up(port: int, owner, timeout: float = 20.0) -> None:
     def up():
         if not owner.alive():
@@ -120,7 +112,7 @@ def _web_up(port: int, owner, timeout: float = 20.0) -> None:
                 return True
         except OSError:
             return False
-    _wait(up, timeout, "bft's web page")
+    wait_for(up, timeout, what="bft's web page")
 
 
 # ------------------------------------------------------------------ 1. man-down
@@ -161,12 +153,12 @@ def man_down(workdir: Path) -> dict:
             cim.start("pass-monitor", "services.pass_monitor")
             time.sleep(2.0)                  # its subscriptions reach the router before the first sample
             wearer = cim.start("wearer", "simulator.wearer", "--nav", "--script", "walk:5,lie:40")
-            line = _wait(lambda: next((x for x in wearer.log.read_text().splitlines() if x.startswith("phase lie")),
-                                      None), 30, "the wearer lying down")
+            line = wait_for(lambda: next((x for x in wearer.log.read_text().splitlines()
+                                          if x.startswith("phase lie")), None), 30, what="the wearer lying down")
             still_ns = int(line.split()[-1])
-            _wait(lambda: any(k == "alarm" for k, _ in at_station) and
+            wait_for(lambda: any(k == "alarm" for k, _ in at_station) and
                   (viewer is None or viewer.first(lambda e: e.get("type") == "b-a-o-tbl")) and
-                  any(k == "alarm" for k, _ in stream.alerts.get("unit1", [])), 60, "the alarm everywhere")
+                  any(k == "alarm" for k, _ in stream.alerts.get("unit1", [])), 60, what="the alarm everywhere")
             sub.undeclare()
 
         def since(kind, items):

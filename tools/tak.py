@@ -16,6 +16,8 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+from tools.procs import wait_for
+
 
 def write_taky_config(root: Path, port: int, pki: Path | None = None) -> Path:
     """taky's config for 127.0.0.1:``port`` in ``root`` (cleartext, or TLS with the client
@@ -86,13 +88,7 @@ class TakClient:
         return None
 
     def wait(self, predicate, timeout: float, what: str) -> ET.Element:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            found = self.first(predicate)
-            if found:
-                return found[0]
-            time.sleep(0.05)
-        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        return wait_for(lambda: (self.first(predicate) or (None,))[0], timeout, what=what)
 
     def close(self) -> None:
         self._stop.set()

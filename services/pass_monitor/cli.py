@@ -14,6 +14,7 @@ once). Takes ``clear`` and ``manual`` commands on ``{prefix}/{unit}/alert/cmd``.
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from dataclasses import dataclass
@@ -123,13 +124,13 @@ def run_monitor(a: MonitorArgs) -> int:
 
         svc.status_fn = status
         while not svc.stopping:
-            item = imu.get(timeout=0.2)
-            while item is not None:
-                msg = item.msg
-                monitor.on_imu(msg.t_ns, msg.accel_mps2, msg.gyro_radps)
-                svc.counters.inc("imu_in")
+            first = imu.get(timeout=0.2)
+            if first is not None:
+                for item in itertools.chain((first,), imu.drain()):
+                    msg = item.msg
+                    monitor.on_imu(msg.t_ns, msg.accel_mps2, msg.gyro_radps)
+                    svc.counters.inc("imu_in")
                 last_imu[0] = time.monotonic()
-                item = imu.get(timeout=0) if not imu.queue.empty() else None
             for cmd in cmds.drain():
                 c = cmd.msg
                 svc.counters.inc(f"cmd_{c.command}")
