@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bus_schema import Alert, NavState, keys  # noqa: E402
 
 import pytest  # noqa: E402
-from hypothesis import given, settings  # noqa: E402
+from hypothesis import example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from services.bft import cot  # noqa: E402
@@ -103,6 +103,7 @@ def test_dead_reckoning_and_unknown_height_say_so():
 
 
 @settings(max_examples=200, deadline=None)
+@example(lat=0.0, lon=0.0, std=(0.0, 1.75, 0.0), h=None, yaw=0.0, vel=(0.0, 0.0, 0.0), mode="gps")  # an exact half
 @given(lat=st.floats(-90, 90), lon=st.floats(-180, 180), std=st.tuples(*[st.floats(0, 1e4)] * 3),
        h=st.one_of(st.none(), st.floats(-500, 9000)), yaw=st.floats(-720, 720),
        vel=st.tuples(*[st.floats(-20, 20)] * 3), mode=st.sampled_from(["gps", "dead_reckoning", "stationary",
@@ -113,7 +114,8 @@ def test_any_navstate_gives_an_event_that_round_trips(lat, lon, std, h, yaw, vel
     point = event.find("point")
     assert float(point.get("lat")) == pytest.approx(lat, abs=1e-7)
     assert float(point.get("lon")) == pytest.approx(lon, abs=1e-7)
-    assert float(point.get("ce")) == pytest.approx(math.hypot(std[0], std[1]), abs=0.05)
+    # one decimal: within half a step (plus the float error of an exact half, 1.75 -> "1.8")
+    assert float(point.get("ce")) == pytest.approx(math.hypot(std[0], std[1]), abs=0.05 + 1e-9)
     assert 0.0 <= float(event.find("detail/track").get("course")) < 360.0
     assert (event.get("how") == "m-g") == (mode == "gps")
 
