@@ -8,7 +8,10 @@ into an MCAP, read the nav messages back and compare them with the truth:
 - ``ins_rms_m`` / ``ins_max_m``, ``fused_rms_m`` / ``fused_max_m``: horizontal error of
   nav/ins and nav/fused (every NavState after initialisation, truth interpolated);
 - ``outage_end``: for every GPS-absent window, the fused error at its end, in m and
-  as % of the distance walked during the window;
+  as % of the distance walked during the window; ``start_error_m`` the error it started
+  with (the GPS error the filter held) and ``drift_m`` what the window added;
+- ``fused_filter_rms_m``: the delayed filter's own position at nav/fused's instants, once it
+  gets there (the predictor's accuracy cost is ``fused_rms_m`` against it);
 - ``blunder_max_m``: max fused (and GPS) error inside the blunder windows;
 - ``in_2sigma``: fraction of (time, axis) with |error| <= 2 sigma on north and east
   (0.954 for a consistent Gaussian filter); ``in_2drms``: fraction with
@@ -85,6 +88,11 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
         # the output predictor against the delayed filter at the same time
         res[f"{pre}_prediction_rms_m"] = engine.prediction_error.rms_m
         res[f"{pre}_prediction_max_m"] = engine.prediction_error.max_m
+        # the delayed filter itself, at the same output instants (what the predictor is pulled toward)
+        ft = np.array(engine.prediction_error.filter_track, dtype=float).reshape(-1, 3)
+        if len(ft):
+            fn, fe, _ = ned_errors(ft, truth)
+            res[f"{pre}_filter_rms_m"] = float(np.sqrt(np.mean(fn ** 2 + fe ** 2)))
         res[f"{pre}_rms_m"], res[f"{pre}_max_m"] = float(np.sqrt(np.mean(eh ** 2))), float(eh.max())
         sn, se, sd = nav[:, 4], nav[:, 5], nav[:, 6]
         res[f"{pre}_in_2sigma"] = float(np.mean(np.concatenate([np.abs(en) <= 2 * sn, np.abs(ee) <= 2 * se])))
@@ -110,13 +118,17 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
                 idx = np.flatnonzero((nav[:, 0] >= a) & (nav[:, 0] <= b))
                 if len(idx) < 10:
                     continue
-                j = idx[-1]
+                i0, j = idx[0], idx[-1]
                 walked = float(np.interp(b, truth[:, 0], truth[:, 4]) - np.interp(a, truth[:, 0], truth[:, 4]))
                 si = np.flatnonzero((sm[:, 0] >= a) & (sm[:, 0] <= b))
                 outages.append({"start_s": (a - truth[0, 0]) / 1e9, "duration_s": (b - a) / 1e9,
                                 "walked_m": walked, "end_error_m": float(eh[j]),
                                 "end_error_pct": float(100 * eh[j] / walked) if walked > 1 else None,
                                 "max_error_m": float(eh[idx].max()),
+                                # what the outage added: the end error less the one it started with
+                                # (the GNSS error the filter held when the fixes stopped)
+                                "start_error_m": float(eh[i0]),
+                                "drift_m": float(math.hypot(en[j] - en[i0], ee[j] - ee[i0])),
                                 # the smoother can only use GNSS that comes after the outage
                                 "gnss_after": bool(b < truth[-1, 0] - 5e9),
                                 "smoothed_max_m": float(sh[si].max()) if len(si) else None,
@@ -197,6 +209,7 @@ def summarize(results: list[dict]) -> dict:
             "fused_nees_rms_max": [float(np.max([r["fused_nees_rms"][i] for r in rs])) for i in range(3)],
             "fused_nees_rms_min": [float(np.min([r["fused_nees_rms"][i] for r in rs])) for i in range(3)],
             "fused_prediction_rms_m": mean("fused_prediction_rms_m"),
+            "fused_filter_rms_m": mean("fused_filter_rms_m"),
             "fused_prediction_max_m": mx("fused_prediction_max_m"),
             "smoothed_rms_m": mean("smoothed_rms_m"), "smoothed_max_m": mx("smoothed_max_m"),
             "smoothed_in_2sigma": mean("smoothed_in_2sigma"),
@@ -212,9 +225,11 @@ def summarize(results: list[dict]) -> dict:
 def print_summary(summary: dict) -> None:
     print("\nscenario | runs | GPS rms/max | INS rms/max | fused rms/max | fused/GPS rms | blunder fused/GPS max | "
           "outage end m mean/max | % mean/max | in 2-sigma | 2DRMS | med sigma_h good | nees N/E/D range | "
-          "predictor - filter rms/max")
+          "predictor - filter rms/max | delayed filter rms, /GPS")
     for name, s in summary.items():
         ratio = s["fused_rms_m"] / s["gps_rms_m"] if s["gps_rms_m"] else None
+        f_rms = s.get("fused_filter_rms_m")
+        f_ratio = f_rms / s["gps_rms_m"] if f_rms is not None and s["gps_rms_m"] else None
         print(" | ".join([name, str(s["runs"]), f"{_fmt(s['gps_rms_m'])}/{_fmt(s['gps_max_m'])}",
                           f"{_fmt(s['ins_rms_m'])}/{_fmt(s['ins_max_m'])}",
                           f"{_fmt(s['fused_rms_m'])}/{_fmt(s['fused_max_m'])}", _fmt(ratio, 2),
@@ -224,7 +239,8 @@ def print_summary(summary: dict) -> None:
                           _fmt(s["fused_in_2sigma"], 3), _fmt(s["fused_in_2drms"], 3),
                           _fmt(s["fused_median_sigma_h_good_m"], 2),
                           "/".join(f"{a:.2f}-{b:.2f}" for a, b in zip(s["fused_nees_rms_min"], s["fused_nees_rms_max"])),
-                          f"{_fmt(s['fused_prediction_rms_m'], 2)}/{_fmt(s['fused_prediction_max_m'], 2)}"]))
+                          f"{_fmt(s['fused_prediction_rms_m'], 2)}/{_fmt(s['fused_prediction_max_m'], 2)}",
+                          f"{_fmt(f_rms)}, {_fmt(f_ratio, 3)}"]))
 
 
 def print_smoothing(summary: dict) -> None:

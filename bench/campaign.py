@@ -18,7 +18,15 @@ assume randomised around the scenario:
 
 Tuning seeds (``--seeds tune``: 1000+) and reporting seeds (``--seeds report``:
 2000+, the default) are kept apart. The table gives, per scenario, the worst
-decile (90th percentile of errors, 10th of consistency) against the goals.
+decile (90th percentile of errors, 10th of consistency) against the goals, and
+two columns that say how much of a miss is the filter's:
+
+- ``ideal/GPS``: the ideal filter (:mod:`.ideal`: perfect dead reckoning, the
+  simulator's exact GPS error model) on the same walks. The simulated receiver's
+  error is all slow (Gauss-Markov, 20-120 s here), so where this is above a goal
+  the goal asks to beat the ideal filter;
+- ``outage drift``: the end-of-outage error less the GPS error the filter held when
+  the fixes stopped (what dead reckoning added), % of the distance walked in it.
 
     python -m bench.campaign [--walks 50] [--seeds report|tune] [--scenarios ...] [--jobs N] [--quick]
 """
@@ -37,6 +45,8 @@ from pathlib import Path
 import numpy as np
 
 from .accuracy import OUT, SCENARIOS, evaluate
+from .evaluate import load, ned_errors
+from .ideal import ideal_rms
 
 SEED_BASE = {"tune": 1000, "report": 2000}
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "simulator" / "scenarios"
@@ -86,11 +96,32 @@ def run_walk(args: tuple[str, int, str, dict, dict]) -> dict:
     path.write_text(json.dumps(variant))
     batch = write_batch(str(path), seed, work)
     res = evaluate(batch, work, overrides=overrides, aidings=("full",))
+    res["ideal_rms_m"] = ideal_gps_rms(batch, variant)
     for f in work.iterdir():
         f.unlink()
     work.rmdir()
     res.update(scenario=name, seed=seed, mount_yaw_deg=variant["gait"]["mount_yaw_deg"])
     return res
+
+
+def ideal_gps_rms(batch: Path, variant: dict) -> float | None:
+    """Horizontal RMS of the ideal filter (:mod:`.ideal`) on this walk's GPS error: the simulator's
+    Gauss-Markov model of the condition in force at each fix, no white part; blunders skipped."""
+    from simulator.scenario import DEGRADED_DEFAULT, GOOD_DEFAULT
+
+    tracks = load(batch)
+    gps, truth = tracks.gps, tracks.truth
+    if len(gps) < 2:
+        return None
+    en, ee, _ = ned_errors(gps, truth)
+    idx = np.clip(np.searchsorted(truth[:, 0], gps[:, 0]), 0, len(truth) - 1)
+    good, blunder = truth[idx, 5] > 0.5, truth[idx, 6] > 0.5
+    model = variant.get("gps", {})
+    g = {"sigma_h_m": GOOD_DEFAULT.sigma_h_m, "tau_s": GOOD_DEFAULT.tau_s, **model.get("good", {})}
+    d = {"sigma_h_m": DEGRADED_DEFAULT.sigma_h_m, "tau_s": DEGRADED_DEFAULT.tau_s, **model.get("degraded", {})}
+    tau = np.where(good, g["tau_s"], d["tau_s"])
+    sig = np.where(good, g["sigma_h_m"], d["sigma_h_m"])
+    return ideal_rms(np.column_stack([en, ee]), gps[:, 0] * 1e-9, tau, sig, 0.01, use=~blunder)
 
 
 def worst_decile(results: list[dict]) -> dict:
@@ -100,9 +131,15 @@ def worst_decile(results: list[dict]) -> dict:
 
     ends_m = [o["end_error_m"] for r in results for o in r.get("outages", [])]
     ends_pct = [o["end_error_pct"] for r in results for o in r.get("outages", [])]
+    drift_pct = [100 * o["drift_m"] / o["walked_m"] for r in results for o in r.get("outages", []) if o["walked_m"] > 1]
     return {
         "walks": len(results),
         "fused_over_gps_p90": p([r["fused_rms_m"] / r["gps_rms_m"] if r.get("gps_rms_m") else None for r in results], 90),
+        # the ideal filter (perfect dead reckoning, exact GPS error model) on the same walks
+        "ideal_over_gps_p90": p([r["ideal_rms_m"] / r["gps_rms_m"] if r.get("gps_rms_m") and r.get("ideal_rms_m")
+                                 else None for r in results], 90),
+        # what the outage added (end error less the GPS error the filter held at its start), % of distance
+        "outage_drift_pct_p90": p(drift_pct, 90),
         "outage_end_m_p90": p(ends_m, 90),
         "outage_end_pct_p90": p(ends_pct, 90),
         "blunder_max_m_p90": p([r.get("blunder_fused_max_m") for r in results], 90),
@@ -121,9 +158,9 @@ GOALS = {  # scenario -> (metric, goal, "<=" or ">=")
 
 
 def print_table(table: dict) -> None:
-    print("| scenario | walks | fused/GPS RMS p90 | outage end m p90 | outage end % p90 | blunder max m p90 "
-          "| in 2-sigma p10 | goals |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| scenario | walks | fused/GPS RMS p90 | ideal/GPS p90 | outage end m p90 | outage end % p90 "
+          "| outage drift % p90 | blunder max m p90 | in 2-sigma p10 | goals |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     for name, row in table.items():
         verdicts = []
@@ -131,8 +168,9 @@ def print_table(table: dict) -> None:
             v = row[metric]
             ok = v is not None and (v < goal if op == "<" else v <= goal if op == "<=" else v >= goal)
             verdicts.append(f"{metric.rsplit('_', 1)[0]} {op} {goal:g}: {'met' if ok else 'MISSED'}")
-        print(f"| {name} | {row['walks']} | {fmt(row['fused_over_gps_p90'])} | {fmt(row['outage_end_m_p90'])} "
-              f"| {fmt(row['outage_end_pct_p90'])} | {fmt(row['blunder_max_m_p90'])} | {fmt(row['in_2sigma_p10'])} "
+        print(f"| {name} | {row['walks']} | {fmt(row['fused_over_gps_p90'])} | {fmt(row['ideal_over_gps_p90'])} "
+              f"| {fmt(row['outage_end_m_p90'])} | {fmt(row['outage_end_pct_p90'])} "
+              f"| {fmt(row['outage_drift_pct_p90'])} | {fmt(row['blunder_max_m_p90'])} | {fmt(row['in_2sigma_p10'])} "
               f"| {'; '.join(verdicts)} |")
 
 

@@ -55,6 +55,8 @@ from bus_schema.mcap import BusMcapWriter
 from devices.constants import STANDARD_GRAVITY_MPS2
 from geodesy import local_ne_m, radii_m
 
+from .ideal import ideal_rms
+
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "realwalk"
 OUT = Path(__file__).resolve().parent / "out"
 GPST_MINUS_UTC_S = 18
@@ -312,6 +314,19 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
         gnss_rms = float(np.sqrt(np.mean((n_g - n_gt) ** 2 + (e_g - e_gt) ** 2)))
         res["gnss_only_rms_m"] = gnss_rms
         res["fused_over_gnss"] = res["rms_outside_m"] / gnss_rms
+        if not spec.get("outages"):
+            # the ideal filter (perfect dead reckoning, the exact error model this seed's GNSS was drawn
+            # with) gets every fix the product got from the first one, scored on the same epochs
+            all_fixed = g[g[:, 4] == 1]
+            ga = (given[:, 0] >= all_fixed[0, 0]) & (given[:, 0] <= all_fixed[-1, 0])
+            n_a, e_a = local_ne_m(given[ga, 1], given[ga, 2], lat0, lon0)
+            n_at, e_at = local_ne_m(all_fixed[:, 1], all_fixed[:, 2], lat0, lon0)
+            err_a = np.column_stack([n_a - np.interp(given[ga, 0], all_fixed[:, 0], n_at),
+                                     e_a - np.interp(given[ga, 0], all_fixed[:, 0], e_at)])
+            sig, ws = spec["degrade_sigma_m"], spec.get("white_share", 0.36)
+            ideal = ideal_rms(err_a, given[ga, 0], spec.get("degrade_tau_s", 60.0), sig * math.sqrt(1.0 - ws),
+                              sig * math.sqrt(ws), score=gi[ga])
+            res["ideal_over_gnss"] = ideal / gnss_rms
     rec.unlink(missing_ok=True)
     out.unlink(missing_ok=True)
     return res
@@ -331,6 +346,9 @@ def summarise(results: list[dict]) -> dict[str, dict]:
             "window_end_ratio_max": max((e["ratio"] for r in rows for e in r["window_ends"]), default=None),
             "rms_outside_max_m": max(r["rms_outside_m"] for r in rows),
             "fused_over_gnss_max": max((r["fused_over_gnss"] for r in rows if "fused_over_gnss" in r), default=None),
+            # the ideal filter on the seed that gave the worst fused / GNSS-only (bench.ideal)
+            "ideal_at_worst": max(((r["fused_over_gnss"], r.get("ideal_over_gnss")) for r in rows
+                                   if "fused_over_gnss" in r), default=(None, None))[1],
             "rejected_max": max(sum(v for k, v in r["counters"].items() if "gps_pos_rejected" in k) for r in rows),
             "prediction_rms_max_m": max(r["prediction_rms_m"] for r in rows),
             "smoothed_max_m": [max(r["window_ends"][k]["smoothed_max_m"] for r in rows) for k in range(n_ends)],
@@ -343,14 +361,16 @@ def summarise(results: list[dict]) -> dict[str, dict]:
 def print_table(table: dict[str, dict]) -> None:
     print("| case | seeds | error at window ends, m (worst seed) | err / sigma_h at ends (worst) "
           "| RMS outside outages, m (worst) | fused / GNSS-only RMS (worst) | GNSS fixes rejected (worst) "
-          "| predictor - filter RMS, m (worst) |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| ideal filter on that seed | predictor - filter RMS, m (worst) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, row in table.items():
         fmt = lambda v, f="{:.2f}": "-" if v is None else f.format(v)  # noqa: E731
         ends = " / ".join(f"{v:.1f}" for v in row["window_end_max_m"]) or "-"
         print(f"| {name} | {len(row['seeds'])} | {ends} | {fmt(row['window_end_ratio_max'])} "
               f"| {fmt(row['rms_outside_max_m'])} | {fmt(row['fused_over_gnss_max'])} | {row['rejected_max']} "
-              f"| {fmt(row['prediction_rms_max_m'])} |")
+              f"| {fmt(row['ideal_at_worst'])} | {fmt(row['prediction_rms_max_m'])} |")
+    print("(ideal filter: fused / GNSS-only of a causal filter with perfect dead reckoning and the exact error "
+          "model on that seed's GNSS error, bench/ideal.py; a goal below it asks to beat the ideal filter)")
     print("\nsmoothed after the fact (fusion smooth), worst seed: | case | forward error at window end, m | "
           "smoothed max inside the window, m | smoothed true error within 2 sigma_h inside (min) |")
     for name, row in table.items():
@@ -378,6 +398,7 @@ def run_source(walk: Walk, source: str, cases: list[str], seeds, overrides: dict
                 ends = ", ".join(f"{e['end_error_m']:.1f} m ({e['ratio']:.1f} sigma)" for e in r["window_ends"])
                 print(f"{name} s{seed}: ends [{ends}] rms outside {r['rms_outside_m']:.2f} m"
                       + (f" fused/GNSS {r['fused_over_gnss']:.2f}" if "fused_over_gnss" in r else "")
+                      + (f" (ideal {r['ideal_over_gnss']:.2f})" if "ideal_over_gnss" in r else "")
                       + f" {r['counters']}", flush=True)
     table = summarise(results)
     print(f"\nreal walk, GNSS from {'the .pos solution' if source == 'pos' else 'the .ubx stream via gps-reader'}:")

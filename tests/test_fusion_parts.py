@@ -184,3 +184,34 @@ def test_nav_history_keeps_its_window_and_answers_at_a_period():
     got = hist.between(50_000_000_000, 60_000_000_000, period_s=1.0)
     assert len(got) == 9 and got[0] == bytes([510 % 256])   # exclusive ends, one per second
     assert hist.between(95_000_000_000, 96_000_000_000) == [bytes([k % 256]) for k in range(951, 960)]
+
+
+def test_prediction_error_is_each_navstate_against_the_filter_at_the_same_instant(tmp_path):
+    """PredictionError keeps the delayed filter's own track at nav/fused's instants (the accuracy
+    benchmark scores it beside nav/fused): each point is the one the predictor's output is compared with."""
+    from bus_schema import codec, keys
+    from bus_schema.mcap import iter_records
+    from bus_schema.messages import NavState
+    from services.fusion.offline import run_offline
+    from simulator.batch import write_batch
+
+    batch = write_batch("test2", 7, tmp_path, duration_s=60.0)
+    cfg = FusionConfig()
+    engine = FusionEngine(cfg)
+    run_offline(batch, tmp_path / "out.mcap", cfg, engine=engine)
+    nav = {}
+    for rec in iter_records(tmp_path / "out.mcap"):
+        key = keys.parse(rec.topic)
+        if key.kind == "nav" and key.name == "fused":
+            m = codec.decode(NavState, rec.data)
+            if m.lat_deg is not None:
+                nav[m.t_ns] = (m.lat_deg, m.lon_deg)
+    track = engine.prediction_error.filter_track
+    assert len(track) == engine.prediction_error.n > 300
+    sq = []
+    for t, lat, lon in track:
+        p_lat, p_lon = nav[t]
+        dn, de = geodesy.local_ne_m(p_lat, p_lon, lat, lon)
+        sq.append(dn * dn + de * de)
+    assert math.sqrt(np.mean(sq)) == pytest.approx(engine.prediction_error.rms_m, rel=1e-3)
+    assert 0.0 < engine.prediction_error.rms_m < 2.0

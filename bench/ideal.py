@@ -1,0 +1,65 @@
+"""The ideal filter for GNSS alone: what "fused / GNSS-only" could be on one realisation of the error.
+
+A GNSS error that is slow (multipath, atmosphere: Gauss-Markov over tens of
+seconds) can only be averaged away over much longer than its correlation
+time, and no dead reckoning tells it apart from the walker's position. The
+ideal filter here *knows* the walk's shape exactly (perfect dead reckoning:
+only a constant offset is unknown) and the exact error model the fixes were
+drawn with (Gauss-Markov ``sigma_c`` over ``tau_s`` plus white ``sigma_w``,
+per axis): the least-squares best any causal filter can expect. On one
+realisation a filter with another model can beat it by luck, so it is not a
+hard floor; but a goal below it asks a real filter to beat the ideal one on
+that walk, and the gap between a fused result and it is what the real filter
+(its dead reckoning, its noise model) costs.
+
+Per axis the state is ``[offset, bias]``: ``offset`` constant (diffuse prior),
+``bias`` the Gauss-Markov process; a fix measures ``offset + bias + white``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def perfect_dr_errors(err_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
+                      use: np.ndarray | None = None) -> np.ndarray:
+    """Position error of the ideal filter after each fix, one axis.
+
+    ``err_m``: the GNSS error of each fix (m), ``t_s`` its time; ``tau_s``, ``sigma_c_m``,
+    ``sigma_w_m`` scalars or per-fix arrays (the model in force at that fix); ``use``: fixes
+    the ideal filter may fuse (False: known blunders, which it skips).
+    """
+    n = len(err_m)
+    tau = np.broadcast_to(np.asarray(tau_s, float), (n,))
+    sc = np.broadcast_to(np.asarray(sigma_c_m, float), (n,))
+    sw = np.broadcast_to(np.asarray(sigma_w_m, float), (n,))
+    use = np.ones(n, bool) if use is None else use
+    x = np.zeros(2)
+    P = np.diag([1e6, sc[0] ** 2 if n else 1.0])
+    out = np.empty(n)
+    t_prev = t_s[0] if n else 0.0
+    for k in range(n):
+        a = math.exp(-max(t_s[k] - t_prev, 0.0) / tau[k])
+        t_prev = t_s[k]
+        x[1] *= a
+        P[0, 1] *= a
+        P[1, 0] *= a
+        P[1, 1] = a * a * P[1, 1] + sc[k] ** 2 * (1.0 - a * a)
+        if use[k]:
+            s = P[0, 0] + 2.0 * P[0, 1] + P[1, 1] + max(sw[k], 1e-3) ** 2
+            K = (P[:, 0] + P[:, 1]) / s
+            x = x + K * (err_m[k] - x[0] - x[1])
+            P = P - np.outer(K, P[0, :] + P[1, :])
+        out[k] = x[0]
+    return out
+
+
+def ideal_rms(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
+              use: np.ndarray | None = None, score: np.ndarray | None = None) -> float:
+    """Horizontal RMS error of the ideal filter (north and east run apart), over ``score`` fixes."""
+    en = perfect_dr_errors(err_ne_m[:, 0], t_s, tau_s, sigma_c_m, sigma_w_m, use)
+    ee = perfect_dr_errors(err_ne_m[:, 1], t_s, tau_s, sigma_c_m, sigma_w_m, use)
+    score = np.ones(len(t_s), bool) if score is None else score
+    return float(np.sqrt(np.mean(en[score] ** 2 + ee[score] ** 2)))

@@ -1,0 +1,68 @@
+"""The ideal filter the benchmarks compare fused / GNSS-only with (bench/ideal.py)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bench import campaign
+from bench.ideal import ideal_rms, perfect_dr_errors
+
+
+def test_a_constant_bias_cannot_be_averaged_away():
+    t = np.arange(300.0)
+    err = perfect_dr_errors(np.full(300, 3.0), t, 60.0, 3.0, 0.5)
+    assert err[-1] == pytest.approx(3.0, abs=0.05)
+
+
+def test_white_noise_is_averaged_down_like_a_running_mean():
+    rng = np.random.default_rng(7)
+    e = rng.normal(0.0, 2.0, (400, 2))
+    rms_gnss = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+    ideal = ideal_rms(e, np.arange(400.0), 60.0, 1e-3, 2.0)
+    # running mean of white noise: sigma sqrt(mean(1/k)) ~ 0.12 sigma over 400 fixes
+    assert 0.05 * rms_gnss < ideal < 0.2 * rms_gnss
+
+
+def test_a_slow_error_leaves_more_than_a_white_one():
+    rng = np.random.default_rng(3)
+    t = np.arange(240.0)
+    a = np.exp(-1.0 / 60.0)
+    slow = np.zeros((240, 2))
+    slow[0] = rng.normal(0.0, 3.0, 2)
+    for k in range(1, 240):
+        slow[k] = a * slow[k - 1] + rng.normal(0.0, 3.0 * np.sqrt(1 - a * a), 2)
+    white = rng.normal(0.0, 3.0, (240, 2))
+    ratio = lambda e, sc, sw: ideal_rms(e, t, 60.0, sc, sw) / np.sqrt(np.mean(np.sum(e ** 2, 1)))  # noqa: E731
+    assert ratio(slow, 3.0, 0.01) > 2.0 * ratio(white, 1e-3, 3.0)
+
+
+def test_skipped_fixes_do_not_move_it():
+    rng = np.random.default_rng(1)
+    e = rng.normal(0.0, 1.0, 100)
+    use = np.ones(100, bool)
+    use[50] = False
+    spiked = e.copy()
+    spiked[50] = 60.0
+    t = np.arange(100.0)
+    assert np.allclose(perfect_dr_errors(spiked, t, 30.0, 1.0, 1.0, use), perfect_dr_errors(e, t, 30.0, 1.0, 1.0, use))
+
+
+def test_campaign_scores_a_simulated_walk_against_it(tmp_path):
+    from simulator.batch import write_batch
+
+    base = json.loads((campaign.SCENARIO_DIR / "test2.json").read_text())
+    variant = campaign.randomise(base, np.random.default_rng(1000))
+    path = tmp_path / "test2.json"
+    path.write_text(json.dumps(variant))
+    batch = write_batch(str(path), 1000, tmp_path, duration_s=150.0)
+    ideal = campaign.ideal_gps_rms(batch, variant)
+    from bench.evaluate import load, ned_errors
+
+    tracks = load(batch)
+    en, ee, _ = ned_errors(tracks.gps, tracks.truth)
+    gps_rms = float(np.sqrt(np.mean(en ** 2 + ee ** 2)))
+    # a pure Gauss-Markov error over 150 s: the ideal filter takes off part of it, not all
+    assert 0.1 * gps_rms < ideal < 1.05 * gps_rms
