@@ -169,3 +169,54 @@ def test_a_box_strapped_off_the_walking_direction_has_its_offset_estimated(mount
             assert abs(estimate + mount_yaw_deg) < 3.0, estimate
         else:
             assert estimate == 0.0
+
+
+def test_innovation_spread_is_judged_about_the_trend():
+    from services.fusion.engine import _detrended_spread
+
+    ramp = np.radians(np.linspace(0.0, 10.0, 10))           # a yaw drifting between compass updates
+    assert _detrended_spread(ramp) < 1e-9
+    jumpy = np.radians([8.0, -8.0] * 5)                      # a compass jumping about
+    assert math.degrees(_detrended_spread(jumpy)) > 7.0
+
+
+def test_a_compass_noisy_under_the_gait_still_holds_the_yaw(walk):
+    """A bouncing gait shakes a tilt-compensated compass by +-10 deg about the right heading.
+    Fused at the noise it shows, it holds the yaw; refused as disturbed (the old rule, a spread
+    over 6 deg) the yaw is left to the gyros, which drift."""
+    sc, msgs, t0 = walk
+    rng = np.random.default_rng(11)
+    shake = {}
+
+    def shaken(kind, t, msg):
+        if kind != "compass" or t < WALK_STARTS_S:
+            return msg
+        if msg.t_ns not in shake:       # the same shake for the same sample, whichever engine reads it
+            shake[msg.t_ns] = 10.0 * math.sin(2.0 * math.pi * 0.85 * t) + rng.normal(0.0, 5.0)
+        fields = {f: getattr(msg, f) for f in msg.__struct_fields__}
+        fields["heading_deg"] = (msg.heading_deg + shake[msg.t_ns]) % 360.0
+        return CompassSample(**fields)
+
+    def no_gps(kind, t, msg):           # dead reckoning: only the compass can hold the heading
+        return None if kind == "gps" and t > WALK_STARTS_S + 30.0 else shaken(kind, t, msg)
+
+    engine, navs, truth = run(msgs, t0, keep=no_gps, declination=sc.magnetic.declination_deg)
+    assert engine.counters["aid_heading_fused"] > 400
+    err = yaw_errors_deg(navs, truth, t0, WALK_STARTS_S + 30.0, 108.0)
+    strict = FusionConfig(declination_deg=sc.magnetic.declination_deg, compass_disturbed_deg=6.0)
+    old = FusionEngine(strict)
+    old_navs = []
+    for topic, msg in msgs:
+        key = keys.parse(topic)
+        if key.kind != "truth":
+            m = no_gps(key.name, (msg.t_ns - t0) * 1e-9, msg)
+            if m is not None:
+                old.push(key.name, m)
+                old_navs += [o[1] for o in old.drain() if o[0] == "nav" and o[1]["mode"] != "initializing"]
+    old.finish()
+    old_navs += [o[1] for o in old.drain() if o[0] == "nav" and o[1]["mode"] != "initializing"]
+    old_err = yaw_errors_deg(old_navs, truth, t0, WALK_STARTS_S + 30.0, 108.0)
+    assert old.counters["aid_heading_rejected_disturbed"] > 100
+    # held by the shaken compass: never 5 deg off (dead reckoning, 60 s without GNSS); the old rule's
+    # refusals let it wander half as far again
+    assert err.size and err.max() < 5.0 and err.max() < 0.75 * old_err.max(), (err.max(), old_err.max())

@@ -126,7 +126,9 @@ class FusionConfig:
     compass_sigma_deg: float | None = None
     compass_gate: float = 0.999
     compass_min_interval_s: float = 0.2
-    compass_spread_deg: float = 6.0               # innovation spread that means "disturbed"
+    compass_spread_deg: float = 6.0               # innovation spread (about its trend) above the compass's own noise
+    compass_noisy_factor: float = 3.0             # ... then R is raised to this x spread^2 (samples within a stride agree)
+    compass_disturbed_deg: float = 18.0           # innovation spread that means "disturbed": refused
     compass_reacquire_n: int = 25                 # rejections (5 s) in a clean field before re-acquisition
     compass_reacquire_spread_deg: float = 3.0     # ... whose innovations agree this well
     compass_field_deg: float = 0.0                # R grows by this (x closeness) as the field departs (off: benchmark)
@@ -180,6 +182,22 @@ def _plausible(kind: str, msg) -> bool:
 # Health counters of the messages the engine refuses (each refused message moves exactly one)
 REFUSED = tuple(f"{kind}_{why}" for kind in ("imu", "gps", "compass") for why in ("future", "late", "absurd")) + (
     "imu_out_of_order", "gps_out_of_order", "compass_out_of_order")
+
+
+def _detrended_spread(values) -> float:
+    """Standard deviation of ``values`` about their straight-line trend.
+
+    A compass disturbance makes the heading innovations jump about; a yaw that
+    drifts between compass updates (gyro bias, a refused run) makes them a
+    ramp, which is what the compass is there to correct, not a disturbance:
+    judged by the plain spread a ramp would keep the compass refused while the
+    yaw runs away.
+    """
+    y = np.asarray(values, float)
+    x = np.arange(len(y), dtype=float)
+    x -= x.mean()
+    slope = float(np.dot(x, y - y.mean()) / np.dot(x, x))
+    return float(np.std(y - y.mean() - slope * x))
 
 
 class PredictionError:
@@ -842,12 +860,18 @@ class FusionEngine:
         self.field.clean()
         hist = self._compass_hist
         hist.append(innov)
-        spread = float(np.std(hist)) if len(hist) >= 5 else 0.0
-        if spread > self.cfg.compass_spread_deg * DEG:
+        spread = _detrended_spread(hist) if len(hist) >= 5 else 0.0
+        if spread > self.cfg.compass_disturbed_deg * DEG:
             # innovations jump around: a disturbance the field check did not see
             reacq.clear()
             self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], refuse="disturbed")
             return
+        if spread > self.cfg.compass_spread_deg * DEG:
+            # noisier than the compass's own sigma but about the trend: the tilt compensation under a
+            # bouncing gait, zero-mean over a stride. Refused, it would leave the yaw to the gyros;
+            # fused at the noise shown (its samples within a stride are not independent: x3) it holds
+            # the mean heading
+            zHR = (z, H, R + self.cfg.compass_noisy_factor * spread ** 2)
         res = self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg])
         if res.fused or closeness > 0.5:
             reacq.clear()
