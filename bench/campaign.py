@@ -104,9 +104,112 @@ def run_walk(args: tuple[str, int, str, dict, dict]) -> dict:
     return res
 
 
-def ideal_gps_rms(batch: Path, variant: dict) -> float | None:
+def cut_recording(src: Path, dst: Path, on_ns: int) -> None:
+    """``src`` as a unit switched on at ``on_ns`` would have recorded it: no sensor message before
+    then (the truth and the metadata stay, for scoring)."""
+    from bus_schema import keys
+    from bus_schema.mcap import BusMcapWriter, iter_records, read_metadata
+
+    with BusMcapWriter(dst) as writer:
+        for name, records in read_metadata(src).items():
+            for rec in records:
+                writer.add_metadata(name, rec)
+        for rec in iter_records(src):
+            try:
+                sensor = keys.parse(rec.topic).kind == "sensor"
+            except ValueError:
+                sensor = False
+            if sensor and rec.log_time_ns < on_ns:
+                continue
+            writer.write_bytes(rec.topic, rec.data, log_time_ns=rec.log_time_ns,
+                               publish_time_ns=rec.publish_time_ns, type_name=rec.type_name)
+
+
+SWITCH_ON_SETTLE_S = 30.0
+
+
+def run_switch_on(args: tuple[str, int, str, dict, dict]) -> dict:
+    """A unit switched on while its wearer walks (test2's variant for this seed, good GNSS): the
+    moment drawn among the walking ones; scored from 30 s after it (the time allowed to converge)
+    against GNSS alone over the same span. "Diverged": the error afterwards ever above twice the
+    worst GNSS error of that span plus 5 m (a filter that lost itself, not one merely worse)."""
+    from bus_schema import codec, keys
+    from bus_schema.mcap import iter_records
+    from bus_schema.messages import NavState
+    from services.fusion.engine import FusionConfig
+    from services.fusion.offline import run_offline, scenario_declination_deg
+    from simulator.batch import write_batch
+
+    name, seed, workdir, overrides, pin = args
+    base = json.loads((SCENARIO_DIR / f"{name}.json").read_text())
+    variant = randomise(base, np.random.default_rng(seed), pin)
+    work = Path(workdir) / f"switch-{name}-{seed}"
+    work.mkdir(parents=True, exist_ok=True)
+    path = work / f"{name}.json"
+    path.write_text(json.dumps(variant))
+    batch = write_batch(str(path), seed, work)
+    truth = load(batch).truth
+    t_s = (truth[:, 0] - truth[0, 0]) * 1e-9
+    speed = np.gradient(truth[:, 4], t_s)
+    walking = np.flatnonzero((speed > 0.8) & (t_s > 5.0) & (t_s < t_s[-1] - 2 * SWITCH_ON_SETTLE_S))
+    on_ns = int(truth[np.random.default_rng([seed, 7]).choice(walking), 0])
+    cut, out = work / "cut.mcap", work / "out.mcap"
+    cut_recording(batch, cut, on_ns)
+    cfg = FusionConfig(declination_deg=scenario_declination_deg(batch) or 0.0, **(overrides or {}))
+    run_offline(cut, out, cfg)
+    nav = []
+    for rec in iter_records(out):
+        key = keys.parse(rec.topic)
+        if key.kind == "nav" and key.name == "fused":
+            m = codec.decode(NavState, rec.data)
+            if m.mode != "initializing" and m.lat_deg is not None:
+                nav.append((m.t_ns, m.lat_deg, m.lon_deg))
+    nav = np.array(nav)
+    settled = on_ns + SWITCH_ON_SETTLE_S * 1e9
+    after = nav[:, 0] >= settled
+    en, ee, _ = ned_errors(nav[after], truth)
+    eh = np.hypot(en, ee)
+    gps = load(cut).gps
+    gps = gps[gps[:, 0] >= settled]
+    gn, ge, _ = ned_errors(gps, truth)
+    gh = np.hypot(gn, ge)
+    ideal = ideal_gps_rms(cut, variant, score_from_ns=settled)
+    for f in work.iterdir():
+        f.unlink()
+    work.rmdir()
+    return {"scenario": name, "seed": seed, "on_s": float((on_ns - truth[0, 0]) * 1e-9),
+            "first_nav_after_s": float((nav[0, 0] - on_ns) * 1e-9) if len(nav) else None,
+            "rms_m": float(np.sqrt(np.mean(eh ** 2))), "max_m": float(eh.max()),
+            "gps_rms_m": float(np.sqrt(np.mean(gh ** 2))), "gps_max_m": float(gh.max()),
+            "better_than_gps": bool(np.sqrt(np.mean(eh ** 2)) < np.sqrt(np.mean(gh ** 2))),
+            "ideal_rms_m": ideal, "ideal_better_than_gps": bool(ideal < np.sqrt(np.mean(gh ** 2))),
+            "diverged": bool(eh.max() > 2.0 * gh.max() + 5.0)}
+
+
+SWITCH_ON_SCENARIO = "test2"
+
+
+def switch_on_summary(rows: list[dict]) -> dict:
+    ratio = [r["rms_m"] / r["gps_rms_m"] for r in rows]
+    return {"walks": len(rows), "first_nav_after_s_max": max(r["first_nav_after_s"] for r in rows),
+            "better_than_gps": sum(r["better_than_gps"] for r in rows), "diverged": sum(r["diverged"] for r in rows),
+            "ideal_better_than_gps": sum(r["ideal_better_than_gps"] for r in rows),
+            "rms_over_gps_median": float(np.median(ratio)), "rms_over_gps_p90": float(np.percentile(ratio, 90))}
+
+
+def print_switch_on(s: dict) -> None:
+    print(f"\nswitched on while walking ({SWITCH_ON_SCENARIO} variants, a walking moment per seed; scored from "
+          f"{SWITCH_ON_SETTLE_S:.0f} s after): first position after at most {s['first_nav_after_s_max']:.1f} s; "
+          f"better than GNSS alone in {s['better_than_gps']} of {s['walks']} "
+          f"(goal: 4 in 5; the ideal filter: {s['ideal_better_than_gps']}); diverged in {s['diverged']}; "
+          f"fused / GNSS RMS median {s['rms_over_gps_median']:.2f}, "
+          f"p90 {s['rms_over_gps_p90']:.2f}")
+
+
+def ideal_gps_rms(batch: Path, variant: dict, score_from_ns: float | None = None) -> float | None:
     """Horizontal RMS of the ideal filter (:mod:`.ideal`) on this walk's GPS error: the simulator's
-    Gauss-Markov model of the condition in force at each fix, no white part; blunders skipped."""
+    Gauss-Markov model of the condition in force at each fix, no white part; blunders skipped;
+    scored on the fixes from ``score_from_ns`` (default all)."""
     from simulator.scenario import DEGRADED_DEFAULT, GOOD_DEFAULT
 
     tracks = load(batch)
@@ -121,7 +224,8 @@ def ideal_gps_rms(batch: Path, variant: dict) -> float | None:
     d = {"sigma_h_m": DEGRADED_DEFAULT.sigma_h_m, "tau_s": DEGRADED_DEFAULT.tau_s, **model.get("degraded", {})}
     tau = np.where(good, g["tau_s"], d["tau_s"])
     sig = np.where(good, g["sigma_h_m"], d["sigma_h_m"])
-    return ideal_rms(np.column_stack([en, ee]), gps[:, 0] * 1e-9, tau, sig, 0.01, use=~blunder)
+    score = None if score_from_ns is None else gps[:, 0] >= score_from_ns
+    return ideal_rms(np.column_stack([en, ee]), gps[:, 0] * 1e-9, tau, sig, 0.01, use=~blunder, score=score)
 
 
 def worst_decile(results: list[dict]) -> dict:
@@ -182,6 +286,8 @@ def main(argv=None) -> int:
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--quick", action="store_true", help="10 walks per scenario")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="FusionConfig override")
+    parser.add_argument("--no-switch-on", dest="switch_on", action="store_false",
+                        help="leave out the switched-on-while-walking walks")
     parser.add_argument("--pin", action="append", default=[], metavar="GAIT_FIELD=VALUE",
                         help="hold a gait field (e.g. mount_yaw_deg=0) to see what its randomisation costs")
     args = parser.parse_args(argv)
@@ -193,12 +299,17 @@ def main(argv=None) -> int:
         jobs = [(name, base + i, tmp, overrides, pin) for name in args.scenarios for i in range(walks)]
         with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
             results = list(pool.map(run_walk, jobs))
+            switch = list(pool.map(run_switch_on, [(SWITCH_ON_SCENARIO, base + i, tmp, overrides, pin)
+                                                   for i in range(walks)])) if args.switch_on else []
     table = {name: worst_decile([r for r in results if r["scenario"] == name]) for name in args.scenarios}
     print(f"campaign: {walks} randomised walks per scenario, {args.seeds} seeds {base}..{base + walks - 1}")
     print_table(table)
+    summary = {"summary": table, "walks": results}
+    if switch:
+        summary["switch_on"] = {"summary": switch_on_summary(switch), "walks": switch}
+        print_switch_on(summary["switch_on"]["summary"])
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / f"campaign-{args.seeds}.json").write_text(json.dumps({"summary": table, "walks": results}, indent=1,
-                                                                default=float))
+    (OUT / f"campaign-{args.seeds}.json").write_text(json.dumps(summary, indent=1, default=float))
     return 0
 
 

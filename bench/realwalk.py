@@ -15,7 +15,10 @@ Cases (``CASES``):
   honestly (2.5 m); fused / GNSS-only RMS;
 - ``degraded_outage30``: the same with a 30 s outage; error at its end;
 - ``degraded_bias_only``: all 2.5 m as the 60 s bias (shown for what it is: a bias that
-  outlasts the walk cannot be averaged away, fused / GNSS-only stays near 1).
+  outlasts the walk cannot be averaged away, fused / GNSS-only stays near 1);
+- ``switch_on`` / ``switch_on_degraded``: the unit switched on 20 s into the walk, while it is
+  carried at walking speed (nothing recorded before), scored from 30 s later: RTK input, and the
+  degraded GNSS against GNSS alone ("better in n of 5").
 
 The GNSS comes either from the receiver's own solution file (``.pos``: position,
 velocity and their sigmas) or, with ``--via-reader``, from the receiver's raw
@@ -178,13 +181,15 @@ def fixes_through_reader(data: Path = DATA, speed: float = 8.0) -> list[GpsFix]:
 
 
 def write_recording(path: Path, walk: Walk, *, outages=(), degrade_sigma_m: float = 0.0, seed: int = 0,
-                    degrade_tau_s: float = 60.0, white_share: float = 0.36,
+                    degrade_tau_s: float = 60.0, white_share: float = 0.36, on_s: float = 0.0,
                     reader_fixes: list[GpsFix] | None = None) -> np.ndarray:
     """The walk as a bus recording; returns the GNSS fixes given to fusion (t, lat, lon) for scoring.
 
     With ``reader_fixes`` (from :func:`fixes_through_reader`) those are the GNSS input,
-    withheld in the same windows, instead of the receiver's solution file.
+    withheld in the same windows, instead of the receiver's solution file. ``on_s``: the unit is
+    switched on this long after the first fix (nothing before it is recorded).
     """
+    outages = tuple(outages) + (((-1e9, on_s),) if on_s > 0.0 else ())
     imu_topic, gps_topic = keys.sensor("d2s2", UNIT, "imu"), keys.sensor("d2s2", UNIT, "gps")
     g = walk.gnss
     lat, lon = g[:, 1].copy(), g[:, 2].copy()
@@ -210,6 +215,8 @@ def write_recording(path: Path, walk: Walk, *, outages=(), degrade_sigma_m: floa
         given &= ~((t_rel > a) & (t_rel <= b))
     msgs = []
     for i, row in enumerate(walk.imu):
+        if walk.rel(row[0]) < on_s:
+            continue
         t_ns = int(round(row[0] * 1e9))
         msgs.append((t_ns, 0, imu_topic, ImuSample(
             v=1, unit=UNIT, src="realwalk-imu", seq=i, t_ns=t_ns, t_rx_ns=t_ns, count=i % 65536,
@@ -253,7 +260,12 @@ CASES = {
     "degraded_outage30": dict(degrade_sigma_m=2.5, outages=((45.0, 75.0),)),
     # the same 2.5 m as a slow bias only: no filter can average it out without another reference
     "degraded_bias_only": dict(degrade_sigma_m=2.5, white_share=0.0),
+    # switched on while walking (20 s after the first fix, the walker under way at 1.2 m/s),
+    # scored from 30 s later: RTK input, and the degraded GNSS against GNSS alone
+    "switch_on": dict(on_s=20.0),
+    "switch_on_degraded": dict(on_s=20.0, degrade_sigma_m=2.5),
 }
+SETTLE_S = 30.0     # a unit switched on is scored from this long after
 
 
 def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | None = None,
@@ -291,7 +303,9 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
     res: dict = {"case": name, "seed": seed, "counters": {k: v for k, v in result.counters.items()
                                                            if "rejected" in k or "reacq" in k or "restart" in k
                                                            or k.startswith(("aligned", "heading_"))}}
-    outside = np.ones(len(t_rel), bool)
+    # a unit switched on is scored once it has had SETTLE_S to converge
+    scored_from_s = spec["on_s"] + SETTLE_S if spec.get("on_s") else -math.inf
+    outside = t_rel >= scored_from_s
     ends = []
     for a, b in spec.get("outages", ()):
         win = (t_rel > a) & (t_rel <= b)
@@ -307,13 +321,15 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
     res["rms_outside_m"] = float(np.sqrt(np.mean(err[outside] ** 2)))
     res["max_outside_m"] = float(err[outside].max())
     if spec.get("degrade_sigma_m"):
-        gi = (given[:, 0] >= fixed[0, 0]) & (given[:, 0] <= fixed[-1, 0])
+        gi = ((given[:, 0] >= fixed[0, 0]) & (given[:, 0] <= fixed[-1, 0])
+              & (walk.rel(given[:, 0]) >= scored_from_s))
         n_g, e_g = local_ne_m(given[gi, 1], given[gi, 2], lat0, lon0)
         n_gt = np.interp(given[gi, 0], fixed[:, 0], n_t)
         e_gt = np.interp(given[gi, 0], fixed[:, 0], e_t)
         gnss_rms = float(np.sqrt(np.mean((n_g - n_gt) ** 2 + (e_g - e_gt) ** 2)))
         res["gnss_only_rms_m"] = gnss_rms
         res["fused_over_gnss"] = res["rms_outside_m"] / gnss_rms
+        res["better_than_gnss"] = bool(res["fused_over_gnss"] < 1.0)
         if not spec.get("outages"):
             # the ideal filter (perfect dead reckoning, the exact error model this seed's GNSS was drawn
             # with) gets every fix the product got from the first one, scored on the same epochs
@@ -346,6 +362,7 @@ def summarise(results: list[dict]) -> dict[str, dict]:
             "window_end_ratio_max": max((e["ratio"] for r in rows for e in r["window_ends"]), default=None),
             "rms_outside_max_m": max(r["rms_outside_m"] for r in rows),
             "fused_over_gnss_max": max((r["fused_over_gnss"] for r in rows if "fused_over_gnss" in r), default=None),
+            "better_than_gnss": [sum(r.get("better_than_gnss", False) for r in rows), len(rows)],
             # the ideal filter on the seed that gave the worst fused / GNSS-only (bench.ideal)
             "ideal_at_worst": max(((r["fused_over_gnss"], r.get("ideal_over_gnss")) for r in rows
                                    if "fused_over_gnss" in r), default=(None, None))[1],
@@ -367,7 +384,9 @@ def print_table(table: dict[str, dict]) -> None:
         fmt = lambda v, f="{:.2f}": "-" if v is None else f.format(v)  # noqa: E731
         ends = " / ".join(f"{v:.1f}" for v in row["window_end_max_m"]) or "-"
         print(f"| {name} | {len(row['seeds'])} | {ends} | {fmt(row['window_end_ratio_max'])} "
-              f"| {fmt(row['rms_outside_max_m'])} | {fmt(row['fused_over_gnss_max'])} | {row['rejected_max']} "
+              f"| {fmt(row['rms_outside_max_m'])} | {fmt(row['fused_over_gnss_max'])}"
+              + (" (better in {} of {})".format(*row["better_than_gnss"]) if row["fused_over_gnss_max"] else "")
+              + f" | {row['rejected_max']} "
               f"| {fmt(row['ideal_at_worst'])} | {fmt(row['prediction_rms_max_m'])} |")
     print("(ideal filter: fused / GNSS-only of a causal filter with perfect dead reckoning and the exact error "
           "model on that seed's GNSS error, bench/ideal.py; a goal below it asks to beat the ideal filter)")

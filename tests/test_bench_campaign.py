@@ -1,0 +1,39 @@
+"""The campaign's switched-on-while-walking walks: the recording a unit switched on late would have."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from bench import campaign
+from bus_schema import keys
+from bus_schema.mcap import iter_records, read_metadata
+from simulator.batch import write_batch
+
+
+def test_cut_recording_drops_every_sensor_message_before_switch_on_and_keeps_the_truth(tmp_path):
+    batch = write_batch("test2", 3, tmp_path, duration_s=40.0)
+    first = next(iter_records(batch)).log_time_ns
+    on_ns = first + 25_000_000_000
+    cut = tmp_path / "cut.mcap"
+    campaign.cut_recording(batch, cut, on_ns)
+    kinds = {"before": set(), "after": set()}
+    for rec in iter_records(cut):
+        kinds["before" if rec.log_time_ns < on_ns else "after"].add(keys.parse(rec.topic).kind)
+    assert kinds["before"] == {"truth"}
+    assert {"sensor", "truth"} <= kinds["after"]
+    assert read_metadata(cut) == read_metadata(batch)
+    n_in = sum(1 for r in iter_records(batch) if r.log_time_ns >= on_ns)
+    assert sum(1 for r in iter_records(cut) if r.log_time_ns >= on_ns) == n_in
+
+
+def test_a_switched_on_walk_is_scored_after_it_settles(tmp_path):
+    row = campaign.run_switch_on(("test2", 1001, str(tmp_path), {}, {}))
+    assert 5.0 < row["on_s"] < 232.0 - 2 * campaign.SWITCH_ON_SETTLE_S
+    assert row["first_nav_after_s"] < 5.0          # it aligned on the move, not at the next stop
+    assert not row["diverged"] and row["rms_m"] < 2.0 * row["gps_rms_m"]
+    assert 0.0 < row["ideal_rms_m"] < 3.0 * row["gps_rms_m"]
+    assert not list(tmp_path.iterdir())            # its files are gone
+    json.dumps(row)
+    assert np.isfinite(row["rms_m"])
