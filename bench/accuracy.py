@@ -75,6 +75,7 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
         if aiding == "full":      # forward filter and smoother (fusion smooth): nav/fused and nav/smoothed
             log = SmootherLog()
             engine = FusionEngine(cfg, smoother_log=log)
+            engine.prediction_error.filter_track = []
             r = run_smooth(batch, out, cfg, engines=[engine])[0]
             res["smooth_s"], res["smooth_log_mb"] = r.backward_s, r.log_bytes / 1e6
         else:
@@ -89,7 +90,7 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
         res[f"{pre}_prediction_rms_m"] = engine.prediction_error.rms_m
         res[f"{pre}_prediction_max_m"] = engine.prediction_error.max_m
         # the delayed filter itself, at the same output instants (what the predictor is pulled toward)
-        ft = np.array(engine.prediction_error.filter_track, dtype=float).reshape(-1, 3)
+        ft = np.array(engine.prediction_error.filter_track or [], dtype=float).reshape(-1, 3)
         if len(ft):
             fn, fe, _ = ned_errors(ft, truth)
             res[f"{pre}_filter_rms_m"] = float(np.sqrt(np.mean(fn ** 2 + fe ** 2)))

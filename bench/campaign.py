@@ -84,17 +84,21 @@ def randomise(base: dict, rng: np.random.Generator, pin: dict | None = None) -> 
     return sc
 
 
-def run_walk(args: tuple[str, int, str, dict, dict]) -> dict:
+def write_variant(name: str, seed: int, work: Path, pin: dict) -> tuple[dict, Path]:
+    """The scenario's variant for ``seed`` and its simulated recording, in ``work``."""
     from simulator.batch import write_batch
 
-    name, seed, workdir, overrides, pin = args
-    base = json.loads((SCENARIO_DIR / f"{name}.json").read_text())
-    variant = randomise(base, np.random.default_rng(seed), pin)
-    work = Path(workdir) / f"{name}-{seed}"
+    variant = randomise(json.loads((SCENARIO_DIR / f"{name}.json").read_text()), np.random.default_rng(seed), pin)
     work.mkdir(parents=True, exist_ok=True)
     path = work / f"{name}.json"
     path.write_text(json.dumps(variant))
-    batch = write_batch(str(path), seed, work)
+    return variant, write_batch(str(path), seed, work)
+
+
+def run_walk(args: tuple[str, int, str, dict, dict]) -> dict:
+    name, seed, workdir, overrides, pin = args
+    work = Path(workdir) / f"{name}-{seed}"
+    variant, batch = write_variant(name, seed, work, pin)
     res = evaluate(batch, work, overrides=overrides, aidings=("full",))
     res["ideal_rms_m"] = ideal_gps_rms(batch, variant)
     for f in work.iterdir():
@@ -138,16 +142,10 @@ def run_switch_on(args: tuple[str, int, str, dict, dict]) -> dict:
     from bus_schema.messages import NavState
     from services.fusion.engine import FusionConfig
     from services.fusion.offline import run_offline, scenario_declination_deg
-    from simulator.batch import write_batch
 
     name, seed, workdir, overrides, pin = args
-    base = json.loads((SCENARIO_DIR / f"{name}.json").read_text())
-    variant = randomise(base, np.random.default_rng(seed), pin)
     work = Path(workdir) / f"switch-{name}-{seed}"
-    work.mkdir(parents=True, exist_ok=True)
-    path = work / f"{name}.json"
-    path.write_text(json.dumps(variant))
-    batch = write_batch(str(path), seed, work)
+    variant, batch = write_variant(name, seed, work, pin)
     truth = load(batch).truth
     t_s = (truth[:, 0] - truth[0, 0]) * 1e-9
     speed = np.gradient(truth[:, 4], t_s)

@@ -198,6 +198,8 @@ def test_prediction_error_is_each_navstate_against_the_filter_at_the_same_instan
     batch = write_batch("test2", 7, tmp_path, duration_s=60.0)
     cfg = FusionConfig()
     engine = FusionEngine(cfg)
+    assert engine.prediction_error.filter_track is None      # not kept unless asked (a live service runs for hours)
+    engine.prediction_error.filter_track = []
     run_offline(batch, tmp_path / "out.mcap", cfg, engine=engine)
     nav = {}
     for rec in iter_records(tmp_path / "out.mcap"):

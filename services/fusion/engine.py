@@ -206,7 +206,9 @@ class PredictionError:
 
     def __init__(self):
         self.n, self.sum_sq_m2, self.max_m = 0, 0.0, 0.0
-        self.filter_track: list[tuple[int, float, float]] = []   # (t_ns, lat_deg, lon_deg) of the filter itself
+        # (t_ns, lat_deg, lon_deg) of the filter itself at each instant, kept when a list is set here
+        # (the benchmarks: a live service runs for hours)
+        self.filter_track: list[tuple[int, float, float]] | None = None
 
     def add(self, dn_m: float, de_m: float) -> None:
         d2 = dn_m * dn_m + de_m * de_m
@@ -462,7 +464,8 @@ class FusionEngine:
                 emitted.popleft()               # an output instant the filter skipped (a gap)
             if emitted:
                 t_out, lat, lon = emitted.popleft()
-                self.prediction_error.filter_track.append((t_out, math.degrees(ins.lat), math.degrees(ins.lon)))
+                if self.prediction_error.filter_track is not None:
+                    self.prediction_error.filter_track.append((t_out, math.degrees(ins.lat), math.degrees(ins.lon)))
                 self.prediction_error.add((lat - ins.lat) * (ins.r_n + ins.h),
                                           (lon - ins.lon) * (ins.r_e + ins.h) * ins.cos_lat)
         self._n_in_block += 1
