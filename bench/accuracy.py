@@ -37,6 +37,7 @@ import numpy as np
 from bus_schema.mcap import read_metadata
 
 from .evaluate import load, ned_errors
+from .ideal import ideal_smoothed_m
 
 OUT = Path(__file__).resolve().parent / "out"
 SCENARIOS = ("test1", "test2", "test3", "test4", "test5")
@@ -112,6 +113,10 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
             res["smoothed_in_2sigma"] = float(np.mean(np.concatenate([np.abs(sn_) <= 2 * sm[:, 4],
                                                                       np.abs(se_) <= 2 * sm[:, 5]])))
             outages = []
+            # the ideal smoother (perfect dead reckoning, the simulator's GPS model): the GPS's
+            # slow error it leaves after averaging every fix, the same at every instant
+            session = read_metadata(batch).get("session", [{}])[0]
+            ideal_sm = ideal_smoothed_m(batch, json.loads(session.get("config", "{}")))
             for w in json.loads(meta.get("gps_windows", "[]")):
                 if w["condition"] != "absent":
                     continue
@@ -133,6 +138,7 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
                                 # the smoother can only use GNSS that comes after the outage
                                 "gnss_after": bool(b < truth[-1, 0] - 5e9),
                                 "smoothed_max_m": float(sh[si].max()) if len(si) else None,
+                                "ideal_smoothed_m": ideal_sm,
                                 "smoothed_in_2sigma": float(np.mean(np.concatenate(
                                     [np.abs(sn_[si]) <= 2 * sm[si, 4], np.abs(se_[si]) <= 2 * sm[si, 5]])))
                                 if len(si) else None})
@@ -215,7 +221,8 @@ def summarize(results: list[dict]) -> dict:
             "smoothed_rms_m": mean("smoothed_rms_m"), "smoothed_max_m": mx("smoothed_max_m"),
             "smoothed_in_2sigma": mean("smoothed_in_2sigma"),
             # outages with GNSS after them: the smoothed maximum inside against the forward end error
-            "smoothed_outages": [(o["end_error_m"], o["smoothed_max_m"], o["smoothed_in_2sigma"])
+            "smoothed_outages": [(o["end_error_m"], o["smoothed_max_m"], o["smoothed_in_2sigma"],
+                                  o.get("ideal_smoothed_m"))
                                  for o in outs if o.get("gnss_after") and o.get("smoothed_max_m") is not None],
             "outages_to_the_end": sum(1 for o in outs if not o.get("gnss_after")),
             "smooth_s_max": mx("smooth_s"), "smooth_log_mb_max": mx("smooth_log_mb"),
@@ -246,17 +253,22 @@ def print_summary(summary: dict) -> None:
 
 def print_smoothing(summary: dict) -> None:
     print("\nsmoother (fusion smooth) | forward rms/max | smoothed rms/max | in 2-sigma forward / smoothed | "
-          "outages with GNSS after: forward end m / smoothed max inside m (worst ratio) | smoothed in 2-sigma "
-          "inside (min) | outages to the end | backward s, log MB (max)")
+          "outages with GNSS after: forward end m / smoothed max inside m / ideal smoother m (worst ratio "
+          "smoothed max / forward end) | smoothed max <= 1/2 forward end: met, reachable by the ideal smoother | "
+          "smoothed in 2-sigma inside (min) | outages to the end | backward s, log MB (max)")
     for name, s in summary.items():
         so = s["smoothed_outages"]
-        worst = max((sm / max(end, 1e-9) for end, sm, _ in so), default=None)
-        pairs = ", ".join(f"{end:.1f}/{sm:.1f}" for end, sm, _ in so) or "-"
-        inside = min((i2 for _, _, i2 in so if i2 is not None), default=None)
+        worst = max((sm / max(end, 1e-9) for end, sm, *_ in so), default=None)
+        triples = ", ".join(f"{end:.1f}/{sm:.1f}/{_fmt(ideal)}" for end, sm, _, ideal in so) or "-"
+        met = sum(sm <= 0.5 * end for end, sm, *_ in so)
+        reachable = sum(ideal is not None and ideal <= 0.5 * end for end, _, _, ideal in so)
+        inside = min((i2 for _, _, i2, _ in so if i2 is not None), default=None)
         print(" | ".join([name, f"{_fmt(s['fused_rms_m'])}/{_fmt(s['fused_max_m'])}",
                           f"{_fmt(s['smoothed_rms_m'])}/{_fmt(s['smoothed_max_m'])}",
                           f"{_fmt(s['fused_in_2sigma'], 3)} / {_fmt(s['smoothed_in_2sigma'], 3)}",
-                          f"{pairs} ({_fmt(worst, 2)})", _fmt(inside, 3), str(s["outages_to_the_end"]),
+                          f"{triples} ({_fmt(worst, 2)})",
+                          f"{met} of {len(so)}, {reachable} of {len(so)}" if so else "-",
+                          _fmt(inside, 3), str(s["outages_to_the_end"]),
                           f"{_fmt(s['smooth_s_max'], 2)}, {_fmt(s['smooth_log_mb_max'], 0)}"]))
 
 

@@ -46,7 +46,7 @@ import numpy as np
 
 from .accuracy import OUT, SCENARIOS, evaluate
 from .evaluate import load, ned_errors
-from .ideal import ideal_rms
+from .ideal import ideal_gps_rms
 
 SEED_BASE = {"tune": 1000, "report": 2000}
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "simulator" / "scenarios"
@@ -202,28 +202,6 @@ def print_switch_on(s: dict) -> None:
           f"(goal: 4 in 5; the ideal filter: {s['ideal_better_than_gps']}); diverged in {s['diverged']}; "
           f"fused / GNSS RMS median {s['rms_over_gps_median']:.2f}, "
           f"p90 {s['rms_over_gps_p90']:.2f}")
-
-
-def ideal_gps_rms(batch: Path, variant: dict, score_from_ns: float | None = None) -> float | None:
-    """Horizontal RMS of the ideal filter (:mod:`.ideal`) on this walk's GPS error: the simulator's
-    Gauss-Markov model of the condition in force at each fix, no white part; blunders skipped;
-    scored on the fixes from ``score_from_ns`` (default all)."""
-    from simulator.scenario import DEGRADED_DEFAULT, GOOD_DEFAULT
-
-    tracks = load(batch)
-    gps, truth = tracks.gps, tracks.truth
-    if len(gps) < 2:
-        return None
-    en, ee, _ = ned_errors(gps, truth)
-    idx = np.clip(np.searchsorted(truth[:, 0], gps[:, 0]), 0, len(truth) - 1)
-    good, blunder = truth[idx, 5] > 0.5, truth[idx, 6] > 0.5
-    model = variant.get("gps", {})
-    g = {"sigma_h_m": GOOD_DEFAULT.sigma_h_m, "tau_s": GOOD_DEFAULT.tau_s, **model.get("good", {})}
-    d = {"sigma_h_m": DEGRADED_DEFAULT.sigma_h_m, "tau_s": DEGRADED_DEFAULT.tau_s, **model.get("degraded", {})}
-    tau = np.where(good, g["tau_s"], d["tau_s"])
-    sig = np.where(good, g["sigma_h_m"], d["sigma_h_m"])
-    score = None if score_from_ns is None else gps[:, 0] >= score_from_ns
-    return ideal_rms(np.column_stack([en, ee]), gps[:, 0] * 1e-9, tau, sig, 0.01, use=~blunder, score=score)
 
 
 def worst_decile(results: list[dict]) -> dict:

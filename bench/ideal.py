@@ -14,13 +14,23 @@ that walk, and the gap between a fused result and it is what the real filter
 
 Per axis the state is ``[offset, bias]``: ``offset`` constant (diffuse prior),
 ``bias`` the Gauss-Markov process; a fix measures ``offset + bias + white``.
+
+The ideal smoother is the same model over the whole recording, both sides of
+an outage: with perfect dead reckoning the track's only error is the offset,
+one number per axis for the whole walk, and its fixed-interval estimate is
+the filter's estimate after the last fix (:func:`ideal_smoothed_error`). A
+smoother's error anywhere cannot be expected below it: it is what the GNSS's
+slow error leaves after every fix of the recording has been averaged.
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
+
+from .evaluate import load, ned_errors
 
 
 def perfect_dr_errors(err_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
@@ -63,3 +73,54 @@ def ideal_rms(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m
     ee = perfect_dr_errors(err_ne_m[:, 1], t_s, tau_s, sigma_c_m, sigma_w_m, use)
     score = np.ones(len(t_s), bool) if score is None else score
     return float(np.sqrt(np.mean(en[score] ** 2 + ee[score] ** 2)))
+
+
+def ideal_smoothed_error(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
+                         use: np.ndarray | None = None) -> float:
+    """Horizontal error of the ideal fixed-interval smoother: the same at every instant of the walk."""
+    if len(t_s) == 0:
+        return float("nan")
+    en = perfect_dr_errors(err_ne_m[:, 0], t_s, tau_s, sigma_c_m, sigma_w_m, use)[-1]
+    ee = perfect_dr_errors(err_ne_m[:, 1], t_s, tau_s, sigma_c_m, sigma_w_m, use)[-1]
+    return float(math.hypot(en, ee))
+
+
+def gps_error_model(batch: Path, variant: dict) -> tuple | None:
+    """This walk's GPS error and the simulator's model of it at each fix: ``(err_ne, t_s, tau_s,
+    sigma_m, use)`` (Gauss-Markov of the condition in force, no white part; ``use`` False on
+    blunders), or None with fewer than two fixes."""
+    from simulator.scenario import DEGRADED_DEFAULT, GOOD_DEFAULT
+
+    tracks = load(batch)
+    gps, truth = tracks.gps, tracks.truth
+    if len(gps) < 2:
+        return None
+    en, ee, _ = ned_errors(gps, truth)
+    idx = np.clip(np.searchsorted(truth[:, 0], gps[:, 0]), 0, len(truth) - 1)
+    good, blunder = truth[idx, 5] > 0.5, truth[idx, 6] > 0.5
+    model = variant.get("gps", {})
+    g = {"sigma_h_m": GOOD_DEFAULT.sigma_h_m, "tau_s": GOOD_DEFAULT.tau_s, **model.get("good", {})}
+    d = {"sigma_h_m": DEGRADED_DEFAULT.sigma_h_m, "tau_s": DEGRADED_DEFAULT.tau_s, **model.get("degraded", {})}
+    tau = np.where(good, g["tau_s"], d["tau_s"])
+    sig = np.where(good, g["sigma_h_m"], d["sigma_h_m"])
+    return np.column_stack([en, ee]), gps[:, 0] * 1e-9, tau, sig, ~blunder
+
+
+def ideal_gps_rms(batch: Path, variant: dict, score_from_ns: float | None = None) -> float | None:
+    """Horizontal RMS of the ideal filter (:mod:`.ideal`) on this walk's GPS error
+    (:func:`gps_error_model`), scored on the fixes from ``score_from_ns`` (default all)."""
+    m = gps_error_model(batch, variant)
+    if m is None:
+        return None
+    err, t_s, tau, sig, use = m
+    score = None if score_from_ns is None else t_s >= score_from_ns * 1e-9
+    return ideal_rms(err, t_s, tau, sig, 0.01, use=use, score=score)
+
+
+def ideal_smoothed_m(batch: Path, variant: dict) -> float | None:
+    """The ideal smoother's horizontal error on this walk's GPS error (:mod:`.ideal`)."""
+    m = gps_error_model(batch, variant)
+    if m is None:
+        return None
+    err, t_s, tau, sig, use = m
+    return ideal_smoothed_error(err, t_s, tau, sig, 0.01, use=use)

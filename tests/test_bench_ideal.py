@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bench import campaign
-from bench.ideal import ideal_rms, perfect_dr_errors
+from bench.ideal import ideal_rms, ideal_smoothed_error, perfect_dr_errors
 
 
 def test_a_constant_bias_cannot_be_averaged_away():
@@ -48,6 +48,34 @@ def test_skipped_fixes_do_not_move_it():
     spiked[50] = 60.0
     t = np.arange(100.0)
     assert np.allclose(perfect_dr_errors(spiked, t, 30.0, 1.0, 1.0, use), perfect_dr_errors(e, t, 30.0, 1.0, 1.0, use))
+
+
+def test_the_ideal_smoother_of_white_noise_is_the_mean_of_every_fix():
+    rng = np.random.default_rng(11)
+    e = rng.normal(0.0, 2.0, (200, 2)) + [1.0, -0.5]
+    t = np.concatenate([np.arange(100.0), 220.0 + np.arange(100.0)])      # an outage between
+    mean_error = float(np.hypot(*e.mean(axis=0)))
+    assert ideal_smoothed_error(e, t, 60.0, 1e-3, 2.0) == pytest.approx(mean_error, abs=0.01)
+
+
+def test_the_ideal_smoother_uses_both_sides_of_an_outage():
+    rng = np.random.default_rng(5)
+    t = np.concatenate([np.arange(70.0), 190.0 + np.arange(64.0)])
+    a = np.exp(-1.0 / 60.0)
+    smoothed, forward = [], []
+    for _ in range(40):
+        e = np.zeros((len(t), 2))
+        e[0] = rng.normal(0.0, 3.0, 2)
+        for k in range(1, len(t)):
+            ak = a ** (t[k] - t[k - 1])
+            e[k] = ak * e[k - 1] + rng.normal(0.0, 3.0 * np.sqrt(1 - ak * ak), 2)
+        before = np.column_stack([perfect_dr_errors(e[:70, i], t[:70], 60.0, 3.0, 0.01) for i in range(2)])
+        # the forward ideal filter at the outage's start against the smoother that also has the fixes after
+        smoothed.append(ideal_smoothed_error(e, t, 60.0, 3.0, 0.01))
+        forward.append(float(np.hypot(*before[-1])))
+    rms = lambda x: float(np.sqrt(np.mean(np.square(x))))  # noqa: E731
+    # over 40 walks about 2.5 m against 3.5 m (a forward-only smoother would give the same)
+    assert rms(smoothed) < 0.8 * rms(forward)
 
 
 def test_campaign_scores_a_simulated_walk_against_it(tmp_path):
