@@ -25,6 +25,11 @@ two columns that say how much of a miss is the filter's:
   simulator's exact GPS error model) on the same walks. The simulated receiver's
   error is all slow (Gauss-Markov, 20-120 s here), so where this is above a goal
   the goal asks to beat the ideal filter;
+- ``ideal in 2-sigma p10``: the ideal filter's own consistency, on walks with GPS
+  throughout. It is consistent by construction, so over many walks 0.954; but a
+  walk's slow error can sit near 2 sigma for most of it, and the worst decile of a
+  consistent filter falls below 0.9 there: a goal above this column asks for a sigma
+  wider than the truth's model;
 - ``outage drift``: the end-of-outage error less the GPS error the filter held when
   the fixes stopped (what dead reckoning added), % of the distance walked in it.
 
@@ -46,7 +51,7 @@ import numpy as np
 
 from .accuracy import OUT, SCENARIOS, evaluate
 from .evaluate import load, ned_errors
-from .ideal import ideal_gps_rms
+from .ideal import ideal_gps_in_2sigma, ideal_gps_rms
 
 SEED_BASE = {"tune": 1000, "report": 2000}
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "simulator" / "scenarios"
@@ -101,6 +106,8 @@ def run_walk(args: tuple[str, int, str, dict, dict]) -> dict:
     variant, batch = write_variant(name, seed, work, pin)
     res = evaluate(batch, work, overrides=overrides, aidings=("full",))
     res["ideal_rms_m"] = ideal_gps_rms(batch, variant)
+    # the ideal filter's consistency, comparable where GPS runs through the walk
+    res["ideal_in_2sigma"] = None if res.get("outages") else ideal_gps_in_2sigma(batch, variant)
     for f in work.iterdir():
         f.unlink()
     work.rmdir()
@@ -224,6 +231,7 @@ def worst_decile(results: list[dict]) -> dict:
         "outage_end_pct_p90": p(ends_pct, 90),
         "blunder_max_m_p90": p([r.get("blunder_fused_max_m") for r in results], 90),
         "in_2sigma_p10": p([r["fused_in_2sigma"] for r in results], 10),
+        "ideal_in_2sigma_p10": p([r.get("ideal_in_2sigma") for r in results], 10),
         "fused_rms_m_p90": p([r["fused_rms_m"] for r in results], 90),
         "worst": {"outage_end_m": max(ends_m, default=None), "in_2sigma": min(r["fused_in_2sigma"] for r in results)},
     }
@@ -239,8 +247,8 @@ GOALS = {  # scenario -> (metric, goal, "<=" or ">=")
 
 def print_table(table: dict) -> None:
     print("| scenario | walks | fused/GPS RMS p90 | ideal/GPS p90 | outage end m p90 | outage end % p90 "
-          "| outage drift % p90 | blunder max m p90 | in 2-sigma p10 | goals |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| outage drift % p90 | blunder max m p90 | in 2-sigma p10 | ideal in 2-sigma p10 | goals |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     for name, row in table.items():
         verdicts = []
@@ -251,7 +259,7 @@ def print_table(table: dict) -> None:
         print(f"| {name} | {row['walks']} | {fmt(row['fused_over_gps_p90'])} | {fmt(row['ideal_over_gps_p90'])} "
               f"| {fmt(row['outage_end_m_p90'])} | {fmt(row['outage_end_pct_p90'])} "
               f"| {fmt(row['outage_drift_pct_p90'])} | {fmt(row['blunder_max_m_p90'])} | {fmt(row['in_2sigma_p10'])} "
-              f"| {'; '.join(verdicts)} |")
+              f"| {fmt(row['ideal_in_2sigma_p10'])} | {'; '.join(verdicts)} |")
 
 
 def main(argv=None) -> int:

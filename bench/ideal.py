@@ -12,8 +12,9 @@ hard floor; but a goal below it asks a real filter to beat the ideal one on
 that walk, and the gap between a fused result and it is what the real filter
 (its dead reckoning, its noise model) costs.
 
-Per axis the state is ``[offset, bias]``: ``offset`` constant (diffuse prior),
-``bias`` the Gauss-Markov process; a fix measures ``offset + bias + white``.
+Per axis the state is ``[offset, u]``: ``offset`` constant (diffuse prior), ``u``
+a unit-variance Gauss-Markov process; a fix measures ``offset + sigma_c u + white``
+(the bias scales at once when the condition changes, as the simulator draws it).
 
 The ideal smoother is the same model over the whole recording, both sides of
 an outage: with perfect dead reckoning the track's only error is the offset,
@@ -34,20 +35,23 @@ from .evaluate import load, ned_errors
 
 
 def perfect_dr_errors(err_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
-                      use: np.ndarray | None = None) -> np.ndarray:
+                      use: np.ndarray | None = None, sigma_out: np.ndarray | None = None) -> np.ndarray:
     """Position error of the ideal filter after each fix, one axis.
 
     ``err_m``: the GNSS error of each fix (m), ``t_s`` its time; ``tau_s``, ``sigma_c_m``,
     ``sigma_w_m`` scalars or per-fix arrays (the model in force at that fix); ``use``: fixes
-    the ideal filter may fuse (False: known blunders, which it skips).
+    the ideal filter may fuse (False: known blunders, which it skips); ``sigma_out``, when
+    given (length of ``err_m``), receives the filter's own sigma of that error.
     """
     n = len(err_m)
     tau = np.broadcast_to(np.asarray(tau_s, float), (n,))
     sc = np.broadcast_to(np.asarray(sigma_c_m, float), (n,))
     sw = np.broadcast_to(np.asarray(sigma_w_m, float), (n,))
     use = np.ones(n, bool) if use is None else use
+    # the bias is sigma_c times a unit-variance Gauss-Markov state (as the simulator draws it), so
+    # a change of condition scales it at once: x = [offset, unit state]
     x = np.zeros(2)
-    P = np.diag([1e6, sc[0] ** 2 if n else 1.0])
+    P = np.diag([1e6, 1.0])
     out = np.empty(n)
     t_prev = t_s[0] if n else 0.0
     for k in range(n):
@@ -56,13 +60,16 @@ def perfect_dr_errors(err_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigm
         x[1] *= a
         P[0, 1] *= a
         P[1, 0] *= a
-        P[1, 1] = a * a * P[1, 1] + sc[k] ** 2 * (1.0 - a * a)
+        P[1, 1] = a * a * P[1, 1] + (1.0 - a * a)
         if use[k]:
-            s = P[0, 0] + 2.0 * P[0, 1] + P[1, 1] + max(sw[k], 1e-3) ** 2
-            K = (P[:, 0] + P[:, 1]) / s
-            x = x + K * (err_m[k] - x[0] - x[1])
-            P = P - np.outer(K, P[0, :] + P[1, :])
+            h = np.array([1.0, sc[k]])
+            s = float(h @ P @ h) + max(sw[k], 1e-3) ** 2
+            K = P @ h / s
+            x = x + K * (err_m[k] - h @ x)
+            P = P - np.outer(K, h @ P)
         out[k] = x[0]
+        if sigma_out is not None:
+            sigma_out[k] = math.sqrt(max(P[0, 0], 0.0))
     return out
 
 
@@ -73,6 +80,23 @@ def ideal_rms(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m
     ee = perfect_dr_errors(err_ne_m[:, 1], t_s, tau_s, sigma_c_m, sigma_w_m, use)
     score = np.ones(len(t_s), bool) if score is None else score
     return float(np.sqrt(np.mean(en[score] ** 2 + ee[score] ** 2)))
+
+
+def ideal_in_2sigma(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
+                    use: np.ndarray | None = None, score: np.ndarray | None = None) -> float:
+    """Fraction of (fix, axis) where the ideal filter's error is within twice its own sigma.
+
+    The ideal filter is consistent by construction (its model is the truth's), so over many
+    walks this is 0.954; on one walk it is what that walk's realisation allows a consistent
+    filter: a slow error that sits near 2 sigma for the whole walk leaves it far below.
+    """
+    score = np.ones(len(t_s), bool) if score is None else score
+    inside = []
+    for axis in range(2):
+        sd = np.empty(len(t_s))
+        e = perfect_dr_errors(err_ne_m[:, axis], t_s, tau_s, sigma_c_m, sigma_w_m, use, sigma_out=sd)
+        inside.append(np.abs(e[score]) <= 2.0 * sd[score])
+    return float(np.mean(np.concatenate(inside)))
 
 
 def ideal_smoothed_error(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
@@ -124,3 +148,12 @@ def ideal_smoothed_m(batch: Path, variant: dict) -> float | None:
         return None
     err, t_s, tau, sig, use = m
     return ideal_smoothed_error(err, t_s, tau, sig, 0.01, use=use)
+
+
+def ideal_gps_in_2sigma(batch: Path, variant: dict) -> float | None:
+    """The ideal filter's own consistency on this walk's GPS error (:func:`ideal_in_2sigma`)."""
+    m = gps_error_model(batch, variant)
+    if m is None:
+        return None
+    err, t_s, tau, sig, use = m
+    return ideal_in_2sigma(err, t_s, tau, sig, 0.01, use=use)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bench import campaign
-from bench.ideal import ideal_rms, ideal_smoothed_error, perfect_dr_errors
+from bench.ideal import ideal_in_2sigma, ideal_rms, ideal_smoothed_error, perfect_dr_errors
 
 
 def test_a_constant_bias_cannot_be_averaged_away():
@@ -76,6 +76,25 @@ def test_the_ideal_smoother_uses_both_sides_of_an_outage():
     rms = lambda x: float(np.sqrt(np.mean(np.square(x))))  # noqa: E731
     # over 40 walks about 2.5 m against 3.5 m (a forward-only smoother would give the same)
     assert rms(smoothed) < 0.8 * rms(forward)
+
+
+def test_the_ideal_filter_is_consistent_when_the_condition_changes():
+    """Good fixes (2 m) for 20 s, then degraded (4 m) with the same slow unit process scaled, as
+    the simulator draws it: the ideal filter's own sigma covers its error (the model with a
+    bias that relaxed to the new sigma over tau was over-confident there)."""
+    rng = np.random.default_rng(9)
+    t = np.arange(200.0)
+    sigma = np.where(t < 20.0, 2.0, 4.0)
+    a = np.exp(-1.0 / 100.0)
+    per_walk = []
+    for _ in range(60):
+        u = np.zeros((200, 2))
+        u[0] = rng.normal(0.0, 1.0, 2)
+        for k in range(1, 200):
+            u[k] = a * u[k - 1] + rng.normal(0.0, np.sqrt(1 - a * a), 2)
+        per_walk.append(ideal_in_2sigma(u * sigma[:, None], t, 100.0, sigma, 0.01))
+    assert 0.92 < np.mean(per_walk) < 0.99
+    assert np.percentile(per_walk, 10) > 0.85
 
 
 def test_campaign_scores_a_simulated_walk_against_it(tmp_path):

@@ -268,6 +268,48 @@ def test_a_real_gap_is_followed_after_one_refused_sample():
     assert engine.t_ns == t1 + 299 * 10_000_000
 
 
+def test_the_gps_bias_follows_the_receivers_stated_sigma_at_once(walking_engine):
+    """The receiver's error is its stated sigma times a slow unit process: when the stated sigma
+    doubles (conditions worsen) the bias the filter allows for doubles with it, at the next fix,
+    not over the correlation time."""
+    import copy
+
+    def after_fix(engine, std_m):
+        ins = engine.ins
+        msg = NS(t_ns=engine.t_ns + 1, fix=1, lat_deg=math.degrees(ins.lat), lon_deg=math.degrees(ins.lon),
+                 alt_msl_m=ins.h, geoid_sep_m=0.0, hdop=1.0, pos_std_m=[std_m, std_m, std_m], speed_mps=None,
+                 course_deg=None)
+        engine.on_gps(msg)
+        return engine.ekf.std(S.gps)[:2], np.array(engine.gps_bias[:2])
+
+    stated = walking_engine.ekf.gps_sigma[0] / math.sqrt(walking_engine.aid_gps_pos.correlated(1))
+    kept = copy.deepcopy(walking_engine)
+    kept.cfg = FusionConfig(**{**kept.cfg.__dict__, "gps_bias_rescale": 0.0})
+    same_sd, _ = after_fix(copy.deepcopy(walking_engine), stated)
+    doubled_sd, _ = after_fix(walking_engine, 2.0 * stated)
+    old_sd, _ = after_fix(kept, 2.0 * stated)
+    assert walking_engine.counters["gps_bias_rescaled"] >= 1
+    # (the fix itself then takes a larger share of a larger bias: less than twice after it)
+    assert np.all(doubled_sd > 1.25 * same_sd), (doubled_sd, same_sd)
+    assert np.all(old_sd < 1.1 * same_sd), (old_sd, same_sd)        # the old model: over tau
+
+
+def test_rescaling_a_block_is_a_change_of_units():
+    from services.fusion.ekf import ErrorStateEKF
+    from services.fusion.smoother import SmootherLog
+
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(S.N, S.N))
+    ekf = ErrorStateEKF.__new__(ErrorStateEKF)
+    ekf.N, ekf.P, ekf.log = S.N, A @ A.T + np.eye(S.N), SmootherLog()
+    P0 = ekf.P.copy()
+    d = np.ones(S.N)
+    d[S.gps] = [2.0, 0.5, 3.0]
+    ekf.rescale_block(np.arange(S.N)[S.gps], d[S.gps], t_ns=5)
+    assert np.allclose(ekf.P, np.diag(d) @ P0 @ np.diag(d))
+    assert ekf.log.steps == 1 and int(ekf.log._get(ekf.log._t, 0)) == 5
+
+
 def test_the_first_fix_after_a_gps_outage_is_fused():
     """A GPS outage indoors is one stream's gap while the IMU goes on: the fix that ends it is
     in line with the IMU and goes to the filter (it was once held as "future" and lost)."""

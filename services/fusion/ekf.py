@@ -224,5 +224,19 @@ class ErrorStateEKF:
         P[:, idx] = 0.0
         P[idx, idx] = np.broadcast_to(np.asarray(variances, float), idx.shape)
 
+    def rescale_block(self, indices, ratio, t_ns: int | None = None) -> None:
+        """Multiply some states by ``ratio`` (scalar or one per index): their rows and columns of
+        ``P`` scale with it. The GNSS bias is the receiver's stated sigma times a unit-variance
+        Gauss-Markov process, so when the stated sigma changes (conditions, fix quality) the
+        bias the filter holds and its uncertainty change with it at once, not over tau.
+        ``t_ns``: the state's time, for the smoother's log (None: the previous step's)."""
+        idx = np.atleast_1d(np.asarray(indices, int))
+        d = np.ones(self.N)
+        d[idx] = np.broadcast_to(np.asarray(ratio, float), idx.shape)
+        if self.log is not None:
+            # for the smoother a change of scale is a step x+ = D x without noise
+            self.log.propagate(t_ns, self.P, np.diag(d), np.zeros(self.N))
+        self.P = self.P * np.outer(d, d)
+
     def std(self, block: slice) -> np.ndarray:
         return np.sqrt(np.maximum(np.diag(self.P)[block], 0.0))

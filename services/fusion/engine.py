@@ -119,6 +119,9 @@ class FusionConfig:
     gps_gate: float = 0.999
     gps_gate_floor_m: float | None = None  # a fix this close to the prediction is never refused (blunders are tens of m)
     tau_gps_s: float | None = None  # correlation time of the GPS error
+    # the GPS bias state scales with the receiver's stated sigma when that changes by more than
+    # this fraction (0: the bias keeps its variance and relaxes to the new sigma over tau)
+    gps_bias_rescale: float = 0.1
     gps_uere_m: float | None = None
     gps_reacquire_s: float = 20.0                 # seconds of consecutive rejections before re-acquisition: longer than a multipath blunder
     gps_reacquire_spread_m: float = 8.0           # max spread of those innovations
@@ -655,6 +658,19 @@ class FusionEngine:
         return res
 
     # ------------------------------------------------------------------ GPS
+    def _scale_gps_bias(self, sigma_b: np.ndarray) -> None:
+        """The GPS bias model follows the receiver's stated sigma (``sigma_b``: its correlated
+        part): a change of more than ``gps_bias_rescale`` scales the bias state with it."""
+        ekf = self.ekf
+        ratio = sigma_b / np.maximum(ekf.gps_sigma, 1e-6)
+        if self.cfg.gps_bias_rescale > 0.0 and np.any(np.abs(ratio - 1.0) > self.cfg.gps_bias_rescale):
+            ekf.rescale_block(np.arange(S.N)[S.gps], ratio, t_ns=self.t_ns)
+            self.gps_bias = [float(b * r) for b, r in zip(self.gps_bias, ratio)]
+            self.counters["gps_bias_rescaled"] += 1
+            ekf.gps_sigma = np.array(sigma_b, float)
+        elif self.cfg.gps_bias_rescale <= 0.0:
+            ekf.gps_sigma = np.array(sigma_b, float)
+
     def on_gps(self, msg) -> None:
         t = msg.t_ns
         if self._last_gps_t is not None and t <= self._last_gps_t:
@@ -687,7 +703,7 @@ class FusionEngine:
         ins = self.ins
         # the state is at the last IMU sample, at most one sample from the fix time
         d = self.aid_gps_pos.innovation(ins, lat, lon, h, (self.t_ns - t) * 1e-9, self.gps_bias)
-        self.ekf.gps_sigma = sigma * math.sqrt(self.aid_gps_pos.correlated(msg.fix))
+        self._scale_gps_bias(sigma * math.sqrt(self.aid_gps_pos.correlated(msg.fix)))
         z, H, R = self.aid_gps_pos.matrices(d, sigma, msg.fix)
         obs = [msg.lat_deg, msg.lon_deg, h if h is not None else ins.h]
         if h is None:
