@@ -268,6 +268,50 @@ def test_a_real_gap_is_followed_after_one_refused_sample():
     assert engine.t_ns == t1 + 299 * 10_000_000
 
 
+def _offset_fixes(e, offsets_ne):
+    """Fixes at 1 Hz where the walker is going, each off by ``offsets_ne[k]`` (m)."""
+    ins = e.ins
+    r_n, r_e = geodesy.radii_m(ins.lat)
+    lat0, lon0, h0, vn, ve, t0 = ins.lat, ins.lon, ins.h, ins.vn, ins.ve, e.t_ns
+    for k, (dn, de) in enumerate(offsets_ne):
+        lat = lat0 + (dn + vn * k) / (r_n + h0)
+        lon = lon0 + (de + ve * k) / ((r_e + h0) * math.cos(lat0))
+        yield NS(t_ns=t0 + k * 10**9 + 1, fix=1, lat_deg=math.degrees(lat), lon_deg=math.degrees(lon),
+                 alt_msl_m=h0, geoid_sep_m=0.0, hdop=1.0, pos_std_m=[2.0, 2.0, 3.0], speed_mps=None,
+                 course_deg=None)
+
+
+def test_scattered_gnss_is_not_a_lost_filter(walking_engine):
+    """25 s of multipath blunders (30-50 m, every direction) are all refused, longer than the
+    re-acquisition wait: their innovations scatter about any curve, so the filter, which was
+    right, is not restarted onto one of them."""
+    e = walking_engine
+    rng = np.random.default_rng(4)
+    ang = rng.uniform(0.0, 2 * math.pi, 26)
+    mag = rng.uniform(30.0, 50.0, 26)
+    before = e.ins.lat, e.ins.lon
+    for msg in _offset_fixes(e, np.column_stack([mag * np.cos(ang), mag * np.sin(ang)])):
+        e.on_gps(msg)
+    assert e.counters["gps_restarted"] == 0 and e.counters["gps_reacquired"] == 0
+    assert e.counters["gps_rejects_scattered"] == 1
+    r_n, _ = geodesy.radii_m(e.ins.lat)
+    assert abs(e.ins.lat - before[0]) * r_n < 3.0          # it did not move onto a blunder
+
+
+def test_innovations_that_grow_smoothly_restart_the_filter(walking_engine):
+    """A filter gone wrong sees the fixes run away from it along a smooth curve: after the
+    re-acquisition wait it starts again from where that curve is now."""
+    e = walking_engine
+    ramp = [(0.0, 30.0 + 1.5 * k) for k in range(26)]
+    for msg in _offset_fixes(e, ramp):
+        e.on_gps(msg)
+    assert e.counters["gps_restarted"] == 1 and e.counters["gps_rejects_scattered"] == 0
+    ins = e.ins
+    r_n, r_e = geodesy.radii_m(ins.lat)
+    east_of_start = (math.radians(msg.lon_deg) - ins.lon) * (r_e + ins.h) * math.cos(ins.lat)
+    assert abs(east_of_start) < 5.0          # 67 m away before: now on the fix, within its sigma and bias
+
+
 def test_the_gps_bias_follows_the_receivers_stated_sigma_at_once(walking_engine):
     """The receiver's error is its stated sigma times a slow unit process: when the stated sigma
     doubles (conditions worsen) the bias the filter allows for doubles with it, at the next fix,

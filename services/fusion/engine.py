@@ -731,10 +731,13 @@ class FusionEngine:
         A multipath blunder lasts seconds; a filter that drifted sees GPS
         offset for as long as it is wrong. When the rejected innovations agree
         (spread below ``gps_reacquire_spread_m``) the position covariance is
-        widened by their mean offset; when they keep growing the filter has
-        diverged (velocity or heading wrong, not only position): position and
-        velocity start again from the fix and the heading is taken anew from
-        the GNSS course. Either way the fix is then fused without the gate.
+        widened by their mean offset; when they keep growing along a smooth
+        curve the filter has diverged (velocity or heading wrong, not only
+        position): position and velocity start again from the fix and the
+        heading is taken anew from the GNSS course. Either way the fix is then
+        fused without the gate. Innovations scattered about any curve (more
+        than the spread) are bad GNSS, not a lost filter: counted
+        (``gps_rejects_scattered``), and the gate goes on deciding.
         """
         cfg = self.cfg
         rej = self._gps_rejects
@@ -748,7 +751,19 @@ class FusionEngine:
             self.ekf.reset_block([pos_n, pos_e], off ** 2 + np.diag(R)[:2])
             self.counters["gps_reacquired"] += 1
         else:
-            self.ekf.reset_block([pos_n, pos_e], arr[-1] ** 2 + np.diag(R)[:2])
+            # a diverged filter's innovations grow smoothly (a wrong heading or velocity: a curve
+            # in time); a bad stretch of GNSS (multipath blunders over a fast error) scatters them
+            # about any curve, and the filter that refused them is not what is wrong
+            tt = np.array([(ti - rej[0][0]) * 1e-9 for ti, _ in rej])
+            A = np.vander(tt, 3)
+            coef = np.linalg.lstsq(A, arr, rcond=None)[0]
+            scatter = float(np.sqrt(np.mean(np.sum((arr - A @ coef) ** 2, axis=1))))
+            if scatter > cfg.gps_reacquire_spread_m:
+                self.counters["gps_rejects_scattered"] += 1
+                rej.clear()
+                return
+            at = A[-1] @ coef             # where the curve is now, not one fix that may be a blunder
+            self.ekf.reset_block([pos_n, pos_e], at ** 2 + np.diag(R)[:2])
             self.ekf.reset_block([S.index("vel", NORTH), S.index("vel", EAST)], 1.0)
             self._yaw_known = False
             self.ekf.reset_block([S.index("att", DOWN)], math.pi ** 2)
