@@ -313,9 +313,8 @@ def test_innovations_that_grow_smoothly_restart_the_filter(walking_engine):
 
 
 def test_the_gps_bias_follows_the_receivers_stated_sigma_at_once(walking_engine):
-    """The receiver's error is its stated sigma times a slow unit process: when the stated sigma
-    doubles (conditions worsen) the bias the filter allows for doubles with it, at the next fix,
-    not over the correlation time."""
+    """When the receiver's stated sigma doubles (conditions worsen) its error gains a new part at
+    once: the bias the filter allows for grows at the next fix, not over the correlation time."""
     import copy
 
     def after_fix(engine, std_m):
@@ -328,17 +327,32 @@ def test_the_gps_bias_follows_the_receivers_stated_sigma_at_once(walking_engine)
 
     stated = walking_engine.ekf.gps_sigma[0] / math.sqrt(walking_engine.aid_gps_pos.correlated(1))
     kept = copy.deepcopy(walking_engine)
-    kept.cfg = FusionConfig(**{**kept.cfg.__dict__, "gps_bias_rescale": 0.0})
+    kept.cfg = FusionConfig(**{**kept.cfg.__dict__, "gps_bias_follow": 0.0})
     same_sd, _ = after_fix(copy.deepcopy(walking_engine), stated)
     doubled_sd, _ = after_fix(walking_engine, 2.0 * stated)
     old_sd, _ = after_fix(kept, 2.0 * stated)
-    assert walking_engine.counters["gps_bias_rescaled"] >= 1
+    assert walking_engine.counters["gps_bias_grown"] >= 1
     # (the fix itself then takes a larger share of a larger bias: less than twice after it)
     assert np.all(doubled_sd > 1.25 * same_sd), (doubled_sd, same_sd)
     assert np.all(old_sd < 1.1 * same_sd), (old_sd, same_sd)        # the old model: over tau
 
 
-def test_rescaling_a_block_is_a_change_of_units():
+def test_the_gps_bias_collapses_with_the_receivers_sigma(walking_engine):
+    """RTK fixed after a float or stand-alone stretch: the receiver's sigma drops twentyfold and
+    so does the slow error it had; the bias the filter holds goes with it, so the next fixes move
+    the position (the old model kept a 2 m bias for minutes and let the track trail it)."""
+    e = walking_engine
+    ins = e.ins
+    before, shrunk = e.ekf.std(S.gps)[:2], e.counters["gps_bias_shrunk"]
+    msg = NS(t_ns=e.t_ns + 1, fix=4, lat_deg=math.degrees(ins.lat), lon_deg=math.degrees(ins.lon),
+             alt_msl_m=ins.h, geoid_sep_m=0.0, hdop=1.0, pos_std_m=[0.02, 0.02, 0.04], speed_mps=None,
+             course_deg=None)
+    e.on_gps(msg)
+    assert e.counters["gps_bias_shrunk"] == shrunk + 1
+    assert np.all(e.ekf.std(S.gps)[:2] < 0.05 * before), (e.ekf.std(S.gps)[:2], before)
+
+
+def test_noise_added_at_once_is_a_step_of_its_own():
     from services.fusion.ekf import ErrorStateEKF
     from services.fusion.smoother import SmootherLog
 
@@ -347,11 +361,12 @@ def test_rescaling_a_block_is_a_change_of_units():
     ekf = ErrorStateEKF.__new__(ErrorStateEKF)
     ekf.N, ekf.P, ekf.log = S.N, A @ A.T + np.eye(S.N), SmootherLog()
     P0 = ekf.P.copy()
-    d = np.ones(S.N)
-    d[S.gps] = [2.0, 0.5, 3.0]
-    ekf.rescale_block(np.arange(S.N)[S.gps], d[S.gps], t_ns=5)
-    assert np.allclose(ekf.P, np.diag(d) @ P0 @ np.diag(d))
+    q = np.zeros(S.N)
+    q[S.gps] = [4.0, 9.0, 1.0]
+    ekf.add_noise(np.arange(S.N)[S.gps], q[S.gps], t_ns=5)
+    assert np.allclose(ekf.P, P0 + np.diag(q))
     assert ekf.log.steps == 1 and int(ekf.log._get(ekf.log._t, 0)) == 5
+    assert np.allclose(ekf.log._get(ekf.log._q, 0), q)
 
 
 def test_the_first_fix_after_a_gps_outage_is_fused():

@@ -110,19 +110,21 @@ class ErrorStateEKF:
 
     @classmethod
     def aligned(cls, noise: dict, *, pos_sigma_m: float, pos_from_gps: bool, gps_bias_share: float,
-                vel_sigma_mps: float, att_sigma_rad, ba_sigma_mps2: float, bg_sigma_radps: float,
+                vel_sigma_mps: float, vertical_sigma_m: float | None = None, att_sigma_rad, ba_sigma_mps2: float, bg_sigma_radps: float,
                 step_sigma_m: float, mount_sigma_rad: float) -> "ErrorStateEKF":
         """The filter right after alignment, its initial covariance built from what is known.
 
-        ``pos_sigma_m``: one-sigma of the start position per horizontal axis (twice that
-        vertically when it is a GPS fix). A start position from a GPS fix carries the fix's
+        ``pos_sigma_m``: one-sigma of the start position per horizontal axis
+        (``vertical_sigma_m`` vertically when it is a GPS fix: the fix's own; default twice the
+        horizontal). A start position from a GPS fix carries the fix's
         error, and ``gps_bias_share`` of its variance is the receiver's slow bias: the position
         error and the GPS-bias error start correlated (-1), so the first fixes do not pull the
         position toward a bias they share.
         """
         P0 = np.zeros(S.N)
         P0[S.pos] = pos_sigma_m ** 2
-        P0[S.index("pos", 2)] = (2.0 * pos_sigma_m if pos_from_gps else pos_sigma_m) ** 2
+        sig_v = 2.0 * pos_sigma_m if vertical_sigma_m is None else vertical_sigma_m
+        P0[S.index("pos", 2)] = (sig_v if pos_from_gps else pos_sigma_m) ** 2
         P0[S.vel] = vel_sigma_mps ** 2
         P0[S.att] = np.asarray(att_sigma_rad, float) ** 2
         P0[S.ba] = ba_sigma_mps2 ** 2
@@ -130,7 +132,7 @@ class ErrorStateEKF:
         P0[S.step] = step_sigma_m ** 2
         P0[S.mount] = mount_sigma_rad ** 2
         ekf = cls(P0, noise)
-        sig_b = np.array([pos_sigma_m, pos_sigma_m, 2.0 * pos_sigma_m]) * math.sqrt(gps_bias_share)
+        sig_b = np.array([pos_sigma_m, pos_sigma_m, sig_v]) * math.sqrt(gps_bias_share)
         P = ekf.P
         for i in range(3):
             g, p = S.index("gps", i), S.index("pos", i)
@@ -205,10 +207,11 @@ class ErrorStateEKF:
             self.log.feedback(dx)
         return Correction(z, np.diag(Sm).copy(), ratio, False, True, dx)
 
-    def reset_block(self, indices, variances) -> None:
+    def reset_block(self, indices, variances, t_ns: int | None = None) -> None:
         """Forget what the filter knew about some states: their rows and columns of ``P``
         are cleared and their variances set to ``variances`` (a re-initialisation, e.g. a
-        heading taken from the GNSS course, or a position taken from a fix after divergence)."""
+        heading taken from the GNSS course, or a position taken from a fix after divergence).
+        ``t_ns``: the state's time, for the smoother's log (None: the previous step's)."""
         idx = np.atleast_1d(np.asarray(indices, int))
         if self.log is not None:
             # for the smoother a re-initialisation is a step x+ = Phi x + w with Phi's rows of those
@@ -218,25 +221,23 @@ class ErrorStateEKF:
             Phi[idx, idx] = 0.0
             q = np.zeros(self.N)
             q[idx] = np.broadcast_to(np.asarray(variances, float), idx.shape)
-            self.log.propagate(None, self.P, Phi, q)
+            self.log.propagate(t_ns, self.P, Phi, q)
         P = self.P
         P[idx, :] = 0.0
         P[:, idx] = 0.0
         P[idx, idx] = np.broadcast_to(np.asarray(variances, float), idx.shape)
 
-    def rescale_block(self, indices, ratio, t_ns: int | None = None) -> None:
-        """Multiply some states by ``ratio`` (scalar or one per index): their rows and columns of
-        ``P`` scale with it. The GNSS bias is the receiver's stated sigma times a unit-variance
-        Gauss-Markov process, so when the stated sigma changes (conditions, fix quality) the
-        bias the filter holds and its uncertainty change with it at once, not over tau.
+    def add_noise(self, indices, variances, t_ns: int | None = None) -> None:
+        """Add independent noise of ``variances`` to some states at once (a step ``x+ = x + w``):
+        the GNSS error when the receiver's stated sigma grows (worse conditions, a lower fix
+        quality) gains a new part of its own, on top of the slow error it had.
         ``t_ns``: the state's time, for the smoother's log (None: the previous step's)."""
         idx = np.atleast_1d(np.asarray(indices, int))
-        d = np.ones(self.N)
-        d[idx] = np.broadcast_to(np.asarray(ratio, float), idx.shape)
+        q = np.zeros(self.N)
+        q[idx] = np.broadcast_to(np.asarray(variances, float), idx.shape)
         if self.log is not None:
-            # for the smoother a change of scale is a step x+ = D x without noise
-            self.log.propagate(t_ns, self.P, np.diag(d), np.zeros(self.N))
-        self.P = self.P * np.outer(d, d)
+            self.log.propagate(t_ns, self.P, np.eye(self.N), q)
+        self.P[np.diag_indices(self.N)] += q
 
     def std(self, block: slice) -> np.ndarray:
         return np.sqrt(np.maximum(np.diag(self.P)[block], 0.0))

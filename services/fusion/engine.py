@@ -119,9 +119,9 @@ class FusionConfig:
     gps_gate: float = 0.999
     gps_gate_floor_m: float | None = None  # a fix this close to the prediction is never refused (blunders are tens of m)
     tau_gps_s: float | None = None  # correlation time of the GPS error
-    # the GPS bias state scales with the receiver's stated sigma when that changes by more than
-    # this fraction (0: the bias keeps its variance and relaxes to the new sigma over tau)
-    gps_bias_rescale: float = 0.1
+    # when the receiver's stated sigma changes by more than this fraction from one fix to the
+    # next, the GPS bias follows it at once (0: it relaxes to the new sigma over tau)
+    gps_bias_follow: float = 0.1
     gps_uere_m: float | None = None
     gps_reacquire_s: float = 20.0                 # seconds of consecutive rejections before re-acquisition: longer than a multipath blunder
     gps_reacquire_spread_m: float = 8.0           # max spread of those innovations
@@ -302,11 +302,12 @@ class FusionEngine:
                                cfg.heading_min_speed_mps, cfg.heading_sigma_deg * DEG, cfg.sigma_att0_rad[DOWN],
                                block_n=cfg.cov_every)
         # lat, lon, h, sigma, share of the variance that is the GPS bias
-        self._pos_candidate: tuple[float, float, float, float, float] | None = None
+        # (lat, lon, h, sigma horizontal, sigma vertical, share of the variance that is slow bias)
+        self._pos_candidate: tuple[float, float, float, float, float, float] | None = None
         if cfg.initial_position is not None:
             lat, lon, h = cfg.initial_position
             self._pos_candidate = (lat * DEG, lon * DEG, float(h), cfg.initial_position_sigma_m,
-                                   self.aid_gps_pos.correlated_fraction)
+                                   2.0 * cfg.initial_position_sigma_m, self.aid_gps_pos.correlated_fraction)
         self._yaw_candidate: float | None = None
         self._last_fused: dict[str, int] = {}
         self._gps_rejects: list = []
@@ -487,7 +488,7 @@ class FusionEngine:
                 self.counters["align_waiting"] += 1
             return
         cfg = self.cfg
-        lat, lon, h, sig_pos, frac = self._pos_candidate
+        lat, lon, h, sig_pos, sig_v, frac = self._pos_candidate
         ins = Strapdown(lat, lon, h, v_n=al.v_n_mps, rpy_rad=(al.roll_rad, al.pitch_rad, al.yaw_rad))
         # the gyro mean at rest is the first bias estimate (Earth rate is below one count);
         # on the move it is not, and the bias starts at zero with a wide sigma
@@ -503,7 +504,8 @@ class FusionEngine:
                  ba_psd_m2ps5=cfg.ba_psd_m2ps5, bg_psd_rad2ps3=cfg.bg_psd_rad2ps3, tau_ba_s=cfg.tau_ba_s,
                  tau_bg_s=cfg.tau_bg_s, step_psd_m2ps=cfg.step_psd_m2ps, tau_gps_s=cfg.tau_gps_s,
                  mount_psd_rad2ps=cfg.mount_psd_rad2ps),
-            pos_sigma_m=sig_pos, pos_from_gps=self._pos_from_gps, gps_bias_share=frac, vel_sigma_mps=0.3,
+            pos_sigma_m=sig_pos, vertical_sigma_m=sig_v, pos_from_gps=self._pos_from_gps, gps_bias_share=frac,
+            vel_sigma_mps=0.3,
             att_sigma_rad=att0, ba_sigma_mps2=cfg.sigma_ba0_mps2,
             bg_sigma_radps=cfg.sigma_bg0_radps if al.at_rest else cfg.sigma_bg_motion_radps,
             step_sigma_m=cfg.sigma_step_k0, mount_sigma_rad=cfg.mount_sigma0_deg * DEG)
@@ -658,18 +660,35 @@ class FusionEngine:
         return res
 
     # ------------------------------------------------------------------ GPS
-    def _scale_gps_bias(self, sigma_b: np.ndarray) -> None:
+    def _follow_gps_sigma(self, sigma_b: np.ndarray) -> None:
         """The GPS bias model follows the receiver's stated sigma (``sigma_b``: its correlated
-        part): a change of more than ``gps_bias_rescale`` scales the bias state with it."""
+        part) when that changes by more than ``gps_bias_follow`` from one fix to the next.
+
+        Grown (conditions worsen: multipath in a street, RTK fixed to float): the error gains a
+        new part at once, independent of the slow one it had; its variance is added to the bias
+        state now, not over tau. Shrunk (open sky again, RTK fixed): the error collapses with
+        the receiver's sigma; the bias and its variance shrink by the same ratio, and what was
+        known of how the bias and the position went together is forgotten (that was a bias
+        which is gone), so the fixes that follow move the position, not an old bias.
+        """
         ekf = self.ekf
-        ratio = sigma_b / np.maximum(ekf.gps_sigma, 1e-6)
-        if self.cfg.gps_bias_rescale > 0.0 and np.any(np.abs(ratio - 1.0) > self.cfg.gps_bias_rescale):
-            ekf.rescale_block(np.arange(S.N)[S.gps], ratio, t_ns=self.t_ns)
-            self.gps_bias = [float(b * r) for b, r in zip(self.gps_bias, ratio)]
-            self.counters["gps_bias_rescaled"] += 1
-            ekf.gps_sigma = np.array(sigma_b, float)
-        elif self.cfg.gps_bias_rescale <= 0.0:
-            ekf.gps_sigma = np.array(sigma_b, float)
+        old = ekf.gps_sigma
+        ekf.gps_sigma = np.array(sigma_b, float)
+        follow = self.cfg.gps_bias_follow
+        if follow <= 0.0:
+            return
+        idx = np.arange(S.N)[S.gps]
+        grown = sigma_b > (1.0 + follow) * old           # per axis
+        shrunk = sigma_b < old / (1.0 + follow)
+        if grown.any():
+            ekf.add_noise(idx[grown], (sigma_b ** 2 - old ** 2)[grown], t_ns=self.t_ns)
+            self.counters["gps_bias_grown"] += 1
+        if shrunk.any():
+            ratio = sigma_b[shrunk] / old[shrunk]
+            ekf.reset_block(idx[shrunk], np.diag(ekf.P)[idx[shrunk]] * ratio ** 2, t_ns=self.t_ns)
+            for i, r in zip(np.flatnonzero(shrunk), ratio):
+                self.gps_bias[i] = float(self.gps_bias[i] * r)
+            self.counters["gps_bias_shrunk"] += 1
 
     def on_gps(self, msg) -> None:
         t = msg.t_ns
@@ -694,7 +713,7 @@ class FusionEngine:
             self._vel_candidate = (t, float(msg.speed_mps), A.wrap_pi(msg.course_deg * DEG))
         if self.ins is None:
             if self.cfg.initial_position is None and (msg.hdop is None or msg.hdop < 5.0):
-                self._pos_candidate = (lat, lon, h if h is not None else 0.0, float(sigma[0]),
+                self._pos_candidate = (lat, lon, h if h is not None else 0.0, float(sigma[0]), float(sigma[2]),
                                        self.aid_gps_pos.correlated(msg.fix))
             return
         if not self.full:
@@ -703,7 +722,7 @@ class FusionEngine:
         ins = self.ins
         # the state is at the last IMU sample, at most one sample from the fix time
         d = self.aid_gps_pos.innovation(ins, lat, lon, h, (self.t_ns - t) * 1e-9, self.gps_bias)
-        self._scale_gps_bias(sigma * math.sqrt(self.aid_gps_pos.correlated(msg.fix)))
+        self._follow_gps_sigma(sigma * math.sqrt(self.aid_gps_pos.correlated(msg.fix)))
         z, H, R = self.aid_gps_pos.matrices(d, sigma, msg.fix)
         obs = [msg.lat_deg, msg.lon_deg, h if h is not None else ins.h]
         if h is None:

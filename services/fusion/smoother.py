@@ -17,9 +17,9 @@ Shin 2005 for the error-state form)::
     s_k    = C (s_k+1 + u_k+1)                  (u: what step k+1's updates fed back)
     Ps_k   = P_k+1 + C (Ps_k+1 - P_pred) C'
 
-with ``s = 0`` and ``Ps`` = the filtered covariance at the end. A change of scale of
-some states (``rescale_block``: the GNSS bias follows the receiver's stated sigma) is a
-step ``x+ = D x`` without noise, carried back exactly (``C = D^-1``). A re-initialisation
+with ``s = 0`` and ``Ps`` = the filtered covariance at the end. Noise added at once
+(``add_noise``: the GNSS error gains a part when the receiver's stated sigma grows) is a
+step ``x+ = x + w``. A re-initialisation
 of some states (``reset_block``: a heading taken from the GNSS course, a
 restart after divergence) is logged as a step of its own whose transition has
 those states' rows zero and whose noise is their new variance (exactly the
@@ -119,14 +119,6 @@ def smooth(log: SmootherLog, final_P: np.ndarray) -> tuple[np.ndarray, np.ndarra
         P_f = log._get(log._P, nxt).astype(float)      # filtered covariance after step k's updates
         Phi = log._get(log._Phi, nxt).astype(float)
         q = log._get(log._q, nxt)
-        if not q.any() and not (Phi - np.diag(np.diag(Phi))).any():
-            # a change of scale (x+ = D x, no noise): C = D^-1 exactly, no inversion to lose it in
-            d = np.diag(Phi)
-            s = (s + log._get(log._u, nxt)) / d
-            Ps = Ps / np.outer(d, d)
-            s_out[k] = s
-            var_out[k] = np.diag(Ps)
-            continue
         P_pred = Phi @ P_f @ Phi.T
         P_pred[np.diag_indices(N)] += q
         P_pred = 0.5 * (P_pred + P_pred.T)
