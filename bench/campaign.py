@@ -30,6 +30,9 @@ two columns that say how much of a miss is the filter's:
   walk's slow error can sit near 2 sigma for most of it, and the worst decile of a
   consistent filter falls below 0.9 there: a goal above this column asks for a sigma
   wider than the truth's model;
+- ``ideal outage end``: the ideal filter's error when the fixes stop (with perfect
+  dead reckoning, its error at the outage's end): the GNSS error any filter carries
+  into the outage;
 - ``outage drift``: the end-of-outage error less the GPS error the filter held when
   the fixes stopped (what dead reckoning added), % of the distance walked in it.
 
@@ -51,7 +54,7 @@ import numpy as np
 
 from .accuracy import OUT, SCENARIOS, evaluate
 from .evaluate import load, ned_errors
-from .ideal import ideal_gps_in_2sigma, ideal_gps_rms
+from .ideal import ideal_error_before, ideal_gps_in_2sigma, ideal_gps_rms
 
 SEED_BASE = {"tune": 1000, "report": 2000}
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "simulator" / "scenarios"
@@ -108,6 +111,10 @@ def run_walk(args: tuple[str, int, str, dict, dict]) -> dict:
     res["ideal_rms_m"] = ideal_gps_rms(batch, variant)
     # the ideal filter's consistency, comparable where GPS runs through the walk
     res["ideal_in_2sigma"] = None if res.get("outages") else ideal_gps_in_2sigma(batch, variant)
+    # what an outage's end error cannot go below: the GNSS error the ideal filter carries into it
+    t_first = load(batch).truth[0, 0]
+    for o in res.get("outages", []):
+        o["ideal_end_error_m"] = ideal_error_before(batch, variant, t_first + o["start_s"] * 1e9)
     for f in work.iterdir():
         f.unlink()
     work.rmdir()
@@ -228,6 +235,7 @@ def worst_decile(results: list[dict]) -> dict:
         # what the outage added (end error less the GPS error the filter held at its start), % of distance
         "outage_drift_pct_p90": p(drift_pct, 90),
         "outage_end_m_p90": p(ends_m, 90),
+        "ideal_outage_end_m_p90": p([o.get("ideal_end_error_m") for r in results for o in r.get("outages", [])], 90),
         "outage_end_pct_p90": p(ends_pct, 90),
         "blunder_max_m_p90": p([r.get("blunder_fused_max_m") for r in results], 90),
         "in_2sigma_p10": p([r["fused_in_2sigma"] for r in results], 10),
@@ -246,9 +254,10 @@ GOALS = {  # scenario -> (metric, goal, "<=" or ">=")
 
 
 def print_table(table: dict) -> None:
-    print("| scenario | walks | fused/GPS RMS p90 | ideal/GPS p90 | outage end m p90 | outage end % p90 "
+    print("| scenario | walks | fused/GPS RMS p90 | ideal/GPS p90 | outage end m p90 | ideal outage end m p90 "
+          "| outage end % p90 "
           "| outage drift % p90 | blunder max m p90 | in 2-sigma p10 | ideal in 2-sigma p10 | goals |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     for name, row in table.items():
         verdicts = []
@@ -257,7 +266,8 @@ def print_table(table: dict) -> None:
             ok = v is not None and (v < goal if op == "<" else v <= goal if op == "<=" else v >= goal)
             verdicts.append(f"{metric.rsplit('_', 1)[0]} {op} {goal:g}: {'met' if ok else 'MISSED'}")
         print(f"| {name} | {row['walks']} | {fmt(row['fused_over_gps_p90'])} | {fmt(row['ideal_over_gps_p90'])} "
-              f"| {fmt(row['outage_end_m_p90'])} | {fmt(row['outage_end_pct_p90'])} "
+              f"| {fmt(row['outage_end_m_p90'])} | {fmt(row['ideal_outage_end_m_p90'])} "
+              f"| {fmt(row['outage_end_pct_p90'])} "
               f"| {fmt(row['outage_drift_pct_p90'])} | {fmt(row['blunder_max_m_p90'])} | {fmt(row['in_2sigma_p10'])} "
               f"| {fmt(row['ideal_in_2sigma_p10'])} | {'; '.join(verdicts)} |")
 

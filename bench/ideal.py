@@ -157,3 +157,18 @@ def ideal_gps_in_2sigma(batch: Path, variant: dict) -> float | None:
         return None
     err, t_s, tau, sig, use = m
     return ideal_in_2sigma(err, t_s, tau, sig, 0.01, use=use)
+
+
+def ideal_error_before(batch: Path, variant: dict, t_ns: float) -> float | None:
+    """The ideal filter's horizontal error at its last fix before ``t_ns`` (an outage's start):
+    with perfect dead reckoning, its error at the outage's end too, the GNSS error it carries in."""
+    m = gps_error_model(batch, variant)
+    if m is None:
+        return None
+    err, t_s, tau, sig, use = m
+    before = t_s < t_ns * 1e-9
+    if not before.any():
+        return None
+    en = perfect_dr_errors(err[before, 0], t_s[before], tau[before], sig[before], 0.01, use[before])[-1]
+    ee = perfect_dr_errors(err[before, 1], t_s[before], tau[before], sig[before], 0.01, use[before])[-1]
+    return float(math.hypot(en, ee))
