@@ -99,6 +99,21 @@ def ideal_in_2sigma(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sig
     return float(np.mean(np.concatenate(inside)))
 
 
+def error_before(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
+                 use: np.ndarray | None = None, t_end_s: float = math.inf) -> float | None:
+    """Horizontal error of the ideal filter at its last fix before ``t_end_s``: with perfect dead
+    reckoning its error at an outage's end too, the GNSS error it carries into the outage."""
+    before = t_s < t_end_s
+    if not before.any():
+        return None
+    n = int(np.flatnonzero(before)[-1]) + 1
+    arr = lambda v: np.broadcast_to(np.asarray(v, float), t_s.shape)[:n]  # noqa: E731
+    use = np.ones(len(t_s), bool) if use is None else use
+    en, ee = (perfect_dr_errors(err_ne_m[:n, i], t_s[:n], arr(tau_s), arr(sigma_c_m), arr(sigma_w_m), use[:n])[-1]
+              for i in range(2))
+    return float(math.hypot(en, ee))
+
+
 def ideal_smoothed_error(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
                          use: np.ndarray | None = None) -> float:
     """Horizontal error of the ideal fixed-interval smoother: the same at every instant of the walk."""
@@ -130,45 +145,33 @@ def gps_error_model(batch: Path, variant: dict) -> tuple | None:
     return np.column_stack([en, ee]), gps[:, 0] * 1e-9, tau, sig, ~blunder
 
 
-def ideal_gps_rms(batch: Path, variant: dict, score_from_ns: float | None = None) -> float | None:
-    """Horizontal RMS of the ideal filter (:mod:`.ideal`) on this walk's GPS error
-    (:func:`gps_error_model`), scored on the fixes from ``score_from_ns`` (default all)."""
+def on_walk(fn, batch: Path, variant: dict, **kw):
+    """``fn(err_ne, t_s, tau, sigma_c, 0.01, use=..., **kw)``, one of the functions above, on this
+    walk's GPS error and model (:func:`gps_error_model`); None with fewer than two fixes."""
     m = gps_error_model(batch, variant)
     if m is None:
         return None
     err, t_s, tau, sig, use = m
-    score = None if score_from_ns is None else t_s >= score_from_ns * 1e-9
-    return ideal_rms(err, t_s, tau, sig, 0.01, use=use, score=score)
+    return fn(err, t_s, tau, sig, 0.01, use=use, **kw)
+
+
+def ideal_gps_rms(batch: Path, variant: dict, score_from_ns: float | None = None) -> float | None:
+    """Horizontal RMS of the ideal filter on this walk, scored on the fixes from ``score_from_ns``."""
+    m = gps_error_model(batch, variant)
+    score = None if m is None or score_from_ns is None else m[1] >= score_from_ns * 1e-9
+    return on_walk(ideal_rms, batch, variant, score=score)
 
 
 def ideal_smoothed_m(batch: Path, variant: dict) -> float | None:
-    """The ideal smoother's horizontal error on this walk's GPS error (:mod:`.ideal`)."""
-    m = gps_error_model(batch, variant)
-    if m is None:
-        return None
-    err, t_s, tau, sig, use = m
-    return ideal_smoothed_error(err, t_s, tau, sig, 0.01, use=use)
+    """The ideal smoother's horizontal error on this walk."""
+    return on_walk(ideal_smoothed_error, batch, variant)
 
 
 def ideal_gps_in_2sigma(batch: Path, variant: dict) -> float | None:
-    """The ideal filter's own consistency on this walk's GPS error (:func:`ideal_in_2sigma`)."""
-    m = gps_error_model(batch, variant)
-    if m is None:
-        return None
-    err, t_s, tau, sig, use = m
-    return ideal_in_2sigma(err, t_s, tau, sig, 0.01, use=use)
+    """The ideal filter's own consistency on this walk (:func:`ideal_in_2sigma`)."""
+    return on_walk(ideal_in_2sigma, batch, variant)
 
 
 def ideal_error_before(batch: Path, variant: dict, t_ns: float) -> float | None:
-    """The ideal filter's horizontal error at its last fix before ``t_ns`` (an outage's start):
-    with perfect dead reckoning, its error at the outage's end too, the GNSS error it carries in."""
-    m = gps_error_model(batch, variant)
-    if m is None:
-        return None
-    err, t_s, tau, sig, use = m
-    before = t_s < t_ns * 1e-9
-    if not before.any():
-        return None
-    en = perfect_dr_errors(err[before, 0], t_s[before], tau[before], sig[before], 0.01, use[before])[-1]
-    ee = perfect_dr_errors(err[before, 1], t_s[before], tau[before], sig[before], 0.01, use[before])[-1]
-    return float(math.hypot(en, ee))
+    """The ideal filter's horizontal error at its last fix before ``t_ns`` (an outage's start)."""
+    return on_walk(error_before, batch, variant, t_end_s=t_ns * 1e-9)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bench import campaign
-from bench.ideal import ideal_in_2sigma, ideal_rms, ideal_smoothed_error, perfect_dr_errors
+from bench.ideal import error_before, ideal_in_2sigma, ideal_rms, ideal_smoothed_error, perfect_dr_errors
 
 
 def test_a_constant_bias_cannot_be_averaged_away():
@@ -95,6 +95,17 @@ def test_the_ideal_filter_is_consistent_when_the_condition_changes():
         per_walk.append(ideal_in_2sigma(u * sigma[:, None], t, 100.0, sigma, 0.01))
     assert 0.92 < np.mean(per_walk) < 0.99
     assert np.percentile(per_walk, 10) > 0.85
+
+
+def test_the_error_carried_into_an_outage_uses_only_the_fixes_before_it():
+    rng = np.random.default_rng(1)
+    e = rng.normal(0.0, 2.0, (50, 2))
+    t = np.arange(50.0)
+    late = e.copy()
+    late[31:] += 40.0                     # what comes after the outage starts changes nothing
+    want = np.hypot(*(perfect_dr_errors(e[:31, i], t[:31], 60.0, 2.0, 0.01)[-1] for i in range(2)))
+    assert error_before(late, t, 60.0, 2.0, 0.01, t_end_s=30.5) == pytest.approx(want)
+    assert error_before(e, t, 60.0, 2.0, 0.01, t_end_s=-1.0) is None
 
 
 def test_campaign_scores_a_simulated_walk_against_it(tmp_path):
