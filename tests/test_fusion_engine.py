@@ -323,14 +323,14 @@ def test_the_gps_bias_follows_the_receivers_stated_sigma_at_once(walking_engine)
                  alt_msl_m=ins.h, geoid_sep_m=0.0, hdop=1.0, pos_std_m=[std_m, std_m, std_m], speed_mps=None,
                  course_deg=None)
         engine.on_gps(msg)
-        return engine.ekf.std(S.gps)[:2], np.array(engine.gps_bias[:2])
+        return engine.ekf.std(S.gps)[:2]
 
     stated = walking_engine.ekf.gps_sigma[0] / math.sqrt(walking_engine.aid_gps_pos.correlated(1))
     kept = copy.deepcopy(walking_engine)
     kept.cfg = FusionConfig(**{**kept.cfg.__dict__, "gps_bias_follow": 0.0})
-    same_sd, _ = after_fix(copy.deepcopy(walking_engine), stated)
-    doubled_sd, _ = after_fix(walking_engine, 2.0 * stated)
-    old_sd, _ = after_fix(kept, 2.0 * stated)
+    same_sd = after_fix(copy.deepcopy(walking_engine), stated)
+    doubled_sd = after_fix(walking_engine, 2.0 * stated)
+    old_sd = after_fix(kept, 2.0 * stated)
     assert walking_engine.counters["gps_bias_grown"] >= 1
     # (the fix itself then takes a larger share of a larger bias: less than twice after it)
     assert np.all(doubled_sd > 1.25 * same_sd), (doubled_sd, same_sd)

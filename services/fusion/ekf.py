@@ -110,8 +110,9 @@ class ErrorStateEKF:
 
     @classmethod
     def aligned(cls, noise: dict, *, pos_sigma_m: float, pos_from_gps: bool, gps_bias_share: float,
-                vel_sigma_mps: float, vertical_sigma_m: float | None = None, att_sigma_rad, ba_sigma_mps2: float, bg_sigma_radps: float,
-                step_sigma_m: float, mount_sigma_rad: float) -> "ErrorStateEKF":
+                vel_sigma_mps: float, att_sigma_rad, ba_sigma_mps2: float, bg_sigma_radps: float,
+                step_sigma_m: float, mount_sigma_rad: float,
+                vertical_sigma_m: float | None = None) -> "ErrorStateEKF":
         """The filter right after alignment, its initial covariance built from what is known.
 
         ``pos_sigma_m``: one-sigma of the start position per horizontal axis

@@ -118,9 +118,8 @@ def smooth(log: SmootherLog, final_P: np.ndarray) -> tuple[np.ndarray, np.ndarra
         nxt = k + 1
         P_f = log._get(log._P, nxt).astype(float)      # filtered covariance after step k's updates
         Phi = log._get(log._Phi, nxt).astype(float)
-        q = log._get(log._q, nxt)
         P_pred = Phi @ P_f @ Phi.T
-        P_pred[np.diag_indices(N)] += q
+        P_pred[np.diag_indices(N)] += log._get(log._q, nxt)
         P_pred = 0.5 * (P_pred + P_pred.T)
         try:
             C = np.linalg.solve(P_pred, Phi @ P_f).T          # P_f Phi' P_pred^-1 (P symmetric)
