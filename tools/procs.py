@@ -60,14 +60,20 @@ class Proc:
     def wait_line(self, needle: str, timeout: float = 20.0, stream: str = "stdout") -> str:
         lines = self.stdout_lines if stream == "stdout" else self.stderr_lines
 
+        def seen():
+            return next((line for line in list(lines) if needle in line), None)
+
         def found():
-            for line in list(lines):
-                if needle in line:
-                    return line
-            if self.popen.poll() is not None:
-                raise AssertionError(f"{self.args[:3]} exited {self.popen.returncode} before printing {needle!r}:\n"
-                                     + "\n".join(self.stderr_lines[-20:]))
-            return None
+            line = seen()
+            if line is None and self.popen.poll() is not None:
+                # it exited: what it printed last may still be in the pipe, not yet in ``lines``
+                for thread in self._threads:
+                    thread.join(timeout=2)
+                line = seen()
+                if line is None:
+                    raise AssertionError(f"{self.args[:3]} exited {self.popen.returncode} before printing "
+                                         f"{needle!r}:\n" + "\n".join(self.stderr_lines[-20:]))
+            return line
 
         return wait_for(found, timeout, what=f"{needle!r} from {self.args[:3]}")
 
