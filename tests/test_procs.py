@@ -30,3 +30,18 @@ def test_a_line_never_printed_is_reported_with_the_exit_status():
     proc = Proc([PYTHON, "-c", "import sys; print('other'); sys.exit(3)"])
     with pytest.raises(AssertionError, match="exited 3 before printing 'done'"):
         proc.wait_line("done", timeout=10)
+
+
+def test_free_ports_are_outside_the_kernels_ephemeral_range_and_apart_per_worker(monkeypatch):
+    """A port from the ephemeral range can be taken by any outgoing connection before the
+    program it was handed to binds it (a loaded run failed to start a router that way)."""
+    from tools import stack
+
+    low = stack._ephemeral_low()
+    monkeypatch.setattr(stack, "_next_port", {})
+    monkeypatch.setenv("PYTEST_XDIST_WORKER", "gw0")
+    first = [stack.free_port() for _ in range(5)]
+    monkeypatch.setenv("PYTEST_XDIST_WORKER", "gw1")
+    second = [stack.free_port() for _ in range(5)]
+    assert len(set(first + second)) == 10 and all(10_000 <= p < low for p in first + second)
+    assert max(first) < min(second)                  # one block per worker

@@ -21,8 +21,45 @@ PYTHON = sys.executable
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def _ephemeral_low() -> int:
+    """Where the kernel's ephemeral ports (the local ports of outgoing connections) begin."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 49152                            # the IANA dynamic range
+
+
+_PORT_BLOCK = 700                               # ports per pytest-xdist worker
+_next_port: dict[str, int] = {}
+
+
 def free_port() -> int:
-    with socket.socket() as sock:
+    """A loopback port free for TCP and UDP now, for a program about to be started on it.
+
+    Not one the kernel picks (``bind(0)``): those come from the ephemeral range, where every
+    outgoing connection takes its local port too, so on a busy machine another test's
+    connection could take it before the program binds it. Ports come from below that range
+    instead, in a block of their own per pytest-xdist worker (``PYTEST_XDIST_WORKER``),
+    handed out in turn, each checked free.
+    """
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    index = int(worker[2:]) if worker[2:].isdigit() else 0
+    low = 10_000
+    blocks = max(1, (_ephemeral_low() - low) // _PORT_BLOCK)
+    first = low + (index % blocks) * _PORT_BLOCK
+    if worker not in _next_port:                # apart per process too (several runs at once)
+        _next_port[worker] = os.getpid() % _PORT_BLOCK
+    for _ in range(_PORT_BLOCK):
+        port = first + _next_port[worker] % _PORT_BLOCK
+        _next_port[worker] += 1
+        try:
+            with socket.socket() as tcp, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
+                tcp.bind(("127.0.0.1", port))
+                udp.bind(("127.0.0.1", port))
+            return port
+        except OSError:
+            continue
+    with socket.socket() as sock:               # the whole block busy: let the kernel choose
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
 
