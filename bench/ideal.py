@@ -115,13 +115,10 @@ def error_before(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_
 
 
 def ideal_smoothed_error(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
-                         use: np.ndarray | None = None) -> float:
-    """Horizontal error of the ideal fixed-interval smoother: the same at every instant of the walk."""
-    if len(t_s) == 0:
-        return float("nan")
-    en = perfect_dr_errors(err_ne_m[:, 0], t_s, tau_s, sigma_c_m, sigma_w_m, use)[-1]
-    ee = perfect_dr_errors(err_ne_m[:, 1], t_s, tau_s, sigma_c_m, sigma_w_m, use)[-1]
-    return float(math.hypot(en, ee))
+                         use: np.ndarray | None = None) -> float | None:
+    """Horizontal error of the ideal fixed-interval smoother, the same at every instant of the
+    walk: the filter's after the last fix."""
+    return error_before(err_ne_m, t_s, tau_s, sigma_c_m, sigma_w_m, use)
 
 
 def gps_error_model(batch: Path, variant: dict) -> tuple | None:
@@ -158,8 +155,11 @@ def on_walk(fn, batch: Path, variant: dict, **kw):
 def ideal_gps_rms(batch: Path, variant: dict, score_from_ns: float | None = None) -> float | None:
     """Horizontal RMS of the ideal filter on this walk, scored on the fixes from ``score_from_ns``."""
     m = gps_error_model(batch, variant)
-    score = None if m is None or score_from_ns is None else m[1] >= score_from_ns * 1e-9
-    return on_walk(ideal_rms, batch, variant, score=score)
+    if m is None:
+        return None
+    err, t_s, tau, sig, use = m
+    score = None if score_from_ns is None else t_s >= score_from_ns * 1e-9
+    return ideal_rms(err, t_s, tau, sig, 0.01, use=use, score=score)
 
 
 def ideal_smoothed_m(batch: Path, variant: dict) -> float | None:

@@ -94,7 +94,8 @@ def test_the_ideal_filter_is_consistent_when_the_condition_changes():
             u[k] = a * u[k - 1] + rng.normal(0.0, np.sqrt(1 - a * a), 2)
         per_walk.append(ideal_in_2sigma(u * sigma[:, None], t, 100.0, sigma, 0.01))
     assert 0.92 < np.mean(per_walk) < 0.99
-    assert np.percentile(per_walk, 10) > 0.85
+    # 0.96 here; the relaxing model's worst decile was 0.86
+    assert np.percentile(per_walk, 10) > 0.9
 
 
 def test_the_error_carried_into_an_outage_uses_only_the_fixes_before_it():

@@ -337,6 +337,16 @@ def test_the_gps_bias_follows_the_receivers_stated_sigma_at_once(walking_engine)
     assert np.all(old_sd < 1.1 * same_sd), (old_sd, same_sd)        # the old model: over tau
 
 
+def test_a_receiver_whose_sigma_holds_never_moves_the_bias_model(walking_engine):
+    """Aligned on a fix, then 40 s of fixes with the same stated sigma: the bias model never
+    jumps (the start height's variance is the fix's own vertical sigma, not twice the
+    horizontal, which once counted the first fix as a collapse of the vertical error)."""
+    e = walking_engine
+    assert e.counters["gps_bias_shrunk"] == 0 and e.counters["gps_bias_grown"] == 0
+    stated = e.ekf.gps_sigma / math.sqrt(e.aid_gps_pos.correlated(1))
+    assert stated[2] == pytest.approx(stated[0], rel=0.3)      # the synthetic receiver: 2 m on every axis
+
+
 def test_the_gps_bias_collapses_with_the_receivers_sigma(walking_engine):
     """RTK fixed after a float or stand-alone stretch: the receiver's sigma drops twentyfold and
     so does the slow error it had; the bias the filter holds goes with it, so the next fixes move

@@ -301,7 +301,6 @@ class FusionEngine:
                                cfg.align_rest_gyro_std_radps, cfg.align_rest_gyro_mean_radps,
                                cfg.heading_min_speed_mps, cfg.heading_sigma_deg * DEG, cfg.sigma_att0_rad[DOWN],
                                block_n=cfg.cov_every)
-        # lat, lon, h, sigma, share of the variance that is the GPS bias
         # (lat, lon, h, sigma horizontal, sigma vertical, share of the variance that is slow bias)
         self._pos_candidate: tuple[float, float, float, float, float, float] | None = None
         if cfg.initial_position is not None:
@@ -752,8 +751,8 @@ class FusionEngine:
         (spread below ``gps_reacquire_spread_m``) the position covariance is
         widened by their mean offset; when they keep growing along a smooth
         curve the filter has diverged (velocity or heading wrong, not only
-        position): position and velocity start again from the fix and the
-        heading is taken anew from the GNSS course. Either way the fix is then
+        position): the position starts again from where that curve is now,
+        the velocity wide, and the heading is taken anew from the GNSS course. Either way the fix is then
         fused without the gate. Innovations scattered about any curve (more
         than the spread) are bad GNSS, not a lost filter: counted
         (``gps_rejects_scattered``), and the gate goes on deciding.
