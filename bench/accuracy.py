@@ -43,6 +43,9 @@ OUT = Path(__file__).resolve().parent / "out"
 SCENARIOS = ("test1", "test2", "test3", "test4", "test5")
 
 
+#: a blunder window is scored until this long after its last blunder (the filter's recovery)
+BLUNDER_AFTER_NS = 2_000_000_000
+
 def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overrides: dict | None = None,
              aidings: tuple[str, ...] = ("full", "ins")) -> dict:
     from services.fusion.engine import FusionConfig, FusionEngine
@@ -147,7 +150,7 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
             bmax = 0.0
             gmax = 0.0
             for bl in blunders:
-                idx = (nav[:, 0] >= bl["start_ns"]) & (nav[:, 0] <= bl["end_ns"] + 2e9)
+                idx = (nav[:, 0] >= bl["start_ns"]) & (nav[:, 0] <= bl["end_ns"] + BLUNDER_AFTER_NS)
                 if idx.any():
                     bmax = max(bmax, float(eh[idx].max()))
                 if len(gps):

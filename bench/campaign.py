@@ -30,6 +30,8 @@ two columns that say how much of a miss is the filter's:
   walk's slow error can sit near 2 sigma for most of it, and the worst decile of a
   consistent filter falls below 0.9 there: a goal above this column asks for a sigma
   wider than the truth's model;
+- ``ideal blunder max``: the ideal filter's largest error inside the blunder windows (it
+  knows the blunders and skips them): what the fused track's "blunders max" could be there;
 - ``ideal outage end``: the ideal filter's error when the fixes stop (with perfect
   dead reckoning, its error at the outage's end): the GNSS error any filter carries
   into the outage;
@@ -54,7 +56,7 @@ import numpy as np
 
 from .accuracy import OUT, SCENARIOS, evaluate
 from .evaluate import load, ned_errors
-from .ideal import ideal_error_before, ideal_gps_in_2sigma, ideal_gps_rms
+from .ideal import ideal_blunder_max, ideal_error_before, ideal_gps_in_2sigma, ideal_gps_rms
 
 SEED_BASE = {"tune": 1000, "report": 2000}
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "simulator" / "scenarios"
@@ -109,6 +111,7 @@ def run_walk(args: tuple[str, int, str, dict, dict]) -> dict:
     variant, batch = write_variant(name, seed, work, pin)
     res = evaluate(batch, work, overrides=overrides, aidings=("full",))
     res["ideal_rms_m"] = ideal_gps_rms(batch, variant)
+    res["ideal_blunder_max_m"] = ideal_blunder_max(batch, variant)
     # the ideal filter's consistency, comparable where GPS runs through the walk
     res["ideal_in_2sigma"] = None if res.get("outages") else ideal_gps_in_2sigma(batch, variant)
     # what an outage's end error cannot go below: the GNSS error the ideal filter carries into it
@@ -238,6 +241,7 @@ def worst_decile(results: list[dict]) -> dict:
         "ideal_outage_end_m_p90": p([o.get("ideal_end_error_m") for r in results for o in r.get("outages", [])], 90),
         "outage_end_pct_p90": p(ends_pct, 90),
         "blunder_max_m_p90": p([r.get("blunder_fused_max_m") for r in results], 90),
+        "ideal_blunder_max_m_p90": p([r.get("ideal_blunder_max_m") for r in results], 90),
         "in_2sigma_p10": p([r["fused_in_2sigma"] for r in results], 10),
         "ideal_in_2sigma_p10": p([r.get("ideal_in_2sigma") for r in results], 10),
         "fused_rms_m_p90": p([r["fused_rms_m"] for r in results], 90),
@@ -256,8 +260,9 @@ GOALS = {  # scenario -> (metric, goal, "<=" or ">=")
 def print_table(table: dict) -> None:
     print("| scenario | walks | fused/GPS RMS p90 | ideal/GPS p90 | outage end m p90 | ideal outage end m p90 "
           "| outage end % p90 "
-          "| outage drift % p90 | blunder max m p90 | in 2-sigma p10 | ideal in 2-sigma p10 | goals |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| outage drift % p90 | blunder max m p90 | ideal blunder max m p90 | in 2-sigma p10 "
+          "| ideal in 2-sigma p10 | goals |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     for name, row in table.items():
         verdicts = []
@@ -268,7 +273,8 @@ def print_table(table: dict) -> None:
         print(f"| {name} | {row['walks']} | {fmt(row['fused_over_gps_p90'])} | {fmt(row['ideal_over_gps_p90'])} "
               f"| {fmt(row['outage_end_m_p90'])} | {fmt(row['ideal_outage_end_m_p90'])} "
               f"| {fmt(row['outage_end_pct_p90'])} "
-              f"| {fmt(row['outage_drift_pct_p90'])} | {fmt(row['blunder_max_m_p90'])} | {fmt(row['in_2sigma_p10'])} "
+              f"| {fmt(row['outage_drift_pct_p90'])} | {fmt(row['blunder_max_m_p90'])} "
+              f"| {fmt(row['ideal_blunder_max_m_p90'])} | {fmt(row['in_2sigma_p10'])} "
               f"| {fmt(row['ideal_in_2sigma_p10'])} | {'; '.join(verdicts)} |")
 
 

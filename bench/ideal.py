@@ -114,6 +114,22 @@ def error_before(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_
     return float(math.hypot(en, ee))
 
 
+def max_in_windows(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
+                   use: np.ndarray | None = None, windows_s=()) -> float | None:
+    """Largest horizontal error of the ideal filter at the fixes inside ``windows_s`` ((start,
+    end) pairs, s); None when no fix falls inside one. The ideal filter skips the fixes ``use``
+    marks False (it knows the blunders), so inside a blunder window this is the error it would
+    have there anyway: what "blunders max" can be on that walk."""
+    inside = np.zeros(len(t_s), bool)
+    for a, b in windows_s:
+        inside |= (t_s >= a) & (t_s <= b)
+    if not inside.any():
+        return None
+    en = perfect_dr_errors(err_ne_m[:, 0], t_s, tau_s, sigma_c_m, sigma_w_m, use)
+    ee = perfect_dr_errors(err_ne_m[:, 1], t_s, tau_s, sigma_c_m, sigma_w_m, use)
+    return float(np.hypot(en, ee)[inside].max())
+
+
 def ideal_smoothed_error(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
                          use: np.ndarray | None = None) -> float | None:
     """Horizontal error of the ideal fixed-interval smoother, the same at every instant of the
@@ -175,3 +191,19 @@ def ideal_gps_in_2sigma(batch: Path, variant: dict) -> float | None:
 def ideal_error_before(batch: Path, variant: dict, t_ns: float) -> float | None:
     """The ideal filter's horizontal error at its last fix before ``t_ns`` (an outage's start)."""
     return on_walk(error_before, batch, variant, t_end_s=t_ns * 1e-9)
+
+
+def ideal_blunder_max(batch: Path, variant: dict) -> float | None:
+    """The ideal filter's largest error inside this walk's blunder windows, scored as the
+    accuracy benchmark scores the fused track there (to ``BLUNDER_AFTER_NS`` after each)."""
+    import json
+
+    from bus_schema.mcap import read_metadata
+
+    from .accuracy import BLUNDER_AFTER_NS
+
+    blunders = json.loads(read_metadata(batch).get("scenario", [{}])[0].get("blunders", "[]"))
+    if not blunders:
+        return None
+    windows = [(b["start_ns"] * 1e-9, (b["end_ns"] + BLUNDER_AFTER_NS) * 1e-9) for b in blunders]
+    return on_walk(max_in_windows, batch, variant, windows_s=windows)

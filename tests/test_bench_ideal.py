@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from bench import campaign
-from bench.ideal import error_before, ideal_in_2sigma, ideal_rms, ideal_smoothed_error, perfect_dr_errors
+from bench.ideal import (error_before, ideal_blunder_max, ideal_in_2sigma, ideal_rms, ideal_smoothed_error,
+                         max_in_windows, perfect_dr_errors)
 
 
 def test_a_constant_bias_cannot_be_averaged_away():
@@ -107,6 +108,41 @@ def test_the_error_carried_into_an_outage_uses_only_the_fixes_before_it():
     want = np.hypot(*(perfect_dr_errors(e[:31, i], t[:31], 60.0, 2.0, 0.01)[-1] for i in range(2)))
     assert error_before(late, t, 60.0, 2.0, 0.01, t_end_s=30.5) == pytest.approx(want)
     assert error_before(e, t, 60.0, 2.0, 0.01, t_end_s=-1.0) is None
+
+
+def test_the_blunder_window_maximum_looks_inside_the_windows_only_and_skips_the_blunders():
+    rng = np.random.default_rng(5)
+    t = np.arange(120.0)
+    e = rng.normal(0.0, 1.0, (120, 2))
+    use = np.ones(120, bool)
+    use[80:85] = False
+    spiked = e.copy()
+    spiked[80:85] = 60.0               # blunders it knows and skips
+    spiked[100:] += 30.0               # a bad stretch after the window
+    en = perfect_dr_errors(e[:, 0], t, 60.0, 1e-3, 1.0, use)
+    ee = perfect_dr_errors(e[:, 1], t, 60.0, 1e-3, 1.0, use)
+    want = float(np.hypot(en, ee)[80:88].max())
+    got = max_in_windows(spiked, t, 60.0, 1e-3, 1.0, use=use, windows_s=[(80.0, 87.0)])
+    assert got == pytest.approx(want) and got < 1.0
+    assert max_in_windows(spiked, t, 60.0, 1e-3, 1.0, use=use, windows_s=[(80.0, 119.0)]) > 5.0
+    assert max_in_windows(e, t, 60.0, 1e-3, 1.0, windows_s=[(500.0, 510.0)]) is None
+
+
+def test_a_simulated_walk_with_blunders_has_an_ideal_blunder_maximum(tmp_path):
+    from simulator.batch import write_batch
+
+    base = json.loads((campaign.SCENARIO_DIR / "test1.json").read_text())
+    variant = campaign.randomise(base, np.random.default_rng(1001))
+    path = tmp_path / "test1.json"
+    path.write_text(json.dumps(variant))
+    batch = write_batch(str(path), 1001, tmp_path)
+    from bench.evaluate import load, ned_errors
+
+    tracks = load(batch)
+    en, ee, _ = ned_errors(tracks.gps, tracks.truth)
+    got = ideal_blunder_max(batch, variant)
+    # the blunders themselves are tens of metres; the ideal filter skips them
+    assert got is not None and 0.0 < got < 0.5 * float(np.hypot(en, ee).max())
 
 
 def test_campaign_scores_a_simulated_walk_against_it(tmp_path):

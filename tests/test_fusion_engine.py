@@ -201,10 +201,25 @@ def test_gps_blunder_rejected_then_reacquired(walking_engine, rate_hz):
         e.on_gps(fix(k)[0])
     assert e.counters["gps_reacquired"] == 0 and e.counters["aid_gps_pos_rejected"] == base + n_blunder
     # a steady offset that persists is the filter's error, not a blunder: re-acquired
+    pos_n, gps_n = S.index("pos", 0), S.index("gps", 0)
+    ties = []                 # position / GNSS-bias covariance before each fix, and as the fix is forced in
+    apply = e.apply
+
+    def spy(aid, t, zHR, **kw):
+        if aid is e.aid_gps_pos:
+            ties.append((kw.get("gate", True), float(e.ekf.P[pos_n, gps_n])))
+        return apply(aid, t, zHR, **kw)
+
+    e.apply = spy
     for k in range(n_blunder, int(rate_hz * (e.cfg.gps_reacquire_s + 1)) + 1):
         msg, lat, lon = fix(k)
         e.on_gps(msg)
+    del e.apply
     assert e.counters["gps_reacquired"] == 1
+    # the position was widened, not forgotten: its tie to the GNSS bias is there when the fix goes in
+    forced = [i for i, (gated, _) in enumerate(ties) if gated is False]
+    assert len(forced) == 1 and ties[forced[0] - 1][1] < 0.0
+    assert ties[forced[0]][1] == pytest.approx(ties[forced[0] - 1][1], rel=0.05)
     # ... and the position went to the fix (within the GPS sigma), not just a counter
     north, east = to_fix_m(lat, lon)
     assert abs(north - vn * (msg.t_ns - e.t_ns) * 1e-9) < 3.0 and abs(east - ve * (msg.t_ns - e.t_ns) * 1e-9) < 3.0

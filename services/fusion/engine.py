@@ -766,7 +766,11 @@ class FusionEngine:
         pos_n, pos_e = S.index("pos", NORTH), S.index("pos", EAST)
         if spread <= cfg.gps_reacquire_spread_m:
             off = arr.mean(axis=0)
-            self.ekf.reset_block([pos_n, pos_e], off ** 2 + np.diag(R)[:2])
+            # the filter was over-confident: its position has an error the covariance did not
+            # allow for. Widened, not forgotten: what it knew of the position's ties to the other
+            # states (the GNSS bias, the velocity) stays true, and for the smoother this is a
+            # step x+ = x + w that the fixes after it reach back across
+            self.ekf.add_noise([pos_n, pos_e], off ** 2 + np.diag(R)[:2])
             self.counters["gps_reacquired"] += 1
         else:
             # a diverged filter's innovations grow smoothly (a wrong heading or velocity: a curve
