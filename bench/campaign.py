@@ -39,6 +39,7 @@ two columns that say how much of a miss is the filter's:
   the fixes stopped (what dead reckoning added), % of the distance walked in it.
 
     python -m bench.campaign [--walks 50] [--seeds report|tune] [--scenarios ...] [--jobs N] [--quick]
+                             [--pin GAIT_FIELD=VALUE | --pin disturbance_scale=0]
 """
 
 from __future__ import annotations
@@ -63,13 +64,16 @@ SCENARIO_DIR = Path(__file__).resolve().parent.parent / "simulator" / "scenarios
 
 
 def randomise(base: dict, rng: np.random.Generator, pin: dict | None = None) -> dict:
-    """One variant of a scenario file's contents; ``pin`` holds gait fields at a value (to see what costs)."""
+    """One variant of a scenario file's contents; ``pin`` holds gait fields at a value (to see what
+    costs), and ``disturbance_scale`` the magnetic disturbances' strength factor (0: a clean field)."""
     sc = copy.deepcopy(base)
+    pin = dict(pin or {})
+    dist_scale = pin.pop("disturbance_scale", None)
     u = rng.uniform
     sc["gait"] = dict(sc.get("gait", {}), step_hz=u(1.6, 2.2), bob_m=u(0.012, 0.035), sway_m=u(0.01, 0.04),
                       surge_m=u(0.005, 0.02), pitch_deg=u(0.5, 3.0), roll_deg=u(0.5, 3.0), yaw_deg=u(1.0, 5.0),
                       mount_pitch_deg=u(0.0, 8.0), mount_yaw_deg=u(-8.0, 8.0))
-    sc["gait"].update(pin or {})
+    sc["gait"].update(pin)
     for seg in sc["walk"]:
         if seg.get("speed_mps"):
             seg["speed_mps"] = float(np.clip(seg["speed_mps"] * u(0.8, 1.2), 0.3, 2.5))
@@ -87,7 +91,8 @@ def randomise(base: dict, rng: np.random.Generator, pin: dict | None = None) -> 
         gps[cond] = model
     mag = sc.setdefault("magnetic", {})
     for dist in mag.get("disturbances", []):
-        dist["strength_ut"] = dist["strength_ut"] * u(0.5, 2.0)
+        scale = u(0.5, 2.0)                     # drawn either way: the rest of the walk stays the same
+        dist["strength_ut"] = dist["strength_ut"] * (scale if dist_scale is None else dist_scale)
     start = u(0.0, 25.0)
     sc["temperature"] = dict(sc.get("temperature", {}), start_c=start, end_c=start + u(0.0, 15.0),
                              tau_s=u(150.0, 600.0))
@@ -289,7 +294,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-switch-on", dest="switch_on", action="store_false",
                         help="leave out the switched-on-while-walking walks")
     parser.add_argument("--pin", action="append", default=[], metavar="GAIT_FIELD=VALUE",
-                        help="hold a gait field (e.g. mount_yaw_deg=0) to see what its randomisation costs")
+                        help="hold a gait field (e.g. mount_yaw_deg=0), or disturbance_scale (0: no magnetic "
+                             "disturbance), to see what its randomisation costs")
     args = parser.parse_args(argv)
     walks = 10 if args.quick else args.walks
     overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}

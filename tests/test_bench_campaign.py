@@ -37,3 +37,14 @@ def test_a_switched_on_walk_is_scored_after_it_settles(tmp_path):
     assert not list(tmp_path.iterdir())            # its files are gone
     json.dumps(row)
     assert np.isfinite(row["rms_m"])
+
+
+def test_a_clean_field_variant_is_the_same_walk_without_its_disturbances():
+    """``--pin disturbance_scale=0``: the magnetic disturbances go, nothing else of the variant moves."""
+    base = json.loads((campaign.SCENARIO_DIR / "test3.json").read_text())
+    drawn = campaign.randomise(base, np.random.default_rng(1021))
+    clean = campaign.randomise(base, np.random.default_rng(1021), {"disturbance_scale": 0.0})
+    assert [d["strength_ut"] for d in clean["magnetic"]["disturbances"]] == [0.0, 0.0, 0.0]
+    assert all(d["strength_ut"] > 0.0 for d in drawn["magnetic"]["disturbances"])
+    for key in ("gait", "walk", "gps", "temperature"):
+        assert clean[key] == drawn[key], key
