@@ -41,10 +41,9 @@ from .ideal import ideal_smoothed_m
 
 OUT = Path(__file__).resolve().parent / "out"
 SCENARIOS = ("test1", "test2", "test3", "test4", "test5")
-
-
 #: a blunder window is scored until this long after its last blunder (the filter's recovery)
 BLUNDER_AFTER_NS = 2_000_000_000
+
 
 def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overrides: dict | None = None,
              aidings: tuple[str, ...] = ("full", "ins")) -> dict:

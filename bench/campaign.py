@@ -19,7 +19,7 @@ assume randomised around the scenario:
 Tuning seeds (``--seeds tune``: 1000+) and reporting seeds (``--seeds report``:
 2000+, the default) are kept apart. The table gives, per scenario, the worst
 decile (90th percentile of errors, 10th of consistency) against the goals, and
-two columns that say how much of a miss is the filter's:
+columns that say how much of a miss is the filter's:
 
 - ``ideal/GPS``: the ideal filter (:mod:`.ideal`: perfect dead reckoning, the
   simulator's exact GPS error model) on the same walks. The simulated receiver's
