@@ -22,10 +22,14 @@ decile (90th percentile of errors, 10th of consistency) against the goals, and
 columns that say how much of a miss is the filter's:
 
 - ``ideal/GPS``: the ideal filter (:mod:`.ideal`: perfect dead reckoning, the
-  simulator's exact GPS error model) on the same walks. The simulated receiver's
+  simulator's GPS error model) on the same walks. The simulated receiver's
   error is all slow (Gauss-Markov, 20-120 s here), so where this is above a goal
-  the goal asks to beat the ideal filter;
-- ``ideal in 2-sigma p10``: the ideal filter's own consistency, on walks with GPS
+  the goal asks to beat the ideal filter. It is blind to one thing the simulator
+  does and no receiver tells: a change of condition (good to degraded) scales the same
+  slow error, so the fixes of two conditions would give the offset away. Knowing that,
+  test1's ideal/GPS p90 is 0.12, test4's outage end 2.0 m; blind, 0.26 and 6.0 m
+  (report seeds), and these and the blunder and outage columns are the blind filter's;
+- ``ideal in 2-sigma p10``: the exact model's own consistency, on walks with GPS
   throughout. It is consistent by construction, so over many walks 0.954; but a
   walk's slow error can sit near 2 sigma for most of it, and the worst decile of a
   consistent filter falls below 0.9 there: a goal above this column asks for a sigma
@@ -115,14 +119,16 @@ def run_walk(args: tuple[str, int, str, dict, dict]) -> dict:
     work = Path(workdir) / f"{name}-{seed}"
     variant, batch = write_variant(name, seed, work, pin)
     res = evaluate(batch, work, overrides=overrides, aidings=("full",))
-    res["ideal_rms_m"] = ideal_gps_rms(batch, variant)
-    res["ideal_blunder_max_m"] = ideal_blunder_max(batch, variant)
+    # accuracy: the ideal filter blind to the simulator's scaling of one slow error across
+    # conditions (a real receiver's user cannot know it); consistency: the exact model's own
+    res["ideal_rms_m"] = ideal_gps_rms(batch, variant, blind=True)
+    res["ideal_blunder_max_m"] = ideal_blunder_max(batch, variant, blind=True)
     # the ideal filter's consistency, comparable where GPS runs through the walk
     res["ideal_in_2sigma"] = None if res.get("outages") else ideal_gps_in_2sigma(batch, variant)
     # what an outage's end error cannot go below: the GNSS error the ideal filter carries into it
     t_first = load(batch).truth[0, 0]
     for o in res.get("outages", []):
-        o["ideal_end_error_m"] = ideal_error_before(batch, variant, t_first + o["start_s"] * 1e9)
+        o["ideal_end_error_m"] = ideal_error_before(batch, variant, t_first + o["start_s"] * 1e9, blind=True)
     for f in work.iterdir():
         f.unlink()
     work.rmdir()
@@ -193,7 +199,7 @@ def run_switch_on(args: tuple[str, int, str, dict, dict]) -> dict:
     gps = gps[gps[:, 0] >= settled]
     gn, ge, _ = ned_errors(gps, truth)
     gh = np.hypot(gn, ge)
-    ideal = ideal_gps_rms(cut, variant, score_from_ns=settled)
+    ideal = ideal_gps_rms(cut, variant, score_from_ns=settled, blind=True)
     for f in work.iterdir():
         f.unlink()
     work.rmdir()

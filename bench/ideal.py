@@ -14,7 +14,11 @@ that walk, and the gap between a fused result and it is what the real filter
 
 Per axis the state is ``[offset, u]``: ``offset`` constant (diffuse prior), ``u``
 a unit-variance Gauss-Markov process; a fix measures ``offset + sigma_c u + white``
-(the bias scales at once when the condition changes, as the simulator draws it).
+(the bias scales at once when the condition changes, as the simulator draws it). That
+scaling is the simulator's, and no receiver tells its user of it: with it, two conditions'
+fixes give the offset away. ``blind=True`` takes the slow error after a change of condition
+for a new, independent one, what a real filter can assume; the campaign's accuracy columns
+use it, the consistency column the exact model.
 
 The ideal smoother is the same model over the whole recording, both sides of
 an outage: with perfect dead reckoning the track's only error is the offset,
@@ -35,13 +39,20 @@ from .evaluate import load, ned_errors
 
 
 def perfect_dr_errors(err_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
-                      use: np.ndarray | None = None, sigma_out: np.ndarray | None = None) -> np.ndarray:
+                      use: np.ndarray | None = None, sigma_out: np.ndarray | None = None,
+                      blind: bool = False) -> np.ndarray:
     """Position error of the ideal filter after each fix, one axis.
 
     ``err_m``: the GNSS error of each fix (m), ``t_s`` its time; ``tau_s``, ``sigma_c_m``,
     ``sigma_w_m`` scalars or per-fix arrays (the model in force at that fix); ``use``: fixes
     the ideal filter may fuse (False: known blunders, which it skips); ``sigma_out``, when
     given (length of ``err_m``), receives the filter's own sigma of that error.
+
+    ``blind``: the filter does not know that a new condition scales the same slow error (the
+    simulator's model); at each change of ``sigma_c_m`` it takes the slow error for a new,
+    independent one, as a real receiver's user must. Knowing the scaling, two conditions
+    measure two combinations of offset and slow error, and the filter reads the offset from
+    a few fixes after the change: the exact model's privilege, no real filter's.
     """
     n = len(err_m)
     tau = np.broadcast_to(np.asarray(tau_s, float), (n,))
@@ -61,6 +72,10 @@ def perfect_dr_errors(err_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigm
         P[0, 1] *= a
         P[1, 0] *= a
         P[1, 1] = a * a * P[1, 1] + (1.0 - a * a)
+        if blind and k and sc[k] != sc[k - 1]:
+            x[1] = 0.0
+            P[0, 1] = P[1, 0] = 0.0
+            P[1, 1] = 1.0
         if use[k]:
             h = np.array([1.0, sc[k]])
             s = float(h @ P @ h) + max(sw[k], 1e-3) ** 2
@@ -74,16 +89,16 @@ def perfect_dr_errors(err_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigm
 
 
 def ideal_rms(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
-              use: np.ndarray | None = None, score: np.ndarray | None = None) -> float:
+              use: np.ndarray | None = None, score: np.ndarray | None = None, blind: bool = False) -> float:
     """Horizontal RMS error of the ideal filter (north and east run apart), over ``score`` fixes."""
-    en = perfect_dr_errors(err_ne_m[:, 0], t_s, tau_s, sigma_c_m, sigma_w_m, use)
-    ee = perfect_dr_errors(err_ne_m[:, 1], t_s, tau_s, sigma_c_m, sigma_w_m, use)
+    en = perfect_dr_errors(err_ne_m[:, 0], t_s, tau_s, sigma_c_m, sigma_w_m, use, blind=blind)
+    ee = perfect_dr_errors(err_ne_m[:, 1], t_s, tau_s, sigma_c_m, sigma_w_m, use, blind=blind)
     score = np.ones(len(t_s), bool) if score is None else score
     return float(np.sqrt(np.mean(en[score] ** 2 + ee[score] ** 2)))
 
 
 def ideal_in_2sigma(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
-                    use: np.ndarray | None = None, score: np.ndarray | None = None) -> float:
+                    use: np.ndarray | None = None, score: np.ndarray | None = None, blind: bool = False) -> float:
     """Fraction of (fix, axis) where the ideal filter's error is within twice its own sigma.
 
     The ideal filter is consistent by construction (its model is the truth's), so over many
@@ -94,13 +109,13 @@ def ideal_in_2sigma(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sig
     inside = []
     for axis in range(2):
         sd = np.empty(len(t_s))
-        e = perfect_dr_errors(err_ne_m[:, axis], t_s, tau_s, sigma_c_m, sigma_w_m, use, sigma_out=sd)
+        e = perfect_dr_errors(err_ne_m[:, axis], t_s, tau_s, sigma_c_m, sigma_w_m, use, sigma_out=sd, blind=blind)
         inside.append(np.abs(e[score]) <= 2.0 * sd[score])
     return float(np.mean(np.concatenate(inside)))
 
 
 def error_before(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
-                 use: np.ndarray | None = None, t_end_s: float = math.inf) -> float | None:
+                 use: np.ndarray | None = None, t_end_s: float = math.inf, blind: bool = False) -> float | None:
     """Horizontal error of the ideal filter at its last fix before ``t_end_s``: with perfect dead
     reckoning its error at an outage's end too, the GNSS error it carries into the outage."""
     before = t_s < t_end_s
@@ -109,13 +124,14 @@ def error_before(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_
     n = int(np.flatnonzero(before)[-1]) + 1
     arr = lambda v: np.broadcast_to(np.asarray(v, float), t_s.shape)[:n]  # noqa: E731
     use = np.ones(len(t_s), bool) if use is None else use
-    en, ee = (perfect_dr_errors(err_ne_m[:n, i], t_s[:n], arr(tau_s), arr(sigma_c_m), arr(sigma_w_m), use[:n])[-1]
+    en, ee = (perfect_dr_errors(err_ne_m[:n, i], t_s[:n], arr(tau_s), arr(sigma_c_m), arr(sigma_w_m), use[:n],
+                                blind=blind)[-1]
               for i in range(2))
     return float(math.hypot(en, ee))
 
 
 def max_in_windows(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
-                   use: np.ndarray | None = None, windows_s=()) -> float | None:
+                   use: np.ndarray | None = None, windows_s=(), blind: bool = False) -> float | None:
     """Largest horizontal error of the ideal filter at the fixes inside ``windows_s`` ((start,
     end) pairs, s); None when no fix falls inside one. The ideal filter skips the fixes ``use``
     marks False (it knows the blunders), so inside a blunder window this is the error it would
@@ -125,8 +141,8 @@ def max_in_windows(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigm
         inside |= (t_s >= a) & (t_s <= b)
     if not inside.any():
         return None
-    en = perfect_dr_errors(err_ne_m[:, 0], t_s, tau_s, sigma_c_m, sigma_w_m, use)
-    ee = perfect_dr_errors(err_ne_m[:, 1], t_s, tau_s, sigma_c_m, sigma_w_m, use)
+    en = perfect_dr_errors(err_ne_m[:, 0], t_s, tau_s, sigma_c_m, sigma_w_m, use, blind=blind)
+    ee = perfect_dr_errors(err_ne_m[:, 1], t_s, tau_s, sigma_c_m, sigma_w_m, use, blind=blind)
     return float(np.hypot(en, ee)[inside].max())
 
 
@@ -168,14 +184,15 @@ def on_walk(fn, batch: Path, variant: dict, **kw):
     return fn(err, t_s, tau, sig, 0.01, use=use, **kw)
 
 
-def ideal_gps_rms(batch: Path, variant: dict, score_from_ns: float | None = None) -> float | None:
-    """Horizontal RMS of the ideal filter on this walk, scored on the fixes from ``score_from_ns``."""
+def ideal_gps_rms(batch: Path, variant: dict, score_from_ns: float | None = None, blind: bool = False) -> float | None:
+    """Horizontal RMS of the ideal filter on this walk, scored on the fixes from ``score_from_ns``
+    (``blind``: to the scaling of the slow error at a change of condition, :func:`perfect_dr_errors`)."""
     m = gps_error_model(batch, variant)
     if m is None:
         return None
     err, t_s, tau, sig, use = m
     score = None if score_from_ns is None else t_s >= score_from_ns * 1e-9
-    return ideal_rms(err, t_s, tau, sig, 0.01, use=use, score=score)
+    return ideal_rms(err, t_s, tau, sig, 0.01, use=use, score=score, blind=blind)
 
 
 def ideal_smoothed_m(batch: Path, variant: dict) -> float | None:
@@ -188,12 +205,12 @@ def ideal_gps_in_2sigma(batch: Path, variant: dict) -> float | None:
     return on_walk(ideal_in_2sigma, batch, variant)
 
 
-def ideal_error_before(batch: Path, variant: dict, t_ns: float) -> float | None:
+def ideal_error_before(batch: Path, variant: dict, t_ns: float, blind: bool = False) -> float | None:
     """The ideal filter's horizontal error at its last fix before ``t_ns`` (an outage's start)."""
-    return on_walk(error_before, batch, variant, t_end_s=t_ns * 1e-9)
+    return on_walk(error_before, batch, variant, t_end_s=t_ns * 1e-9, blind=blind)
 
 
-def ideal_blunder_max(batch: Path, variant: dict) -> float | None:
+def ideal_blunder_max(batch: Path, variant: dict, blind: bool = False) -> float | None:
     """The ideal filter's largest error inside this walk's blunder windows, scored as the
     accuracy benchmark scores the fused track there (to ``BLUNDER_AFTER_NS`` after each)."""
     import json
@@ -206,4 +223,4 @@ def ideal_blunder_max(batch: Path, variant: dict) -> float | None:
     if not blunders:
         return None
     windows = [(b["start_ns"] * 1e-9, (b["end_ns"] + BLUNDER_AFTER_NS) * 1e-9) for b in blunders]
-    return on_walk(max_in_windows, batch, variant, windows_s=windows)
+    return on_walk(max_in_windows, batch, variant, windows_s=windows, blind=blind)

@@ -161,3 +161,27 @@ def test_campaign_scores_a_simulated_walk_against_it(tmp_path):
     gps_rms = float(np.sqrt(np.mean(en ** 2 + ee ** 2)))
     # a pure Gauss-Markov error over 150 s: the ideal filter takes off part of it, not all
     assert 0.1 * gps_rms < ideal < 1.05 * gps_rms
+
+
+def test_only_the_exact_model_reads_the_offset_from_a_change_of_condition():
+    """The simulator scales one slow error by the condition's sigma: an ideal filter that knows it
+    tells the offset from the slow error by two conditions' fixes; the blind one (a new,
+    independent slow error at the change, what a receiver's user can assume) cannot, and keeps
+    the slow error as its own."""
+    rng = np.random.default_rng(4)
+    t = np.arange(200.0)
+    sig = np.where(t < 100, 1.0, 4.0)
+    exact, blind = [], []
+    for _ in range(20):
+        u = np.zeros(200)
+        u[0] = rng.normal()
+        a = np.exp(-1.0 / 300.0)
+        for k in range(1, 200):
+            u[k] = a * u[k - 1] + rng.normal(0.0, np.sqrt(1 - a * a))
+        e = sig * u + rng.normal(0.0, 0.01, 200)    # the walker's true offset is zero
+        exact.append(abs(perfect_dr_errors(e, t, 300.0, sig, 0.01)[-1]))
+        blind.append(abs(perfect_dr_errors(e, t, 300.0, sig, 0.01, blind=True)[-1]))
+    assert np.mean(exact) < 0.2 and np.mean(blind) > 3.0 * np.mean(exact)
+    # one condition throughout: the two are the same filter
+    e = rng.normal(0.0, 1.0, 200)
+    assert np.allclose(perfect_dr_errors(e, t, 60.0, 1.0, 0.5), perfect_dr_errors(e, t, 60.0, 1.0, 0.5, blind=True))
