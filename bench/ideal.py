@@ -88,13 +88,20 @@ def perfect_dr_errors(err_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigm
     return out
 
 
-def ideal_rms(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
-              use: np.ndarray | None = None, score: np.ndarray | None = None, blind: bool = False) -> float:
-    """Horizontal RMS error of the ideal filter (north and east run apart), over ``score`` fixes."""
+def horizontal_errors(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
+                      use: np.ndarray | None = None, blind: bool = False) -> np.ndarray:
+    """Horizontal error of the ideal filter after each fix (north and east run apart)."""
     en = perfect_dr_errors(err_ne_m[:, 0], t_s, tau_s, sigma_c_m, sigma_w_m, use, blind=blind)
     ee = perfect_dr_errors(err_ne_m[:, 1], t_s, tau_s, sigma_c_m, sigma_w_m, use, blind=blind)
+    return np.hypot(en, ee)
+
+
+def ideal_rms(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
+              use: np.ndarray | None = None, score: np.ndarray | None = None, blind: bool = False) -> float:
+    """Horizontal RMS error of the ideal filter, over ``score`` fixes."""
+    eh = horizontal_errors(err_ne_m, t_s, tau_s, sigma_c_m, sigma_w_m, use, blind)
     score = np.ones(len(t_s), bool) if score is None else score
-    return float(np.sqrt(np.mean(en[score] ** 2 + ee[score] ** 2)))
+    return float(np.sqrt(np.mean(eh[score] ** 2)))
 
 
 def ideal_in_2sigma(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
@@ -118,16 +125,11 @@ def error_before(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_
                  use: np.ndarray | None = None, t_end_s: float = math.inf, blind: bool = False) -> float | None:
     """Horizontal error of the ideal filter at its last fix before ``t_end_s``: with perfect dead
     reckoning its error at an outage's end too, the GNSS error it carries into the outage."""
-    before = t_s < t_end_s
-    if not before.any():
+    before = np.flatnonzero(t_s < t_end_s)
+    if not len(before):
         return None
-    n = int(np.flatnonzero(before)[-1]) + 1
-    arr = lambda v: np.broadcast_to(np.asarray(v, float), t_s.shape)[:n]  # noqa: E731
-    use = np.ones(len(t_s), bool) if use is None else use
-    en, ee = (perfect_dr_errors(err_ne_m[:n, i], t_s[:n], arr(tau_s), arr(sigma_c_m), arr(sigma_w_m), use[:n],
-                                blind=blind)[-1]
-              for i in range(2))
-    return float(math.hypot(en, ee))
+    # the filter is causal: its error at the last fix before t_end_s owes nothing to later fixes
+    return float(horizontal_errors(err_ne_m, t_s, tau_s, sigma_c_m, sigma_w_m, use, blind)[before[-1]])
 
 
 def max_in_windows(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,
@@ -141,9 +143,7 @@ def max_in_windows(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigm
         inside |= (t_s >= a) & (t_s <= b)
     if not inside.any():
         return None
-    en = perfect_dr_errors(err_ne_m[:, 0], t_s, tau_s, sigma_c_m, sigma_w_m, use, blind=blind)
-    ee = perfect_dr_errors(err_ne_m[:, 1], t_s, tau_s, sigma_c_m, sigma_w_m, use, blind=blind)
-    return float(np.hypot(en, ee)[inside].max())
+    return float(horizontal_errors(err_ne_m, t_s, tau_s, sigma_c_m, sigma_w_m, use, blind)[inside].max())
 
 
 def ideal_smoothed_error(err_ne_m: np.ndarray, t_s: np.ndarray, tau_s, sigma_c_m, sigma_w_m,

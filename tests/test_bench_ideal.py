@@ -141,7 +141,9 @@ def test_a_simulated_walk_with_blunders_has_an_ideal_blunder_maximum(tmp_path):
     tracks = load(batch)
     en, ee, _ = ned_errors(tracks.gps, tracks.truth)
     got = ideal_blunder_max(batch, variant)
-    # the blunders themselves are tens of metres; the ideal filter skips them
+    # the blunder windows are read from the recording (a fix falls inside them) and the ideal
+    # filter's error there is its ordinary one, far below the blunders (which it skips: the
+    # window test above proves the skipping; a white-noise ideal would average them down anyway)
     assert got is not None and 0.0 < got < 0.5 * float(np.hypot(en, ee).max())
 
 
