@@ -15,6 +15,7 @@ import pytest
 from bus_schema import keys
 from bus_schema.messages import CompassSample
 from services.fusion.engine import FusionConfig, FusionEngine
+from services.fusion.state import S
 from simulator import batch, devices, scenario
 
 WALK_STARTS_S = 15.0
@@ -169,6 +170,41 @@ def test_a_box_strapped_off_the_walking_direction_has_its_offset_estimated(mount
             assert abs(estimate + mount_yaw_deg) < 3.0, estimate
         else:
             assert estimate == 0.0
+
+
+def test_without_gps_the_mounting_offset_is_considered_not_learnt():
+    """Indoors nothing measures the walking direction against the box: the chest constraint alone
+    would teach the mounting state the INS velocity's own errors. GPS until 90 s, then none: the
+    offset learnt by then is kept, and so is its uncertainty (a consider state, like K)."""
+    import json as _json
+    from pathlib import Path
+
+    data = _json.loads((Path(scenario.__file__).parent / "scenarios" / "test2.json").read_text())
+    data.setdefault("gait", {})["mount_yaw_deg"] = -6.0
+    sc = scenario.parse(data)
+    msgs = batch.messages(devices.simulate(sc, 7, 200.0))
+    t0 = msgs[0][1].t_ns
+    im = S.index("mount")
+    results = {}
+    for freeze in (True, False):
+        engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg, mount_freeze=freeze))
+        at_100 = None
+        for topic, msg in msgs:
+            key = keys.parse(topic)
+            t_s = (msg.t_ns - t0) * 1e-9
+            if at_100 is None and t_s > 100.0:
+                at_100 = (engine.mount_offset, engine.ekf.P[im, im])
+            if key.kind == "truth" or (key.name == "gps" and t_s > 90.0):
+                continue
+            engine.push(key.name, msg)
+        engine.finish()
+        results[freeze] = (at_100, (engine.mount_offset, engine.ekf.P[im, im]))
+    (off_then, var_then), (off_end, var_end) = results[True]
+    assert math.degrees(off_then) > 1.0, math.degrees(off_then)   # learning it with GPS (+6 deg)
+    assert off_end == off_then and var_end >= var_then    # (it grows by the offset's own process noise)
+    # learnt always (the old rule), the same walk moves it without any GPS: the test can fail
+    (off_then, var_then), (off_end, var_end) = results[False]
+    assert abs(math.degrees(off_end - off_then)) > 0.2 or var_end < 0.9 * var_then
 
 
 def test_innovation_spread_is_judged_about_the_trend():

@@ -155,6 +155,7 @@ class FusionConfig:
     adaptive_pedestrian_noise: bool = True        # step / nhc noise raised to what the innovations show
     mount_sigma0_deg: float | None = None         # the unit's offset from the walking direction, prior (0: not estimated)
     mount_psd_rad2ps: float | None = None         # how fast that offset changes
+    mount_freeze: bool = True                     # without GPS the offset is a consider state, like K (False: learnt always)
     adaptive_max_rho: float = 0.9                 # largest step-to-step correlation credited (R x (1+rho)/(1-rho))
 
     def __post_init__(self):
@@ -519,6 +520,12 @@ class FusionEngine:
             self._next_log_ns = (t // self._period_ns + 1) * self._period_ns
 
     # ------------------------------------------------------------------ filter steps
+    def _walker_observed(self, t_ns: int) -> bool:
+        """Whether a GPS position was fused lately enough that the walker's own states (step
+        coefficient, mounting offset) are learnt; otherwise they are consider states."""
+        gps_t = self._last_gps_pos_fused_t
+        return gps_t is not None and t_ns - gps_t <= self.cfg.step_freeze_s * 1e9
+
     def _propagate_cov(self, extra_T: float = 0.0) -> None:
         ins = self.ins
         dv, T = ins.take_accumulated()
@@ -622,12 +629,17 @@ class FusionEngine:
         if adapt is not None:
             R = adapt.inflate(R)
         thr = chi2_threshold(aid.gate_prob, len(z)) if (gate and aid.gate_prob is not None) else None
-        # the step-length coefficient is learnt only against GPS: without it the INS velocity
-        # would teach it its own errors (Schmidt "consider" state: kept in P, not updated)
+        # the walker's step-length coefficient and the unit's mounting offset are learnt only
+        # against GPS: without it the INS velocity would teach them its own errors (Schmidt
+        # "consider" states: kept in P, not updated). An offset "learnt" indoors from the chest
+        # constraint alone wandered (campaign walk 1004: +4.6 deg against -3.6 true) while its
+        # sigma shrank from 5 to 2.8 deg
         gps_t = self._last_gps_pos_fused_t
         frozen = []
-        if gps_t is None or t_ns - gps_t > self.cfg.step_freeze_s * 1e9:
+        if not self._walker_observed(t_ns):
             frozen.append(S.index("step"))
+            if self.cfg.mount_freeze:
+                frozen.append(S.index("mount"))
         if not self._yaw_known:
             # an unknown yaw is far outside the linear range: no update may "estimate" it
             frozen.append(S.index("att", DOWN))
