@@ -207,6 +207,37 @@ def test_without_gps_the_mounting_offset_is_considered_not_learnt():
     assert abs(math.degrees(off_end - off_then)) > 0.2 or var_end < 0.9 * var_then
 
 
+def test_dead_reckoning_sigma_carries_the_step_scale():
+    """Indoors from a known start, no GPS: every step's length has the same relative error (K's
+    sigma over K), so the reported horizontal sigma must cover that error times the displacement.
+    The filter's own covariance loses that tie to the velocity aids; the old output reported 8 m
+    where the step scale alone is 10.7 m after 150 s."""
+    import json as _json
+    from pathlib import Path
+
+    data = _json.loads((Path(scenario.__file__).parent / "scenarios" / "test3.json").read_text())
+    sc = scenario.parse(data)
+    start = data["start"]
+    msgs = batch.messages(devices.simulate(sc, 7, 150.0))
+    k = S.index("step")
+    covered = {}
+    for flag in (True, False):
+        engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg, dr_scale_sigma=flag,
+                                           initial_position=(start["lat_deg"], start["lon_deg"], start["h_m"])))
+        for topic, msg in msgs:
+            key = keys.parse(topic)
+            if key.kind != "truth":
+                engine.push(key.name, msg)
+        engine.finish()
+        navs = [o[1] for o in engine.drain() if o[0] == "nav" and o[1]["mode"] != "initializing"]
+        displacement = float(np.hypot(*engine._dr_disp))
+        assert displacement > 30.0                        # it walked away from the start
+        scale_sigma = math.sqrt(engine.ekf.P[k, k]) / engine.step_k * displacement
+        sigma_h = float(np.hypot(*navs[-1]["pos_std_ned_m"][:2]))
+        covered[flag] = sigma_h >= scale_sigma
+    assert covered == {True: True, False: False}
+
+
 def test_innovation_spread_is_judged_about_the_trend():
     from services.fusion.engine import _detrended_spread
 

@@ -155,6 +155,8 @@ class FusionConfig:
     adaptive_pedestrian_noise: bool = True        # step / nhc noise raised to what the innovations show
     mount_sigma0_deg: float | None = None         # the unit's offset from the walking direction, prior (0: not estimated)
     mount_psd_rad2ps: float | None = None         # how fast that offset changes
+    dr_scale_sigma: bool = True                   # dead reckoning's sigma carries K's uncertainty x the distance made good
+    dr_scale_on_return: bool = True               # ... and the first GPS fix after it finds that in P
     mount_freeze: bool = True                     # without GPS the offset is a consider state, like K (False: learnt always)
     adaptive_max_rho: float = 0.9                 # largest step-to-step correlation credited (R x (1+rho)/(1-rho))
 
@@ -314,6 +316,7 @@ class FusionEngine:
         self._last_gps_t: int | None = None
         self._gps_interval_s = 1.0            # the GNSS fix interval, learnt from the fixes
         self._last_gps_pos_fused_t: int | None = None
+        self._dr_disp = np.zeros(2)           # horizontal displacement since the walker was last observed, m
         self._h_ref: float | None = None
         self._h_ref_t: int | None = None
         self._last_height_t = 0
@@ -526,6 +529,30 @@ class FusionEngine:
         gps_t = self._last_gps_pos_fused_t
         return gps_t is not None and t_ns - gps_t <= self.cfg.step_freeze_s * 1e9
 
+    def _dr_scale_var(self) -> np.ndarray:
+        """Position variance (N, E, D) that the step coefficient's uncertainty gives dead reckoning,
+        beyond what the filter's own covariance still holds of it.
+
+        Without GPS, K is a consider state and every step's speed carries the same relative error,
+        so the position is off by that error times the displacement since GPS (a walker whose steps
+        are 10 % long ends 10 % of the way too far). In ``P`` that tie fades: the velocity aids
+        (zero velocity at a stop, the chest constraint, the steps themselves) each read a little of
+        K's share of the velocity error as measured, and K's share of the position with it (campaign
+        walk 1016: 1.2 m left after 261 m, while its track came out 22 % short, 14 m). The
+        displacement is what the steps' error scales, whatever the filter made of it."""
+        extra = np.zeros(3)
+        if not self.cfg.dr_scale_sigma or not self._dr_disp.any():
+            return extra
+        P = self.ekf.P
+        k = S.index("step")
+        if P[k, k] <= 0.0 or self.step_k <= 0.0:
+            return extra
+        rel = P[k, k] / self.step_k ** 2
+        for i in (NORTH, EAST):
+            p = S.index("pos", i)
+            extra[i] = max(0.0, rel * self._dr_disp[i] ** 2 - P[p, k] ** 2 / P[k, k])
+        return extra
+
     def _propagate_cov(self, extra_T: float = 0.0) -> None:
         ins = self.ins
         dv, T = ins.take_accumulated()
@@ -547,6 +574,10 @@ class FusionEngine:
         stationary = self.stationary.end_block()
         if not stationary:
             self.dist_m += math.hypot(ins.vn, ins.ve) * T_block
+        if self._walker_observed(t):
+            self._dr_disp[:] = 0.0
+        elif self.full and self.cfg.pedestrian:
+            self._dr_disp += (ins.vn * T_block, ins.ve * T_block)
         if stationary:
             self.apply(self.aid_zupt, t, self.aid_zupt.matrices(ins.v_n()), observation=[0.0, 0.0, 0.0])
             if self.full:
@@ -734,6 +765,14 @@ class FusionEngine:
         # the state is at the last IMU sample, at most one sample from the fix time
         d = self.aid_gps_pos.innovation(ins, lat, lon, h, (self.t_ns - t) * 1e-9, self.gps_bias)
         self._follow_gps_sigma(sigma * math.sqrt(self.aid_gps_pos.correlated(msg.fix)))
+        if self.cfg.dr_scale_on_return and self._dr_disp.any():
+            # back from dead reckoning: the step scale's share of the position error becomes the
+            # filter's own, so that this fix is judged (and weighted) against all of it
+            extra = self._dr_scale_var()
+            if extra.any():
+                self.ekf.add_noise([S.index("pos", NORTH), S.index("pos", EAST)], extra[:2], t_ns=self.t_ns)
+                self.counters["dr_scale_widened"] += 1
+            self._dr_disp[:] = 0.0
         z, H, R = self.aid_gps_pos.matrices(d, sigma, msg.fix)
         obs = [msg.lat_deg, msg.lon_deg, h if h is not None else ins.h]
         if h is None:
@@ -968,6 +1007,7 @@ class FusionEngine:
         ins = self.ins
         roll, pitch, yaw = dcm_to_euler(ins.C_nb())
         d = np.sqrt(np.maximum(np.diag(self.ekf.P), 0.0))
+        d[S.pos] = np.sqrt(d[S.pos] ** 2 + self._dr_scale_var())
         aiding = sorted(name for name, tf in self._last_fused.items() if t - tf <= 1_000_000_000)
         return dict(t_ns=int(t), source=self.source, mode=self.mode(t), aiding=aiding,
                     lat_deg=math.degrees(ins.lat), lon_deg=math.degrees(A.wrap_pi(ins.lon)), h_m=ins.h,
@@ -994,7 +1034,7 @@ class FusionEngine:
             d = np.sqrt(var)
             # the filter's sigma is at its horizon; the prediction since carries its velocity error along
             ahead = (t - t_f) * 1e-9
-            pos_std = np.sqrt(var[S.pos] + var[S.vel] * ahead * ahead)
+            pos_std = np.sqrt(var[S.pos] + self._dr_scale_var() + var[S.vel] * ahead * ahead)
             nav = dict(t_ns=int(t), source=self.source, mode=self.mode(t_f), aiding=aiding,
                        lat_deg=math.degrees(pred.lat), lon_deg=math.degrees(A.wrap_pi(pred.lon)), h_m=pred.h,
                        vel_ned_mps=[pred.vn, pred.ve, pred.vd],
