@@ -209,9 +209,10 @@ def test_without_gps_the_mounting_offset_is_considered_not_learnt():
 
 def test_dead_reckoning_sigma_carries_the_step_scale():
     """Indoors from a known start, no GPS: every step's length has the same relative error (K's
-    sigma over K), so the reported horizontal sigma must cover that error times the displacement.
-    The filter's own covariance loses that tie to the velocity aids; the old output reported 8 m
-    where the step scale alone is 10.7 m after 150 s."""
+    sigma over K) and the walking direction the same mounting error, so the reported horizontal
+    sigma must cover those errors times the displacement. The filter's own covariance loses that
+    tie to the velocity aids; the old output reported 8 m where the step scale alone is 10.7 m
+    after 150 s."""
     import json as _json
     from pathlib import Path
 
@@ -219,7 +220,7 @@ def test_dead_reckoning_sigma_carries_the_step_scale():
     sc = scenario.parse(data)
     start = data["start"]
     msgs = batch.messages(devices.simulate(sc, 7, 150.0))
-    k = S.index("step")
+    k, m = S.index("step"), S.index("mount")
     covered = {}
     for flag in (True, False):
         engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg, dr_scale_sigma=flag,
@@ -232,7 +233,8 @@ def test_dead_reckoning_sigma_carries_the_step_scale():
         navs = [o[1] for o in engine.drain() if o[0] == "nav" and o[1]["mode"] != "initializing"]
         displacement = float(np.hypot(*engine._dr_disp))
         assert displacement > 30.0                        # it walked away from the start
-        scale_sigma = math.sqrt(engine.ekf.P[k, k]) / engine.step_k * displacement
+        scale_sigma = math.hypot(math.sqrt(engine.ekf.P[k, k]) / engine.step_k,
+                                 math.sqrt(engine.ekf.P[m, m])) * displacement
         sigma_h = float(np.hypot(*navs[-1]["pos_std_ned_m"][:2]))
         covered[flag] = sigma_h >= scale_sigma
     assert covered == {True: True, False: False}

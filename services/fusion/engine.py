@@ -155,7 +155,7 @@ class FusionConfig:
     adaptive_pedestrian_noise: bool = True        # step / nhc noise raised to what the innovations show
     mount_sigma0_deg: float | None = None         # the unit's offset from the walking direction, prior (0: not estimated)
     mount_psd_rad2ps: float | None = None         # how fast that offset changes
-    dr_scale_sigma: bool = True                   # dead reckoning's sigma carries K's uncertainty x the distance made good
+    dr_scale_sigma: bool = True                   # dead reckoning's sigma carries K's and the mounting's uncertainty x the displacement
     dr_scale_on_return: bool = True               # ... and the first GPS fix after it finds that in P
     mount_freeze: bool = True                     # without GPS the offset is a consider state, like K (False: learnt always)
     adaptive_max_rho: float = 0.9                 # largest step-to-step correlation credited (R x (1+rho)/(1-rho))
@@ -530,27 +530,34 @@ class FusionEngine:
         return gps_t is not None and t_ns - gps_t <= self.cfg.step_freeze_s * 1e9
 
     def _dr_scale_var(self) -> np.ndarray:
-        """Position variance (N, E, D) that the step coefficient's uncertainty gives dead reckoning,
-        beyond what the filter's own covariance still holds of it.
+        """Position variance (N, E, D) that the walker's consider states give dead reckoning,
+        beyond what the filter's own covariance still holds of them.
 
-        Without GPS, K is a consider state and every step's speed carries the same relative error,
-        so the position is off by that error times the displacement since GPS (a walker whose steps
-        are 10 % long ends 10 % of the way too far). In ``P`` that tie fades: the velocity aids
-        (zero velocity at a stop, the chest constraint, the steps themselves) each read a little of
-        K's share of the velocity error as measured, and K's share of the position with it (campaign
-        walk 1016: 1.2 m left after 261 m, while its track came out 22 % short, 14 m). The
-        displacement is what the steps' error scales, whatever the filter made of it."""
+        Without GPS, K and the mounting offset are consider states: every step's speed carries
+        the same relative error and every step's direction the same angle, so the position is off
+        by the displacement since GPS scaled and turned by them (a walker whose steps are 10 %
+        long ends 10 % of the way too far). In ``P`` those ties fade: the velocity aids (zero
+        velocity at a stop, the chest constraint, the steps themselves) each read a little of the
+        consider states' share of the velocity error as measured, and their share of the position
+        with it (campaign walk 1016: 1.2 m of K's left after 261 m, while its track came out 22 %
+        short, 14 m). The displacement is what their errors scale, whatever the filter made of it."""
         extra = np.zeros(3)
         if not self.cfg.dr_scale_sigma or not self._dr_disp.any():
             return extra
         P = self.ekf.P
-        k = S.index("step")
-        if P[k, k] <= 0.0 or self.step_k <= 0.0:
-            return extra
-        rel = P[k, k] / self.step_k ** 2
-        for i in (NORTH, EAST):
-            p = S.index("pos", i)
-            extra[i] = max(0.0, rel * self._dr_disp[i] ** 2 - P[p, k] ** 2 / P[k, k])
+        k, m = S.index("step"), S.index("mount")
+        dn, de = self._dr_disp
+        # the scale moves the position along the displacement; the mounting offset (a consider
+        # state too) turns it: the same displacement rotated a right angle
+        parts = []
+        if P[k, k] > 0.0 and self.step_k > 0.0:
+            parts.append((k, P[k, k] / self.step_k ** 2, (dn, de)))
+        if self.cfg.mount_freeze and P[m, m] > 0.0:
+            parts.append((m, P[m, m], (-de, dn)))
+        for j, var, lever in parts:
+            for i in (NORTH, EAST):
+                p = S.index("pos", i)
+                extra[i] += max(0.0, var * lever[i] ** 2 - P[p, j] ** 2 / P[j, j])
         return extra
 
     def _propagate_cov(self, extra_T: float = 0.0) -> None:
