@@ -240,6 +240,28 @@ def test_dead_reckoning_sigma_carries_the_step_scale():
     assert covered == {True: True, False: False}
 
 
+def test_the_first_fix_after_dead_reckoning_is_judged_against_the_step_scale():
+    """test5, seed 5: 120 s without GNSS, then GNSS again. The fixes after the outage are off by what
+    the step scale and the mounting gave the dead reckoning; judged against the filter's own
+    covariance alone they failed the gate and waited for the re-acquisition (20 s of refused
+    fixes). With that share added to P on return they are fused at once."""
+    sc = scenario.load("test5")
+    msgs = batch.messages(devices.simulate(sc, 5, None))
+    counters = {}
+    for flag in (True, False):
+        engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg, dr_scale_on_return=flag))
+        for topic, msg in msgs:
+            key = keys.parse(topic)
+            if key.kind != "truth":
+                engine.push(key.name, msg)
+        engine.finish()
+        counters[flag] = engine.counters
+    assert counters[True]["dr_scale_widened"] >= 1
+    assert counters[True]["gps_reacquired"] == 0
+    assert counters[True]["aid_gps_pos_rejected"] < 10
+    assert counters[False]["gps_reacquired"] == 1               # the old way: locked out for 20 s
+
+
 def test_innovation_spread_is_judged_about_the_trend():
     from services.fusion.engine import _detrended_spread
 

@@ -773,8 +773,8 @@ class FusionEngine:
         d = self.aid_gps_pos.innovation(ins, lat, lon, h, (self.t_ns - t) * 1e-9, self.gps_bias)
         self._follow_gps_sigma(sigma * math.sqrt(self.aid_gps_pos.correlated(msg.fix)))
         if self.cfg.dr_scale_on_return and self._dr_disp.any():
-            # back from dead reckoning: the step scale's share of the position error becomes the
-            # filter's own, so that this fix is judged (and weighted) against all of it
+            # back from dead reckoning: the step scale's and the mounting's share of the position
+            # error becomes the filter's own, so that this fix is judged (and weighted) against all of it
             extra = self._dr_scale_var()
             if extra.any():
                 self.ekf.add_noise([S.index("pos", NORTH), S.index("pos", EAST)], extra[:2], t_ns=self.t_ns)
@@ -1014,7 +1014,6 @@ class FusionEngine:
         ins = self.ins
         roll, pitch, yaw = dcm_to_euler(ins.C_nb())
         d = np.sqrt(np.maximum(np.diag(self.ekf.P), 0.0))
-        d[S.pos] = np.sqrt(d[S.pos] ** 2 + self._dr_scale_var())
         aiding = sorted(name for name, tf in self._last_fused.items() if t - tf <= 1_000_000_000)
         return dict(t_ns=int(t), source=self.source, mode=self.mode(t), aiding=aiding,
                     lat_deg=math.degrees(ins.lat), lon_deg=math.degrees(A.wrap_pi(ins.lon)), h_m=ins.h,

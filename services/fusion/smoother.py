@@ -19,7 +19,7 @@ Shin 2005 for the error-state form)::
 
 with ``s = 0`` and ``Ps`` = the filtered covariance at the end. Noise added at once
 (``add_noise``: the GNSS error gains a part when the receiver's stated sigma grows, the
-position is widened when GNSS is re-acquired) is a step ``x+ = x + w`` that later fixes reach
+position is widened when GNSS is re-acquired or comes back after dead reckoning) is a step ``x+ = x + w`` that later fixes reach
 back across. A re-initialisation
 of some states (``reset_block``: a heading taken from the GNSS course, a
 restart after divergence) is logged as a step of its own whose transition has
