@@ -1,15 +1,17 @@
 """The fixed-interval smoother: its backward pass against a textbook RTS smoother, and `fusion smooth`
 on a recording with two units."""
 
+import json
 import math
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from bus_schema import codec, keys
 from bus_schema.mcap import iter_records
-from bus_schema.messages import NavState
+from bus_schema.messages import NavState, Truth
 from services.fusion.smoother import SmootherLog, smooth
 from support import PYTHON, team_recording
 
@@ -119,7 +121,10 @@ def two_units(tmp_path_factory):
 
 def test_fusion_smooth_writes_every_unit(two_units, tmp_path):
     out = tmp_path / "smoothed.mcap"
-    run = subprocess.run([PYTHON, "-m", "services.fusion", "smooth", str(two_units), "-o", str(out)],
+    # a team recording carries no scenario metadata: the declination is given, as in the field
+    scenario = json.loads((Path(__file__).parents[1] / "simulator" / "scenarios" / "demo.json").read_text())
+    run = subprocess.run([PYTHON, "-m", "services.fusion", "smooth", str(two_units), "-o", str(out),
+                          "--declination-deg", str(scenario["magnetic"]["declination_deg"])],
                          capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stderr
     assert run.stdout.count("fusion smooth:") == 2
@@ -129,6 +134,12 @@ def test_fusion_smooth_writes_every_unit(two_units, tmp_path):
         if key.kind == "nav":
             m = codec.decode(NavState, rec.data)
             navs.setdefault((key.unit, key.name), []).append(m)
+    truths: dict = {}
+    for rec in iter_records(two_units):
+        key = keys.parse(rec.topic)
+        if key.kind == "truth":
+            m = codec.decode(Truth, rec.data)
+            truths.setdefault(key.unit, {})[m.t_ns] = m.yaw_deg
     for unit in ("alpha", "bravo"):
         fused, smoothed = navs[(unit, "fused")], navs[(unit, "smoothed")]
         assert len(smoothed) > 500 and all(m.source == "smoothed" and m.unit == unit for m in smoothed)
@@ -137,6 +148,18 @@ def test_fusion_smooth_writes_every_unit(two_units, tmp_path):
         d = [math.hypot((m.lat_deg - f[m.t_ns].lat_deg) * 111e3, (m.lon_deg - f[m.t_ns].lon_deg) * 68e3)
              for m in smoothed if m.t_ns in f and f[m.t_ns].lat_deg is not None]
         assert d and max(d) < 10.0 and max(d) > 0.0
+        # the smoothed attitude is the filter's with the smoothed error removed: closer to the truth
+        truth = truths[unit]
+        tt = np.array(sorted(truth))
+        true_yaw = np.unwrap(np.radians([truth[t] for t in tt]))
+
+        def yaw_rms_deg(track):
+            t = np.array([m.t_ns for m in track if m.yaw_deg is not None and m.mode != "initializing"])
+            y = np.radians([m.yaw_deg for m in track if m.yaw_deg is not None and m.mode != "initializing"])
+            err = (y - np.interp(t, tt, true_yaw) + math.pi) % (2 * math.pi) - math.pi
+            return math.degrees(float(np.sqrt(np.mean(err ** 2))))
+
+        assert yaw_rms_deg(smoothed) < 0.9 * yaw_rms_deg(fused)
 
 
 def test_fusion_smooth_bad_input_is_one_line(tmp_path):

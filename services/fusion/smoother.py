@@ -41,6 +41,7 @@ import math
 import numpy as np
 
 from .state import DOWN, EAST, NORTH, S
+from .strapdown import dcm_to_euler, quat_from_euler, quat_to_dcm, rotate_nav
 
 _CHUNK = 4096
 DTYPE = np.float32
@@ -134,6 +135,16 @@ def smooth(log: SmootherLog, final_P: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return s_out, var_out
 
 
+def _corrected_euler_deg(roll_deg: float, pitch_deg: float, yaw_deg: float, phi: np.ndarray):
+    """Euler angles (deg) of the attitude with the error ``phi`` (NED, rad) removed, by the
+    rotation the forward filter's feedback applies (``C_nb_hat = (I - [phi x]) C_nb``, so
+    ``C_nb = (I + [phi x]) C_nb_hat``: a yaw error ``phi_D`` leaves the estimate's yaw ``phi_D``
+    short of the truth)."""
+    q = quat_from_euler(*(math.radians(a) for a in (roll_deg, pitch_deg, yaw_deg)))
+    roll, pitch, yaw = dcm_to_euler(quat_to_dcm(*rotate_nav(*q, *(float(v) for v in phi))))
+    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw) % 360.0
+
+
 def smoothed_navs(log: SmootherLog, final_P: np.ndarray) -> list[dict]:
     """The logged filter NavStates with the smoothed error removed (``source`` "smoothed")."""
     s_all, var_all = smooth(log, final_P)
@@ -152,13 +163,8 @@ def smoothed_navs(log: SmootherLog, final_P: np.ndarray) -> list[dict]:
         nav["lon_deg"] = nav["lon_deg"] - math.degrees(dpos[EAST] / (r_e * math.cos(lat)))
         nav["h_m"] = nav["h_m"] + float(dpos[DOWN])
         nav["vel_ned_mps"] = [float(v - d) for v, d in zip(nav["vel_ned_mps"], s[S.vel])]
-        # attitude error phi (NED): C_hat = (I - [phi x]) C; small-angle on the Euler angles
-        phi = s[S.att]
-        yaw = math.radians(nav["yaw_deg"])
-        cy, sy = math.cos(yaw), math.sin(yaw)
-        nav["roll_deg"] -= math.degrees(cy * phi[NORTH] + sy * phi[EAST])
-        nav["pitch_deg"] -= math.degrees(-sy * phi[NORTH] + cy * phi[EAST])
-        nav["yaw_deg"] = (nav["yaw_deg"] - math.degrees(phi[DOWN])) % 360.0
+        nav["roll_deg"], nav["pitch_deg"], nav["yaw_deg"] = _corrected_euler_deg(
+            nav["roll_deg"], nav["pitch_deg"], nav["yaw_deg"], s[S.att])
         nav["pos_std_ned_m"] = np.sqrt(var[S.pos] + var[S.vel] * ahead * ahead).tolist()
         nav["vel_std_ned_mps"] = np.sqrt(var[S.vel]).tolist()
         nav["att_std_deg"] = np.degrees(np.sqrt(var[S.att])).tolist()
