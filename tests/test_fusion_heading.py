@@ -240,6 +240,36 @@ def test_dead_reckoning_sigma_carries_the_step_scale():
     assert covered == {True: True, False: False}
 
 
+def test_a_recording_that_ends_in_dead_reckoning_keeps_the_step_scale_in_the_smoothed_sigma():
+    """The same walk smoothed: with nothing after the outage the smoother has no more to say about
+    the step scale than the filter, so the smoothed sigma at the end must cover it too (it held
+    only what P still had of it, 8 m against 10.7 m)."""
+    import json as _json
+    from pathlib import Path
+
+    from services.fusion.smoother import SmootherLog, smoothed_navs
+
+    data = _json.loads((Path(scenario.__file__).parent / "scenarios" / "test3.json").read_text())
+    sc = scenario.parse(data)
+    start = data["start"]
+    msgs = batch.messages(devices.simulate(sc, 7, 150.0))
+    k, m = S.index("step"), S.index("mount")
+    log = SmootherLog()
+    engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg,
+                                       initial_position=(start["lat_deg"], start["lon_deg"], start["h_m"])),
+                          smoother_log=log)
+    for topic, msg in msgs:
+        key = keys.parse(topic)
+        if key.kind != "truth":
+            engine.push(key.name, msg)
+    engine.finish()
+    scale_sigma = math.hypot(math.sqrt(engine.ekf.P[k, k]) / engine.step_k,
+                             math.sqrt(engine.ekf.P[m, m])) * float(np.hypot(*engine._dr_disp))
+    smoothed = [n for n in smoothed_navs(log, engine.ekf.P) if n.get("lat_deg") is not None]
+    assert smoothed and all("_dr_var" not in n and "_radii" not in n for n in smoothed)
+    assert float(np.hypot(*smoothed[-1]["pos_std_ned_m"][:2])) >= scale_sigma > 5.0
+
+
 def test_the_first_fix_after_dead_reckoning_is_judged_against_the_step_scale():
     """test5, seed 5: 120 s without GNSS, then GNSS again. The fixes after the outage are off by what
     the step scale and the mounting gave the dead reckoning; judged against the filter's own

@@ -1010,7 +1010,8 @@ class FusionEngine:
         return "dead_reckoning"
 
     def _filter_nav(self, t: int) -> dict:
-        """NavState fields of the filter's own state at ``t`` (its time), with the radii for the smoother."""
+        """NavState fields of the filter's own state at ``t`` (its time), with the radii and dead
+        reckoning's step-scale variance (:meth:`_dr_scale_var`, outside ``P``) for the smoother."""
         ins = self.ins
         roll, pitch, yaw = dcm_to_euler(ins.C_nb())
         d = np.sqrt(np.maximum(np.diag(self.ekf.P), 0.0))
@@ -1021,7 +1022,8 @@ class FusionEngine:
                     pitch_deg=math.degrees(pitch), yaw_deg=math.degrees(yaw) % 360.0,
                     pos_std_ned_m=d[S.pos].tolist(), vel_std_ned_mps=d[S.vel].tolist(),
                     att_std_deg=np.degrees(d[S.att]).tolist(), gyro_bias_radps=list(ins.bg),
-                    accel_bias_mps2=list(ins.ba), dist_m=self.dist_m, _radii=(ins.r_n + ins.h, ins.r_e + ins.h))
+                    accel_bias_mps2=list(ins.ba), dist_m=self.dist_m, _radii=(ins.r_n + ins.h, ins.r_e + ins.h),
+                    _dr_var=self._dr_scale_var().tolist())
 
     def _emit_nav(self, t: int) -> None:
         """NavState at ``t`` (the newest IMU sample) from the output predictor, with the filter's sigmas."""

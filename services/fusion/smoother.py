@@ -148,9 +148,17 @@ def _corrected_euler_deg(roll_deg: float, pitch_deg: float, yaw_deg: float, phi:
 def smoothed_navs(log: SmootherLog, final_P: np.ndarray) -> list[dict]:
     """The logged filter NavStates with the smoothed error removed (``source`` "smoothed")."""
     s_all, var_all = smooth(log, final_P)
+    # dead reckoning's step-scale variance, outside P (the filter adds it to its own sigma): where
+    # the recording ends in dead reckoning nothing after it narrows it, so it stays in the smoothed
+    # sigma too; an outage GNSS comes back after is bridged by the fixes that follow
+    final_dr = len(log.navs)
+    while final_dr > 0 and any(log.navs[final_dr - 1][2].get("_dr_var") or ()):
+        final_dr -= 1
     out = []
-    for t_ns, k, nav in log.navs:
+    for i, (t_ns, k, nav) in enumerate(log.navs):
+        dr_var = np.asarray(nav.get("_dr_var") or np.zeros(3), float) if i >= final_dr else np.zeros(3)
         nav = dict(nav, source="smoothed")
+        nav.pop("_dr_var", None)
         if k < 0 or nav.get("lat_deg") is None:
             out.append(nav)
             continue
@@ -165,7 +173,7 @@ def smoothed_navs(log: SmootherLog, final_P: np.ndarray) -> list[dict]:
         nav["vel_ned_mps"] = [float(v - d) for v, d in zip(nav["vel_ned_mps"], s[S.vel])]
         nav["roll_deg"], nav["pitch_deg"], nav["yaw_deg"] = _corrected_euler_deg(
             nav["roll_deg"], nav["pitch_deg"], nav["yaw_deg"], s[S.att])
-        nav["pos_std_ned_m"] = np.sqrt(var[S.pos] + var[S.vel] * ahead * ahead).tolist()
+        nav["pos_std_ned_m"] = np.sqrt(var[S.pos] + var[S.vel] * ahead * ahead + dr_var).tolist()
         nav["vel_std_ned_mps"] = np.sqrt(var[S.vel]).tolist()
         nav["att_std_deg"] = np.degrees(np.sqrt(var[S.att])).tolist()
         out.append(nav)
