@@ -257,7 +257,25 @@ def worst_decile(results: list[dict]) -> dict:
         "ideal_in_2sigma_p10": p([r.get("ideal_in_2sigma") for r in results], 10),
         "fused_rms_m_p90": p([r["fused_rms_m"] for r in results], 90),
         "worst": {"outage_end_m": max(ends_m, default=None), "in_2sigma": min(r["fused_in_2sigma"] for r in results)},
+        # the smoother (fusion smooth), on the outages with GNSS after them (issue 13's goal: the smoothed
+        # maximum inside at most half the forward end error, the smoothed sigma honest there)
+        **smoother_summary(results),
     }
+
+
+def smoother_summary(results: list[dict]) -> dict:
+    """Per scenario, over the outages with GNSS after them: how many meet the smoothed-maximum goal,
+    how many the ideal smoother could, the smoothed maximum's p90 and the smoothed in-2-sigma p10."""
+    outs = [o for r in results for o in r.get("outages", []) if o.get("gnss_after") and o.get("smoothed_max_m")]
+    if not outs:
+        return {"smoothed_outages": 0}
+    return {"smoothed_outages": len(outs),
+            "smoothed_goal_met": sum(o["smoothed_max_m"] <= 0.5 * o["end_error_m"] for o in outs),
+            "smoothed_goal_reachable": sum(o.get("ideal_smoothed_m") is not None
+                                           and o["ideal_smoothed_m"] <= 0.5 * o["end_error_m"] for o in outs),
+            "smoothed_max_m_p90": float(np.percentile([o["smoothed_max_m"] for o in outs], 90)),
+            "smoothed_in_2sigma_p10": float(np.percentile([o["smoothed_in_2sigma"] for o in outs
+                                                           if o.get("smoothed_in_2sigma") is not None], 10))}
 
 
 GOALS = {  # scenario -> (metric, goal, "<=" or ">=")
@@ -287,6 +305,14 @@ def print_table(table: dict) -> None:
               f"| {fmt(row['outage_drift_pct_p90'])} | {fmt(row['blunder_max_m_p90'])} "
               f"| {fmt(row['ideal_blunder_max_m_p90'])} | {fmt(row['in_2sigma_p10'])} "
               f"| {fmt(row['ideal_in_2sigma_p10'])} | {'; '.join(verdicts)} |")
+    smoothed = {name: row for name, row in table.items() if row.get("smoothed_outages")}
+    if smoothed:
+        print("\n| smoother: scenario | outages with GNSS after | smoothed max <= 1/2 forward end: met "
+              "| reachable by the ideal smoother | smoothed max m p90 | smoothed in 2-sigma inside p10 |")
+        print("|---|---|---|---|---|---|")
+        for name, row in smoothed.items():
+            print(f"| {name} | {row['smoothed_outages']} | {row['smoothed_goal_met']} | {row['smoothed_goal_reachable']} "
+                  f"| {fmt(row['smoothed_max_m_p90'])} | {fmt(row['smoothed_in_2sigma_p10'])} |")
 
 
 def main(argv=None) -> int:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from bench import campaign
 from bus_schema import keys
@@ -48,3 +49,19 @@ def test_a_clean_field_variant_is_the_same_walk_without_its_disturbances():
     assert all(d["strength_ut"] > 0.0 for d in drawn["magnetic"]["disturbances"])
     for key in ("gait", "walk", "gps", "temperature"):
         assert clean[key] == drawn[key], key
+
+
+def test_the_smoother_summary_counts_only_outages_with_gnss_after():
+    def outage(end, smoothed, ideal, inside, after=True):
+        return {"end_error_m": end, "smoothed_max_m": smoothed, "ideal_smoothed_m": ideal,
+                "smoothed_in_2sigma": inside, "gnss_after": after}
+
+    walks = [{"outages": [outage(10.0, 4.0, 2.0, 1.0), outage(4.0, 3.0, 1.0, 0.5)]},
+             {"outages": [outage(6.0, 2.5, 4.0, 0.9), outage(9.0, 1.0, 1.0, 0.1, after=False)]},
+             {"outages": []}]
+    s = campaign.smoother_summary(walks)
+    assert s["smoothed_outages"] == 3                 # the outage to the end has nothing to smooth with
+    assert s["smoothed_goal_met"] == 2                # 4 <= 5 and 2.5 <= 3; not 3 > 2
+    assert s["smoothed_goal_reachable"] == 2          # the ideal smoother: 2 <= 5, 1 <= 2; not 4 > 3
+    assert s["smoothed_in_2sigma_p10"] == pytest.approx(0.58)
+    assert campaign.smoother_summary([{"outages": []}]) == {"smoothed_outages": 0}
