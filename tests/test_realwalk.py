@@ -35,3 +35,43 @@ def test_outage30_aligns_by_itself_fuses_every_rtk_fix_and_sigma_covers_the_erro
     assert res["rms_outside_m"] < 1.0
     (end,) = res["window_ends"]
     assert end["end_error_m"] <= 2.5 * end["sigma_h_m"], end
+
+
+def test_the_smoothed_track_before_the_heading_is_known_is_the_filters_own(walk, tmp_path):
+    """Until the GNSS course gives the heading, the yaw is held as a consider state (+-180 deg): the
+    filter's covariance after those updates is not below its prior, and a backward pass run
+    through them made the track metres worse than the RTK fixes the filter held to centimetres,
+    with sigmas larger than the filter's. The smoothed track there is the filter's own."""
+    import numpy as np
+
+    from bench.evaluate import load
+    from geodesy.frames import local_ne_m
+    from services.fusion.engine import FusionConfig, FusionEngine
+    from services.fusion.offline import run_smooth
+    from services.fusion.smoother import SmootherLog
+
+    rec, out = tmp_path / "walk.mcap", tmp_path / "smoothed.mcap"
+    realwalk.write_recording(rec, walk, seed=1, **realwalk.CASES["outages3x15"])
+    engine = FusionEngine(FusionConfig(imu_profile=realwalk.IMU_PROFILE, gnss_profile=realwalk.GNSS_PROFILE),
+                          smoother_log=SmootherLog())
+    run_smooth(rec, out, engine.cfg, engines=[engine])
+    assert engine.counters["heading_from_gnss"] == 1
+    tracks = load(out)
+    fused, smoothed = tracks.nav["fused"], tracks.nav["smoothed"]
+    fixed = walk.gnss[walk.gnss[:, 4] == 1]
+    lat0, lon0 = float(fixed[0, 1]), float(fixed[0, 2])
+    t_rel = walk.rel(fixed[:, 0])
+    before = fixed[(t_rel < 15.0) & (fixed[:, 0] * 1e9 >= smoothed[0, 0])]    # the heading comes at 15.7 s
+    assert len(before) > 20
+    t = before[:, 0] * 1e9
+    n_t, e_t = local_ne_m(before[:, 1], before[:, 2], lat0, lon0)
+
+    def errors(track):
+        n, e = local_ne_m(np.interp(t, track[:, 0], track[:, 1]), np.interp(t, track[:, 0], track[:, 2]), lat0, lon0)
+        return np.hypot(n - n_t, e - e_t), np.hypot(np.interp(t, track[:, 0], track[:, 4]),
+                                                    np.interp(t, track[:, 0], track[:, 5]))
+
+    err_f, sig_f = errors(fused)
+    err_s, sig_s = errors(smoothed)
+    assert err_f.max() < 0.5                           # the filter holds to the RTK fixes
+    assert err_s.max() < 0.5 and (sig_s <= sig_f * 1.05 + 0.01).all()

@@ -682,6 +682,8 @@ class FusionEngine:
             # an unknown yaw is far outside the linear range: no update may "estimate" it
             frozen.append(S.index("att", DOWN))
         res = self.ekf.correct(z, H, R, thr, fuse=fuse, frozen=frozen or None, gate_floor_var=aid.gate_floor ** 2)
+        if res.fused and not self._yaw_known and self.smoother_log is not None:
+            self.smoother_log.hold()        # a consider update the smoother cannot run back through
         if adapt is not None and gps_t is not None and t_ns - gps_t < 1_000_000_000:
             adapt.learn(np.asarray(z, float), res.innovation_var, R)
         if res.fused:

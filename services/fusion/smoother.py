@@ -25,7 +25,11 @@ of some states (``reset_block``: a heading taken from the GNSS course, a
 restart after divergence) is logged as a step of its own whose transition has
 those states' rows zero and whose noise is their new variance (exactly the
 covariance ``reset_block`` leaves): what was known of them does not carry
-back across it, what is known of the others does.
+back across it, what is known of the others does. A step whose updates held the
+yaw as a consider state (unknown yet, before the compass or the GNSS course gives
+it: Schmidt's update is no conditioning, its covariance need not fall below the
+prior) is held (``hold``): the smoothed state there is the filter's own and
+nothing is carried back across it.
 
 Smoothed navigation state at an output instant ``t`` in step ``k``: the
 filter's state at ``t`` with ``s_k`` removed (position also by the velocity
@@ -57,6 +61,7 @@ class SmootherLog:
         self._q: list[np.ndarray] = []
         self._u: list[np.ndarray] = []
         self._t: list[np.ndarray] = []
+        self._hold: list[np.ndarray] = []
         self.steps = 0
         self.final_P: np.ndarray | None = None
         self.navs: list[tuple[int, int, dict]] = []     # (t_ns, step index, filter nav fields)
@@ -71,6 +76,7 @@ class SmootherLog:
             self._q.append(np.zeros((_CHUNK, n)))
             self._u.append(np.zeros((_CHUNK, n)))
             self._t.append(np.zeros(_CHUNK, np.int64))
+            self._hold.append(np.zeros(_CHUNK, bool))
         return c, i
 
     def propagate(self, t_ns: int | None, P_before: np.ndarray, Phi: np.ndarray, q: np.ndarray) -> None:
@@ -90,6 +96,13 @@ class SmootherLog:
             c, i = divmod(self.steps - 1, _CHUNK)
             self._u[c][i] += dx
 
+    def hold(self) -> None:
+        """The latest step's updates were no Kalman update the backward pass can run back through
+        (a yaw still unknown, held as a consider state): nothing is carried back across it."""
+        if self.steps:
+            c, i = divmod(self.steps - 1, _CHUNK)
+            self._hold[c][i] = True
+
     def nav(self, t_ns: int, fields: dict) -> None:
         self.navs.append((t_ns, self.steps - 1, fields))
 
@@ -99,7 +112,7 @@ class SmootherLog:
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for arrs in (self._P, self._Phi, self._q, self._u, self._t) for a in arrs)
+        return sum(a.nbytes for arrs in (self._P, self._Phi, self._q, self._u, self._t, self._hold) for a in arrs)
 
 
 def smooth(log: SmootherLog, final_P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -119,6 +132,17 @@ def smooth(log: SmootherLog, final_P: np.ndarray) -> tuple[np.ndarray, np.ndarra
     for k in range(K - 2, -1, -1):
         nxt = k + 1
         P_f = log._get(log._P, nxt).astype(float)      # filtered covariance after step k's updates
+        if log._get(log._hold, nxt):
+            # step k+1's updates held the yaw as a consider state (unknown, +-180 deg): the filtered
+            # covariance after them is not below the prior (Schmidt's update is no conditioning),
+            # and the backward pass would make sigmas larger than the filter's and a track worse
+            # than it (the real walk before its heading: 2.9 m off the RTK fixes the filter held
+            # to centimetres). The smoothed state there is the filter's own.
+            s = np.zeros(N)
+            Ps = P_f
+            s_out[k] = s
+            var_out[k] = np.diag(Ps)
+            continue
         Phi = log._get(log._Phi, nxt).astype(float)
         P_pred = Phi @ P_f @ Phi.T
         P_pred[np.diag_indices(N)] += log._get(log._q, nxt)
