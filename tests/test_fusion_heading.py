@@ -16,6 +16,7 @@ from bus_schema import keys
 from bus_schema.messages import CompassSample
 from services.fusion.engine import FusionConfig, FusionEngine
 from services.fusion.state import S
+from services.fusion.strapdown import dcm_to_euler
 from simulator import batch, devices, scenario
 
 WALK_STARTS_S = 15.0
@@ -341,3 +342,45 @@ def test_a_compass_noisy_under_the_gait_still_holds_the_yaw(walk):
     # held by the shaken compass: never 5 deg off (dead reckoning, 60 s without GNSS); the old rule's
     # refusals let it wander half as far again
     assert err.size and err.max() < 5.0 and err.max() < 0.75 * old_err.max(), (err.max(), old_err.max())
+
+
+@pytest.mark.parametrize("rate_hz", [1.0, 2.0, 5.0, 10.0])
+def test_the_compass_reacquires_a_drifted_heading_in_seconds_at_any_compass_rate(walk, rate_hz):
+    """Indoors (no GPS from 50 s), the filter's yaw is knocked 30 deg off at 60 s: the clean-field
+    compass disagrees steadily, fails the gate, and re-acquires the heading after its window of
+    seconds, whatever the compass's rate (1-10 Hz; the windows were counted in samples at 5 Hz,
+    so a 1 Hz compass waited 25 s)."""
+    sc, msgs, t0 = walk
+    every_s = 1.0 / rate_hz
+    last = {"t": -1e9}
+
+    def keep(kind, t_s, msg):
+        if kind == "gps" and t_s > 50.0:
+            return None
+        if kind == "compass":
+            if t_s - last["t"] < every_s - 1e-3:
+                return None
+            last["t"] = t_s
+        return msg
+
+    engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg))
+    knocked = reacquired = None
+    for topic, msg in msgs:
+        key = keys.parse(topic)
+        if key.kind == "truth":
+            continue
+        t_s = (msg.t_ns - t0) * 1e-9
+        if knocked is None and t_s >= 60.0 and engine.ins is not None:
+            ins = engine.ins
+            roll, pitch, yaw = dcm_to_euler(ins.C_nb())
+            ins.set_attitude(roll, pitch, yaw + math.radians(30.0))
+            knocked = t_s
+        msg = keep(key.name, t_s, msg)
+        if msg is not None:
+            engine.push(key.name, msg)
+        if knocked is not None and reacquired is None and engine.counters["compass_reacquired"]:
+            reacquired = t_s
+        if t_s > 100.0:
+            break
+    assert knocked is not None and reacquired is not None, engine.counters
+    assert reacquired - knocked < 9.0, (reacquired - knocked, engine.counters)

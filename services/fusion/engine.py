@@ -132,7 +132,8 @@ class FusionConfig:
     compass_spread_deg: float = 6.0               # innovation spread (about its trend) above the compass's own noise
     compass_noisy_factor: float = 3.0             # ... then R is raised to this x spread^2 (samples within a stride agree)
     compass_disturbed_deg: float = 18.0           # innovation spread that means "disturbed": refused
-    compass_reacquire_n: int = 25                 # rejections (5 s) in a clean field before re-acquisition
+    compass_window_s: float = 2.0                 # innovation spread judged over this long (at least 5 samples)
+    compass_reacquire_s: float = 5.0              # rejections this long (at least 5) in a clean field before re-acquisition
     compass_reacquire_spread_deg: float = 3.0     # ... whose innovations agree this well
     compass_field_deg: float = 0.0                # R grows by this (x closeness) as the field departs (off: benchmark)
     mag_ref_ut: float | None = None               # reference field strength; learnt when None
@@ -322,8 +323,11 @@ class FusionEngine:
         self._last_height_t = 0
         self._last_compass_t: int | None = None
         self._last_compass_fuse_t = -(1 << 62)
-        self._compass_hist: deque = deque(maxlen=10)
-        self._compass_reacq: deque = deque(maxlen=cfg.compass_reacquire_n)
+        # the compass's windows are seconds at its rate (1-10 Hz, fused at most every
+        # compass_min_interval_s): counted in samples, a 1 Hz compass would wait 25 s to re-acquire
+        self._compass_interval_s: float | None = None
+        self._compass_hist: deque = deque(maxlen=self._compass_window_n(cfg.compass_window_s))
+        self._compass_reacq: deque = deque(maxlen=self._compass_window_n(cfg.compass_reacquire_s))
         self.field = MagneticFieldMonitor(cfg.mag_ref_ut, cfg.mag_dip_deg, cfg.mag_norm_tol, cfg.mag_dip_tol_deg,
                                           cfg.mag_relearn_s)
         self._step_acc = StepAccumulator()
@@ -951,6 +955,7 @@ class FusionEngine:
             return
         if not self.full or t - self._last_compass_fuse_t < int(self.cfg.compass_min_interval_s * 1e9):
             return
+        self._follow_compass_rate((t - self._last_compass_fuse_t) * 1e-9)
         self._last_compass_fuse_t = t
         self._propagate_cov()
         C = self.ins.C_nb()
@@ -1000,6 +1005,26 @@ class FusionEngine:
             self.counters["compass_reacquired"] += 1
             reacq.clear()
             self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], gate=False)
+
+    def _compass_window_n(self, seconds: float) -> int:
+        """Samples in ``seconds`` of compass at the rate it is fused (at least 5)."""
+        interval = self._compass_interval_s or self.cfg.compass_min_interval_s
+        return max(5, int(round(seconds / max(interval, self.cfg.compass_min_interval_s))))
+
+    def _follow_compass_rate(self, dt_s: float) -> None:
+        """The compass's interval read from the data; its windows resized to keep their seconds."""
+        if not 0.0 < dt_s < 5.0:
+            return
+        if self._compass_interval_s is None:
+            self._compass_interval_s = dt_s
+        else:
+            self._compass_interval_s += 0.1 * (dt_s - self._compass_interval_s)
+        for name, seconds in (("_compass_hist", self.cfg.compass_window_s),
+                              ("_compass_reacq", self.cfg.compass_reacquire_s)):
+            n = self._compass_window_n(seconds)
+            window = getattr(self, name)
+            if window.maxlen != n:
+                setattr(self, name, deque(window, maxlen=n))
 
     # ------------------------------------------------------------------ output
     def mode(self, t: int) -> str:
