@@ -36,7 +36,7 @@ import numpy as np
 
 from bus_schema.mcap import read_metadata
 
-from .evaluate import load, ned_errors
+from .evaluate import load, ned_errors, yaw_error_rms_deg
 from .ideal import ideal_smoothed_m
 
 OUT = Path(__file__).resolve().parent / "out"
@@ -112,6 +112,8 @@ def evaluate(batch: Path, out_dir: Path, declination: float | None = None, overr
             sn_, se_, _ = ned_errors(sm, truth)
             sh = np.hypot(sn_, se_)
             res["smoothed_rms_m"], res["smoothed_max_m"] = float(np.sqrt(np.mean(sh ** 2))), float(sh.max())
+            res["fused_yaw_rms_deg"] = yaw_error_rms_deg(batch, out, "fused")
+            res["smoothed_yaw_rms_deg"] = yaw_error_rms_deg(batch, out, "smoothed")
             res["smoothed_in_2sigma"] = float(np.mean(np.concatenate([np.abs(sn_) <= 2 * sm[:, 4],
                                                                       np.abs(se_) <= 2 * sm[:, 5]])))
             outages = []
@@ -222,6 +224,7 @@ def summarize(results: list[dict]) -> dict:
             "fused_prediction_max_m": mx("fused_prediction_max_m"),
             "smoothed_rms_m": mean("smoothed_rms_m"), "smoothed_max_m": mx("smoothed_max_m"),
             "smoothed_in_2sigma": mean("smoothed_in_2sigma"),
+            "fused_yaw_rms_deg": mean("fused_yaw_rms_deg"), "smoothed_yaw_rms_deg": mean("smoothed_yaw_rms_deg"),
             # outages with GNSS after them: the smoothed maximum inside against the forward end error
             "smoothed_outages": [(o["end_error_m"], o["smoothed_max_m"], o["smoothed_in_2sigma"],
                                   o.get("ideal_smoothed_m"))
@@ -255,6 +258,7 @@ def print_summary(summary: dict) -> None:
 
 def print_smoothing(summary: dict) -> None:
     print("\nsmoother (fusion smooth) | forward rms/max | smoothed rms/max | in 2-sigma forward / smoothed | "
+          "yaw error rms deg forward / smoothed | "
           "outages with GNSS after: forward end m / smoothed max inside m / ideal smoother m (worst ratio "
           "smoothed max / forward end) | smoothed max <= 1/2 forward end: met, reachable by the ideal smoother | "
           "smoothed in 2-sigma inside (min) | outages to the end | backward s, log MB (max)")
@@ -268,6 +272,7 @@ def print_smoothing(summary: dict) -> None:
         print(" | ".join([name, f"{_fmt(s['fused_rms_m'])}/{_fmt(s['fused_max_m'])}",
                           f"{_fmt(s['smoothed_rms_m'])}/{_fmt(s['smoothed_max_m'])}",
                           f"{_fmt(s['fused_in_2sigma'], 3)} / {_fmt(s['smoothed_in_2sigma'], 3)}",
+                          f"{_fmt(s.get('fused_yaw_rms_deg'), 2)} / {_fmt(s.get('smoothed_yaw_rms_deg'), 2)}",
                           f"{triples} ({_fmt(worst, 2)})",
                           f"{met} of {len(so)}, {reachable} of {len(so)}" if so else "-",
                           _fmt(inside, 3), str(s["outages_to_the_end"]),

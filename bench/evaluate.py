@@ -52,6 +52,31 @@ def load(*paths: Path) -> Tracks:
     return Tracks(as_array(truth, 7), as_array(gps, 3), {k: as_array(v, 7) for k, v in nav.items()}, modes)
 
 
+def yaw_error_rms_deg(recording: Path, output: Path, name: str) -> float | None:
+    """RMS of ``nav/{name}``'s yaw in ``output`` against the truth's yaw in ``recording``, degrees
+    (wrapped; states before alignment left out)."""
+    truth, track = [], []
+    for path, want in ((recording, "truth"), (output, "nav")):
+        for rec in iter_records(path):
+            try:
+                key = keys.parse(rec.topic)
+            except ValueError:
+                continue
+            if key.kind == "truth" and want == "truth":
+                m = codec.decode(Truth, rec.data)
+                truth.append((m.t_ns, m.yaw_deg))
+            elif key.kind == "nav" and want == "nav" and key.name == name:
+                m = codec.decode(NavState, rec.data)
+                if m.mode != "initializing" and m.yaw_deg is not None:
+                    track.append((m.t_ns, m.yaw_deg))
+    if len(truth) < 2 or not track:
+        return None
+    truth, track = np.array(sorted(truth), float), np.array(sorted(track), float)
+    true_yaw = np.unwrap(np.radians(truth[:, 1]))
+    err = (np.radians(track[:, 1]) - np.interp(track[:, 0], truth[:, 0], true_yaw) + np.pi) % (2 * np.pi) - np.pi
+    return float(np.degrees(np.sqrt(np.mean(err ** 2))))
+
+
 def ned_errors(track: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """North, east (and down, when the track has heights) error of each track point against the truth.
 
