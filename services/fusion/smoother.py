@@ -172,15 +172,15 @@ def _corrected_euler_deg(roll_deg: float, pitch_deg: float, yaw_deg: float, phi:
 def smoothed_navs(log: SmootherLog, final_P: np.ndarray) -> list[dict]:
     """The logged filter NavStates with the smoothed error removed (``source`` "smoothed")."""
     s_all, var_all = smooth(log, final_P)
-    # dead reckoning's step-scale variance, outside P (the filter adds it to its own sigma): where
-    # the recording ends in dead reckoning nothing after it narrows it, so it stays in the smoothed
-    # sigma too; an outage GNSS comes back after is bridged by the fixes that follow
-    final_dr = len(log.navs)
-    while final_dr > 0 and any(log.navs[final_dr - 1][2].get("_dr_var") or ()):
-        final_dr -= 1
     out = []
-    for i, (t_ns, k, nav) in enumerate(log.navs):
-        dr_var = np.asarray(nav.get("_dr_var") or np.zeros(3), float) if i >= final_dr else np.zeros(3)
+    for t_ns, k, nav in log.navs:
+        # dead reckoning's step-scale and mounting variance beyond what P holds of them (the
+        # filter adds it to its own sigma from outside P): where the recording ends in dead
+        # reckoning nothing after it narrows it; where GNSS comes back, P's tie to K and the
+        # mounting is what the backward pass can correct the outage with, and the rest of the
+        # first fix's mismatch went into the position widened on return, a step at that fix
+        # that nothing before it shares. So it stays in the smoothed sigma as it was
+        dr_var = np.asarray(nav.get("_dr_var") or np.zeros(3), float)
         nav = dict(nav, source="smoothed")
         nav.pop("_dr_var", None)
         if k < 0 or nav.get("lat_deg") is None:
