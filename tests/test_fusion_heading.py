@@ -244,7 +244,7 @@ def test_dead_reckoning_sigma_carries_the_step_scale():
 def test_a_recording_that_ends_in_dead_reckoning_keeps_the_step_scale_in_the_smoothed_sigma():
     """The same walk smoothed: with nothing after the outage the smoother has no more to say about
     the step scale than the filter, so the smoothed sigma at the end must cover it too (it held
-    only what P still had of it, 8 m against 10.7 m)."""
+    only what P still had of it, 8.1 m against 12.4 m)."""
     import json as _json
     from pathlib import Path
 
@@ -365,6 +365,7 @@ def test_the_compass_reacquires_a_drifted_heading_in_seconds_at_any_compass_rate
 
     engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg))
     knocked = reacquired = None
+    before = 0
     for topic, msg in msgs:
         key = keys.parse(topic)
         if key.kind == "truth":
@@ -374,11 +375,11 @@ def test_the_compass_reacquires_a_drifted_heading_in_seconds_at_any_compass_rate
             ins = engine.ins
             roll, pitch, yaw = dcm_to_euler(ins.C_nb())
             ins.set_attitude(roll, pitch, yaw + math.radians(30.0))
-            knocked = t_s
+            knocked, before = t_s, engine.counters["compass_reacquired"]
         msg = keep(key.name, t_s, msg)
         if msg is not None:
             engine.push(key.name, msg)
-        if knocked is not None and reacquired is None and engine.counters["compass_reacquired"]:
+        if knocked is not None and reacquired is None and engine.counters["compass_reacquired"] > before:
             reacquired = t_s
         if t_s > 100.0:
             break

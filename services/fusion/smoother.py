@@ -136,7 +136,7 @@ def smooth(log: SmootherLog, final_P: np.ndarray) -> tuple[np.ndarray, np.ndarra
             # step k+1's updates held the yaw as a consider state (unknown, +-180 deg): the filtered
             # covariance after them is not below the prior (Schmidt's update is no conditioning),
             # and the backward pass would make sigmas larger than the filter's and a track worse
-            # than it (the real walk before its heading: 2.9 m off the RTK fixes the filter held
+            # than it (the real walk before its heading: 3.1 m off the RTK fixes the filter held
             # to centimetres). The smoothed state there is the filter's own.
             s = np.zeros(N)
             Ps = P_f
