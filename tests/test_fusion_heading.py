@@ -48,6 +48,26 @@ def run(msgs, t0, *, keep=lambda kind, t_s, msg: msg, declination=0.0):
     return engine, navs, np.array(truth)
 
 
+def feed(engine, msgs):
+    """Every sensor message (not the truth) into ``engine``, then finish."""
+    for topic, msg in msgs:
+        key = keys.parse(topic)
+        if key.kind != "truth":
+            engine.push(key.name, msg)
+    engine.finish()
+
+
+@pytest.fixture(scope="module")
+def indoors():
+    """test3's first 150 s, indoors from a known start, no GPS: (scenario, start, messages)."""
+    import json as _json
+    from pathlib import Path
+
+    data = _json.loads((Path(scenario.__file__).parent / "scenarios" / "test3.json").read_text())
+    sc = scenario.parse(data)
+    return sc, data["start"], batch.messages(devices.simulate(sc, 7, 150.0))
+
+
 def yaw_errors_deg(navs, truth, t0, from_s, to_s):
     t = np.array([(n["t_ns"] - t0) * 1e-9 for n in navs])
     yaw = np.array([n["yaw_deg"] for n in navs])
@@ -161,11 +181,7 @@ def test_a_box_strapped_off_the_walking_direction_has_its_offset_estimated(mount
     msgs = batch.messages(devices.simulate(sc, 7, 200.0))
     for profile in ("imu-6dof-v4", "imu-consumer-mems"):
         engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg, imu_profile=profile))
-        for topic, msg in msgs:
-            key = keys.parse(topic)
-            if key.kind != "truth":
-                engine.push(key.name, msg)
-        engine.finish()
+        feed(engine, msgs)
         estimate = math.degrees(engine.mount_offset)
         if profile == "imu-6dof-v4":
             assert abs(estimate + mount_yaw_deg) < 3.0, estimate
@@ -208,29 +224,19 @@ def test_without_gps_the_mounting_offset_is_considered_not_learnt():
     assert abs(math.degrees(off_end - off_then)) > 0.2 or var_end < 0.9 * var_then
 
 
-def test_dead_reckoning_sigma_carries_the_step_scale():
+def test_dead_reckoning_sigma_carries_the_step_scale(indoors):
     """Indoors from a known start, no GPS: every step's length has the same relative error (K's
     sigma over K) and the walking direction the same mounting error, so the reported horizontal
     sigma must cover those errors times the displacement. The filter's own covariance loses that
     tie to the velocity aids; the old output reported 8 m where the step scale alone is 10.7 m
     after 150 s."""
-    import json as _json
-    from pathlib import Path
-
-    data = _json.loads((Path(scenario.__file__).parent / "scenarios" / "test3.json").read_text())
-    sc = scenario.parse(data)
-    start = data["start"]
-    msgs = batch.messages(devices.simulate(sc, 7, 150.0))
+    sc, start, msgs = indoors
     k, m = S.index("step"), S.index("mount")
     covered = {}
     for flag in (True, False):
         engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg, dr_scale_sigma=flag,
                                            initial_position=(start["lat_deg"], start["lon_deg"], start["h_m"])))
-        for topic, msg in msgs:
-            key = keys.parse(topic)
-            if key.kind != "truth":
-                engine.push(key.name, msg)
-        engine.finish()
+        feed(engine, msgs)
         navs = [o[1] for o in engine.drain() if o[0] == "nav" and o[1]["mode"] != "initializing"]
         displacement = float(np.hypot(*engine._dr_disp))
         assert displacement > 30.0                        # it walked away from the start
@@ -241,29 +247,19 @@ def test_dead_reckoning_sigma_carries_the_step_scale():
     assert covered == {True: True, False: False}
 
 
-def test_a_recording_that_ends_in_dead_reckoning_keeps_the_step_scale_in_the_smoothed_sigma():
+def test_a_recording_that_ends_in_dead_reckoning_keeps_the_step_scale_in_the_smoothed_sigma(indoors):
     """The same walk smoothed: with nothing after the outage the smoother has no more to say about
     the step scale than the filter, so the smoothed sigma at the end must cover it too (it held
     only what P still had of it, 8.1 m against 12.4 m)."""
-    import json as _json
-    from pathlib import Path
-
     from services.fusion.smoother import SmootherLog, smoothed_navs
 
-    data = _json.loads((Path(scenario.__file__).parent / "scenarios" / "test3.json").read_text())
-    sc = scenario.parse(data)
-    start = data["start"]
-    msgs = batch.messages(devices.simulate(sc, 7, 150.0))
+    sc, start, msgs = indoors
     k, m = S.index("step"), S.index("mount")
     log = SmootherLog()
     engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg,
                                        initial_position=(start["lat_deg"], start["lon_deg"], start["h_m"])),
                           smoother_log=log)
-    for topic, msg in msgs:
-        key = keys.parse(topic)
-        if key.kind != "truth":
-            engine.push(key.name, msg)
-    engine.finish()
+    feed(engine, msgs)
     scale_sigma = math.hypot(math.sqrt(engine.ekf.P[k, k]) / engine.step_k,
                              math.sqrt(engine.ekf.P[m, m])) * float(np.hypot(*engine._dr_disp))
     smoothed = [n for n in smoothed_navs(log, engine.ekf.P) if n.get("lat_deg") is not None]
@@ -271,21 +267,45 @@ def test_a_recording_that_ends_in_dead_reckoning_keeps_the_step_scale_in_the_smo
     assert float(np.hypot(*smoothed[-1]["pos_std_ned_m"][:2])) >= scale_sigma > 5.0
 
 
-def test_the_first_fix_after_dead_reckoning_is_judged_against_the_step_scale():
+@pytest.fixture(scope="module")
+def back_from_indoors():
+    """test5, seed 5: 120 s without GNSS, then GNSS again: (scenario, messages)."""
+    sc = scenario.load("test5")
+    return sc, batch.messages(devices.simulate(sc, 5, None))
+
+
+def test_the_smoothed_sigma_inside_an_outage_keeps_the_dead_reckoning_share(back_from_indoors):
+    """GNSS comes back after the outage, but the backward pass corrects it only through P's own tie
+    to K and the mounting (the rest of the return fix's mismatch goes into the position widened
+    at that fix): the share the filter adds from outside P stays in the smoothed sigma."""
+    from services.fusion.smoother import SmootherLog, smooth, smoothed_navs
+
+    sc, msgs = back_from_indoors
+    log = SmootherLog()
+    engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg), smoother_log=log)
+    feed(engine, msgs)
+    assert engine.counters["dr_scale_widened"] >= 1          # GNSS came back after the outage
+    _, var_all = smooth(log, engine.ekf.P)
+    inside = [(t, k, nav, out) for (t, k, nav), out in zip(log.navs, smoothed_navs(log, engine.ekf.P))
+              if any(nav.get("_dr_var") or ()) and out.get("lat_deg") is not None]
+    assert len(inside) > 100
+    for t, k, nav, out in inside:
+        ahead = (t - int(log._get(log._t, k))) * 1e-9
+        var = np.maximum(var_all[k], 0.0)
+        own = var[S.pos][:2] + var[S.vel][:2] * ahead * ahead
+        assert np.asarray(out["pos_std_ned_m"][:2]) ** 2 - own == pytest.approx(nav["_dr_var"][:2], abs=1e-6)
+
+
+def test_the_first_fix_after_dead_reckoning_is_judged_against_the_step_scale(back_from_indoors):
     """test5, seed 5: 120 s without GNSS, then GNSS again. The fixes after the outage are off by what
     the step scale and the mounting gave the dead reckoning; judged against the filter's own
     covariance alone they failed the gate and waited for the re-acquisition (20 s of refused
     fixes). With that share added to P on return they are fused at once."""
-    sc = scenario.load("test5")
-    msgs = batch.messages(devices.simulate(sc, 5, None))
+    sc, msgs = back_from_indoors
     counters = {}
     for flag in (True, False):
         engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg, dr_scale_on_return=flag))
-        for topic, msg in msgs:
-            key = keys.parse(topic)
-            if key.kind != "truth":
-                engine.push(key.name, msg)
-        engine.finish()
+        feed(engine, msgs)
         counters[flag] = engine.counters
     assert counters[True]["dr_scale_widened"] >= 1
     assert counters[True]["gps_reacquired"] == 0
