@@ -9,8 +9,9 @@ assume randomised around the scenario:
   yaw oscillation, the box's mounting pitch 0-8 deg and yaw -8..8 deg off the
   walking direction (and so the step length for a given bounce: the step law);
 - the walk: each segment's speed x0.8-1.2 and turn x0.8-1.2;
-- GNSS: error sigma x0.7-1.4, correlation time 20-120 s (the simulated receiver gives 1 Hz only;
-  other rates are covered by the real 4 Hz walk and the engine tests at 1, 4 and 10 Hz);
+- GNSS: error sigma x0.7-1.4, correlation time 20-120 s, Doppler speed noise x0.7-2 (0.06-0.16 m/s
+  in good conditions; the simulated receiver gives 1 Hz only; other rates are covered by the real
+  4 Hz walk and the engine tests at 1, 4 and 10 Hz);
 - magnetic disturbances indoors: strength x0.5-2;
 - temperature (the gyro bias drifts with it): start 0-25 degC, rise 0-15 degC;
 - the IMU's biases, scale factors and noise: drawn by the simulator from the
@@ -100,6 +101,10 @@ def randomise(base: dict, rng: np.random.Generator, pin: dict | None = None) -> 
     start = u(0.0, 25.0)
     sc["temperature"] = dict(sc.get("temperature", {}), start_c=start, end_c=start + u(0.0, 15.0),
                              tau_s=u(150.0, 600.0))
+    # drawn last, so that everything above is drawn as it was before the receiver's speed noise was
+    speed = u(0.7, 2.0)
+    for cond, default in (("good", GOOD_DEFAULT), ("degraded", DEGRADED_DEFAULT)):
+        gps[cond]["speed_sigma_mps"] = gps[cond].get("speed_sigma_mps", default.speed_sigma_mps) * speed
     return sc
 
 

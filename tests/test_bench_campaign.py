@@ -51,6 +51,15 @@ def test_a_clean_field_variant_is_the_same_walk_without_its_disturbances():
         assert clean[key] == drawn[key], key
 
 
+def test_the_receivers_speed_noise_is_drawn_per_walk_for_both_conditions():
+    base = json.loads((campaign.SCENARIO_DIR / "test1.json").read_text())
+    drawn = [campaign.randomise(base, np.random.default_rng(seed)) for seed in range(1000, 1030)]
+    good = np.array([v["gps"]["good"]["speed_sigma_mps"] for v in drawn])
+    degraded = np.array([v["gps"]["degraded"]["speed_sigma_mps"] for v in drawn])
+    assert 0.055 < good.min() and good.max() < 0.16 and good.max() / good.min() > 2.0
+    assert np.allclose(degraded / good, 0.3 / 0.08)                # one receiver, both conditions
+
+
 def test_the_smoother_summary_counts_only_outages_with_gnss_after():
     def outage(end, smoothed, ideal, inside, after=True):
         return {"end_error_m": end, "smoothed_max_m": smoothed, "ideal_smoothed_m": ideal,
