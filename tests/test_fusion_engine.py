@@ -495,3 +495,31 @@ def test_every_refused_message_moves_one_counter():
     assert {n for n in REFUSED if c[n]} >= {"imu_future", "imu_out_of_order", "imu_absurd", "gps_late",
                                              "gps_absurd", "gps_future", "compass_late", "compass_absurd",
                                              "compass_out_of_order"}
+
+
+def _gps_vel_innovation_var(engine, hdop, rate_radps):
+    """The GNSS velocity's innovation variance (per axis) for the next fix of ``engine``'s walk,
+    with the receiver's HDOP and the unit turning at ``rate_radps`` when it comes."""
+    import copy
+
+    e = copy.deepcopy(engine)
+    ins = e.ins
+    e.on_imu(e.t_ns + 10_000_000, 0.0, 0.0, -ins.g, ins.bg[0], ins.bg[1], ins.bg[2] + rate_radps, 0.01)
+    lat, lon = math.degrees(ins.lat), math.degrees(ins.lon)
+    e.outputs.clear()
+    e.on_gps(NS(t_ns=e.t_ns, fix=1, lat_deg=lat, lon_deg=lon, alt_msl_m=ins.h, geoid_sep_m=0.0,
+                hdop=hdop, pos_std_m=None, speed_mps=1.2, course_deg=0.0))
+    (report,) = [out for kind, name, out in e.outputs if kind == "aid" and name == "gps_vel"]
+    return np.array(report["innovation_var"])
+
+
+def test_the_gnss_velocity_is_weighed_by_the_hdop_and_the_units_turn_rate(walking_engine):
+    """Doppler noise grows with HDOP; an antenna off the IMU (``gps_lever_m``) moves at the body's
+    rate times that lever more than the IMU, so a turning unit trusts the receiver's velocity less."""
+    e = walking_engine
+    uere, lever = e.cfg.gps_speed_uere_mps, e.cfg.gps_lever_m
+    straight = _gps_vel_innovation_var(e, 1.0, 0.0)
+    poor = _gps_vel_innovation_var(e, 4.0, 0.0)
+    turning = _gps_vel_innovation_var(e, 1.0, 2.0)
+    assert poor[0] - straight[0] == pytest.approx((4.0 * uere) ** 2 - uere ** 2, rel=0.05)
+    assert turning[0] - straight[0] == pytest.approx((2.0 * lever) ** 2, rel=0.05)

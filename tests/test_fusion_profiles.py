@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from services.fusion import profiles
-from services.fusion.aids import GpsPosition
+from services.fusion.aids import GpsPosition, GpsVelocity
 from services.fusion.engine import FusionConfig
 from support import PYTHON, ROOT
 
@@ -59,6 +59,23 @@ def test_rtk_fixes_are_used_at_their_stated_accuracy():
     assert gps.sigma(1, 1.0, None)[0] == pytest.approx(3.0)        # stand-alone: HDOP x UERE
     assert gps.sigma(4, 0.62, None)[0] == pytest.approx(0.093)     # RTK from GGA alone: HDOP x UERE x 0.05
     assert json.loads((profiles.PROFILE_DIR / "gnss-nmea-generic.json").read_text())["kind"] == "gnss"
+
+
+def test_the_gnss_velocity_sigma_is_hdop_times_the_range_rate_error_and_grows_with_the_bodys_rate():
+    generic, rtk = FusionConfig(), FusionConfig(gnss_profile="ublox-rtk")
+    assert generic.gps_speed_uere_mps == pytest.approx(0.15) and rtk.gps_speed_uere_mps == pytest.approx(0.05)
+    assert generic.gps_lever_m == pytest.approx(0.1) and rtk.gps_lever_m == pytest.approx(0.05)
+    vel = GpsVelocity("gps_vel", uere_mps=0.1, lever_m=0.2)
+    assert vel.sigma(1.2) == pytest.approx(0.12)
+    assert vel.sigma(None) == pytest.approx(0.2)                   # no HDOP: as if 2
+    assert vel.sigma(0.3) == pytest.approx(GpsVelocity.MIN_SIGMA_MPS)
+    # turning at 2 rad/s, an antenna 0.2 m from the IMU moves 0.4 m/s the IMU does not
+    assert vel.sigma(1.2, rate_radps=2.0) == pytest.approx(np.hypot(0.12, 0.4))
+    # along the track the speed's sigma, across it the course's too; a worse sky weighs it less
+    _, _, good = vel.matrices(np.zeros(3), 1.3, 0.0, hdop=1.0)
+    _, _, poor = vel.matrices(np.zeros(3), 1.3, 0.0, hdop=4.0)
+    assert good[0, 0] == pytest.approx(0.1 ** 2) and good[1, 1] > good[0, 0]
+    assert poor[0, 0] == pytest.approx(16 * good[0, 0])
 
 
 def test_a_gate_probability_outside_the_chi_square_table_is_refused_at_configuration():

@@ -161,19 +161,36 @@ class GpsPosition(Aid):
 
 @dataclass
 class GpsVelocity(Aid):
-    """Horizontal velocity from RMC speed over ground and course (true)."""
+    """Horizontal velocity from RMC speed over ground and course (true).
 
-    sigma_mps: float = 0.3
+    A receiver's velocity is its Doppler solution: per axis about HDOP times the range-rate
+    error (``uere_mps``, the GNSS profile's ``gps_speed_uere_mps``), with a floor of
+    ``MIN_SIGMA_MPS``; HDOP 2 when the receiver gives none. It is the antenna's velocity: an
+    antenna ``lever_m`` from the IMU (``gps_lever_m``, not modelled) moves at the body's rate
+    times that lever besides, so the sigma grows with the rate the gyros measure (a turn in the
+    hand, the trunk's swing). The course adds ``course_sigma_rad`` of the speed across the
+    track (receivers hold or smooth the course at walking speed)."""
+
+    uere_mps: float = 0.1
+    lever_m: float = 0.0
     course_sigma_rad: float = math.radians(8.0)
 
-    def matrices(self, v_ne_hat: np.ndarray, speed_mps: float, course_rad: float):
+    MIN_SIGMA_MPS = 0.05
+
+    def sigma(self, hdop: float | None, rate_radps: float = 0.0) -> float:
+        doppler = max(self.MIN_SIGMA_MPS, (2.0 if hdop is None else hdop) * self.uere_mps)
+        return math.hypot(doppler, rate_radps * self.lever_m)
+
+    def matrices(self, v_ne_hat: np.ndarray, speed_mps: float, course_rad: float, hdop: float | None = None,
+                 rate_radps: float = 0.0):
         v_obs = np.array([speed_mps * math.cos(course_rad), speed_mps * math.sin(course_rad)])
         H = np.zeros((2, S.N))
         H[:, [S.index("vel", NORTH), S.index("vel", EAST)]] = np.eye(2)
         # along-track from the speed, cross-track from the course
         c, s = math.cos(course_rad), math.sin(course_rad)
-        along = self.sigma_mps ** 2
-        cross = self.sigma_mps ** 2 + (speed_mps * self.course_sigma_rad) ** 2
+        sigma = self.sigma(hdop, rate_radps)
+        along = sigma ** 2
+        cross = sigma ** 2 + (speed_mps * self.course_sigma_rad) ** 2
         Rot = np.array([[c, -s], [s, c]])
         R = Rot @ np.diag([along, cross]) @ Rot.T
         return np.asarray(v_ne_hat[:2], float) - v_obs, H, R

@@ -123,6 +123,8 @@ class FusionConfig:
     # next, the GPS bias follows it at once (0: it relaxes to the new sigma over tau)
     gps_bias_follow: float = 0.1
     gps_uere_m: float | None = None
+    gps_speed_uere_mps: float | None = None       # range-rate error: velocity sigma = HDOP x this (GNSS profile)
+    gps_lever_m: float | None = None              # antenna to IMU, not modelled: rotation adds rate x this (GNSS profile)
     gps_reacquire_s: float = 20.0                 # seconds of consecutive rejections before re-acquisition: longer than a multipath blunder
     gps_reacquire_spread_m: float = 8.0           # max spread of those innovations
     gps_mode_s: float = 2.5
@@ -266,7 +268,7 @@ class FusionEngine:
         self._next_out_ns: int | None = None
         # aids
         self.aid_gps_pos = A.GpsPosition("gps_pos", cfg.gps_gate, gate_floor=cfg.gps_gate_floor_m, uere_m=cfg.gps_uere_m)
-        self.aid_gps_vel = A.GpsVelocity("gps_vel", cfg.gps_gate)
+        self.aid_gps_vel = A.GpsVelocity("gps_vel", cfg.gps_gate, uere_mps=cfg.gps_speed_uere_mps, lever_m=cfg.gps_lever_m)
         self.aid_heading = A.CompassHeading("heading", cfg.compass_gate, sigma_rad=cfg.compass_sigma_deg * DEG)
         self.aid_zupt = A.ZeroVelocity("zupt", 0.9999, sigma_mps=cfg.zupt_sigma_mps)
         self.aid_zaru = A.ZeroRate("zaru", 0.9999, sigma_radps=cfg.zaru_sigma_radps)
@@ -280,6 +282,7 @@ class FusionEngine:
         self._adaptive = {name: A.AdaptiveNoise(size, max_rho=cfg.adaptive_max_rho)
                           for name, size in (("step", 1), ("nhc", 2))} \
             if cfg.adaptive_pedestrian_noise else {}
+
         # the GNSS course while walking straight is a (loose) measurement of the heading
         self.aid_course = A.CompassHeading("course", 0.999, sigma_rad=cfg.course_sigma_deg * DEG)
         self._last_course_t = -(1 << 62)
@@ -295,6 +298,7 @@ class FusionEngine:
         self.gps_bias = [0.0, 0.0, 0.0]       # estimated GPS error, NED, m
         self._pos_from_gps = cfg.initial_position is None
         self._yaw_known = False               # False: yaw is a guess until the compass or the GNSS course gives it
+        self._w_abs = 0.0                     # the body rate, rad/s (bias removed), at the last IMU sample
         self._vel_candidate: tuple[int, float, float] | None = None   # t_ns, speed, course of the last fix
         self._course_diffs: deque = deque()   # (t_ns, course - yaw) while walking with GNSS
         self.mount_offset = 0.0               # walking direction minus the unit's x axis, rad (state "mount")
@@ -453,6 +457,7 @@ class FusionEngine:
         ins.step(dt, wx, wy, wz, fx, fy, fz)
         self.t_ns = t
         bg = ins.bg
+        self._w_abs = math.sqrt((wx - bg[0]) ** 2 + (wy - bg[1]) ** 2 + (wz - bg[2]) ** 2)
         self.stationary.add(fx, fy, fz, wx, wy, wz, bg[0], bg[1], bg[2])
         if self.full:
             # chest heading (C11, C21) and the velocity resolved in it, summed over the step
@@ -804,7 +809,7 @@ class FusionEngine:
         if msg.speed_mps is not None and msg.course_deg is not None:
             self._heading_from_course(t, float(msg.speed_mps), A.wrap_pi(msg.course_deg * DEG))
         if msg.speed_mps is not None and msg.course_deg is not None and res.fused:
-            zHR = self.aid_gps_vel.matrices(ins.v_n(), msg.speed_mps, msg.course_deg * DEG)
+            zHR = self.aid_gps_vel.matrices(ins.v_n(), msg.speed_mps, msg.course_deg * DEG, msg.hdop, self._w_abs)
             self.apply(self.aid_gps_vel, t, zHR, observation=[msg.speed_mps, msg.course_deg])
 
     def _maybe_reacquire(self, t, z, H, R, obs) -> None:
