@@ -282,7 +282,6 @@ class FusionEngine:
         self._adaptive = {name: A.AdaptiveNoise(size, max_rho=cfg.adaptive_max_rho)
                           for name, size in (("step", 1), ("nhc", 2))} \
             if cfg.adaptive_pedestrian_noise else {}
-
         # the GNSS course while walking straight is a (loose) measurement of the heading
         self.aid_course = A.CompassHeading("course", 0.999, sigma_rad=cfg.course_sigma_deg * DEG)
         self._last_course_t = -(1 << 62)
