@@ -33,13 +33,15 @@ class StationaryDetector:
         self.mean_gyro = (0.0, 0.0, 0.0)
         self.std_gyro = (0.0, 0.0, 0.0)
         self.mean_accel_norm = 0.0
+        self.rate2 = 0.0
 
     def add(self, fx, fy, fz, wx, wy, wz, bgx, bgy, bgz) -> None:
         a = math.sqrt(fx * fx + fy * fy + fz * fz)
         self._sa += a
         self._saa += a * a
         ux, uy, uz = wx - bgx, wy - bgy, wz - bgz
-        self._sw += ux * ux + uy * uy + uz * uz
+        self.rate2 = ux * ux + uy * uy + uz * uz       # the latest sample's, (rad/s)^2
+        self._sw += self.rate2
         sg = self._sg
         sg[0] += wx; sg[1] += wy; sg[2] += wz
         sg[3] += wx * wx; sg[4] += wy * wy; sg[5] += wz * wz

@@ -297,7 +297,6 @@ class FusionEngine:
         self.gps_bias = [0.0, 0.0, 0.0]       # estimated GPS error, NED, m
         self._pos_from_gps = cfg.initial_position is None
         self._yaw_known = False               # False: yaw is a guess until the compass or the GNSS course gives it
-        self._w_abs = 0.0                     # the body rate, rad/s (bias removed), at the last IMU sample
         self._vel_candidate: tuple[int, float, float] | None = None   # t_ns, speed, course of the last fix
         self._course_diffs: deque = deque()   # (t_ns, course - yaw) while walking with GNSS
         self.mount_offset = 0.0               # walking direction minus the unit's x axis, rad (state "mount")
@@ -456,7 +455,6 @@ class FusionEngine:
         ins.step(dt, wx, wy, wz, fx, fy, fz)
         self.t_ns = t
         bg = ins.bg
-        self._w_abs = math.sqrt((wx - bg[0]) ** 2 + (wy - bg[1]) ** 2 + (wz - bg[2]) ** 2)
         self.stationary.add(fx, fy, fz, wx, wy, wz, bg[0], bg[1], bg[2])
         if self.full:
             # chest heading (C11, C21) and the velocity resolved in it, summed over the step
@@ -808,7 +806,8 @@ class FusionEngine:
         if msg.speed_mps is not None and msg.course_deg is not None:
             self._heading_from_course(t, float(msg.speed_mps), A.wrap_pi(msg.course_deg * DEG))
         if msg.speed_mps is not None and msg.course_deg is not None and res.fused:
-            zHR = self.aid_gps_vel.matrices(ins.v_n(), msg.speed_mps, msg.course_deg * DEG, msg.hdop, self._w_abs)
+            rate = math.sqrt(self.stationary.rate2)      # the body's, at the last IMU sample
+            zHR = self.aid_gps_vel.matrices(ins.v_n(), msg.speed_mps, msg.course_deg * DEG, msg.hdop, rate)
             self.apply(self.aid_gps_vel, t, zHR, observation=[msg.speed_mps, msg.course_deg])
 
     def _maybe_reacquire(self, t, z, H, R, obs) -> None:
