@@ -10,8 +10,7 @@ assume randomised around the scenario:
   walking direction (and so the step length for a given bounce: the step law);
 - the walk: each segment's speed x0.8-1.2 and turn x0.8-1.2;
 - GNSS: error sigma x0.7-1.4, correlation time 20-120 s, Doppler speed noise x0.7-2 (0.06-0.16 m/s
-  in good conditions; the simulated receiver gives 1 Hz only; other rates are covered by the real
-  4 Hz walk and the engine tests at 1, 4 and 10 Hz);
+  in good conditions), correlated over 0-1 s, and the receiver's rate: 1, 2, 4, 5 or 10 Hz;
 - magnetic disturbances indoors: strength x0.5-2;
 - temperature (the gyro bias drifts with it): start 0-25 degC, rise 0-15 degC;
 - the IMU's biases, scale factors and noise: drawn by the simulator from the
@@ -65,6 +64,7 @@ from .evaluate import load, ned_errors
 from .ideal import ideal_blunder_max, ideal_error_before, ideal_gps_in_2sigma, ideal_gps_rms
 
 SEED_BASE = {"tune": 1000, "report": 2000}
+GPS_BAUDS = (4800, 9600, 19200, 38400, 57600, 115200)
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "simulator" / "scenarios"
 
 
@@ -86,7 +86,7 @@ def randomise(base: dict, rng: np.random.Generator, pin: dict | None = None) -> 
             seg["turn_deg"] = seg["turn_deg"] * u(0.8, 1.2)
     gps = sc.setdefault("gps", {})
     scale, tau = u(0.7, 1.4), u(20.0, 120.0)
-    from simulator.scenario import DEGRADED_DEFAULT, GOOD_DEFAULT
+    from simulator.scenario import DEGRADED_DEFAULT, GOOD_DEFAULT, GPS_EPOCH_BYTES, GPS_RATES_HZ
 
     for cond, default in (("good", GOOD_DEFAULT), ("degraded", DEGRADED_DEFAULT)):
         model = dict(gps.get(cond, {}))
@@ -105,6 +105,12 @@ def randomise(base: dict, rng: np.random.Generator, pin: dict | None = None) -> 
     speed = u(0.7, 2.0)
     for cond, default in (("good", GOOD_DEFAULT), ("degraded", DEGRADED_DEFAULT)):
         gps[cond]["speed_sigma_mps"] = gps[cond].get("speed_sigma_mps", default.speed_sigma_mps) * speed
+    # the receiver's rate (at the smallest standard baud its sentences fit in) and how long its
+    # velocity noise stays correlated: drawn after the rest, which stays as it was drawn before
+    gps["rate_hz"] = float(GPS_RATES_HZ[rng.integers(len(GPS_RATES_HZ))])
+    gps["baud"] = next(b for b in GPS_BAUDS if GPS_EPOCH_BYTES * gps["rate_hz"] <= b / 10.0
+                       and b >= gps.get("baud", 0))
+    gps["speed_tau_s"] = u(0.0, 1.0)
     return sc
 
 

@@ -372,6 +372,9 @@ def simulate_gps(sc: Scenario, traj: Trajectory, seed: int, duration_s: float) -
     t = np.arange(first, duration_s + 1e-9, 1.0 / g.rate_hz)
     st = traj.state(t)
     unit = rng.normal(0.0, 1.0, 3)          # unit-variance Gauss-Markov state per axis (N, E, D)
+    # the velocity noise's own unit state (N, E): white when speed_tau_s is 0, else Gauss-Markov
+    phi_v = math.exp(-1.0 / (g.speed_tau_s * g.rate_hz)) if g.speed_tau_s > 0.0 else 0.0
+    v_unit = None
     hdop = num = None
     epochs = []
     # the satellites in view, in the order they drop out as conditions worsen
@@ -399,7 +402,9 @@ def simulate_gps(sc: Scenario, traj: Trajectory, seed: int, duration_s: float) -
             h = float(st.h_m[i]) - err[2]
             lat = float(st.lat_deg[i]) + math.degrees(err[0] / (r_n + h))
             lon = float(st.lon_deg[i]) + math.degrees(err[1] / ((r_e + h) * math.cos(st.lat_rad[i])))
-            v = st.v_n[i, :2] + rng.normal(0.0, model.speed_sigma_mps, 2)
+            draw = rng.normal(0.0, 1.0, 2)
+            v_unit = draw if v_unit is None else phi_v * v_unit + math.sqrt(1.0 - phi_v * phi_v) * draw
+            v = st.v_n[i, :2] + model.speed_sigma_mps * v_unit
             fix = {"lat_deg": lat, "lon_deg": lon, "alt_msl_m": h - g.geoid_sep_m, "geoid_sep_m": g.geoid_sep_m,
                    "num_sats": num, "hdop": hdop, "pdop": hdop * 1.6, "vdop": hdop * 1.3,
                    "speed_mps": float(np.hypot(*v)), "course_deg": math.degrees(math.atan2(v[1], v[0])) % 360.0,
@@ -407,7 +412,7 @@ def simulate_gps(sc: Scenario, traj: Trajectory, seed: int, duration_s: float) -
                    "std_lat_m": model.sigma_h_m, "std_lon_m": model.sigma_h_m, "std_alt_m": model.sigma_v_m,
                    "range_rms_m": model.sigma_h_m * 0.7}
         else:
-            hdop = num = None
+            hdop = num = v_unit = None
         sentences = emitters.nmea_epoch(g.talker, t_utc_ns, fix, gst=g.gst)
         t_rx, tx = [], float(ti) + g.latency_s
         for s in sentences:

@@ -34,7 +34,8 @@ MAX_DURATION_S = 6 * 3600.0
 MIN_SEGMENT_S = 0.1
 SEGMENT_SPEED_MPS = {"walk": 1.3, "stairs": 0.5}      # a segment's speed when the file gives none (others: 0)
 ACCEL_RANGES_G = (1.5, 2.0, 4.0, 6.0)
-GPS_RATES_HZ = (1.0,)
+GPS_RATES_HZ = (1.0, 2.0, 4.0, 5.0, 10.0)
+GPS_EPOCH_BYTES = 360       # GGA, RMC, GSA, VTG and GST of one epoch, at most
 _BIG = sys.float_info.max
 
 
@@ -189,10 +190,15 @@ class GpsSettings(_Section):
     rate_hz: _num() = 1.0
     geoid_sep_m: _num(-120.0, 120.0) = 47.0
     latency_s: _num(0.0, 0.5) = 0.08
+    # the receiver's velocity noise: white per fix (0), or correlated over this long (a navigation
+    # filter smooths it; at 5-10 Hz consecutive fixes share most of it)
+    speed_tau_s: _num(0.0, 10.0) = 0.0
 
     def __post_init__(self):
         if self.rate_hz not in GPS_RATES_HZ:
             raise ValueError(f"rate_hz: must be one of {list(GPS_RATES_HZ)}, got {self.rate_hz!r}")
+        if GPS_EPOCH_BYTES * self.rate_hz > self.baud / 10.0:
+            raise ValueError(f"{self.rate_hz:g} Hz epochs do not fit in {self.baud} baud")
         ordered = tuple(sorted(self.windows, key=lambda w: w.start_s))
         for a, b in zip(ordered, ordered[1:]):
             if b.start_s < a.end_s:

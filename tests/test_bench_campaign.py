@@ -60,6 +60,20 @@ def test_the_receivers_speed_noise_is_drawn_per_walk_for_both_conditions():
     assert np.allclose(degraded / good, 0.3 / 0.08)                # one receiver, both conditions
 
 
+def test_the_receivers_rate_is_drawn_per_walk_at_a_baud_it_fits_in():
+    from simulator import scenario
+
+    base = json.loads((campaign.SCENARIO_DIR / "test2.json").read_text())
+    drawn = [campaign.randomise(base, np.random.default_rng(seed)) for seed in range(1000, 1030)]
+    rates = [v["gps"]["rate_hz"] for v in drawn]
+    assert set(rates) == set(scenario.GPS_RATES_HZ)
+    for v in drawn:
+        sc = scenario.parse(v)                     # the receiver's sentences fit in its baud
+        smaller = [b for b in campaign.GPS_BAUDS if b < sc.gps.baud]
+        assert not smaller or scenario.GPS_EPOCH_BYTES * sc.gps.rate_hz > smaller[-1] / 10.0
+        assert 0.0 <= sc.gps.speed_tau_s <= 1.0
+
+
 def test_the_smoother_summary_counts_only_outages_with_gnss_after():
     def outage(end, smoothed, ideal, inside, after=True):
         return {"end_error_m": end, "smoothed_max_m": smoothed, "ideal_smoothed_m": ideal,

@@ -147,6 +147,37 @@ def test_gps_degraded_has_blunders_of_20_to_60_m():
     assert all(2.0 <= r[3]["hdop"] <= 4.5 and r[3]["num_sats"] <= 7 for r in rows if r[0] == "degraded")
 
 
+@pytest.mark.parametrize("rate_hz, baud", [(4.0, 19200), (10.0, 38400)])
+def test_gps_at_a_receivers_rate_sends_every_epoch_in_time(rate_hz, baud):
+    """5-10 Hz receivers: epochs 1/rate apart on the UTC grid, each epoch's sentences on the line
+    before the next's (the baud check), the decoder's fixes at the same instants; the velocity noise
+    correlated over ``speed_tau_s`` as a navigation filter's output is."""
+    sc = scenario.load("test2")
+    sc = dataclasses.replace(sc, gps=msgspec.structs.replace(sc.gps, rate_hz=rate_hz, baud=baud, speed_tau_s=1.0))
+    sim = devices.simulate(sc, 2, 120.0)
+    t = np.array([ep.t_s for ep in sim.gps])
+    assert np.allclose(np.diff(t), 1.0 / rate_hz)
+    assert all((ep.t_utc_ns - sc.start_ns) % round(1e9 / rate_hz) == 0 for ep in sim.gps)
+    assert all(ep.t_rx_s[-1] < nxt.t_rx_s[0] for ep, nxt in zip(sim.gps, sim.gps[1:]))
+    from devices.nmea import NmeaDecoder
+    decoded = []
+    dec = NmeaDecoder()
+    for ep in sim.gps:
+        for s in ep.sentences:
+            decoded += dec.feed(s, 0)
+        decoded += dec.flush()
+    assert [f.t_utc_ns for f in decoded] == [ep.t_utc_ns for ep in sim.gps]
+    # velocity noise: speed along the truth's direction less the truth's speed, lag-one correlation
+    st = sim.trajectory.state(t)
+    truth_v = st.v_n[:, :2]
+    fix_v = np.array([[ep.fix["speed_mps"] * math.cos(math.radians(ep.fix["course_deg"])),
+                       ep.fix["speed_mps"] * math.sin(math.radians(ep.fix["course_deg"]))] for ep in sim.gps])
+    noise = (fix_v - truth_v)[:, 0]
+    rho = np.corrcoef(noise[:-1], noise[1:])[0, 1]
+    assert rho == pytest.approx(math.exp(-1.0 / rate_hz), abs=0.1)
+    assert np.std(noise) == pytest.approx(sc.gps.good.speed_sigma_mps, rel=0.3)
+
+
 def test_gps_absent_gives_no_fix_but_keeps_sending():
     sim = devices.simulate(scenario.load("test3"), 1)
     assert len(sim.gps) == pytest.approx(sim.duration_s, abs=1.5)
