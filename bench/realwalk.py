@@ -109,6 +109,29 @@ def load_walk(data: Path = DATA) -> Walk:
     return Walk(np.column_stack([t, f, w]), gnss, float(gnss[0, 0]))
 
 
+def velocity_error_correlation(walk: Walk, lags: int = 4) -> dict:
+    """The receiver's Doppler velocity against the RTK-fixed track: its error's spread and how long it
+    stays correlated (the GNSS profile's ``gps_speed_tau_s``).
+
+    The reference is the central difference of the fixed positions either side of an epoch (their
+    centimetre noise shares no sample between neighbours). ``tau_equiv_s`` is the Gauss-Markov
+    correlation time with the same information per fix as the measured autocorrelations:
+    ``(1 + phi) / (1 - phi) = 1 + 2 sum(rho_k)``, ``phi = exp(-dt / tau)``.
+    """
+    g = walk.gnss
+    t, fixed = g[:, 0], g[:, 4] == 1
+    n, e = local_ne_m(g[:, 1], g[:, 2], g[0, 1], g[0, 2])
+    span = t[2:] - t[:-2]
+    ok = fixed[2:] & fixed[:-2] & fixed[1:-1]
+    err = np.column_stack([g[1:-1, 8] - (n[2:] - n[:-2]) / span, g[1:-1, 9] - (e[2:] - e[:-2]) / span])[ok]
+    rho = [float(np.mean([np.corrcoef(err[:-k, i], err[k:, i])[0, 1] for i in (0, 1)])) for k in range(1, lags + 1)]
+    dt = float(np.median(np.diff(t)))
+    factor = 1.0 + 2.0 * sum(r for r in rho if r > 0.0)
+    phi = (factor - 1.0) / (factor + 1.0)
+    return {"epochs": int(ok.sum()), "dt_s": dt, "std_mps": float(err.std(axis=0).mean()), "rho": rho,
+            "tau_equiv_s": float(-dt / math.log(phi)) if phi > 0.0 else 0.0}
+
+
 def gauss_markov(n: int, dt: float, tau: float, sigma: float, rng) -> np.ndarray:
     a = math.exp(-dt / tau)
     x = np.empty(n)
@@ -444,6 +467,11 @@ def main(argv=None) -> int:
     seeds = REPORT_SEEDS if args.seeds == "report" else TUNE_SEEDS
     sources = ["reader"] if args.via_reader else (["pos", "reader"] if args.source == "both" else [args.source])
     walk = load_walk()
+    vel = velocity_error_correlation(walk)
+    print(f"receiver velocity against the RTK-fixed track ({vel['epochs']} epochs, {vel['dt_s']:.2f} s apart): "
+          f"error {vel['std_mps']:.3f} m/s per axis, autocorrelation "
+          f"{' / '.join(f'{r:.2f}' for r in vel['rho'])} at lags 1-{len(vel['rho'])}: correlated over about "
+          f"{vel['tau_equiv_s']:.2f} s (the u-blox profile's gps_speed_tau_s)")
     out = {src: run_source(walk, src, list(args.cases), seeds, overrides, args.speed) for src in sources}
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / f"realwalk-{args.seeds}.json").write_text(json.dumps(out, indent=1))

@@ -521,5 +521,34 @@ def test_the_gnss_velocity_is_weighed_by_the_hdop_and_the_units_turn_rate(walkin
     straight = _gps_vel_innovation_var(e, 1.0, 0.0)
     poor = _gps_vel_innovation_var(e, 4.0, 0.0)
     turning = _gps_vel_innovation_var(e, 1.0, 2.0)
-    assert poor[0] - straight[0] == pytest.approx((4.0 * uere) ** 2 - uere ** 2, rel=0.05)
-    assert turning[0] - straight[0] == pytest.approx((2.0 * lever) ** 2, rel=0.05)
+    at_1hz = e.aid_gps_vel.correlation_factor(1.0)      # the walk's fixes are 1 s apart
+    assert poor[0] - straight[0] == pytest.approx(at_1hz * ((4.0 * uere) ** 2 - uere ** 2), rel=0.05)
+    assert turning[0] - straight[0] == pytest.approx(at_1hz * (2.0 * lever) ** 2, rel=0.05)
+
+
+def test_fast_fixes_do_not_claim_more_velocity_information_than_the_receiver_has(walking_engine):
+    """A receiver's velocity error stays correlated over ``gps_speed_tau_s`` (its navigation filter):
+    at 10 Hz each fix is weighed as its independent part, so that a second of fixes carries about
+    what one independent fix would, not ten times that."""
+    import copy
+
+    e = copy.deepcopy(walking_engine)
+    tau = e.cfg.gps_speed_tau_s
+    assert tau > 0.0
+    ins = e.ins
+    for _ in range(80):                          # 8 s of fixes at 10 Hz, the IMU at 100 Hz between
+        for _ in range(10):
+            e.on_imu(e.t_ns + 10_000_000, 0.0, 0.0, -ins.g, ins.bg[0], ins.bg[1], ins.bg[2], 0.01)
+        e.on_gps(NS(t_ns=e.t_ns, fix=1, lat_deg=math.degrees(ins.lat), lon_deg=math.degrees(ins.lon),
+                    alt_msl_m=ins.h, geoid_sep_m=0.0, hdop=1.0, pos_std_m=None, speed_mps=1.2, course_deg=0.0))
+    assert e._gps_interval_s == pytest.approx(0.1, rel=0.05)      # the rate, learnt from the fixes
+    fast = _gps_vel_innovation_var(e, 1.0, 0.0)
+    slow = _gps_vel_innovation_var(walking_engine, 1.0, 0.0)
+    sigma2 = e.aid_gps_vel.sigma(1.0) ** 2
+    phi = math.exp(-0.1 / tau)
+    assert e.aid_gps_vel.correlation_factor(0.1) == pytest.approx((1 + phi) / (1 - phi))
+    raised = (e.aid_gps_vel.correlation_factor(0.1) - e.aid_gps_vel.correlation_factor(1.0)) * sigma2
+    assert fast[0] - slow[0] > 0.8 * raised
+    white = copy.deepcopy(e.aid_gps_vel)
+    white.tau_s = 0.0
+    assert white.correlation_factor(0.1) == 1.0

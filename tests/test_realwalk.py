@@ -75,3 +75,28 @@ def test_the_smoothed_track_before_the_heading_is_known_is_the_filters_own(walk,
     err_s, sig_s = errors(smoothed)
     assert err_f.max() < 0.5                           # the filter holds to the RTK fixes
     assert err_s.max() < 0.5 and (sig_s <= sig_f * 1.05 + 0.01).all()
+
+
+def test_the_receivers_velocity_error_is_correlated_over_a_fraction_of_a_second(walk):
+    """What the u-blox profile's ``gps_speed_tau_s`` is measured from: its 4 Hz Doppler velocity
+    against the RTK-fixed track; the same fixes with white velocity errors show none."""
+    import dataclasses
+
+    import numpy as np
+
+    measured = realwalk.velocity_error_correlation(walk)
+    assert measured["epochs"] > 300 and measured["dt_s"] == pytest.approx(0.25)
+    assert measured["rho"][0] > 0.5 and measured["rho"][2] < measured["rho"][0]
+    assert 0.3 < measured["tau_equiv_s"] < 0.7
+    from services.fusion.profiles import load
+
+    assert load("gnss", "ublox-rtk")["gps_speed_tau_s"] == pytest.approx(measured["tau_equiv_s"], abs=0.1)
+    # the reference itself: the velocity replaced by the track's own central difference plus white noise
+    g = walk.gnss.copy()
+    n, e = realwalk.local_ne_m(g[:, 1], g[:, 2], g[0, 1], g[0, 2])
+    rng = np.random.default_rng(1)
+    g[1:-1, 8] = (n[2:] - n[:-2]) / (g[2:, 0] - g[:-2, 0]) + rng.normal(0.0, 0.1, len(g) - 2)
+    g[1:-1, 9] = (e[2:] - e[:-2]) / (g[2:, 0] - g[:-2, 0]) + rng.normal(0.0, 0.1, len(g) - 2)
+    white = realwalk.velocity_error_correlation(dataclasses.replace(walk, gnss=g))
+    assert abs(white["rho"][0]) < 0.15 and white["tau_equiv_s"] < 0.2
+    assert white["std_mps"] == pytest.approx(0.1, rel=0.15)

@@ -169,10 +169,18 @@ class GpsVelocity(Aid):
     antenna ``lever_m`` from the IMU (``gps_lever_m``, not modelled) moves at the body's rate
     times that lever besides, so the sigma grows with the rate the gyros measure (a turn in the
     hand, the trunk's swing). The course adds ``course_sigma_rad`` of the speed across the
-    track (receivers hold or smooth the course at walking speed)."""
+    track (receivers hold or smooth the course at walking speed).
+
+    A receiver's navigation filter smooths its velocity: the error of one fix is much the
+    error of the next when the fixes come faster than it forgets (``tau_s``, the GNSS
+    profile's ``gps_speed_tau_s``). Fused as independent, ten fixes a second would claim ten
+    times the information they carry and the track would follow the receiver's velocity
+    error; each fix's ``R`` is raised by ``(1 + phi) / (1 - phi)``, ``phi = exp(-interval /
+    tau_s)``, which gives a sequence of such fixes the information of its independent part."""
 
     uere_mps: float = 0.1
     lever_m: float = 0.0
+    tau_s: float = 0.0
     course_sigma_rad: float = math.radians(8.0)
 
     MIN_SIGMA_MPS = 0.05
@@ -181,8 +189,15 @@ class GpsVelocity(Aid):
         doppler = max(self.MIN_SIGMA_MPS, (2.0 if hdop is None else hdop) * self.uere_mps)
         return math.hypot(doppler, rate_radps * self.lever_m)
 
+    def correlation_factor(self, interval_s: float) -> float:
+        """What one fix's variance is raised by at this fix interval (1: white)."""
+        if self.tau_s <= 0.0:
+            return 1.0
+        phi = math.exp(-max(interval_s, 1e-3) / self.tau_s)
+        return (1.0 + phi) / (1.0 - phi)
+
     def matrices(self, v_ne_hat: np.ndarray, speed_mps: float, course_rad: float, hdop: float | None = None,
-                 rate_radps: float = 0.0):
+                 rate_radps: float = 0.0, interval_s: float = 1.0):
         v_obs = np.array([speed_mps * math.cos(course_rad), speed_mps * math.sin(course_rad)])
         H = np.zeros((2, S.N))
         H[:, [S.index("vel", NORTH), S.index("vel", EAST)]] = np.eye(2)
@@ -192,7 +207,7 @@ class GpsVelocity(Aid):
         along = sigma ** 2
         cross = sigma ** 2 + (speed_mps * self.course_sigma_rad) ** 2
         Rot = np.array([[c, -s], [s, c]])
-        R = Rot @ np.diag([along, cross]) @ Rot.T
+        R = Rot @ np.diag([along, cross]) @ Rot.T * self.correlation_factor(interval_s)
         return np.asarray(v_ne_hat[:2], float) - v_obs, H, R
 
 

@@ -125,6 +125,7 @@ class FusionConfig:
     gps_uere_m: float | None = None
     gps_speed_uere_mps: float | None = None       # range-rate error: velocity sigma = HDOP x this (GNSS profile)
     gps_lever_m: float | None = None              # antenna to IMU, not modelled: rotation adds rate x this (GNSS profile)
+    gps_speed_tau_s: float | None = None          # the receiver's velocity error stays correlated this long (GNSS profile)
     gps_reacquire_s: float = 20.0                 # seconds of consecutive rejections before re-acquisition: longer than a multipath blunder
     gps_reacquire_spread_m: float = 8.0           # max spread of those innovations
     gps_mode_s: float = 2.5
@@ -268,7 +269,8 @@ class FusionEngine:
         self._next_out_ns: int | None = None
         # aids
         self.aid_gps_pos = A.GpsPosition("gps_pos", cfg.gps_gate, gate_floor=cfg.gps_gate_floor_m, uere_m=cfg.gps_uere_m)
-        self.aid_gps_vel = A.GpsVelocity("gps_vel", cfg.gps_gate, uere_mps=cfg.gps_speed_uere_mps, lever_m=cfg.gps_lever_m)
+        self.aid_gps_vel = A.GpsVelocity("gps_vel", cfg.gps_gate, uere_mps=cfg.gps_speed_uere_mps, lever_m=cfg.gps_lever_m,
+                                          tau_s=cfg.gps_speed_tau_s)
         self.aid_heading = A.CompassHeading("heading", cfg.compass_gate, sigma_rad=cfg.compass_sigma_deg * DEG)
         self.aid_zupt = A.ZeroVelocity("zupt", 0.9999, sigma_mps=cfg.zupt_sigma_mps)
         self.aid_zaru = A.ZeroRate("zaru", 0.9999, sigma_radps=cfg.zaru_sigma_radps)
@@ -807,7 +809,8 @@ class FusionEngine:
             self._heading_from_course(t, float(msg.speed_mps), A.wrap_pi(msg.course_deg * DEG))
         if msg.speed_mps is not None and msg.course_deg is not None and res.fused:
             rate = math.sqrt(self.stationary.rate2)      # the body's, at the last IMU sample
-            zHR = self.aid_gps_vel.matrices(ins.v_n(), msg.speed_mps, msg.course_deg * DEG, msg.hdop, rate)
+            zHR = self.aid_gps_vel.matrices(ins.v_n(), msg.speed_mps, msg.course_deg * DEG, msg.hdop, rate,
+                                            self._gps_interval_s)
             self.apply(self.aid_gps_vel, t, zHR, observation=[msg.speed_mps, msg.course_deg])
 
     def _maybe_reacquire(self, t, z, H, R, obs) -> None:

@@ -20,7 +20,7 @@ PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
 FIELDS: dict[str, frozenset[str]] = {
     "imu": frozenset({"accel_psd_m2ps3", "gyro_psd_rad2ps", "ba_psd_m2ps5", "bg_psd_rad2ps3", "tau_ba_s", "tau_bg_s", "sigma_ba0_mps2",
                       "sigma_bg0_radps", "sigma_bg_motion_radps", "gyro_lsb_radps", "mount_sigma0_deg", "mount_psd_rad2ps"}),
-    "gnss": frozenset({"gps_uere_m", "gps_speed_uere_mps", "gps_lever_m", "tau_gps_s", "gps_gate_floor_m", "gps_max_delay_s"}),
+    "gnss": frozenset({"gps_uere_m", "gps_speed_uere_mps", "gps_lever_m", "gps_speed_tau_s", "tau_gps_s", "gps_gate_floor_m", "gps_max_delay_s"}),
     "compass": frozenset({"compass_sigma_deg", "mag_norm_tol", "mag_dip_tol_deg"}),
 }
 DEFAULTS = {"imu": "imu-6dof-v4", "gnss": "gnss-nmea-generic", "compass": "compass-os5000"}
