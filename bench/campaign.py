@@ -42,6 +42,9 @@ columns that say how much of a miss is the filter's:
 - ``outage drift``: the end-of-outage error less the GPS error the filter held when
   the fixes stopped (what dead reckoning added), % of the distance walked in it.
 
+A second table gives the means per receiver rate, to show whether the filter holds at 10 Hz as it
+does at 1 Hz.
+
     python -m bench.campaign [--walks 50] [--seeds report|tune] [--scenarios ...] [--jobs N] [--quick]
                              [--pin GAIT_FIELD=VALUE | --pin disturbance_scale=0]
 """
@@ -143,7 +146,8 @@ def run_walk(args: tuple[str, int, str, dict, dict]) -> dict:
     for f in work.iterdir():
         f.unlink()
     work.rmdir()
-    res.update(scenario=name, seed=seed, mount_yaw_deg=variant["gait"]["mount_yaw_deg"])
+    res.update(scenario=name, seed=seed, mount_yaw_deg=variant["gait"]["mount_yaw_deg"],
+               gps_rate_hz=variant["gps"]["rate_hz"], speed_tau_s=variant["gps"]["speed_tau_s"])
     return res
 
 
@@ -271,7 +275,34 @@ def worst_decile(results: list[dict]) -> dict:
         # the smoother (fusion smooth), on the outages with GNSS after them (issue 13's goal: the smoothed
         # maximum inside at most half the forward end error, the smoothed sigma honest there)
         **smoother_summary(results),
+        "by_rate": by_rate(results),
     }
+
+
+def by_rate(results: list[dict]) -> dict[float, dict]:
+    """Means per receiver rate (about a fifth of the walks each: too few for a decile): whether the
+    filter holds at 10 Hz as it does at 1 Hz."""
+    out = {}
+    for rate in sorted({r["gps_rate_hz"] for r in results if r.get("gps_rate_hz")}):
+        rows = [r for r in results if r.get("gps_rate_hz") == rate]
+        mean = lambda vals: float(np.mean(vals)) if vals else None  # noqa: E731
+        out[rate] = {"walks": len(rows),
+                     "fused_over_gps": mean([r["fused_rms_m"] / r["gps_rms_m"] for r in rows if r.get("gps_rms_m")]),
+                     "blunder_max_m": mean([r["blunder_fused_max_m"] for r in rows if r.get("blunder_fused_max_m")]),
+                     "outage_end_m": mean([o["end_error_m"] for r in rows for o in r.get("outages", [])]),
+                     "in_2sigma": mean([r["fused_in_2sigma"] for r in rows])}
+    return out
+
+
+def print_by_rate(table: dict[str, dict]) -> None:
+    fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    print("\n| by GNSS rate (means): scenario | rate, Hz | walks | fused/GPS RMS | blunder max m | outage end m "
+          "| in 2-sigma |")
+    print("|---|---|---|---|---|---|---|")
+    for name, row in table.items():
+        for rate, m in row.get("by_rate", {}).items():
+            print(f"| {name} | {rate:g} | {m['walks']} | {fmt(m['fused_over_gps'])} | {fmt(m['blunder_max_m'])} "
+                  f"| {fmt(m['outage_end_m'])} | {fmt(m['in_2sigma'])} |")
 
 
 def smoother_summary(results: list[dict]) -> dict:
@@ -353,6 +384,7 @@ def main(argv=None) -> int:
     table = {name: worst_decile([r for r in results if r["scenario"] == name]) for name in args.scenarios}
     print(f"campaign: {walks} randomised walks per scenario, {args.seeds} seeds {base}..{base + walks - 1}")
     print_table(table)
+    print_by_rate(table)
     summary = {"summary": table, "walks": results}
     if switch:
         summary["switch_on"] = {"summary": switch_on_summary(switch), "walks": switch}

@@ -88,3 +88,18 @@ def test_the_smoother_summary_counts_only_outages_with_gnss_after():
     assert s["smoothed_goal_reachable"] == 2          # the ideal smoother: 2 <= 5, 1 <= 2; not 4 > 3
     assert s["smoothed_in_2sigma_p10"] == pytest.approx(0.58)
     assert campaign.smoother_summary([{"outages": []}]) == {"smoothed_outages": 0}
+
+
+def test_the_means_per_receiver_rate_keep_the_rates_apart():
+    walks = [{"gps_rate_hz": 1.0, "fused_rms_m": 2.0, "gps_rms_m": 4.0, "fused_in_2sigma": 1.0,
+              "blunder_fused_max_m": 6.0, "outages": []},
+             {"gps_rate_hz": 10.0, "fused_rms_m": 3.0, "gps_rms_m": 4.0, "fused_in_2sigma": 0.8,
+              "blunder_fused_max_m": 9.0, "outages": [{"end_error_m": 5.0}]},
+             {"gps_rate_hz": 10.0, "fused_rms_m": 5.0, "gps_rms_m": 4.0, "fused_in_2sigma": 0.6,
+              "blunder_fused_max_m": None, "outages": [{"end_error_m": 7.0}]}]
+    rates = campaign.by_rate(walks)
+    assert list(rates) == [1.0, 10.0]
+    assert rates[1.0] == {"walks": 1, "fused_over_gps": 0.5, "blunder_max_m": 6.0, "outage_end_m": None,
+                          "in_2sigma": 1.0}
+    assert rates[10.0]["fused_over_gps"] == pytest.approx(1.0) and rates[10.0]["blunder_max_m"] == 9.0
+    assert rates[10.0]["outage_end_m"] == 6.0 and rates[10.0]["in_2sigma"] == pytest.approx(0.7)
