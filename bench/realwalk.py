@@ -110,8 +110,10 @@ def load_walk(data: Path = DATA) -> Walk:
 
 
 def velocity_error_correlation(walk: Walk, lags: int = 4) -> dict:
-    """The receiver's Doppler velocity against the RTK-fixed track: its error's spread and how long it
-    stays correlated (the GNSS profile's ``gps_speed_tau_s``).
+    """The receiver's Doppler velocity against the RTK-fixed track: how far apart they are and how
+    long that stays correlated (the GNSS profile's ``gps_speed_tau_s``). While walking this is the
+    receiver's noise and the antenna's motion about the track (a hand's swing, what the filter's
+    velocity innovation carries too); at rest the receiver's noise alone is millimetres a second.
 
     The reference is the central difference of the fixed positions either side of an epoch (their
     centimetre noise shares no sample between neighbours). ``tau_equiv_s`` is the Gauss-Markov
