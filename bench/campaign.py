@@ -67,7 +67,6 @@ from .evaluate import load, ned_errors
 from .ideal import ideal_blunder_max, ideal_error_before, ideal_gps_in_2sigma, ideal_gps_rms
 
 SEED_BASE = {"tune": 1000, "report": 2000}
-GPS_BAUDS = (4800, 9600, 19200, 38400, 57600, 115200)
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "simulator" / "scenarios"
 
 
@@ -89,7 +88,7 @@ def randomise(base: dict, rng: np.random.Generator, pin: dict | None = None) -> 
             seg["turn_deg"] = seg["turn_deg"] * u(0.8, 1.2)
     gps = sc.setdefault("gps", {})
     scale, tau = u(0.7, 1.4), u(20.0, 120.0)
-    from simulator.scenario import DEGRADED_DEFAULT, GOOD_DEFAULT, GPS_EPOCH_BYTES, GPS_RATES_HZ
+    from simulator.scenario import DEGRADED_DEFAULT, GOOD_DEFAULT, GPS_BAUDS, GPS_EPOCH_BYTES, GPS_RATES_HZ
 
     for cond, default in (("good", GOOD_DEFAULT), ("degraded", DEGRADED_DEFAULT)):
         model = dict(gps.get(cond, {}))
@@ -282,10 +281,12 @@ def worst_decile(results: list[dict]) -> dict:
 def by_rate(results: list[dict]) -> dict[float, dict]:
     """Means per receiver rate (about a fifth of the walks each: too few for a decile): whether the
     filter holds at 10 Hz as it does at 1 Hz."""
+    def mean(vals):
+        return float(np.mean(vals)) if vals else None
+
     out = {}
     for rate in sorted({r["gps_rate_hz"] for r in results if r.get("gps_rate_hz")}):
         rows = [r for r in results if r.get("gps_rate_hz") == rate]
-        mean = lambda vals: float(np.mean(vals)) if vals else None  # noqa: E731
         out[rate] = {"walks": len(rows),
                      "fused_over_gps": mean([r["fused_rms_m"] / r["gps_rms_m"] for r in rows if r.get("gps_rms_m")]),
                      "blunder_max_m": mean([r["blunder_fused_max_m"] for r in rows if r.get("blunder_fused_max_m")]),

@@ -36,6 +36,8 @@ SEGMENT_SPEED_MPS = {"walk": 1.3, "stairs": 0.5}      # a segment's speed when t
 ACCEL_RANGES_G = (1.5, 2.0, 4.0, 6.0)
 GPS_RATES_HZ = (1.0, 2.0, 4.0, 5.0, 10.0)
 GPS_EPOCH_BYTES = 360       # GGA, RMC, GSA, VTG and GST of one epoch, at most
+GpsBaud = Literal[4800, 9600, 19200, 38400, 57600, 115200]
+GPS_BAUDS = typing.get_args(GpsBaud)
 _BIG = sys.float_info.max
 
 
@@ -186,7 +188,7 @@ class GpsSettings(_Section):
     blunders: Blunders = Blunders()
     gst: bool = True
     talker: Literal["GP", "GN", "GL", "GA", "BD", "GB"] = "GP"
-    baud: Literal[4800, 9600, 19200, 38400, 57600, 115200] = 4800
+    baud: GpsBaud = 4800
     rate_hz: _num() = 1.0
     geoid_sep_m: _num(-120.0, 120.0) = 47.0
     latency_s: _num(0.0, 0.5) = 0.08

@@ -69,7 +69,7 @@ def test_the_receivers_rate_is_drawn_per_walk_at_a_baud_it_fits_in():
     assert set(rates) == set(scenario.GPS_RATES_HZ)
     for v in drawn:
         sc = scenario.parse(v)                     # the receiver's sentences fit in its baud
-        smaller = [b for b in campaign.GPS_BAUDS if b < sc.gps.baud]
+        smaller = [b for b in scenario.GPS_BAUDS if b < sc.gps.baud]
         assert not smaller or scenario.GPS_EPOCH_BYTES * sc.gps.rate_hz > smaller[-1] / 10.0
         assert 0.0 <= sc.gps.speed_tau_s <= 1.0
 
