@@ -1,5 +1,6 @@
 """Pure fusion: mechanization with perfect sensors, EKF consistency, aid gates, bad input."""
 
+import dataclasses
 import math
 from types import SimpleNamespace as NS
 
@@ -552,3 +553,63 @@ def test_fast_fixes_do_not_claim_more_velocity_information_than_the_receiver_has
     white = copy.deepcopy(e.aid_gps_vel)
     white.tau_s = 0.0
     assert white.correlation_factor(0.1) == 1.0
+
+
+def _walk_through_a_blunder(engine, seconds: int, offset_e_m: float) -> float:
+    """``seconds`` of 1 Hz fixes ``offset_e_m`` east of the walker (a multipath blunder: the
+    position is off, the Doppler velocity is not), the IMU at 100 Hz between, after the unit's
+    velocity was knocked 0.4 m/s east; returns its east error at the end, m."""
+    ins = engine.ins
+    r_e = geodesy.radii_m(ins.lat)[1]
+    lat0, lon0, vn, t0 = ins.lat, ins.lon, ins.vn, engine.t_ns
+    ins.ve += 0.4
+    for k in range(1, seconds + 1):
+        for _ in range(100):
+            engine.on_imu(engine.t_ns + 10_000_000, 0.0, 0.0, -ins.g, ins.bg[0], ins.bg[1], ins.bg[2], 0.01)
+        north = vn * (engine.t_ns - t0) * 1e-9
+        lat = lat0 + north / geodesy.radii_m(lat0)[0]
+        lon = lon0 + offset_e_m / (r_e * math.cos(lat0))
+        engine.on_gps(NS(t_ns=engine.t_ns, fix=1, lat_deg=math.degrees(lat), lon_deg=math.degrees(lon),
+                         alt_msl_m=ins.h, geoid_sep_m=0.0, hdop=1.0, pos_std_m=[2.0, 2.0, 3.0],
+                         speed_mps=vn, course_deg=0.0))
+    return (ins.lon - lon0) * r_e * math.cos(lat0)
+
+
+def test_a_refused_position_does_not_take_the_velocity_with_it(walking_engine):
+    """A multipath blunder moves the receiver's position, not its Doppler velocity: the velocity
+    is judged by its own gate, so the track holds through the blunder instead of dead reckoning
+    on a velocity gone wrong. Dropped with the position (the old rule), it drifts."""
+    import copy
+
+    seconds = 8
+    e = copy.deepcopy(walking_engine)
+    base_vel, base_pos = e.counters["aid_gps_vel_fused"], e.counters["aid_gps_pos_rejected"]
+    held = _walk_through_a_blunder(e, seconds, 40.0)
+    assert e.counters["aid_gps_pos_rejected"] - base_pos == seconds       # every position refused
+    assert e.counters["aid_gps_vel_fused"] - base_vel == seconds          # every velocity fused
+    assert abs(held) < 1.5
+    old = copy.deepcopy(walking_engine)
+    old.cfg = dataclasses.replace(old.cfg, gps_vel_own_gate=False)
+    drifted = _walk_through_a_blunder(old, seconds, 40.0)
+    assert abs(drifted) > 0.8 * 0.4 * seconds and abs(drifted) > 2 * abs(held)
+
+
+def test_fixes_refused_as_gnss_returns_do_not_hold_the_sigma_with_their_velocity(walking_engine):
+    """Refusals that begin as GNSS comes back after dead reckoning may be the filter's own error:
+    their velocity is not fused, so the position sigma goes on growing until the fixes pass the
+    gate (held by the velocity, the honest fixes would wait for the re-acquisition)."""
+    import copy
+
+    e = copy.deepcopy(walking_engine)
+    ins = e.ins
+    for _ in range(1000):                      # 10 s without a fix: dead reckoning
+        e.on_imu(e.t_ns + 10_000_000, 0.0, 0.0, -ins.g, ins.bg[0], ins.bg[1], ins.bg[2], 0.01)
+    assert e.mode(e.t_ns) == "dead_reckoning"
+    base_vel, base_pos = e.counters["aid_gps_vel_fused"], e.counters["aid_gps_pos_rejected"]
+    sigma = []
+    for _ in range(4):
+        _walk_through_a_blunder(e, 1, 300.0)
+        sigma.append(math.sqrt(e.ekf.P[S.index("pos", 1), S.index("pos", 1)]))
+    assert e.counters["aid_gps_pos_rejected"] - base_pos == 4
+    assert e.counters["aid_gps_vel_fused"] == base_vel
+    assert sigma == sorted(sigma) and sigma[-1] > sigma[0]

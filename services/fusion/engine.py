@@ -126,6 +126,7 @@ class FusionConfig:
     gps_speed_uere_mps: float | None = None       # range-rate error: velocity sigma = HDOP x this (GNSS profile)
     gps_lever_m: float | None = None              # antenna to IMU, not modelled: rotation adds rate x this (GNSS profile)
     gps_speed_tau_s: float | None = None          # the receiver's velocity error stays correlated this long (GNSS profile)
+    gps_vel_own_gate: bool = True                 # the GNSS velocity judged by its own gate, not dropped with a refused position
     gps_reacquire_s: float = 20.0                 # seconds of consecutive rejections before re-acquisition: longer than a multipath blunder
     gps_reacquire_spread_m: float = 8.0           # max spread of those innovations
     gps_mode_s: float = 2.5
@@ -321,6 +322,7 @@ class FusionEngine:
         self._last_gps_t: int | None = None
         self._gps_interval_s = 1.0            # the GNSS fix interval, learnt from the fixes
         self._last_gps_pos_fused_t: int | None = None
+        self._refused_since_t: int | None = None   # the first fix refused since the last fused one
         self._dr_disp = np.zeros(2)           # horizontal displacement since the walker was last observed, m
         self._h_ref: float | None = None
         self._h_ref_t: int | None = None
@@ -799,15 +801,18 @@ class FusionEngine:
         if res.fused:
             self._gps_rejects.clear()
             self._last_gps_pos_fused_t = t
+            self._refused_since_t = None
             self._h_ref, self._h_ref_t = ins.h, t
             k = S.index("pos", DOWN)
             self._h_ref_var = float(self.ekf.P[k, k])
         else:
+            if self._refused_since_t is None:
+                self._refused_since_t = t
             self._gps_rejects.append((t, d[:2].copy()))
             self._maybe_reacquire(t, z, H, R, obs)
         if msg.speed_mps is not None and msg.course_deg is not None:
             self._heading_from_course(t, float(msg.speed_mps), A.wrap_pi(msg.course_deg * DEG))
-        if msg.speed_mps is not None and msg.course_deg is not None and res.fused:
+        if msg.speed_mps is not None and msg.course_deg is not None and (res.fused or self._velocity_alone_ok()):
             rate = math.sqrt(self.stationary.rate2)      # the body's, at the last IMU sample
             zHR = self.aid_gps_vel.matrices(ins.v_n(), msg.speed_mps, msg.course_deg * DEG, msg.hdop, rate,
                                             self._gps_interval_s)
@@ -864,6 +869,21 @@ class FusionEngine:
         res = self.apply(self.aid_gps_pos, t, (z, H, R), observation=obs, gate=False)
         if res is not None and res.fused:
             self._last_gps_pos_fused_t = t
+            self._refused_since_t = None
+
+    def _velocity_alone_ok(self) -> bool:
+        """Whether a fix whose position was refused still gives its velocity (to the velocity's own gate).
+
+        Yes when the refusals began while GNSS held the position (``gps_mode_s``): a multipath
+        blunder moves the position, not the Doppler velocity, and the velocity keeps dead reckoning
+        through it on the track. No when they began as GNSS came back after dead reckoning: then the
+        filter's own position may be what is wrong, and while it waits, its position sigma must go
+        on growing with the velocity's until the fixes pass the gate, not be held by the velocity
+        (fused, it holds the sigma and the honest fixes wait for the re-acquisition, 20 s).
+        """
+        last, since = self._last_gps_pos_fused_t, self._refused_since_t
+        return (self.cfg.gps_vel_own_gate and last is not None and since is not None
+                and since - last <= self.cfg.gps_mode_s * 1e9)
 
     def _set_mount(self, offset: float) -> None:
         """Feed back the mounting offset (rad), within what a strapped unit can be off."""
