@@ -555,15 +555,15 @@ def test_fast_fixes_do_not_claim_more_velocity_information_than_the_receiver_has
     assert white.correlation_factor(0.1) == 1.0
 
 
-def _walk_through_a_blunder(engine, seconds: int, offset_e_m: float) -> float:
+def _walk_through_a_blunder(engine, seconds: int, offset_e_m: float, knock_mps: float = 0.4) -> float:
     """``seconds`` of 1 Hz fixes ``offset_e_m`` east of the walker (a multipath blunder: the
     position is off, the Doppler velocity is not), the IMU at 100 Hz between, after the unit's
-    velocity was knocked 0.4 m/s east; returns its east error at the end, m."""
+    velocity was knocked ``knock_mps`` east; returns its east error at the end, m."""
     ins = engine.ins
     r_e = geodesy.radii_m(ins.lat)[1]
     lat0, lon0, vn, t0 = ins.lat, ins.lon, ins.vn, engine.t_ns
-    ins.ve += 0.4
-    for k in range(1, seconds + 1):
+    ins.ve += knock_mps
+    for _ in range(seconds):
         for _ in range(100):
             engine.on_imu(engine.t_ns + 10_000_000, 0.0, 0.0, -ins.g, ins.bg[0], ins.bg[1], ins.bg[2], 0.01)
         north = vn * (engine.t_ns - t0) * 1e-9
@@ -608,7 +608,7 @@ def test_fixes_refused_as_gnss_returns_do_not_hold_the_sigma_with_their_velocity
     base_vel, base_pos = e.counters["aid_gps_vel_fused"], e.counters["aid_gps_pos_rejected"]
     sigma = []
     for _ in range(4):
-        _walk_through_a_blunder(e, 1, 300.0)
+        _walk_through_a_blunder(e, 1, 300.0, knock_mps=0.0)
         sigma.append(math.sqrt(e.ekf.P[S.index("pos", 1), S.index("pos", 1)]))
     assert e.counters["aid_gps_pos_rejected"] - base_pos == 4
     assert e.counters["aid_gps_vel_fused"] == base_vel

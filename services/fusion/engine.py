@@ -126,7 +126,7 @@ class FusionConfig:
     gps_speed_uere_mps: float | None = None       # range-rate error: velocity sigma = HDOP x this (GNSS profile)
     gps_lever_m: float | None = None              # antenna to IMU, not modelled: rotation adds rate x this (GNSS profile)
     gps_speed_tau_s: float | None = None          # the receiver's velocity error stays correlated this long (GNSS profile)
-    gps_vel_own_gate: bool = True                 # the GNSS velocity judged by its own gate, not dropped with a refused position
+    gps_vel_own_gate: bool = True                 # a refused GNSS position keeps its velocity (own gate) while GNSS held the track
     gps_reacquire_s: float = 20.0                 # seconds of consecutive rejections before re-acquisition: longer than a multipath blunder
     gps_reacquire_spread_m: float = 8.0           # max spread of those innovations
     gps_mode_s: float = 2.5
