@@ -322,7 +322,8 @@ class FusionEngine:
         self._last_gps_t: int | None = None
         self._gps_interval_s = 1.0            # the GNSS fix interval, learnt from the fixes
         self._last_gps_pos_fused_t: int | None = None
-        self._refused_since_t: int | None = None   # the first fix refused since the last fused one
+        # the first fix refused since the last fused one (not _gps_rejects[0]: re-acquisition clears that)
+        self._refused_since_t: int | None = None
         self._dr_disp = np.zeros(2)           # horizontal displacement since the walker was last observed, m
         self._h_ref: float | None = None
         self._h_ref_t: int | None = None
