@@ -613,3 +613,18 @@ def test_fixes_refused_as_gnss_returns_do_not_hold_the_sigma_with_their_velocity
     assert e.counters["aid_gps_pos_rejected"] - base_pos == 4
     assert e.counters["aid_gps_vel_fused"] == base_vel
     assert sigma == sorted(sigma) and sigma[-1] > sigma[0]
+
+
+def test_a_course_steady_to_the_last_bit_is_no_crash(walking_engine):
+    """The course check's mean resultant length of identical differences rounds above 1 (about a
+    third of all angles do): the spread is zero, not the square root of a negative number."""
+    import copy
+
+    for d in (-3.0752, 0.4, 1.1):
+        e = copy.deepcopy(walking_engine)
+        C = e.ins.C_nb()
+        yaw = math.atan2(C[1, 0], C[0, 0])
+        course = yaw + e.mount_offset + d
+        for k in range(40):                    # 20 s of fixes on the same course, the unit not turning
+            e._heading_from_course(e.t_ns + k * 500_000_000, 1.2, course)
+        assert len(e._course_diffs) >= 3

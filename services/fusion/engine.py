@@ -924,7 +924,7 @@ class FusionEngine:
         sn = sum(math.sin(d) for _, d in diffs) / len(diffs)
         cs = sum(math.cos(d) for _, d in diffs) / len(diffs)
         mean, r = math.atan2(sn, cs), math.hypot(sn, cs)
-        spread = math.sqrt(-2.0 * math.log(max(r, 1e-12)))
+        spread = math.sqrt(-2.0 * math.log(min(max(r, 1e-12), 1.0)))   # r rounds above 1 on a steady course
         if not self._yaw_known:
             if spread < cfg.heading_init_spread_deg * DEG:
                 self._set_heading(yaw + mean, speed, course)
