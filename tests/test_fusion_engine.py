@@ -628,3 +628,25 @@ def test_a_course_steady_to_the_last_bit_is_no_crash(walking_engine):
         for k in range(40):                    # 20 s of fixes on the same course, the unit not turning
             e._heading_from_course(e.t_ns + k * 500_000_000, 1.2, course)
         assert len(e._course_diffs) >= 3
+
+
+def test_the_gps_bias_estimate_is_held_or_decays_as_configured(walking_engine):
+    """The GPS bias estimate the fixes taught is held between fixes (the default: a slowly learnt
+    part of the receiver's error, which the campaign's worst decile prefers); with
+    ``gps_bias_decay`` it decays over ``tau_gps_s`` as its error state's transition does, so a
+    slow error learnt once does not stay in the track after the model has let it go."""
+    import copy
+
+    e = copy.deepcopy(walking_engine)
+    _walk_through_a_blunder(e, 20, 3.0, knock_mps=0.0)          # fixes 3 m east: some of it learnt as bias
+    learnt = np.array(e.gps_bias[:2])
+    assert abs(learnt[1]) > 0.1
+    decaying = copy.deepcopy(e)
+    decaying.cfg = dataclasses.replace(decaying.cfg, gps_bias_decay=True)
+    for engine in (e, decaying):
+        ins = engine.ins
+        for _ in range(6000):                                  # a minute without fixes
+            engine.on_imu(engine.t_ns + 10_000_000, 0.0, 0.0, -ins.g, ins.bg[0], ins.bg[1], ins.bg[2], 0.01)
+    assert np.allclose(e.gps_bias[:2], learnt)
+    decay = math.exp(-60.0 / decaying.ekf.noise["tau_gps_s"])
+    assert np.allclose(decaying.gps_bias[:2], learnt * decay, rtol=0.02, atol=1e-3), (decaying.gps_bias, learnt)

@@ -122,6 +122,9 @@ class FusionConfig:
     # when the receiver's stated sigma changes by more than this fraction from one fix to the
     # next, the GPS bias follows it at once (0: it relaxes to the new sigma over tau)
     gps_bias_follow: float = 0.1
+    # the GPS bias estimate decays over tau_gps_s as its error state does (False: it is held until
+    # fixes move it, which the campaign's worst decile prefers; docs/fusion.md, eleventh round)
+    gps_bias_decay: bool = False
     gps_uere_m: float | None = None
     gps_speed_uere_mps: float | None = None       # range-rate error: velocity sigma = HDOP x this (GNSS profile)
     gps_lever_m: float | None = None              # antenna to IMU, not modelled: rotation adds rate x this (GNSS profile)
@@ -574,6 +577,12 @@ class FusionEngine:
     def _propagate_cov(self, extra_T: float = 0.0) -> None:
         ins = self.ins
         dv, T = ins.take_accumulated()
+        if self.cfg.gps_bias_decay and T + extra_T > 0.0:
+            # the bias estimate decays as its error state's transition says (exp(-T / tau)); held
+            # (the default), it is a slowly learnt part of the receiver's error that stays until
+            # fixes move it: docs/fusion.md, "Results, eleventh round", says why that is kept
+            a = math.exp(-(T + extra_T) / self.ekf.noise["tau_gps_s"])
+            self.gps_bias = [b * a for b in self.gps_bias]
         if T > 0.0:
             f_n = dv / T
             w_in = ins.omega_in_n()
