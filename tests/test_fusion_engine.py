@@ -616,8 +616,9 @@ def test_fixes_refused_as_gnss_returns_do_not_hold_the_sigma_with_their_velocity
 
 
 def test_a_course_steady_to_the_last_bit_is_no_crash(walking_engine):
-    """The course check's mean resultant length of identical differences rounds above 1 (about a
-    third of all angles do): the spread is zero, not the square root of a negative number."""
+    """The course check's mean resultant length of identical differences rounds above 1 (for about
+    a fifth of all angles and window lengths): the spread is zero, not the square root of a
+    negative number (``ValueError``, which stopped the fusion)."""
     import copy
 
     for d in (-3.0752, 0.4, 1.1):
