@@ -651,3 +651,32 @@ def test_the_gps_bias_estimate_is_held_or_decays_as_configured(walking_engine):
     assert np.allclose(e.gps_bias[:2], learnt)
     decay = math.exp(-60.0 / decaying.ekf.noise["tau_gps_s"])
     assert np.allclose(decaying.gps_bias[:2], learnt * decay, rtol=0.02, atol=1e-3), (decaying.gps_bias, learnt)
+
+
+def test_a_gnss_position_does_not_teach_the_mounting_offset(walking_engine):
+    """The mounting offset is the angle between the box and its velocity: the chest constraint
+    measures it against the GNSS velocity. A GNSS position, whose slow error wanders, moved it
+    through whatever tie to the position the step updates had left in P (``gps_pos_consider``:
+    held, not updated, its variance kept); the position itself still moves."""
+    import copy
+
+    def after_fix(consider):
+        e = copy.deepcopy(walking_engine)
+        e.cfg = dataclasses.replace(e.cfg, gps_pos_consider=consider)
+        P, p, m = e.ekf.P, S.index("pos", 1), S.index("mount")
+        P[p, m] = P[m, p] = 0.5 * math.sqrt(P[p, p] * P[m, m])     # a tie to the east position
+        before_mount, before_lon, var_m = e.mount_offset, e.ins.lon, P[m, m]
+        ins = e.ins
+        east = 2.0 / (geodesy.radii_m(ins.lat)[1] * math.cos(ins.lat))
+        e.on_gps(NS(t_ns=e.t_ns + 1, fix=1, lat_deg=math.degrees(ins.lat), lon_deg=math.degrees(ins.lon + east),
+                    alt_msl_m=ins.h, geoid_sep_m=0.0, hdop=1.0, pos_std_m=[2.0, 2.0, 3.0], speed_mps=None,
+                    course_deg=None))                           # a fix 2 m east, its position alone
+        assert e.counters["aid_gps_pos_fused"] == walking_engine.counters["aid_gps_pos_fused"] + 1
+        return e.mount_offset - before_mount, e.ins.lon - before_lon, e.ekf.P[m, m] / var_m
+
+    held, moved_e, var_ratio = after_fix(("mount",))
+    taught, _, _ = after_fix(())
+    assert held == 0.0 and moved_e > 0.0 and var_ratio > 0.95
+    assert abs(taught) > 1e-4            # without it the fix turns the offset
+    with pytest.raises(ValueError, match="gps_pos_consider"):
+        FusionConfig(gps_pos_consider=("yaw",))

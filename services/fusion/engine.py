@@ -166,6 +166,8 @@ class FusionConfig:
     dr_scale_sigma: bool = True                   # dead reckoning's sigma carries K's and the mounting's uncertainty x the displacement
     dr_scale_on_return: bool = True               # ... and the first GPS fix after it finds that in P
     mount_freeze: bool = True                     # without GPS the offset is a consider state, like K (False: learnt always)
+    # walker states ("mount", "step") that a GNSS position fix does not update (Schmidt: kept in P)
+    gps_pos_consider: tuple[str, ...] = ("mount",)
     adaptive_max_rho: float = 0.9                 # largest step-to-step correlation credited (R x (1+rho)/(1-rho))
 
     def __post_init__(self):
@@ -178,6 +180,10 @@ class FusionConfig:
             for key, value in profiles.load(kind, name).items():
                 if getattr(self, key) is None:
                     setattr(self, key, value)
+        self.gps_pos_consider = tuple(self.gps_pos_consider)
+        bad = set(self.gps_pos_consider) - {"mount", "step"}
+        if bad:
+            raise ValueError(f"gps_pos_consider {sorted(bad)!r}: only \"mount\" and \"step\" can be held from GNSS positions")
         if self.horizon_s is None:
             self.horizon_s = self.gps_max_delay_s
 
@@ -698,6 +704,13 @@ class FusionEngine:
             frozen.append(S.index("step"))
             if self.cfg.mount_freeze:
                 frozen.append(S.index("mount"))
+        elif aid is self.aid_gps_pos:
+            # the walker's states a GNSS position does not teach (``gps_pos_consider``): the offset
+            # is the angle between the box and the velocity, which the chest constraint measures
+            # against the GNSS velocity; the position's slow error, wandering, moved it by whatever
+            # the step updates had tied it to the position (campaign test5 walk 1001: +5.3 deg from
+            # the constraint, -3.0 deg from the positions, against 5.6 deg true)
+            frozen.extend(S.index(name) for name in self.cfg.gps_pos_consider)
         if not self._yaw_known:
             # an unknown yaw is far outside the linear range: no update may "estimate" it
             frozen.append(S.index("att", DOWN))
