@@ -707,9 +707,10 @@ class FusionEngine:
         elif aid is self.aid_gps_pos:
             # the walker's states a GNSS position does not teach (``gps_pos_consider``): the offset
             # is the angle between the box and the velocity, which the chest constraint measures
-            # against the GNSS velocity; the position's slow error, wandering, moved it by whatever
-            # the step updates had tied it to the position (campaign test5 walk 1001: +5.3 deg from
-            # the constraint, -3.0 deg from the positions, against 5.6 deg true)
+            # against the GNSS velocity; the position's slow error, wandering, moved it through the
+            # tie each constraint update leaves between it and the velocity, and so the position
+            # (campaign test5 walk 1001: +5.3 deg from the constraint, -3.0 deg from the
+            # positions, against 5.6 deg true)
             frozen.extend(S.index(name) for name in self.cfg.gps_pos_consider)
         if not self._yaw_known:
             # an unknown yaw is far outside the linear range: no update may "estimate" it
