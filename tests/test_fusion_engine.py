@@ -656,8 +656,8 @@ def test_the_gps_bias_estimate_is_held_or_decays_as_configured(walking_engine):
 def test_a_gnss_position_does_not_teach_the_mounting_offset(walking_engine):
     """The mounting offset is the angle between the box and its velocity: the chest constraint
     measures it against the GNSS velocity. A GNSS position, whose slow error wanders, moved it
-    through whatever tie to the position the step updates had left in P (``gps_pos_consider``:
-    held, not updated, its variance kept); the position itself still moves."""
+    through the tie to the velocity, and so the position, that the constraint's updates leave in P
+    (``gps_pos_consider``: held, not updated, its variance kept); the position itself still moves."""
     import copy
 
     def after_fix(consider):

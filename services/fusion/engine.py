@@ -704,7 +704,7 @@ class FusionEngine:
             frozen.append(S.index("step"))
             if self.cfg.mount_freeze:
                 frozen.append(S.index("mount"))
-        elif aid is self.aid_gps_pos:
+        if aid is self.aid_gps_pos:
             # the walker's states a GNSS position does not teach (``gps_pos_consider``): the offset
             # is the angle between the box and the velocity, which the chest constraint measures
             # against the GNSS velocity; the position's slow error, wandering, moved it through the
