@@ -631,26 +631,43 @@ def test_a_course_steady_to_the_last_bit_is_no_crash(walking_engine):
         assert len(e._course_diffs) >= 3
 
 
-def test_the_gps_bias_estimate_is_held_or_decays_as_configured(walking_engine):
-    """The GPS bias estimate the fixes taught is held between fixes (the default: a slowly learnt
-    part of the receiver's error, which the campaign's worst decile prefers); with
-    ``gps_bias_decay`` it decays over ``tau_gps_s`` as its error state's transition does, so a
-    slow error learnt once does not stay in the track after the model has let it go."""
+def test_the_gps_bias_estimate_is_held_between_fixes_and_decays_across_a_gap(walking_engine):
+    """The GPS bias estimate the fixes taught is held while fixes come (a slowly learnt part of
+    the receiver's error, which the campaign's worst decile prefers) and decays as its error
+    state's transition does, ``exp(-T / tau_gps_s)`` counted from the last fix fused, once none
+    has been for ``step_freeze_s`` (the default, ``gaps``): held through a two-minute outage, the
+    bias of the fixes before it was taken out of the first fixes after it. ``held`` never lets it
+    decay, ``always`` decays it between fixes too."""
     import copy
 
-    e = copy.deepcopy(walking_engine)
-    _walk_through_a_blunder(e, 20, 3.0, knock_mps=0.0)          # fixes 3 m east: some of it learnt as bias
-    learnt = np.array(e.gps_bias[:2])
-    assert abs(learnt[1]) > 0.1
-    decaying = copy.deepcopy(e)
-    decaying.cfg = dataclasses.replace(decaying.cfg, gps_bias_decay=True)
-    for engine in (e, decaying):
+    assert walking_engine.cfg.gps_bias_decay == "gaps"
+    engines, learnt = {}, {}
+    for mode in ("held", "gaps", "always"):
+        engine = copy.deepcopy(walking_engine)
+        engine.cfg = dataclasses.replace(engine.cfg, gps_bias_decay=mode)
+        _walk_through_a_blunder(engine, 20, 3.0, knock_mps=0.0)  # fixes 3 m east: some of it learnt as bias
+        engines[mode], learnt[mode] = engine, np.array(engine.gps_bias[:2])
+    assert abs(learnt["gaps"][1]) > 0.1
+    assert np.allclose(learnt["gaps"], learnt["held"])        # fixes 1 s apart: held between them
+    tau = walking_engine.ekf.noise["tau_gps_s"]
+
+    def without_fixes(engine, seconds):
         ins = engine.ins
-        for _ in range(6000):                                  # a minute without fixes
+        for _ in range(int(round(seconds * 100))):
             engine.on_imu(engine.t_ns + 10_000_000, 0.0, 0.0, -ins.g, ins.bg[0], ins.bg[1], ins.bg[2], 0.01)
-    assert np.allclose(e.gps_bias[:2], learnt)
-    decay = math.exp(-60.0 / decaying.ekf.noise["tau_gps_s"])
-    assert np.allclose(decaying.gps_bias[:2], learnt * decay, rtol=0.02, atol=1e-3), (decaying.gps_bias, learnt)
+        return np.array(engine.gps_bias[:2])
+
+    short = walking_engine.cfg.step_freeze_s - 1.0            # a fix or two missing: no gap yet
+    assert np.allclose(without_fixes(engines["held"], short), learnt["held"])
+    assert np.allclose(without_fixes(engines["gaps"], short), learnt["gaps"])
+    assert np.allclose(without_fixes(engines["always"], short), learnt["always"] * math.exp(-short / tau), rtol=0.02)
+    # a minute more: the gap's decay counts from the last fix fused, not from when the gap was seen
+    decay = math.exp(-(short + 60.0) / tau)
+    assert np.allclose(without_fixes(engines["held"], 60.0), learnt["held"])
+    for mode in ("gaps", "always"):
+        assert np.allclose(without_fixes(engines[mode], 60.0), learnt[mode] * decay, rtol=0.02, atol=1e-3), mode
+    with pytest.raises(ValueError, match="gps_bias_decay"):
+        FusionConfig(gps_bias_decay="sometimes")
 
 
 def test_a_gnss_position_does_not_teach_the_mounting_offset(walking_engine):

@@ -122,9 +122,11 @@ class FusionConfig:
     # when the receiver's stated sigma changes by more than this fraction from one fix to the
     # next, the GPS bias follows it at once (0: it relaxes to the new sigma over tau)
     gps_bias_follow: float = 0.1
-    # the GPS bias estimate decays over tau_gps_s as its error state does (False: it is held until
-    # fixes move it, which the campaign's worst decile prefers; docs/fusion.md, eleventh round)
-    gps_bias_decay: bool = False
+    # the GPS bias estimate decays over tau_gps_s as its error state does: "gaps" while no GNSS
+    # position has been fused for step_freeze_s (an outage, a run of refused fixes), counted from
+    # the last one fused; "always"; "held": only fixes move it. Between fixes it is held, which the
+    # campaign's worst decile prefers (docs/fusion.md, eleventh and twelfth rounds)
+    gps_bias_decay: str = "gaps"
     gps_uere_m: float | None = None
     gps_speed_uere_mps: float | None = None       # range-rate error: velocity sigma = HDOP x this (GNSS profile)
     gps_lever_m: float | None = None              # antenna to IMU, not modelled: rotation adds rate x this (GNSS profile)
@@ -184,6 +186,8 @@ class FusionConfig:
         bad = set(self.gps_pos_consider) - {"mount", "step"}
         if bad:
             raise ValueError(f"gps_pos_consider {sorted(bad)!r}: only \"mount\" and \"step\" can be held from GNSS positions")
+        if self.gps_bias_decay not in ("held", "gaps", "always"):
+            raise ValueError(f"gps_bias_decay {self.gps_bias_decay!r}: must be \"held\", \"gaps\" or \"always\"")
         if self.horizon_s is None:
             self.horizon_s = self.gps_max_delay_s
 
@@ -331,6 +335,7 @@ class FusionEngine:
         self._last_gps_t: int | None = None
         self._gps_interval_s = 1.0            # the GNSS fix interval, learnt from the fixes
         self._last_gps_pos_fused_t: int | None = None
+        self._bias_decayed_t = 0              # the GPS bias estimate is brought to this time (gps_bias_decay)
         # the first fix refused since the last fused one (not _gps_rejects[0]: re-acquisition clears that)
         self._refused_since_t: int | None = None
         self._dr_disp = np.zeros(2)           # horizontal displacement since the walker was last observed, m
@@ -532,7 +537,7 @@ class FusionEngine:
             att_sigma_rad=att0, ba_sigma_mps2=cfg.sigma_ba0_mps2,
             bg_sigma_radps=cfg.sigma_bg0_radps if al.at_rest else cfg.sigma_bg_motion_radps,
             step_sigma_m=cfg.sigma_step_k0, mount_sigma_rad=cfg.mount_sigma0_deg * DEG)
-        self.t_ns = t
+        self.t_ns = self._bias_decayed_t = t
         k = S.index("pos", DOWN)
         self._h_ref, self._h_ref_t, self._h_ref_var = h, t, float(self.ekf.P[k, k])
         self._block_start_t = t
@@ -580,15 +585,30 @@ class FusionEngine:
                 extra[i] += max(0.0, var * lever[i] ** 2 - P[p, j] ** 2 / P[j, j])
         return extra
 
+    def _decay_gps_bias(self) -> None:
+        """The GPS bias estimate brought to the filter's time as its error state's transition says
+        (``exp(-T / tau)``), where ``gps_bias_decay`` lets it decay.
+
+        While fixes are fused the estimate is held (the default): a slowly learnt part of the
+        receiver's error that stays until fixes move it, which the campaign's worst decile
+        prefers ("Results, eleventh round"). Across a gap in them nothing holds it: held through a
+        two-minute outage, the bias of the fixes before it was taken out of the first fixes after
+        it, whose own error had long since been drawn anew ("Results, twelfth round")."""
+        mode, now = self.cfg.gps_bias_decay, self.t_ns
+        if mode == "held" or (mode == "gaps" and self._walker_observed(now)):
+            return
+        since = self._bias_decayed_t
+        if mode == "gaps" and self._last_gps_pos_fused_t is not None:
+            since = max(since, self._last_gps_pos_fused_t)
+        if now > since:
+            a = math.exp(-(now - since) * 1e-9 / self.ekf.noise["tau_gps_s"])
+            self.gps_bias = [b * a for b in self.gps_bias]
+        self._bias_decayed_t = now
+
     def _propagate_cov(self, extra_T: float = 0.0) -> None:
         ins = self.ins
         dv, T = ins.take_accumulated()
-        if self.cfg.gps_bias_decay and T + extra_T > 0.0:
-            # the bias estimate decays as its error state's transition says (exp(-T / tau)); held
-            # (the default), it is a slowly learnt part of the receiver's error that stays until
-            # fixes move it: docs/fusion.md, "Results, eleventh round", says why that is kept
-            a = math.exp(-(T + extra_T) / self.ekf.noise["tau_gps_s"])
-            self.gps_bias = [b * a for b in self.gps_bias]
+        self._decay_gps_bias()
         if T > 0.0:
             f_n = dv / T
             w_in = ins.omega_in_n()
