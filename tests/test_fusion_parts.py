@@ -9,7 +9,7 @@ import pytest
 
 import geodesy
 from services.fusion.align import Aligner
-from services.fusion.detectors import StepDetector
+from services.fusion.detectors import StationaryDetector, StepDetector
 from services.fusion.engine import FusionConfig, FusionEngine
 from services.fusion.magfield import MagneticFieldMonitor
 from services.fusion.predictor import OutputPredictor
@@ -127,6 +127,59 @@ def test_step_detector_reads_its_rate_from_the_data(rate_hz):
     expected = 2 * amp / (2 * math.pi * f_step) ** 2        # peak to peak
     assert det.frequency_hz == pytest.approx(f_step, rel=0.02)
     assert det.excursion_m() == pytest.approx(expected, rel=0.06), (det.excursion_m(), expected)
+
+
+def _rest_then(det, seconds_rest, motion, seconds_motion, rate_hz=100.0, block=10, seed=0):
+    """Feed rest, then ``motion(t) -> (fx, fy, fz)``; returns the detector's decision per block."""
+    rng = np.random.default_rng(seed)
+    g = 9.81
+    out = []
+    n_rest = int(seconds_rest * rate_hz)
+    for k in range(n_rest + int(seconds_motion * rate_hz)):
+        t = (k - n_rest) / rate_hz
+        f = (0.0, 0.0, -g) if t < 0 else motion(t)
+        fx, fy, fz = (v + 0.01 * rng.standard_normal() for v in f)
+        det.add(fx, fy, fz, 0.001, -0.001, 0.0, 0.0, 0.0, 0.0)
+        if (k + 1) % block == 0:
+            out.append((t, det.end_block()))
+    return out
+
+
+@pytest.mark.parametrize("axis_exit", [True, False])
+def test_a_rest_ends_when_the_walker_sets_off_though_the_force_magnitude_hardly_moves(axis_exit):
+    """Setting off, the walker accelerates forward at 0.5 m/s^2, the gait's forward surge
+    growing, before the bounce is any size: |f| = sqrt(g^2 + a^2) moves by a few hundredths of a
+    m/s^2, so the magnitude alone says "at rest" all the while (the walker is at 0.5 m/s after a
+    second); the spread of the forward axis ends the rest within the window."""
+    g = 9.81
+    ramp = lambda t: (0.5 * min(t / 0.3, 1.0) + 1.5 * min(t, 1.0) * math.sin(2 * math.pi * 1.8 * t), 0.0, -g)
+    decisions = _rest_then(StationaryDetector(0.12, 0.08, axis_exit=axis_exit), 3.0, ramp, 1.0)
+    assert all(st for t, st in decisions if -2.4 < t < 0.0)
+    moving = [t for t, st in decisions if t >= 0.0 and not st]
+    if axis_exit:
+        assert moving and moving[0] < 0.4, moving
+        assert all(not st for t, st in decisions if t >= moving[0]), "the rest came back while the walk went on"
+    else:
+        assert not moving, "the magnitude alone was expected to miss this start"
+
+
+def test_a_stop_begins_its_rest_on_the_magnitude_though_the_window_holds_the_deceleration():
+    """Walking (a 2 m/s^2 bounce at 1.8 Hz, 1.2 m/s^2 forward sway), then a halt: the rest begins
+    when the magnitude and the rate are quiet, and the axes, whose window still holds the
+    deceleration, do not break it up."""
+    g = 9.81
+    def walk_then_stop(t):
+        if t < 3.0:
+            return (1.2 * math.sin(2 * math.pi * 0.9 * t), 0.0, -(g + 2.0 * math.sin(2 * math.pi * 1.8 * t)))
+        if t < 3.3:
+            return (-0.5, 0.0, -g)           # the last of the deceleration
+        return (0.0, 0.0, -g)
+    det = StationaryDetector(0.12, 0.08)
+    decisions = _rest_then(det, 0.0, walk_then_stop, 6.0)
+    rest = [i for i, (t, st) in enumerate(decisions) if st]
+    assert rest, "no rest after the stop"
+    assert decisions[rest[0]][0] < 4.0
+    assert all(st for t, st in decisions[rest[0]:]), "the rest was broken up"
 
 
 def test_field_monitor_learns_the_reference_and_relearns_a_steady_building_field():

@@ -473,7 +473,10 @@ def test_replay_at_max_speed_into_a_recorder_gives_the_same_messages(procs, rout
     want = _bus_messages(original)
     assert sum(want.values()) > 5000
     assert _bus_messages(tmp_path / "again.mcap", unit="unit1") == want
-    moved = [r for r in iter_records(tmp_path / "again.mcap") if keys.parse(r.topic).unit == "unit9"]
+    # the replayer's own health and alive keys are under the unit it replays to as well; how many of
+    # them a replay this fast gets out depends on the machine's load
+    moved = [r for r in iter_records(tmp_path / "again.mcap")
+             if keys.parse(r.topic).unit == "unit9" and keys.parse(r.topic).kind == "sensor"]
     sensors = [r for r in iter_records(original) if keys.parse(r.topic).kind == "sensor"]
     assert len(moved) == len(sensors)
     assert {r.decode().unit for r in moved} == {"unit9"}

@@ -14,21 +14,38 @@ class StationaryDetector:
     per-sample cost is a few additions; the decision uses the last
     ``blocks`` blocks.
 
+    A walker setting off accelerates forward before the gait's bounce is any
+    size, and ``|f_b| = sqrt(g^2 + a^2)`` hardly moves then: judged by the
+    magnitude alone, a rest lasted until the walker was at 0.1-0.4 m/s, and
+    the zero-velocity updates held that motion at zero. So a rest that has filled the window also ends when any
+    axis of ``f_b`` spreads (``axis_exit``); until the magnitude shows the
+    walk, it comes back only when the axes are quiet too. A rest begins on the
+    magnitude and the rate alone (a stop's deceleration is still in the
+    window then).
+
     Parameters
     ----------
     accel_std_mps2 : float
-        Maximum standard deviation of |f_b| over the window.
+        Maximum standard deviation of |f_b| over the window, and of each axis of f_b to stay at rest.
     gyro_rms_radps : float
         Maximum RMS of the bias-corrected rate over the window.
+    axis_exit : bool
+        End a rest on the spread of an axis as well as on the magnitude's.
     """
 
-    def __init__(self, accel_std_mps2: float = 0.35, gyro_rms_radps: float = 0.08, blocks: int = 5):
+    def __init__(self, accel_std_mps2: float = 0.35, gyro_rms_radps: float = 0.08, blocks: int = 5,
+                 axis_exit: bool = True):
         self.accel_std = accel_std_mps2
         self.gyro_rms = gyro_rms_radps
+        self.axis_exit = axis_exit
         self.blocks: deque = deque(maxlen=blocks)
         self._n = 0
         self._sa = self._saa = self._sw = 0.0
         self._sg = [0.0] * 6
+        self._sf = [0.0] * 6
+        self._rest_blocks = 0          # blocks since the rest began
+        self._leaving = False          # a rest ended on the axes while the magnitude was quiet
+        self.std_accel_axes = (0.0, 0.0, 0.0)
         self.stationary = False
         self.mean_gyro = (0.0, 0.0, 0.0)
         self.std_gyro = (0.0, 0.0, 0.0)
@@ -37,6 +54,9 @@ class StationaryDetector:
 
     def add(self, fx, fy, fz, wx, wy, wz, bgx, bgy, bgz) -> None:
         a = math.sqrt(fx * fx + fy * fy + fz * fz)
+        sf = self._sf
+        sf[0] += fx; sf[1] += fy; sf[2] += fz
+        sf[3] += fx * fx; sf[4] += fy * fy; sf[5] += fz * fz
         self._sa += a
         self._saa += a * a
         ux, uy, uz = wx - bgx, wy - bgy, wz - bgz
@@ -50,27 +70,43 @@ class StationaryDetector:
     def end_block(self) -> bool:
         """Close the current block and re-evaluate; returns ``stationary``."""
         if self._n:
-            self.blocks.append((self._n, self._sa, self._saa, self._sw, tuple(self._sg)))
+            self.blocks.append((self._n, self._sa, self._saa, self._sw, tuple(self._sg), tuple(self._sf)))
         self._n = 0
         self._sa = self._saa = self._sw = 0.0
         self._sg = [0.0] * 6
+        self._sf = [0.0] * 6
         if len(self.blocks) < self.blocks.maxlen:
             self.stationary = False
             return False
         n = sa = saa = sw = 0.0
         g = [0.0] * 6
-        for bn, bsa, bsaa, bsw, bsg in self.blocks:
+        f = [0.0] * 6
+        for bn, bsa, bsaa, bsw, bsg, bsf in self.blocks:
             n += bn; sa += bsa; saa += bsaa; sw += bsw
             for i in range(6):
                 g[i] += bsg[i]
+                f[i] += bsf[i]
         gx, gy, gz = g[0], g[1], g[2]
         self.std_gyro = tuple(math.sqrt(max(g[3 + i] / n - (g[i] / n) ** 2, 0.0)) for i in range(3))
+        self.std_accel_axes = tuple(math.sqrt(max(f[3 + i] / n - (f[i] / n) ** 2, 0.0)) for i in range(3))
         mean = sa / n
         var = max(saa / n - mean * mean, 0.0)
         self.mean_accel_norm = mean
         self.mean_gyro = (gx / n, gy / n, gz / n)
-        self.stationary = math.sqrt(var) < self.accel_std and math.sqrt(sw / n) < self.gyro_rms
-        return self.stationary
+        quiet = math.sqrt(var) < self.accel_std and math.sqrt(sw / n) < self.gyro_rms
+        axes = not self.axis_exit or max(self.std_accel_axes) < self.accel_std
+        if not quiet:
+            self._leaving = False
+            stationary = False
+        elif self.stationary:
+            # a stop's deceleration is in the window until the rest has lasted as long as it
+            stationary = axes or (not self._leaving and self._rest_blocks < self.blocks.maxlen)
+            self._leaving = self._leaving or not stationary
+        else:
+            stationary = axes or not self._leaving
+        self._rest_blocks = self._rest_blocks + 1 if stationary else 0
+        self.stationary = stationary
+        return stationary
 
 
 class StepDetector:

@@ -161,6 +161,7 @@ class FusionConfig:
     height_drift_m2ps: float = 0.1
     stationary_accel_std_mps2: float = 0.12       # slow walking (stairs) bobs more than this
     stationary_gyro_rms_radps: float = 0.08
+    stationary_axis_exit: bool = True             # a rest also ends when an axis of f_b spreads (detectors.py)
     step_threshold_mps2: float = 0.35
     adaptive_pedestrian_noise: bool = True        # step / nhc noise raised to what the innovations show
     mount_sigma0_deg: float | None = None         # the unit's offset from the walking direction, prior (0: not estimated)
@@ -304,7 +305,8 @@ class FusionEngine:
         self.aid_nostep = A.ZeroVelocity("nostep", 0.999, sigma_mps=cfg.nostep_sigma_mps)
         self.aid_height = A.HeightHold("height", 0.999, sigma0_m=cfg.height_sigma0_m,
                                        drift_m2ps=cfg.height_drift_m2ps)
-        self.stationary = StationaryDetector(cfg.stationary_accel_std_mps2, cfg.stationary_gyro_rms_radps)
+        self.stationary = StationaryDetector(cfg.stationary_accel_std_mps2, cfg.stationary_gyro_rms_radps,
+                                             axis_exit=cfg.stationary_axis_exit)
         self.steps = StepDetector(threshold_mps2=cfg.step_threshold_mps2)
         # state
         self.ins: Strapdown | None = None
