@@ -51,9 +51,9 @@ def _gps(seq: int, t_s: float, fix: int = 1) -> GpsFix:
                   sentences=["GGA"])
 
 
-def _nav(seq: int, t_s: float, mode: str, source: str = "fused") -> NavState:
+def _nav(seq: int, t_s: float, mode: str, source: str = "fused", src: str = "fusion-1") -> NavState:
     init = mode == "initializing"
-    return NavState(v=1, unit="unit1", src="fusion-1", seq=seq, t_ns=T0 + int(t_s * 1e9), source=source, mode=mode,
+    return NavState(v=1, unit="unit1", src=src, seq=seq, t_ns=T0 + int(t_s * 1e9), source=source, mode=mode,
                     aiding=[], lat_deg=None if init else 52.0, lon_deg=None if init else 5.0, h_m=50.0,
                     vel_ned_mps=[0.0, 1.0, 0.0], roll_deg=0.0, pitch_deg=0.0, yaw_deg=90.0,
                     pos_std_ned_m=[1.0, 1.0, 1.0], vel_std_ned_mps=[0.1] * 3, att_std_deg=[1.0] * 3,
@@ -86,6 +86,39 @@ def test_segments_break_at_gaps_and_at_reinitialisation(tmp_path):
     assert float(ext.find(f"{{{TPX_NS}}}course").text) == pytest.approx(90.0)
     # nav elevation is brought to the GPS's mean-sea-level datum: h 50 - geoid separation 44
     assert float(points[-1].find(f"{GPX_NS}ele").text) == pytest.approx(6.0)
+
+
+def _recording_and_smoothed(tmp_path) -> tuple[Path, Path]:
+    """A unit's recording (its fusion's nav/fused, 20 s at 10 Hz) and what `fusion smooth` writes of
+    it: the forward run's nav/fused again (src fusion-smooth) and nav/smoothed."""
+    from bus_schema import keys
+
+    rec, smoothed = tmp_path / "cim.mcap", tmp_path / "smoothed.mcap"
+    with BusMcapWriter(rec) as w:
+        for i in range(200):
+            w.write(keys.nav("d2s2", "unit1", "fused"), _nav(i, i * 0.1, "gps"))
+    with BusMcapWriter(smoothed) as w:
+        for i in range(200):
+            w.write(keys.nav("d2s2", "unit1", "fused"), _nav(i, i * 0.1, "gps", src="fusion-smooth"))
+            w.write(keys.nav("d2s2", "unit1", "smoothed"), _nav(i, i * 0.1, "gps", "smoothed", src="fusion-smooth"))
+    return rec, smoothed
+
+
+def test_a_smoothed_file_beside_its_recording_adds_the_smoothed_track_not_a_second_fused_one(procs, tmp_path):
+    """The smoothed file holds its forward run's nav/fused too: read with the recording, the fused
+    track is still the unit's own (one segment of 200 points, not 400 interleaved); read alone, the
+    forward run's stands in for it."""
+    rec, smoothed = _recording_and_smoothed(tmp_path)
+    out = tmp_path / "both.gpx"
+    code, proc = _export(procs, str(rec), str(smoothed), "-o", str(out))
+    assert code == 0, proc.output
+    assert tracks_of(out) == {"fused": [200], "smoothed": [200]}
+    ok, err = gpx_valid(out)
+    assert ok, err
+    alone = tmp_path / "alone.gpx"
+    code, proc = _export(procs, str(smoothed), "-o", str(alone))
+    assert code == 0, proc.output
+    assert tracks_of(alone) == {"fused": [200], "smoothed": [200]}
 
 
 @pytest.fixture(scope="module")

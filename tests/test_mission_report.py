@@ -87,3 +87,44 @@ def test_report_of_a_recording_without_nav_is_one_line(tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1, run.stderr
     assert "no unit with nav" in run.stderr
+
+
+def test_the_report_counts_the_units_own_fusion_not_the_smoothers_rerun_nor_the_ins_reference(tmp_path):
+    """A smoothed file holds its forward run's nav/fused and aid reports (src fusion-smooth), and the
+    INS-only reference reports its zero-velocity updates on the fusion's keys: beside the recording,
+    the report's fused track and aid counts are the unit's fusion's alone; from the smoothed file
+    alone, the forward run's stand in."""
+    from bus_schema import AidReport, NavState, keys
+    from bus_schema.mcap import BusMcapWriter
+    from services.gpx_exporter.report import read
+
+    t0 = 1_797_000_000_000_000_000
+
+    def nav(i, src, source="fused"):
+        return NavState(v=1, unit="alpha", src=src, seq=i, t_ns=t0 + i * 10**8, source=source, mode="gps",
+                        aiding=[], lat_deg=52.0 + i * 1e-6, lon_deg=5.0, h_m=50.0, vel_ned_mps=[1.0, 0.0, 0.0],
+                        roll_deg=0.0, pitch_deg=0.0, yaw_deg=0.0, pos_std_ned_m=[1.0] * 3, vel_std_ned_mps=[0.1] * 3,
+                        att_std_deg=[1.0] * 3, gyro_bias_radps=[0.0] * 3, accel_bias_mps2=[0.0] * 3, dist_m=i * 0.1)
+
+    def aid(i, src, name, fused):
+        return AidReport(v=1, unit="alpha", src=src, seq=i, t_ns=t0 + i * 10**8, aid=name, observation=[0.0],
+                         innovation=[0.0], innovation_var=[1.0], test_ratio=0.1, rejected=not fused, fused=fused,
+                         reason=None if fused else "gate")
+
+    rec, smoothed = tmp_path / "cim.mcap", tmp_path / "smoothed.mcap"
+    with BusMcapWriter(rec) as w:
+        for i in range(50):
+            w.write(keys.nav("d2s2", "alpha", "fused"), nav(i, "fusion-1a2b"))
+            w.write(keys.aid("d2s2", "alpha", "zupt"), aid(i, "fusion-1a2b", "zupt", True))
+            w.write(keys.aid("d2s2", "alpha", "zupt"), aid(i, "fusion-ins-3c4d", "zupt", i % 2 == 0))
+    with BusMcapWriter(smoothed) as w:
+        for i in range(50):
+            w.write(keys.nav("d2s2", "alpha", "fused"), nav(i, "fusion-smooth"))
+            w.write(keys.nav("d2s2", "alpha", "smoothed"), nav(i, "fusion-smooth", "smoothed"))
+            w.write(keys.aid("d2s2", "alpha", "zupt"), aid(i, "fusion-smooth", "zupt", True))
+    units, _ = read([rec, smoothed])
+    log = units["alpha"]
+    assert len(log.fused) == 50 and len(log.smoothed) == 50
+    assert dict(log.aids) == {("zupt", "fused"): 50}
+    units, _ = read([smoothed])
+    assert len(units["alpha"].fused) == 50 and dict(units["alpha"].aids) == {("zupt", "fused"): 50}

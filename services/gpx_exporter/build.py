@@ -38,6 +38,7 @@ from bus_schema.messages import GpsFix, Message, NavState
 TPX_NS = "http://www.garmin.com/xmlschemas/TrackPointExtension/v2"
 TPX_XSD = "https://www8.garmin.com/xmlschemas/TrackPointExtensionv2.xsd"
 TRACK_NAMES = ("gps", "ins", "fused", "smoothed")
+SMOOTH_SRC = "fusion-smooth"    # the src of what `fusion smooth` writes, its forward run's nav/fused too
 DEFAULT_GAP_S = 5.0
 
 
@@ -91,6 +92,7 @@ class TrackSet:
 
     def __init__(self, gap_s: float = DEFAULT_GAP_S):
         self.tracks = {name: Track(name, gap_s) for name in TRACK_NAMES}
+        self._rerun_fused = Track("fused", gap_s)   # a smoothed file's forward run (see settle)
         self.units: set[str] = set()
         self.geoid_sep_m: float | None = None
         self.nav_seen = False
@@ -124,10 +126,21 @@ class TrackSet:
                                      fix.course_deg))
         return True
 
+    def settle(self) -> None:
+        """After the last message: the fused track is the unit's own fusion's. A smoothed file
+        holds its forward run's nav/fused as well (src ``fusion-smooth``); read beside the
+        recording it would interleave a second fused track with the first, so it stands in only
+        where the recordings have no fused track of their own."""
+        if not self.tracks["fused"].points and self._rerun_fused.points:
+            self.tracks["fused"] = self._rerun_fused
+        self._rerun_fused = Track("fused", self._rerun_fused.gap_s)
+
     def _add_nav(self, nav: NavState) -> bool:
-        track = self.tracks[nav.source]
-        previous = self._mode.get(nav.source)
-        self._mode[nav.source] = nav.mode
+        rerun = nav.source == "fused" and nav.src == SMOOTH_SRC
+        track = self._rerun_fused if rerun else self.tracks[nav.source]
+        mode_key = "rerun" if rerun else nav.source
+        previous = self._mode.get(mode_key)
+        self._mode[mode_key] = nav.mode
         if nav.mode == "initializing":
             if previous != "initializing":
                 track.break_segment()

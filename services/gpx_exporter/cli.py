@@ -143,6 +143,7 @@ def load(paths: list[Path], *, unit: str | None, gap_s: float):
                 tracks.add(msg)
     except Exception as exc:
         raise InputError(f"{names}: damaged MCAP data ({type(exc).__name__}: {exc})") from None
+    tracks.settle()
     return tracks, truth, unit, bad
 
 

@@ -27,6 +27,8 @@ from bus_schema import codec, keys
 from bus_schema.mcap import iter_records, read_metadata
 from bus_schema.messages import AidReport, Alert, GpsFix, Health, NavState
 
+from .build import SMOOTH_SRC
+
 LINK_GAP_S = 2.0
 
 
@@ -39,6 +41,8 @@ class UnitLog:
     smoothed: list = field(default_factory=list)    # (t_ns, lat, lon, sigma_h)
     gps: list = field(default_factory=list)         # (t_ns, lat, lon)
     aids: Counter = field(default_factory=Counter)  # (aid, outcome) -> n
+    fused_by_src: dict = field(default_factory=lambda: defaultdict(list))   # src -> fused rows
+    aids_by_src: dict = field(default_factory=lambda: defaultdict(Counter))  # src -> (aid, outcome) -> n
     alerts: list = field(default_factory=list)      # (t_ns, kind, reason, lat, lon): pass-monitor's Alerts,
                                                     # each change of kind once (not its repeats)
     health: dict = field(default_factory=dict)      # service -> last counters
@@ -69,7 +73,7 @@ def read(paths: list[Path]) -> tuple[dict[str, UnitLog], dict]:
                         continue
                     s_h = float(np.hypot(m.pos_std_ned_m[0], m.pos_std_ned_m[1]))
                     if key.name == "fused":
-                        log.fused.append((m.t_ns, m.lat_deg, m.lon_deg, s_h, m.mode, m.dist_m))
+                        log.fused_by_src[m.src].append((m.t_ns, m.lat_deg, m.lon_deg, s_h, m.mode, m.dist_m))
                     else:
                         log.smoothed.append((m.t_ns, m.lat_deg, m.lon_deg, s_h))
                 elif key.kind == "sensor" and key.name == "gps":
@@ -79,7 +83,7 @@ def read(paths: list[Path]) -> tuple[dict[str, UnitLog], dict]:
                 elif key.kind == "aid":
                     m = codec.decode(AidReport, rec.data)
                     outcome = "fused" if m.fused else f"refused ({m.reason or 'gate'})" if m.rejected else "skipped"
-                    log.aids[(m.aid, outcome)] += 1
+                    log.aids_by_src[m.src][(m.aid, outcome)] += 1
                 elif key.kind == "alert":
                     m = codec.decode(Alert, rec.data)
                     log.alerts.append((m.t_ns, m.kind, m.reason, m.lat_deg, m.lon_deg))
@@ -89,11 +93,30 @@ def read(paths: list[Path]) -> tuple[dict[str, UnitLog], dict]:
             except codec.MessageError:
                 continue
     for log in units.values():
+        _choose_fusion(log)
         log.fused.sort()
         log.smoothed.sort()
         log.gps.sort()
         log.alerts = _changes(sorted(log.alerts, key=lambda a: a[0]))
     return {u: log for u, log in sorted(units.items()) if log.fused or log.smoothed}, dict(meta)
+
+
+def _choose_fusion(log: UnitLog) -> None:
+    """The fused track and the aid reports of the unit's own fusion.
+
+    A smoothed file holds its forward run's ``nav/fused`` and aid reports too
+    (src ``fusion-smooth``), and the INS-only reference (``fusion-ins``) reports
+    its zero-velocity updates on the same keys as the fusion. The report shows
+    what the unit's fusion did (every instance of it, across restarts); the
+    smoother's forward run only where the recordings have no fusion of their own.
+    """
+    live = {src for src in log.fused_by_src if src != SMOOTH_SRC}
+    chosen = live or set(log.fused_by_src)
+    log.fused = [row for src in chosen for row in log.fused_by_src[src]]
+    log.aids = Counter()
+    for src, counts in log.aids_by_src.items():
+        if src in chosen:
+            log.aids.update(counts)
 
 
 def _changes(alerts: list) -> list:
