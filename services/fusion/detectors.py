@@ -17,11 +17,11 @@ class StationaryDetector:
     A walker setting off accelerates forward before the gait's bounce is any
     size, and ``|f_b| = sqrt(g^2 + a^2)`` hardly moves then: judged by the
     magnitude alone, a rest lasted until the walker was at 0.1-0.4 m/s, and
-    the zero-velocity updates held that motion at zero. So a rest that has filled the window also ends when any
-    axis of ``f_b`` spreads (``axis_exit``); until the magnitude shows the
-    walk, it comes back only when the axes are quiet too. A rest begins on the
-    magnitude and the rate alone (a stop's deceleration is still in the
-    window then).
+    the zero-velocity updates held that motion at zero. So a rest that has
+    filled the window also ends when any axis of ``f_b`` spreads
+    (``axis_exit``); until the magnitude shows the walk, it comes back only
+    when the axes are quiet too. A rest begins on the magnitude and the rate
+    alone (a stop's deceleration is still in the window then).
 
     Parameters
     ----------
