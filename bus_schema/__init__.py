@@ -8,6 +8,7 @@ from .codec import MessageError, decode, decode_any, encode, json_schema, to_dic
 from .messages import (
     MESSAGE_TYPES,
     SCHEMA_VERSION,
+    SMOOTHER_SRC,
     AidReport,
     Alert,
     AlertCommand,
@@ -24,6 +25,6 @@ from .messages import (
 
 __all__ = [
     "keys", "MessageError", "decode", "decode_any", "encode", "json_schema", "to_dict",
-    "MESSAGE_TYPES", "SCHEMA_VERSION", "AidReport", "Alert", "AlertCommand", "CompassSample", "DeviceInfo", "GpsFix",
+    "MESSAGE_TYPES", "SCHEMA_VERSION", "SMOOTHER_SRC", "AidReport", "Alert", "AlertCommand", "CompassSample", "DeviceInfo", "GpsFix",
     "Health", "ImuSample", "Message", "NavState", "RawChunk", "Truth",
 ]

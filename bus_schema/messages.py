@@ -25,6 +25,9 @@ from typing import Annotated, ClassVar, Literal, Optional
 import msgspec
 
 SCHEMA_VERSION = 1
+# the src of everything `fusion smooth` writes, its forward run's nav/fused and AidReports too: a
+# file's, not a live publisher's (no per-start suffix), so readers can tell a re-run from the unit's fusion
+SMOOTHER_SRC = "fusion-smooth"
 
 Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
 NonNegInt = Annotated[int, msgspec.Meta(ge=0)]

@@ -129,8 +129,9 @@ def test_step_detector_reads_its_rate_from_the_data(rate_hz):
     assert det.excursion_m() == pytest.approx(expected, rel=0.06), (det.excursion_m(), expected)
 
 
-def _rest_then(det, seconds_rest, motion, seconds_motion, rate_hz=100.0, block=10, seed=0):
-    """Feed rest, then ``motion(t) -> (fx, fy, fz)``; returns the detector's decision per block."""
+def _rest_then(det, seconds_rest, motion, seconds_motion, rate_hz=100.0, block=10, seed=0, on_block=None):
+    """Feed rest, then ``motion(t) -> (fx, fy, fz)``; returns the detector's decision per block
+    (``on_block()`` is called after each)."""
     rng = np.random.default_rng(seed)
     g = 9.81
     out = []
@@ -142,6 +143,8 @@ def _rest_then(det, seconds_rest, motion, seconds_motion, rate_hz=100.0, block=1
         det.add(fx, fy, fz, 0.001, -0.001, 0.0, 0.0, 0.0, 0.0)
         if (k + 1) % block == 0:
             out.append((t, det.end_block()))
+            if on_block is not None:
+                on_block()
     return out
 
 
@@ -161,6 +164,21 @@ def test_a_rest_ends_when_the_walker_sets_off_though_the_force_magnitude_hardly_
         assert all(not st for t, st in decisions if t >= moving[0]), "the rest came back while the walk went on"
     else:
         assert not moving, "the magnitude alone was expected to miss this start"
+
+
+def test_a_rest_that_comes_back_while_the_walker_sets_off_ends_at_the_next_spread():
+    """A gentle start (a 0.5 m/s^2 surge): for a moment the forward axis's window is quiet and the
+    rest comes back, but only for as long as the axes stay quiet; the grace a stop's rest gets
+    while its deceleration is in the window is not given to it."""
+    g = 9.81
+    gentle = lambda t: (0.5 * min(t / 0.3, 1.0) + 0.5 * min(t, 1.0) * math.sin(2 * math.pi * 1.8 * t), 0.0, -g)
+    det = StationaryDetector(0.12, 0.08)
+    quiet_axes = []
+    decisions = _rest_then(det, 3.0, gentle, 1.5, on_block=lambda: quiet_axes.append(max(det.std_accel_axes) < 0.12))
+    first_exit = next(i for i, (t, st) in enumerate(decisions) if t >= 0.0 and not st)
+    came_back = [i for i in range(first_exit, len(decisions)) if decisions[i][1]]
+    assert came_back, "this start was expected to look quiet on the axes for a moment"
+    assert all(quiet_axes[i] for i in came_back), [(decisions[i][0], quiet_axes[i]) for i in came_back]
 
 
 def test_a_stop_begins_its_rest_on_the_magnitude_though_the_window_holds_the_deceleration():

@@ -7,6 +7,11 @@ from collections import deque
 from dataclasses import dataclass
 
 
+def _axis_std(sums: list, n: float) -> tuple:
+    """Per-axis standard deviations from sums ``(x, y, z, x^2, y^2, z^2)`` of ``n`` samples."""
+    return tuple(math.sqrt(max(sums[3 + i] / n - (sums[i] / n) ** 2, 0.0)) for i in range(3))
+
+
 class StationaryDetector:
     """Fires when the specific-force magnitude and the rate are quiet over a window.
 
@@ -87,8 +92,8 @@ class StationaryDetector:
                 g[i] += bsg[i]
                 f[i] += bsf[i]
         gx, gy, gz = g[0], g[1], g[2]
-        self.std_gyro = tuple(math.sqrt(max(g[3 + i] / n - (g[i] / n) ** 2, 0.0)) for i in range(3))
-        self.std_accel_axes = tuple(math.sqrt(max(f[3 + i] / n - (f[i] / n) ** 2, 0.0)) for i in range(3))
+        self.std_gyro = _axis_std(g, n)
+        self.std_accel_axes = _axis_std(f, n)
         mean = sa / n
         var = max(saa / n - mean * mean, 0.0)
         self.mean_accel_norm = mean

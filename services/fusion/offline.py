@@ -14,7 +14,7 @@ import json
 import math
 from dataclasses import dataclass, field
 
-from bus_schema import codec, keys
+from bus_schema import SMOOTHER_SRC, codec, keys
 from bus_schema.mcap import BusMcapWriter, iter_message_data, read_metadata, topics
 
 from .engine import FusionConfig, FusionEngine
@@ -152,7 +152,7 @@ def all_units(path, required: bool = True) -> list[tuple[str, str, dict[str, str
     return units
 
 
-def run_smooth(in_path, out_path, config: FusionConfig, *, src: str = "fusion-smooth",
+def run_smooth(in_path, out_path, config: FusionConfig, *, src: str = SMOOTHER_SRC,
                engines: list[FusionEngine] | None = None) -> list[SmoothResult]:
     """Forward filter and fixed-interval smoother for every unit of ``in_path``.
 

@@ -33,12 +33,11 @@ from dataclasses import dataclass, field
 import gpxpy
 import gpxpy.gpx
 
-from bus_schema.messages import GpsFix, Message, NavState
+from bus_schema.messages import SMOOTHER_SRC, GpsFix, Message, NavState
 
 TPX_NS = "http://www.garmin.com/xmlschemas/TrackPointExtension/v2"
 TPX_XSD = "https://www8.garmin.com/xmlschemas/TrackPointExtensionv2.xsd"
 TRACK_NAMES = ("gps", "ins", "fused", "smoothed")
-SMOOTH_SRC = "fusion-smooth"    # the src of what `fusion smooth` writes, its forward run's nav/fused too
 DEFAULT_GAP_S = 5.0
 
 
@@ -133,10 +132,9 @@ class TrackSet:
         where the recordings have no fused track of their own."""
         if not self.tracks["fused"].points and self._rerun_fused.points:
             self.tracks["fused"] = self._rerun_fused
-        self._rerun_fused = Track("fused", self._rerun_fused.gap_s)
 
     def _add_nav(self, nav: NavState) -> bool:
-        rerun = nav.source == "fused" and nav.src == SMOOTH_SRC
+        rerun = nav.source == "fused" and nav.src == SMOOTHER_SRC
         track = self._rerun_fused if rerun else self.tracks[nav.source]
         mode_key = "rerun" if rerun else nav.source
         previous = self._mode.get(mode_key)

@@ -25,9 +25,7 @@ import numpy as np
 
 from bus_schema import codec, keys
 from bus_schema.mcap import iter_records, read_metadata
-from bus_schema.messages import AidReport, Alert, GpsFix, Health, NavState
-
-from .build import SMOOTH_SRC
+from bus_schema.messages import SMOOTHER_SRC, AidReport, Alert, GpsFix, Health, NavState
 
 LINK_GAP_S = 2.0
 
@@ -110,7 +108,7 @@ def _choose_fusion(log: UnitLog) -> None:
     what the unit's fusion did (every instance of it, across restarts); the
     smoother's forward run only where the recordings have no fusion of their own.
     """
-    live = {src for src in log.fused_by_src if src != SMOOTH_SRC}
+    live = {src for src in log.fused_by_src if src != SMOOTHER_SRC}
     chosen = live or set(log.fused_by_src)
     log.fused = [row for src in chosen for row in log.fused_by_src[src]]
     log.aids = Counter()
