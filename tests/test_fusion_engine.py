@@ -158,6 +158,53 @@ def test_zupt_and_zaru_gates(walking_engine):
     _gate_pair(e, e.aid_zaru, e.aid_zaru.matrices(bg + 0.002, bg, w), e.aid_zaru.matrices(bg + 0.3, bg, w))
 
 
+def _rest_on_counts(hold: str, seconds: float = 40.0):
+    """An engine at rest for ``seconds`` on a 10-bit gyro: x dithered by noise of a count (its mean is
+    the bias), y reading one count nine samples in ten and none the tenth (its mean, 0.9 count, says
+    little: a bias anywhere near the boundary between the two counts reads so with a little noise), z
+    (the heading axis) none throughout. At 10 s the y bias estimate is set to 0.5 count, as a walk
+    with GNSS might have left it."""
+    cfg = FusionConfig(initial_position=(52.0, 5.0, 0.0), gyro_rest_hold=hold)
+    lsb = cfg.gyro_lsb_radps
+    engine = FusionEngine(cfg)
+    rng = np.random.default_rng(3)
+    t0 = 1_700_000_000_000_000_000
+    g = geodesy.gravity_mps2(math.radians(52.0), 0.0)
+    pitch = []
+    for k in range(int(seconds * 100)):
+        wx = lsb * round(0.3 + rng.normal(0.0, 1.0))
+        wy = 0.0 if k % 10 == 0 else lsb
+        engine.push("imu", NS(t_ns=t0 + k * 10_000_000, accel_mps2=[0.0, 0.0, -g], gyro_radps=[wx, wy, 0.0]))
+        if k == 1000:
+            engine.ins.bg[1] = 0.5 * lsb
+        if k > 1000 and k % 100 == 0:
+            pitch.append(engine.ins.euler()[1])
+    engine.finish()
+    return engine, lsb, np.array(pitch)
+
+
+def test_a_gyro_reading_two_counts_at_rest_gives_the_bias_once_and_holds_the_attitude():
+    engine, lsb, pitch = _rest_on_counts("tilt")
+    sd = np.sqrt(np.diag(engine.ekf.P)[S.bg])
+    q_sd = lsb / math.sqrt(12.0)
+    # the undithered tilt axis: one rest's worth of information, not every update's
+    assert sd[1] > 0.5 * q_sd, sd / q_sd
+    # and the rest does not put the counts' mean back over the bias the walk left
+    assert engine.ins.bg[1] == pytest.approx(0.5 * lsb, abs=0.01 * lsb)
+    # while the body, which does not turn, keeps its attitude
+    assert np.ptp(pitch) < math.radians(0.05), np.degrees(np.ptp(pitch))
+    # the dithered axis still learns its bias from the rest, to far better than a count
+    assert sd[0] < 0.2 * q_sd and abs(engine.ins.bg[0] - 0.3 * lsb) < 0.1 * lsb, (sd / q_sd, engine.ins.bg[0] / lsb)
+    # the heading axis keeps every update (indoors only the compass would teach it otherwise)
+    assert sd[2] < 0.1 * q_sd, sd / q_sd
+    # fused at every update as independent, the counts' mean becomes the bias, with a false certainty
+    before, _, _ = _rest_on_counts("off")
+    assert np.sqrt(before.ekf.P[S.index("bg", 1), S.index("bg", 1)]) < 0.1 * q_sd
+    assert before.ins.bg[1] == pytest.approx(0.9 * lsb, abs=0.05 * lsb)
+    with pytest.raises(ValueError, match="gyro_rest_hold"):
+        FusionConfig(gyro_rest_hold="yes")
+
+
 def test_pedestrian_gates(walking_engine):
     from services.fusion.aids import heading_frame
     e = walking_engine

@@ -302,15 +302,17 @@ def test_the_first_fix_after_dead_reckoning_is_judged_against_the_step_scale(bac
     covariance alone they failed the gate and waited for the re-acquisition (20 s of refused
     fixes). With that share added to P on return they are fused at once. (The GNSS velocity is
     weighed at 0.3 m/s and white, as before it followed HDOP and its correlation, the GNSS bias
-    estimate is held across the outage, as before it decayed there, and a rest ends on the force's
-    magnitude alone, as before the axes could end it: with any of these as shipped, this walk's
-    fixes come back close enough to pass either way.)"""
+    estimate is held across the outage, as before it decayed there, a rest ends on the force's
+    magnitude alone, as before the axes could end it, and a rest's gyro counts update the bias at
+    every update, as before the tilt axes held their attitude instead: with any of these as shipped,
+    this walk's fixes come back close enough to pass either way.)"""
     sc, msgs = back_from_indoors
     counters = {}
     for flag in (True, False):
         engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg, dr_scale_on_return=flag,
                                            gps_speed_uere_mps=0.27, gps_lever_m=0.0, gps_speed_tau_s=0.0,
-                                           gps_bias_decay="held", stationary_axis_exit=False))
+                                           gps_bias_decay="held", stationary_axis_exit=False,
+                                           gyro_rest_hold="off"))
         feed(engine, msgs)
         counters[flag] = engine.counters
     assert counters[True]["dr_scale_widened"] >= 1

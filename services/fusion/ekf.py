@@ -144,8 +144,10 @@ class ErrorStateEKF:
         return ekf
 
     def propagate(self, T: float, f_n: np.ndarray, C_nb: np.ndarray, omega_in_n: np.ndarray,
-                  coriolis_n: np.ndarray, extra_q: np.ndarray | None = None, t_ns: int = 0) -> None:
-        """Propagate ``P`` over ``T`` s with the mean specific force ``f_n`` (3,) (``t_ns``: for the log)."""
+                  coriolis_n: np.ndarray, extra_q: np.ndarray | None = None, t_ns: int = 0,
+                  bg_held: np.ndarray | None = None) -> None:
+        """Propagate ``P`` over ``T`` s with the mean specific force ``f_n`` (3,) (``t_ns``: for the log;
+        ``bg_held``: (3,) bool, the gyro axes whose rate the strapdown held, ``Strapdown.bg_hold``)."""
         if T <= 0.0:
             return
         F = self._F
@@ -153,7 +155,8 @@ class ErrorStateEKF:
         F[S.vel, S.ba] = -C_nb
         _set_skew(F, self._vel, self._vel, coriolis_n, -1.0)
         _set_skew(F, self._att, self._att, omega_in_n, -1.0)
-        F[S.att, S.bg] = C_nb
+        # an axis whose rate the strapdown holds at rest does not integrate the bias error
+        F[S.att, S.bg] = C_nb if bg_held is None else C_nb * ~bg_held
         FT = F * T
         Phi = self._I + FT + 0.5 * (FT @ FT)
         P = Phi @ self.P @ Phi.T

@@ -153,6 +153,8 @@ class FusionConfig:
     zupt_sigma_mps: float = 0.02
     zaru_sigma_radps: float = 0.003
     gyro_lsb_radps: float | None = None  # one ADC count of the IDG300 (~1.6 deg/s)
+    gyro_rest_hold: str = "tilt"                  # at rest, a tilt axis on its counts holds the attitude, not the bias
+                                                  # ("all" axes; "off": none, and the former quantisation rule)
     nhc_lateral_sigma_mps: float = 0.12
     nhc_vertical_sigma_mps: float = 0.15          # stairs: 0.2-0.3 m/s up or down
     step_sigma_mps: float = 0.12
@@ -187,6 +189,8 @@ class FusionConfig:
         bad = set(self.gps_pos_consider) - {"mount", "step"}
         if bad:
             raise ValueError(f"gps_pos_consider {sorted(bad)!r}: only \"mount\" and \"step\" can be held from GNSS positions")
+        if self.gyro_rest_hold not in ("tilt", "all", "off"):
+            raise ValueError(f"gyro_rest_hold {self.gyro_rest_hold!r}: must be \"tilt\", \"all\" or \"off\"")
         if self.gps_bias_decay not in ("held", "gaps", "always"):
             raise ValueError(f"gps_bias_decay {self.gps_bias_decay!r}: must be \"held\", \"gaps\" or \"always\"")
         if self.horizon_s is None:
@@ -615,7 +619,8 @@ class FusionEngine:
             f_n = dv / T
             w_in = ins.omega_in_n()
             cor = w_in + np.array([ins.wie_n, 0.0, ins.wie_d])
-            self.ekf.propagate(T, f_n, ins.C_nb(), w_in, cor, t_ns=self.t_ns)
+            held = None if ins.bg_hold is None else np.array([h is not None for h in ins.bg_hold])
+            self.ekf.propagate(T, f_n, ins.C_nb(), w_in, cor, t_ns=self.t_ns, bg_held=held)
         if extra_T > 0.0:
             self.ekf.propagate(extra_T, np.array([0.0, 0.0, -ins.g]), ins.C_nb(), ins.omega_in_n(), np.zeros(3),
                                t_ns=self.t_ns)
@@ -636,17 +641,9 @@ class FusionEngine:
         if stationary:
             self.apply(self.aid_zupt, t, self.aid_zupt.matrices(ins.v_n()), observation=[0.0, 0.0, 0.0])
             if self.full:
-                # A 10-bit gyro at rest reads one count (1.6 deg/s) unless noise dithers it: the
-                # mean of an undithered axis is off by up to half a count, so it is no zero-rate
-                # measurement. Axes whose readings move are used; the others get the
-                # quantisation variance.
-                omega_ie_b = ins.C_nb().T @ np.array([ins.wie_n, 0.0, ins.wie_d])
-                mg = np.array(self.stationary.mean_gyro)
-                z, H, R = self.aid_zaru.matrices(mg, np.array(ins.bg), omega_ie_b)
-                for i, sd in enumerate(self.stationary.std_gyro):
-                    if sd < self.cfg.gyro_lsb_radps * 0.3:
-                        R[i, i] += self.cfg.gyro_lsb_radps ** 2 / 12.0
-                self.apply(self.aid_zaru, t, (z, H, R), observation=list(mg))
+                self._zero_rate(t)
+        else:
+            ins.bg_hold = None
         if not (self.full and self.cfg.pedestrian):
             return
         if not self._yaw_known:
@@ -682,6 +679,56 @@ class FusionEngine:
             k = S.index("pos", DOWN)
             if self.ekf.P[k, k] > R[0, 0]:
                 self.apply(self.aid_height, t, (z, H, R), observation=[self._h_ref])
+
+    def _zero_rate(self, t: int) -> None:
+        """At rest the mean gyro is the bias plus Earth rate (ZARU), to within what its counts allow.
+
+        A 10-bit gyro reads counts of 1.6 deg/s. With noise of a count or more the mean of a rest's
+        readings is the bias; with less it is pulled towards the nearest count: one count read
+        throughout says the bias is within half a count of it, whatever the rest's length. With
+        noise ``sigma_n`` that pull swings by ``(lsb / pi) exp(-2 pi^2 sigma_n^2 / lsb^2)`` about
+        the bias, so its variance is taken as ``lsb^2 / 12 x exp(-4 pi^2 sigma_n^2 / lsb^2)``, with
+        ``sigma_n^2`` the readings' variance less the quantisation's own ``lsb^2 / 12``
+        (Sheppard): the whole ``lsb^2 / 12`` for one count, three quarters of it for nine readings
+        in ten on one count and the tenth on the next, nothing for a well-dithered axis.
+
+        That error is the same at every update of the rest, so fused ten times a second as if
+        independent it sets the bias to the count with a false certainty, and the walk after the
+        rest turns at the difference (a pitch 1.5 deg off within 8 s, "Results, fourteenth
+        round"). On the tilt axes (``gyro_rest_hold`` "tilt"; "all": every axis; "off": none, and the
+        former rule: the whole ``lsb^2 / 12`` where the readings spread less than 0.3 count) a
+        rest updates the bias only while the bias is less certain than that, and the strapdown
+        meanwhile integrates the readings' own mean as the rate at rest: the body does not turn,
+        so its attitude holds whatever the bias. The heading axis keeps the updates: indoors only
+        the compass would teach its bias otherwise, and a disturbed field teaches it a turn.
+        """
+        ins, cfg = self.ins, self.cfg
+        C = ins.C_nb()
+        omega_ie_b = C.T @ np.array([ins.wie_n, 0.0, ins.wie_d])
+        mg = np.array(self.stationary.mean_gyro)
+        z, H, R = self.aid_zaru.matrices(mg, np.array(ins.bg), omega_ie_b)
+        lsb2 = cfg.gyro_lsb_radps ** 2
+        keep, hold = [], [None, None, None]
+        for i, sd in enumerate(self.stationary.std_gyro):
+            q = 0.0
+            if lsb2 > 0.0 and cfg.gyro_rest_hold == "off":     # the former rule
+                q = lsb2 / 12.0 if sd < 0.3 * cfg.gyro_lsb_radps else 0.0
+            elif lsb2 > 0.0:
+                noise2 = max(sd * sd - lsb2 / 12.0, 0.0)
+                q = lsb2 / 12.0 * math.exp(-4.0 * math.pi ** 2 * noise2 / lsb2)
+            R[i, i] += q
+            tilt_axis = abs(C[2, i]) < 0.7                     # more than 45 deg from the vertical
+            held = q > self.aid_zaru.sigma_radps ** 2 and (
+                cfg.gyro_rest_hold == "all" or (cfg.gyro_rest_hold == "tilt" and tilt_axis))
+            if held:
+                hold[i] = float(mg[i] - omega_ie_b[i])
+                k = S.index("bg", i)
+                if self.ekf.P[k, k] <= q:
+                    continue
+            keep.append(i)
+        ins.bg_hold = hold if any(h is not None for h in hold) else None
+        if keep:
+            self.apply(self.aid_zaru, t, (z[keep], H[keep], R[np.ix_(keep, keep)]), observation=list(mg))
 
     def _step_update(self, t: int, zHR, speed: float) -> None:
         """Step speed, gated; after 3 rejections in a row the velocity is re-acquired from the steps."""

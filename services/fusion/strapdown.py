@@ -87,6 +87,11 @@ class Strapdown:
         Accelerometer bias estimate, body, m/s^2 (subtracted from the samples).
     bg : list of 3 float
         Gyro bias estimate, body, rad/s.
+    bg_hold : list of 3 (float or None), or None
+        At rest, per axis, what the gyro reads there (Earth rate removed), used instead of ``bg``
+        on the axes where it is not None: an undithered gyro at rest reads one count, whose
+        difference from the bias is the same every sample, so the attitude integrates it as a
+        rotation that is not there (``FusionEngine._zero_rate``). None: ``bg`` on every axis.
     """
 
     def __init__(self, lat_rad: float, lon_rad: float, h_m: float, v_n=(0.0, 0.0, 0.0),
@@ -96,6 +101,7 @@ class Strapdown:
         self.qa, self.qb, self.qc, self.qd = quat_from_euler(*rpy_rad)
         self.ba = [0.0, 0.0, 0.0]
         self.bg = [0.0, 0.0, 0.0]
+        self.bg_hold: list[float | None] | None = None
         self.earth_every = int(earth_every)
         self._count = 0
         # The last bias-corrected specific force and rate in NED / body, for the filter.
@@ -121,6 +127,9 @@ class Strapdown:
             self._count = 0
             self.refresh_earth()
         bg, ba = self.bg, self.ba
+        hold = self.bg_hold
+        if hold is not None:
+            bg = [b if h is None else h for b, h in zip(bg, hold)]
         wx -= bg[0]; wy -= bg[1]; wz -= bg[2]
         fx -= ba[0]; fy -= ba[1]; fz -= ba[2]
         vn, ve, vd = self.vn, self.ve, self.vd
