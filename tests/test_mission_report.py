@@ -128,3 +128,28 @@ def test_the_report_counts_the_units_own_fusion_not_the_smoothers_rerun_nor_the_
     assert dict(log.aids) == {("zupt", "fused"): 50}
     units, _ = read([smoothed])
     assert len(units["alpha"].fused) == 50 and dict(units["alpha"].aids) == {("zupt", "fused"): 50}
+
+
+def test_the_report_names_each_recording_sessions_start_and_units(tmp_path):
+    """A file the recorder wrote: its session record (written as the file opens, before any unit is
+    heard) gives the start in UTC and the software; the units come from the file's summary."""
+    import time
+
+    from bus_schema import codec, keys
+    from services.gpx_exporter.report import read, render
+    from services.recorder.sink import RecordingSink, SinkConfig
+    from simulator import loadgen
+
+    sink = RecordingSink(SinkConfig(path=tmp_path / "team.mcap", fsync=False))
+    for unit in ("alpha", "bravo"):
+        walk = loadgen.walk(unit, 1_797_000_000_000_000_000, loadgen.WalkConfig(duration_s=3, raw=False))
+        for key, msg in loadgen.build_messages(walk, unit, "fusion-1a2b"):
+            sink.add(key, codec.encode(msg), time.time_ns())
+    sink.close()
+    units, meta = read(sink.files)
+    assert sorted(units) == ["alpha", "bravo"]
+    page = render(units, meta, [p.name for p in sink.files])
+    sessions = page.split('<div class="sessions">', 1)[1].split("</div>", 1)[0]
+    start = meta["session"][0]["start_time_utc"]
+    assert start.endswith("Z") and start in sessions, sessions
+    assert "alpha,bravo" in sessions and meta["session"][0]["software_version"] in sessions

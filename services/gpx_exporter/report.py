@@ -295,8 +295,11 @@ in {len(outages(log.fused))} stretches</p>
             if svc.startswith("recorder"):
                 for k, v in sorted(counters.items()):
                     rec_rows.append((f"{unit} {svc}: {k}", v))
-    sessions = [(r.get("start_time", r.get("start", "")), r.get("software_version", r.get("version", "")),
-                 r.get("units", "")) for r in meta.get("session", [])]
+    # the recorder writes a session record as each file opens, when it may not have heard a unit yet:
+    # the units come from the file's summary, written as it closes (a file cut by a power loss has none)
+    summary_units = sorted({u for r in meta.get("summary", []) for u in r.get("units", "").split(",") if u})
+    sessions = [(r.get("start_time_utc", r.get("start_time", "")), r.get("software_version", r.get("version", "")),
+                 r.get("units") or ",".join(summary_units)) for r in meta.get("session", [])]
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
 <title>d2s2 mission report</title>
