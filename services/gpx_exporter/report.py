@@ -190,7 +190,8 @@ def team_map(units: dict[str, UnitLog]) -> str:
             t = f[:, 0]
             for a, b in outages(log.fused):
                 m = (t >= a) & (t <= b)
-                ax.plot(e[m], n[m], color=c, lw=3.0, alpha=0.25, solid_capstyle="round")
+                # wide enough to show round the smoothed track drawn over it
+                ax.plot(e[m], n[m], color=c, lw=8.0, alpha=0.2, solid_capstyle="round", zorder=1)
         if log.smoothed:
             s = np.array(log.smoothed)
             n, e = _ne(s[:, 1], s[:, 2], lat0, lon0)
