@@ -135,7 +135,7 @@ def test_the_report_names_each_recording_sessions_start_and_units(tmp_path):
     heard) gives the start in UTC and the software; the units come from the file's summary."""
     import time
 
-    from bus_schema import codec, keys
+    from bus_schema import codec
     from services.gpx_exporter.report import read, render
     from services.recorder.sink import RecordingSink, SinkConfig
     from simulator import loadgen
