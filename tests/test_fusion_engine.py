@@ -193,6 +193,10 @@ def test_a_gyro_reading_two_counts_at_rest_gives_the_bias_once_and_holds_the_att
     assert engine.ins.bg[1] == pytest.approx(0.5 * lsb, abs=0.01 * lsb)
     # while the body, which does not turn, keeps its attitude
     assert np.ptp(pitch) < math.radians(0.05), np.degrees(np.ptp(pitch))
+    # its reports leave that axis out once it is left out of the update, observation and all
+    zaru = [o[2] for o in engine.drain() if o[0] == "aid" and o[1] == "zaru"]
+    assert all(len(r["observation"]) == len(r["innovation"]) == len(r["innovation_var"]) for r in zaru)
+    assert {len(r["innovation"]) for r in zaru} == {2, 3}
     # the dithered axis still learns its bias from the rest, to far better than a count
     assert sd[0] < 0.2 * q_sd and abs(engine.ins.bg[0] - 0.3 * lsb) < 0.1 * lsb, (sd / q_sd, engine.ins.bg[0] / lsb)
     # the heading axis keeps every update (indoors only the compass would teach it otherwise)

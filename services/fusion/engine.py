@@ -728,7 +728,10 @@ class FusionEngine:
             keep.append(i)
         ins.bg_hold = hold if any(h is not None for h in hold) else None
         if keep:
-            self.apply(self.aid_zaru, t, (z[keep], H[keep], R[np.ix_(keep, keep)]), observation=list(mg))
+            # the axes a rest has already given its count's worth are left out, report and all
+            # (docs/bus.md, AidReport): dropped rows, not rows of no information, so the gate
+            # counts only the axes tested
+            self.apply(self.aid_zaru, t, (z[keep], H[keep], R[np.ix_(keep, keep)]), observation=list(mg[keep]))
 
     def _step_update(self, t: int, zHR, speed: float) -> None:
         """Step speed, gated; after 3 rejections in a row the velocity is re-acquired from the steps."""
