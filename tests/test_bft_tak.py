@@ -295,8 +295,10 @@ def test_reconnects_when_the_server_drops_the_connection_and_udp_goes_on():
         assert _read_until(conn, b"<one/>") == b"<one/>"
         assert udp.recvfrom(65536)[0] == b"<one/>"
         conn.close()   # the server goes away mid-stream
-        wait_for(lambda: out.counters()["connected"] == 1 and out.counters()["errors"] >= 1, 5,
-                 what="the lost connection noticed")
+        # The listener still accepts, so the link is down only for its first backoff (50 ms):
+        # wait for the loss to be counted and the link to be back, not for the short gap between.
+        wait_for(lambda: (c := out.counters())["errors"] >= 1 and c["reconnects"] == 1 and c["connected"] == 2, 5,
+                 what="the lost connection noticed and the link back")
         out.send(b"<two/>")
         conn, _ = listener.accept()
         assert _read_until(conn, b"<two/>") == b"<two/>"
