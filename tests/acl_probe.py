@@ -25,14 +25,16 @@ import sys
 import time
 from pathlib import Path
 
+import zenoh
+
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bus_peer import nav_fields  # noqa: E402
 from bus_schema import Alert, AlertCommand, NavState, encode, keys  # noqa: E402
 from services.common import Publisher, Service, add_bus_arguments, bus_config_from_args, cli  # noqa: E402
 
-MATCH_WAIT_S = 10.0  # how long a publisher waits for the router to report a matching subscriber
-QUERY_TIMEOUT_S = 1.5
+MATCH_WAIT_S = 10.0  # how long the publishers wait for the router to report a matching remote subscriber
+QUERY_TIMEOUT_S = 5.0
 
 
 def _fields(cls, i: int) -> dict:
@@ -83,19 +85,25 @@ def main(argv=None):
         print("ready", flush=True)
         if not _wait_file(args.go, svc):
             return 0
-        sent, pubs = {}, []  # publishers stay declared until the end, so nothing sent is cut short
-        for key, count in args.pub:
-            cls = keys.message_type(key)
-            # A spoofer puts the key's unit in the message, not its own.
-            pub = Publisher(svc.session, key, cls, unit=keys.parse(key).unit, src=svc.src)
-            deadline = time.monotonic() + MATCH_WAIT_S
-            while time.monotonic() < deadline and not pub._pub.matching_status.matching:
-                if svc.sleep(0.02):
-                    return 0
+        # A spoofer puts the key's unit in the message, not its own. Publishers stay declared until the end,
+        # so nothing sent is cut short.
+        pubs = [(Publisher(svc.session, key, keys.message_type(key), unit=keys.parse(key).unit, src=svc.src), key,
+                 count) for key, count in args.pub]
+        # Wait (once, for all keys) until the router reports another session's subscriber on each key: a
+        # subscriber of this probe's own session matches at once, before the other probes' subscriptions
+        # have reached the router. A key nobody else may see waits to the deadline, then is sent anyway.
+        remote = [svc.session.declare_publisher(key, allowed_destination=zenoh.Locality.REMOTE) for key, _ in args.pub]
+        deadline = time.monotonic() + MATCH_WAIT_S
+        while time.monotonic() < deadline and not all(probe.matching_status.matching for probe in remote):
+            if svc.sleep(0.02):
+                return 0
+        for probe in remote:
+            probe.undeclare()
+        sent = {}
+        for pub, key, count in pubs:
             for i in range(count):
-                pub.put(**_fields(cls, i))
+                pub.put(**_fields(pub.cls, i))
             sent[key] = count
-            pubs.append(pub)
         # Every query at once (each denied one waits its whole timeout).
         pending = [("replies", expr, svc.session.get(expr, timeout=QUERY_TIMEOUT_S)) for expr in args.get]
         pending += [("tokens", expr, svc.session.liveliness().get(expr, timeout=QUERY_TIMEOUT_S))

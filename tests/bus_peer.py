@@ -36,6 +36,8 @@ def main(argv=None):
     parser.add_argument("--name", default="bus-peer")
     parser.add_argument("--wait-subscriber", type=float, default=0.0,
                         help="seconds to wait for a matching subscriber before publishing")
+    parser.add_argument("--linger", type=float, default=1.0,
+                        help="pub/garbage: seconds to stay on the bus after sending (SIGTERM ends it sooner)")
     add_bus_arguments(parser)
     args = parser.parse_args(argv)
     bus = bus_config_from_args(args)
@@ -56,7 +58,7 @@ def main(argv=None):
                 pub.put(**nav_fields(i))
             elapsed = time.perf_counter() - t0
             print(json.dumps({"sent": args.count, "seconds": elapsed}), flush=True)
-            svc.sleep(1.0)
+            svc.sleep(args.linger)
         elif args.mode == "sub":
             sub = svc.subscriber(key)
             print("ready", flush=True)

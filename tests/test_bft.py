@@ -42,22 +42,22 @@ def test_bft_process_sees_a_unit(procs, router, tmp_path):
                        "--cot", f"udp://127.0.0.1:{udp.getsockname()[1]}", "--snapshot", str(snapshot),
                        "--table-period", "0.5")
     pub = procs.start([PYTHON, str(ROOT / "tests" / "bus_peer.py"), "pub", "--connect", router, "--count", "50",
-                       "--wait-subscriber", "15", "--unit", "alpha"])
+                       "--wait-subscriber", "15", "--unit", "alpha", "--linger", "60"])
     pub.wait_line('"sent"', timeout=30)
+    # all 50 messages and the publisher's liveliness token in the team picture (it lingers until stopped)
     rows = wait_for(lambda: snapshot.exists() and [r for r in json.loads(snapshot.read_text())
-                                                   if r["unit"] == "alpha" and r["messages"] == 50],
-                    20, what="alpha in the snapshot")
+                                                   if r["unit"] == "alpha" and r["messages"] == 50
+                                                   and "bus-peer" in r["services"]],
+                    30, what="alpha's 50 messages and the publisher's liveliness in the snapshot")
     assert rows[0]["lat_deg"] is not None
-    # the publisher's liveliness token is in the team picture, and goes when it ends
-    wait_for(lambda: "bus-peer" in [r for r in json.loads(snapshot.read_text()) if r["unit"] == "alpha"][0]["services"],
-             20, what="the publisher's liveliness in the snapshot")
     web = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{web_port}/units.json", timeout=5).read())
     assert [r["unit"] for r in web] == ["alpha"]
     assert b"d2s2 team" in urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=5).read()
     datagram, _ = udp.recvfrom(65536)
     assert ET.fromstring(datagram).get("uid") == "d2s2-alpha"
     udp.close()
-    pub.wait(timeout=20)
+    # the token goes when the publisher ends
+    assert pub.stop(timeout=20) == 0
     wait_for(lambda: [r for r in json.loads(snapshot.read_text()) if r["unit"] == "alpha"][0]["services"] == [],
              20, what="the publisher's token gone from the snapshot")
     assert bft.stop() == 0

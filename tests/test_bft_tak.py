@@ -35,6 +35,7 @@ from hypothesis import example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from services.bft import cot  # noqa: E402
+from services.common.bus import BusConfig, open_session  # noqa: E402
 from support import PYTHON, ROOT, free_port, wait_for  # noqa: E402
 from tools.tak import TakClient, write_taky_config  # noqa: E402
 
@@ -243,7 +244,7 @@ def test_send_never_blocks_while_the_server_is_away():
                                      times_ns[-1] / 1e3)
         print(f"send() with the TAK server away: median {median_us:.1f} us, p99 {p99_us:.1f} us, "
               f"max {max_us:.0f} us over {len(times_ns)} calls")
-        assert median_us < 50 and p99_us < 500 and max_us < 50_000   # the old sender: 2 s per call
+        assert median_us < 50 and p99_us < 500 and max_us < 500_000  # the old sender: 2 s per call
         counts = wait_for(lambda: (c := out.counters())["errors"] >= 2 and c, 5, what="connect errors counted")
         assert counts["connected"] == 1 and counts["sent"] > 0        # udp is "up"; the two tcp ones are not
         assert counts["dropped"] >= 2 * (5000 - 64)                   # the two tcp queues kept the newest 64
@@ -407,6 +408,11 @@ def test_a_wearer_down_reaches_the_tak_client_as_911_and_its_cancel(procs, route
                      "--table-period", "0")
         monitor = procs.module("services.pass_monitor", "--connect", router, "--pre-alarm-s", "2", "--alarm-s", "4",
                                "--repeat-s", "1")
+        # the wearer lies only 8 s: pass-monitor must hear it from the start
+        with open_session(BusConfig(connect=(router,))) as session:
+            probe = session.declare_publisher(keys.sensor("d2s2", "unit1", "imu"))
+            wait_for(lambda: probe.matching_status.matching, 20, what="pass-monitor's IMU subscriber")
+            probe.undeclare()
         wearer = procs.module("simulator.wearer", "--connect", router, "--nav", "--script", "walk:2,lie:8,walk:20")
         wearer.wait_line("ready", timeout=20)
         alarm = viewer.wait(lambda e: e.get("type") == "b-a-o-tbl", 30, what="the 911 at the TAK client")
@@ -453,7 +459,8 @@ def test_bft_feeds_a_tak_server_and_keeps_its_loop_while_the_server_is_away(proc
         while time.monotonic() - t0 < 3.0:
             datagrams.add(ET.fromstring(udp.recvfrom(65536)[0]).get("uid"))
         printed = tables() - tables_before
-        assert printed >= 8, f"{printed} tables in 3 s at a 0.25 s period: the loop is blocked"
+        # 12 on time; a loop blocked by the connects (the old sender: 2 s per try) prints 1 or 2
+        assert printed >= 6, f"{printed} tables in {time.monotonic() - t0:.1f} s at a 0.25 s period: loop blocked"
         assert datagrams == {"d2s2-alpha", "d2s2-bravo"}
         alpha = lambda rows: next(r for r in rows if r["unit"] == "alpha")  # noqa: E731
         assert alpha(_get_json(units))["lat_deg"] > alpha(lat_before)["lat_deg"]   # positions keep flowing

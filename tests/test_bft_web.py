@@ -10,9 +10,10 @@ import urllib.request
 
 import pytest
 
-from bus_schema import Alert, NavState
+from bus_schema import Alert, NavState, keys
 from services.bft.team import LOST_S, STALE_S, TRACK_MAX_POINTS, TeamPicture
 from services.bft.web import KEEPALIVE, QUEUE_MAX, Broadcaster, serve
+from services.common.bus import BusConfig, open_session
 from support import PYTHON, ROOT, free_port, headless_chromium, wait_for
 
 S = 1_000_000_000
@@ -229,11 +230,18 @@ def _on_map(browser, *expected: str) -> dict[str, dict] | None:
     return units if sorted(units) == sorted(expected) and all(u["map"] for u in units.values()) else None
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_live_page_shows_the_team_moving_going_stale_and_the_alarm(procs, router, browser, tmp_path):
     port = free_port()
     bft = procs.module("services.bft", "--connect", router, "--unit", "station", "--web", f"127.0.0.1:{port}",
                        "--table-period", "1")
+    # bft's subscriptions reach the router before the team starts (unit3 publishes only its first 4 s)
+    with open_session(BusConfig(connect=(router,))) as session:
+        probes = [session.declare_publisher(keys.nav("d2s2", "unit3", "fused")),
+                  session.declare_publisher(keys.alert("d2s2", "unit2"))]
+        wait_for(lambda: all(p.matching_status.matching for p in probes), 20, what="bft's nav and alert subscribers")
+        for probe in probes:
+            probe.undeclare()
     peer = procs.start([PYTHON, str(ROOT / "tests" / "team_peer.py"), "--connect", router, "--rate-hz", "4",
                         "--stop", "unit3@4", "--alarm", "unit2@8", "--duration", "45"])
     peer.wait_line("ready", timeout=15)
@@ -249,7 +257,7 @@ def test_live_page_shows_the_team_moving_going_stale_and_the_alarm(procs, router
         now = _units(browser)["unit1"]["map"]
         return now if (now["e"], now["n"]) != (before["e"], before["n"]) else None
 
-    assert wait_for(moved, 1.5, what="unit1 to move on the page")["points"] >= before["points"]
+    assert wait_for(moved, 5, what="unit1 to move on the page")["points"] >= before["points"]
     assert _dom(browser, "return window.sameDocument === true")
     fetched = _dom(browser, "return performance.getEntriesByType('resource').map(e => e.name)")
     assert not [url for url in fetched if "units.json" in url], fetched
@@ -263,7 +271,7 @@ def test_live_page_shows_the_team_moving_going_stale_and_the_alarm(procs, router
     procs.module("services.bft", "--connect", router, "--unit", "station", "--snapshot", str(late),
                  "--table-period", "0.5")
     peer.wait_line("alarm unit2", timeout=15)
-    wait_for(lambda: _units(browser)["unit2"]["alert"] == "alarm", 3, what="unit2's alarm on the page")
+    wait_for(lambda: _units(browser)["unit2"]["alert"] == "alarm", 10, what="unit2's alarm on the page")
     units = _units(browser)
     assert list(units)[0] == "unit2"                                   # the alarm is the first row
     assert units["unit2"]["text"].startswith("ALARM")

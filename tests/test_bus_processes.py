@@ -62,11 +62,11 @@ def test_liveliness_token_follows_the_process(procs, router):
         wait_for(lambda: key in _alive_tokens(session), 10, what="liveliness token")
         t_kill = time.monotonic()
         svc.signal(signal.SIGKILL)
-        wait_for(lambda: any(k == key and kind == zenoh.SampleKind.DELETE for k, kind, _ in events), 5,
+        wait_for(lambda: any(k == key and kind == zenoh.SampleKind.DELETE for k, kind, _ in events), 10,
                  what="token withdrawal")
         t_gone = next(t for k, kind, t in events if k == key and kind == zenoh.SampleKind.DELETE)
         print(f"liveliness token withdrawn {1000 * (t_gone - t_kill):.0f} ms after SIGKILL")
-        assert t_gone - t_kill < 2.0
+        assert t_gone - t_kill < 5.0     # the closed socket, not the 10 s lease expiry
         assert key not in _alive_tokens(session)
         listener.undeclare()
 

@@ -92,11 +92,18 @@ def test_every_script_has_a_module_folder():
 
 
 @pytest.mark.parametrize("config", ["router-cim.json5", "router-cim-wideband.json5", "router-station.json5"])
-def test_router_configs_start_a_real_router(procs, config):
-    proc = procs.module("services.router", "--config", str(ROOT / "config" / config),
-                        "--listen", f"tcp/127.0.0.1:{free_port()}")
+def test_router_configs_start_a_real_router(procs, config, tmp_path):
+    # ``--listen`` adds to the config's own endpoint (7447), which another test or a local router may hold:
+    # start from a copy without it, so the router binds only a free port.
+    text = (ROOT / "config" / config).read_text()
+    stripped, n = re.subn(r"listen: \{ endpoints: \[[^\]]*\] \},", "listen: { endpoints: [] },", text)
+    assert n == 1, f"{config}: no listen endpoints to strip"
+    copy = tmp_path / config
+    copy.write_text(stripped)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = procs.module("services.router", "--config", str(copy), "--listen", endpoint)
     line = proc.wait_line("listening on", timeout=20)
-    assert "tcp/127.0.0.1" in line
+    assert line.endswith(f"listening on {endpoint}"), line
 
 
 @pytest.mark.parametrize("config", ["router-cim.json5", "router-cim-wideband.json5", "tls/router-cim-tls.json5"])

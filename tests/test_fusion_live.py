@@ -77,9 +77,10 @@ def _replay(session, path, speed=None, arrival_order=False):
 
     ``recorder replay --speed`` does the same; publishing here keeps this test about fusion.
     With ``arrival_order`` they go out in the order the readers published them (a GPS fix
-    0.4-0.7 s after the IMU samples of its time), as on the CIM.
+    0.4-0.7 s after the IMU samples of its time), as on the CIM. Returns how many went out per device.
     """
     pubs = {}
+    sent: dict[str, int] = {}
     start = None
     records = list(iter_records(path))
     if arrival_order:
@@ -100,8 +101,10 @@ def _replay(session, path, speed=None, arrival_order=False):
             if pause > 0:
                 time.sleep(pause)
         pub.put_bytes(rec.data)
+        sent[key.name] = sent.get(key.name, 0) + 1
     for pub in pubs.values():
         pub.close()
+    return sent
 
 
 def _wait_fusion_ready(session, service="fusion", prefix="d2s2", unit="unit1"):
@@ -133,6 +136,7 @@ def short_recording(tmp_path_factory):
     return write_batch("demo", 4, tmp_path_factory.mktemp("rec"), duration_s=20.0)
 
 
+@pytest.mark.timeout(180)
 @pytest.mark.parametrize("speed", [None, 20.0, 1.0], ids=["max", "x20", "x1-arrival-order"])
 def test_live_from_replay_equals_offline(procs, router, recording, short_recording, tmp_path, speed):
     real_time = speed == 1.0
@@ -147,9 +151,27 @@ def test_live_from_replay_equals_offline(procs, router, recording, short_recordi
     fusion.wait_line("running on", timeout=30)
     with open_session(BusConfig(connect=(router,))) as session:
         col = Collector(session, keys.nav("d2s2", "unit1", "fused"))
+        health = []
+        hsub = session.declare_subscriber(keys.health("d2s2", "unit1", "fusion"),
+                                          lambda s: health.append(s.payload.to_bytes()))
         _wait_fusion_ready(session)
-        _replay(session, recording, speed, arrival_order=real_time)
+        sent = _replay(session, recording, speed, arrival_order=real_time)
+
+        def counters():
+            return codec.decode(Health, health[-1]).counters if health else {}
+
+        def imu_done():
+            c = counters()
+            return c.get("imu", 0) + sum(c.get(n, 0) for n in REFUSED if n.startswith("imu_"))
+
+        # fusion has taken (or refused) every IMU sample replayed, its last outputs included, and what it
+        # says it published has arrived; only then wait for the quiet (a slow machine lags behind the replay)
+        wait_for(lambda: imu_done() >= sent["imu"], 60,
+                 what=f"fusion to process the {sent['imu']} IMU samples replayed: {counters()}")
+        wait_for(lambda: col.count() >= counters().get("nav_out", 0), 30,
+                 what=f"the nav fusion published: {col.count()} of {counters()}")
         _settled(col)
+        hsub.undeclare()
         live = list(col.items)
         # nav/last answers with the latest NavState
         replies = list(session.get(keys.nav_last("d2s2", "unit1"), timeout=5.0))

@@ -120,6 +120,7 @@ class _Alerts:
             return next((a for a in self.items if a.kind == kind), None)
 
 
+@pytest.mark.timeout(180)
 def test_pass_monitor_process_alarm_clear_and_manual(procs, router):
     """Real router, real pass-monitor, a wearer publishing its IMU at 100 Hz: pre-alarm and alarm with the
     fused position, a clear from the command line held until the wearer moves, then a manual alarm."""
@@ -131,7 +132,7 @@ def test_pass_monitor_process_alarm_clear_and_manual(procs, router):
         wait_for(lambda: probe.matching_status.matching, 20, what="pass-monitor's IMU subscriber")
         probe.undeclare()
         wearer = procs.start([PYTHON, "-m", "simulator.wearer", "--connect", router, "--nav",
-                              "--script", "walk:2,lie:9,walk:3,walk:30"])
+                              "--script", "walk:2,lie:25,walk:3,walk:30"])
         wearer.wait_line("ready", timeout=20)
         wait_for(lambda: alerts.first("alarm"), 15, what=f"an alarm: {alerts.kinds()} {monitor.output}")
         kinds = alerts.kinds()
@@ -142,11 +143,12 @@ def test_pass_monitor_process_alarm_clear_and_manual(procs, router):
         asked = [codec.decode(Alert, r.ok.payload.to_bytes()) for r in
                  session.get(keys.alert("d2s2", "unit1"), timeout=3.0) if r.ok is not None]
         assert [a.kind for a in asked] == ["alarm"]
-        # the wearer is still lying: the clear is held, and the command line says so
+        # the wearer is still lying (about 19 s after the alarm, room for a slow start of the command):
+        # the clear is held, and the command line says so
         clear = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--clear", "--wait", "5"])
         assert clear.wait(timeout=15) == 0, clear.output
         assert "alarm" in clear.output and "held until the wearer moves" in clear.output
-        wait_for(lambda: alerts.first("cleared"), 15, what=f"cleared after motion: {alerts.kinds()}")
+        wait_for(lambda: alerts.first("cleared"), 30, what=f"cleared after motion: {alerts.kinds()}")
         assert "then motion" in alerts.first("cleared").reason
         manual = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--manual",
                               "--reason", "trapped under debris"])

@@ -91,8 +91,12 @@ def _run(procs, router, bus, tmp_path):
     by_count = {int(imu.count[i]): i for i in sent}
     cal = Calibration(accel_range_g=sc.imu.accel_range_g, active=sc.imu.active)
     samples = bus.of(ImuSample)
-    assert len(samples) > 0.8 * sent.size  # the readers start while the simulator already streams
+    assert samples, "no IMU sample"
     idx = np.array([by_count[s.count] for s in samples])
+    # the readers start while the simulator already streams (late on a loaded machine): from the first
+    # frame a reader published on, it publishes (nearly) every one
+    assert idx[0] < sent[sent.size // 2], ("the IMU reader's first sample", idx[0], "of", sent.size)
+    assert len(samples) > 0.8 * np.count_nonzero(sent >= idx[0])
     active = imu.active_idx
     for s, i in zip(samples[::37], idx[::37]):
         counts = imu.counts[i][active].tolist()
@@ -120,12 +124,13 @@ def _run(procs, router, bus, tmp_path):
     # ---------------------------------------------------------------- compass
     comp = model.compass
     got = bus.of(CompassSample)
+    assert got, "no compass sample"
     sim_rx = start_ns + comp.t_rx_s * 1e9
-    assert len(got) > 0.8 * comp.t_s.size
     # the first sample: the sentence with its values nearest in time; then they follow one by one
     same = [k for k in range(comp.t_s.size) if comp.heading_deg[k] == got[0].heading_deg
             and comp.pitch_deg[k] == got[0].pitch_deg and comp.roll_deg[k] == got[0].roll_deg]
     k0 = min(same, key=lambda k: abs(sim_rx[k] - got[0].t_rx_ns))
+    assert k0 < comp.t_s.size // 2 and len(got) > 0.8 * (comp.t_s.size - k0)   # from its first sample on, as the IMU
     for i, c in enumerate(got):
         k = k0 + i
         assert c.heading_deg == pytest.approx(float(comp.heading_deg[k]))
@@ -143,7 +148,8 @@ def _run(procs, router, bus, tmp_path):
     # ---------------------------------------------------------------- GPS
     epochs = {ep.t_utc_ns: ep for ep in model.gps}
     fixes = bus.of(GpsFix)
-    assert len(fixes) >= len(model.gps) - 3
+    from_first = [t for t in epochs if t >= fixes[0].t_utc_ns]                # from its first fix on, as the IMU
+    assert len(from_first) > len(model.gps) // 2 and len(fixes) >= len(from_first) - 3
     for f in fixes:
         ep = epochs[f.t_utc_ns]
         if ep.fix is None:

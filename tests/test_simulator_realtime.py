@@ -1,6 +1,7 @@
 """device-sim in real time as a real process: ptys, a ports file, paced frames, clean exits."""
 
 import json
+import re
 import signal
 import struct
 import time
@@ -46,7 +47,8 @@ def test_ptys_stream_valid_frames_at_the_scenario_rates(procs, tmp_path):
     lines = {d: serial.serial_for_url(p, baudrate=b, timeout=0.05)
              for (d, p), b in zip(ports.items(), (115200, 19200, 4800))}
     try:
-        sim.wait_line("device-sim: streaming", timeout=20)
+        streaming = sim.wait_line("device-sim: streaming", timeout=20)
+        start_ns = int(re.search(r"from t_ns (\d+)", streaming).group(1))   # its first frame's (wall-clock) time
         got = {d: bytearray() for d in lines}
         deadline = time.monotonic() + 30
         first = None
@@ -55,10 +57,11 @@ def test_ptys_stream_valid_frames_at_the_scenario_rates(procs, tmp_path):
                 got[d] += line.read(4096)
             if first is None and got["imu"]:
                 first = time.monotonic()
-                got = {d: bytearray(v) for d, v in got.items()}
             if first is not None and time.monotonic() - first > 6.0:
                 break
-        span = time.monotonic() - first
+        # what was written since the stream began, whenever this loop first got to read (a first read
+        # late on a loaded machine returns what waited in the pty)
+        span = (time.time_ns() - start_ns) / 1e9
     finally:
         for line in lines.values():
             line.close()
