@@ -413,3 +413,57 @@ def test_the_compass_reacquires_a_drifted_heading_in_seconds_at_any_compass_rate
             break
     assert knocked is not None and reacquired is not None, engine.counters
     assert reacquired - knocked < 9.0, (reacquired - knocked, engine.counters)
+
+
+def _knocked_under_a_shaking_compass(msgs, t0, cfg):
+    """Indoors (no GPS from 50 s), the compass shaken +-4.5 deg by the gait, the yaw knocked 30 deg
+    off at 60 s: (seconds to the re-acquisition or None, yaw errors from 70 to 88 s)."""
+    rng = np.random.default_rng(5)
+    shake = {}
+    engine = FusionEngine(cfg)
+    knocked = reacquired = None
+    truth, navs = [], []
+    for topic, msg in msgs:
+        key = keys.parse(topic)
+        t_s = (msg.t_ns - t0) * 1e-9
+        if key.kind == "truth":
+            truth.append((t_s, msg.yaw_deg))
+            continue
+        if key.name == "gps" and t_s > 50.0:
+            continue
+        if key.name == "compass" and t_s > WALK_STARTS_S:
+            noise = shake.setdefault(msg.t_ns, rng.normal(0.0, 4.5))
+            fields = {f: getattr(msg, f) for f in msg.__struct_fields__}
+            fields["heading_deg"] = (msg.heading_deg + noise) % 360.0
+            msg = CompassSample(**fields)
+        if knocked is None and t_s >= 60.0 and engine.ins is not None:
+            roll, pitch, yaw = dcm_to_euler(engine.ins.C_nb())
+            engine.ins.set_attitude(roll, pitch, yaw + math.radians(30.0))
+            knocked = t_s
+        engine.push(key.name, msg)
+        navs += [o[1] for o in engine.drain() if o[0] == "nav" and o[1]["mode"] != "initializing"]
+        if knocked is not None and reacquired is None and engine.counters["compass_reacquired"]:
+            reacquired = t_s
+    assert knocked is not None
+    return (None if reacquired is None else reacquired - knocked), \
+        yaw_errors_deg(navs, np.array(truth), t0, 70.0, 88.0)
+
+
+def test_a_compass_shaken_by_the_gait_reacquires_a_heading_30_degrees_off(walk):
+    """Walking, a chest compass scatters a few degrees from sample to sample, more than the 3 deg
+    within which refused innovations once had to agree: a yaw knocked 30 deg off stayed off, its
+    sigma a few degrees, every compass sample refused by the gate (campaign walk 1009: 50 deg off
+    for 50 s, until a stop). Innovations that agree among themselves far better than with the yaw
+    (scatter under a quarter of their mean) re-acquire it within seconds."""
+    sc, msgs, t0 = walk
+    cfg = FusionConfig(declination_deg=sc.magnetic.declination_deg)
+    after_s, err = _knocked_under_a_shaking_compass(msgs, t0, cfg)
+    assert after_s is not None and after_s < 9.0, after_s
+    assert err.size and err.max() < 6.0, err.max()
+    # the 3 deg rule alone: the heading stays 30 deg off until a lucky window half a minute later
+    old_after, old_err = _knocked_under_a_shaking_compass(
+        msgs, t0, FusionConfig(declination_deg=sc.magnetic.declination_deg, compass_reacquire_ratio=0.0))
+    assert (old_after is None or old_after > 28.0) and old_err.min() > 20.0, (old_after, old_err.min())
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="compass_reacquire_ratio"):
+            FusionConfig(compass_reacquire_ratio=bad)

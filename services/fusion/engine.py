@@ -144,6 +144,7 @@ class FusionConfig:
     compass_window_s: float = 2.0                 # innovation spread judged over this long (at least 5 samples)
     compass_reacquire_s: float = 5.0              # rejections this long (at least 5) in a clean field before re-acquisition
     compass_reacquire_spread_deg: float = 3.0     # ... whose innovations agree this well
+    compass_reacquire_ratio: float = 0.25         # ... or scatter (about their trend) less than this x their mean
     compass_field_deg: float = 0.0                # R grows by this (x closeness) as the field departs (off: benchmark)
     mag_ref_ut: float | None = None               # reference field strength; learnt when None
     mag_dip_deg: float | None = None              # reference dip; learnt when None
@@ -191,6 +192,8 @@ class FusionConfig:
             raise ValueError(f"gps_pos_consider {sorted(bad)!r}: only \"mount\" and \"step\" can be held from GNSS positions")
         if self.gyro_rest_hold not in ("tilt", "all", "off"):
             raise ValueError(f"gyro_rest_hold {self.gyro_rest_hold!r}: must be \"tilt\", \"all\" or \"off\"")
+        if not self.compass_reacquire_ratio >= 0.0:
+            raise ValueError(f"compass_reacquire_ratio {self.compass_reacquire_ratio!r}: must be 0 (off) or more")
         if self.gps_bias_decay not in ("held", "gaps", "always"):
             raise ValueError(f"gps_bias_decay {self.gps_bias_decay!r}: must be \"held\", \"gaps\" or \"always\"")
         if self.horizon_s is None:
@@ -1120,13 +1123,27 @@ class FusionEngine:
             reacq.clear()
             return
         reacq.append(innov)
-        if len(reacq) == reacq.maxlen and float(np.std(reacq)) < self.cfg.compass_reacquire_spread_deg * DEG:
+        if len(reacq) == reacq.maxlen and self._compass_agrees(reacq):
             # a clean field and a steady offset for seconds: the filter's heading drifted, not the compass
             mean = float(np.mean(reacq))
             self.ekf.reset_block([S.index("att", DOWN)], mean ** 2 + (self.cfg.compass_sigma_deg * DEG) ** 2)
             self.counters["compass_reacquired"] += 1
             reacq.clear()
             self.apply(self.aid_heading, t, zHR, observation=[msg.heading_deg], gate=False)
+
+    def _compass_agrees(self, innovations) -> bool:
+        """Whether refused heading innovations agree among themselves more than with the yaw.
+
+        Within ``compass_reacquire_spread_deg`` of each other always; a larger offset may
+        scatter up to a ``compass_reacquire_ratio`` of itself about its trend (a chest
+        compass under a bouncing gait scatters several degrees from sample to sample, and a
+        yaw that drifts makes a ramp). A yaw tens of degrees off that claims a sigma of a few
+        has the gate refuse every sample, though the field check finds the field clean."""
+        spread = float(np.std(innovations))
+        if spread < self.cfg.compass_reacquire_spread_deg * DEG:
+            return True
+        ratio = self.cfg.compass_reacquire_ratio
+        return ratio > 0.0 and _detrended_spread(innovations) < ratio * abs(float(np.mean(innovations)))
 
     def _compass_window_n(self, seconds: float) -> int:
         """Samples in ``seconds`` of compass at the rate it is fused (at least 5)."""
