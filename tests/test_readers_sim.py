@@ -40,11 +40,13 @@ def _settled(t_rx: np.ndarray, ideal: np.ndarray, warm: int) -> int:
     The reader places its line under the frames' arrival times; it cannot be right before frames
     have arrived on time. The simulator is a process on a loaded test machine, not a crystal: when
     it starts late it writes its first frames late (then catches up), and until the reader has
-    seen two frames on time (within 2 ms of the best delivery of the run) at least 2 s apart, its
-    line may sit on the late ones. From there (and not before ``warm``) nothing excuses jitter.
+    seen two frames on time (within 0.5 ms of the best delivery of the run) at least 2 s apart, its
+    line may sit on the late ones. From there (and not before ``warm``) nothing excuses jitter. (With
+    2 ms for "on time", a line settled on frames 2 ms late moved down by as much when the first
+    frame on time came, and the 1 ms bound below failed on a loaded machine.)
     """
     delay = (t_rx - ideal).astype(float)
-    on_time = np.flatnonzero(delay <= delay.min() + 2e6)
+    on_time = np.flatnonzero(delay <= delay.min() + 0.5e6)
     later = on_time[on_time >= on_time[0] + 200]
     return max(warm, int(later[0]) if later.size else len(t_rx) // 2)
 

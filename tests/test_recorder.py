@@ -306,6 +306,14 @@ def _stop(proc) -> None:
     assert proc.wait(timeout=20) == 0, proc.output
 
 
+def test_a_service_prints_its_threads_stacks_on_sigusr1_and_goes_on(procs, router, tmp_path):
+    rec = _recorder(procs, router, tmp_path / "rec.mcap")
+    rec.signal(signal.SIGUSR1)
+    rec.wait_line("Current thread", timeout=10, stream="stderr")   # faulthandler's dump of the main thread
+    assert rec.popen.poll() is None
+    _stop(rec)
+
+
 def test_records_a_walk_across_rotated_files(procs, router, tmp_path):
     rec = _recorder(procs, router, tmp_path / "walk.mcap", "--rotate-mb", "0.1", "--foxglove")
     gen = _loadgen(procs, router, "--mode", "walk", "--duration-s", "60")

@@ -82,7 +82,16 @@ class Proc:
             os.killpg(self.popen.pid, sig)
 
     def wait(self, timeout: float = 20.0) -> int:
-        code = self.popen.wait(timeout=timeout)
+        try:
+            code = self.popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            # a service that does not end: its threads' stacks (services print them on SIGUSR1) go into
+            # the failure's output, then it is left to the fixture's cleanup
+            if self.popen.poll() is None:
+                os.kill(self.popen.pid, signal.SIGUSR1)
+                time.sleep(1.0)
+            raise AssertionError(f"{self.args[:4]} still running after {timeout} s; its stderr ends:\n"
+                                 + "\n".join(self.stderr_lines[-60:])) from None
         for thread in self._threads:
             thread.join(timeout=2)
         return code

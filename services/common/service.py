@@ -15,6 +15,7 @@ closes the session, which withdraws the liveliness token.
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import os
 import queue
@@ -325,6 +326,8 @@ def cli(main: Callable[[list[str] | None], int | None]) -> Callable[[list[str] |
     def wrapper(argv: list[str] | None = None) -> None:
         logging.basicConfig(level=os.environ.get("D2S2_LOG", "WARNING").upper(),
                             format="%(asctime)s %(name)s %(levelname)s %(message)s")
+        # `kill -USR1 PID` prints every thread's stack to stderr: what a process that does not stop is doing
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
         prog = os.path.basename(sys.argv[0]) or "d2s2"
         if prog == "__main__.py":  # python -m services.xyz -> the script's name
             folder = os.path.basename(os.path.dirname(sys.argv[0]))
