@@ -11,6 +11,17 @@ ROOT = Path(__file__).resolve().parent.parent
 SHARED = ROOT.parent / "shared"
 
 
+def wait_subscribed(session, key_exprs, timeout: float, what: str) -> None:
+    """Until a subscriber of another process matches each key (probe publishers on ``session``,
+    undeclared after): the process is listening before the test starts what it must hear."""
+    probes = [session.declare_publisher(k) for k in key_exprs]
+    try:
+        wait_for(lambda: all(p.matching_status.matching for p in probes), timeout, what=what)
+    finally:
+        for probe in probes:
+            probe.undeclare()
+
+
 def team_recording(path: Path, units, *, first_seed: int, duration_s: float, scenario: str = "demo") -> Path:
     """One recording of several simulated units (each its own seed), as a station would hold."""
     from bus_schema.mcap import BusMcapWriter, iter_records

@@ -36,7 +36,7 @@ from hypothesis import strategies as st  # noqa: E402
 
 from services.bft import cot  # noqa: E402
 from services.common.bus import BusConfig, open_session  # noqa: E402
-from support import PYTHON, ROOT, free_port, wait_for  # noqa: E402
+from support import PYTHON, ROOT, free_port, wait_for, wait_subscribed  # noqa: E402
 from tools.tak import TakClient, write_taky_config  # noqa: E402
 
 needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
@@ -410,9 +410,7 @@ def test_a_wearer_down_reaches_the_tak_client_as_911_and_its_cancel(procs, route
                                "--repeat-s", "1")
         # the wearer lies only 8 s: pass-monitor must hear it from the start
         with open_session(BusConfig(connect=(router,))) as session:
-            probe = session.declare_publisher(keys.sensor("d2s2", "unit1", "imu"))
-            wait_for(lambda: probe.matching_status.matching, 20, what="pass-monitor's IMU subscriber")
-            probe.undeclare()
+            wait_subscribed(session, [keys.sensor("d2s2", "unit1", "imu")], 20, "pass-monitor's IMU subscriber")
         wearer = procs.module("simulator.wearer", "--connect", router, "--nav", "--script", "walk:2,lie:8,walk:20")
         wearer.wait_line("ready", timeout=20)
         alarm = viewer.wait(lambda e: e.get("type") == "b-a-o-tbl", 30, what="the 911 at the TAK client")

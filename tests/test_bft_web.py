@@ -14,7 +14,7 @@ from bus_schema import Alert, NavState, keys
 from services.bft.team import LOST_S, STALE_S, TRACK_MAX_POINTS, TeamPicture
 from services.bft.web import KEEPALIVE, QUEUE_MAX, Broadcaster, serve
 from services.common.bus import BusConfig, open_session
-from support import PYTHON, ROOT, free_port, headless_chromium, wait_for
+from support import PYTHON, ROOT, free_port, headless_chromium, wait_for, wait_subscribed
 
 S = 1_000_000_000
 T0 = 1_800_000_000 * S
@@ -237,11 +237,8 @@ def test_live_page_shows_the_team_moving_going_stale_and_the_alarm(procs, router
                        "--table-period", "1")
     # bft's subscriptions reach the router before the team starts (unit3 publishes only its first 4 s)
     with open_session(BusConfig(connect=(router,))) as session:
-        probes = [session.declare_publisher(keys.nav("d2s2", "unit3", "fused")),
-                  session.declare_publisher(keys.alert("d2s2", "unit2"))]
-        wait_for(lambda: all(p.matching_status.matching for p in probes), 20, what="bft's nav and alert subscribers")
-        for probe in probes:
-            probe.undeclare()
+        wait_subscribed(session, [keys.nav("d2s2", "unit3", "fused"), keys.alert("d2s2", "unit2")], 20,
+                        "bft's nav and alert subscribers")
     peer = procs.start([PYTHON, str(ROOT / "tests" / "team_peer.py"), "--connect", router, "--rate-hz", "4",
                         "--stop", "unit3@4", "--alarm", "unit2@8", "--duration", "45"])
     peer.wait_line("ready", timeout=15)

@@ -14,7 +14,7 @@ from services.common.service import Publisher
 from services.fusion.engine import REFUSED, FusionConfig
 from services.fusion.offline import run_offline
 from services.fusion.service import LiveConfig
-from support import PYTHON, wait_for
+from support import PYTHON, wait_for, wait_subscribed
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -114,10 +114,7 @@ def _wait_fusion_ready(session, service="fusion", prefix="d2s2", unit="unit1"):
     it reaches a subscriber declared after every subscriber of the test (declarations go
     through the router in order, so those have reached the service too).
     """
-    probes = [session.declare_publisher(keys.sensor(prefix, unit, dev)) for dev in keys.DEVICES]
-    wait_for(lambda: all(p.matching_status.matching for p in probes), 30, what="fusion's sensor subscribers")
-    for p in probes:
-        p.undeclare()
+    wait_subscribed(session, [keys.sensor(prefix, unit, dev) for dev in keys.DEVICES], 30, "fusion's sensor subscribers")
     heard = []
     sub = session.declare_subscriber(keys.health(prefix, unit, service), lambda s: heard.append(1))
     wait_for(lambda: heard, 30, what=f"{service} health")

@@ -10,7 +10,7 @@ import pytest
 from bus_schema import Alert, codec, keys
 from services.common.bus import BusConfig, open_session
 from services.pass_monitor.detector import PassConfig, PassMonitor
-from support import PYTHON, wait_for
+from support import PYTHON, wait_for, wait_subscribed
 from simulator.wearer import script_samples
 
 pytestmark = pytest.mark.timeout(90)
@@ -128,9 +128,7 @@ def test_pass_monitor_process_alarm_clear_and_manual(procs, router):
                            "--pre-alarm-s", "2", "--alarm-s", "4", "--repeat-s", "1"])
     with open_session(BusConfig(connect=(router,))) as session:
         alerts = _Alerts(session)
-        probe = session.declare_publisher(keys.sensor("d2s2", "unit1", "imu"))
-        wait_for(lambda: probe.matching_status.matching, 20, what="pass-monitor's IMU subscriber")
-        probe.undeclare()
+        wait_subscribed(session, [keys.sensor("d2s2", "unit1", "imu")], 20, "pass-monitor's IMU subscriber")
         wearer = procs.start([PYTHON, "-m", "simulator.wearer", "--connect", router, "--nav",
                               "--script", "walk:2,lie:25,walk:3,walk:30"])
         wearer.wait_line("ready", timeout=20)
@@ -179,9 +177,7 @@ def test_a_station_that_starts_after_the_alarm_shows_it_at_once(procs, router, t
                  "--repeat-s", "60"])
     with open_session(BusConfig(connect=(router,))) as session:
         alerts = _Alerts(session)
-        probe = session.declare_publisher(keys.sensor("d2s2", "unit1", "imu"))
-        wait_for(lambda: probe.matching_status.matching, 20, what="pass-monitor's IMU subscriber")
-        probe.undeclare()
+        wait_subscribed(session, [keys.sensor("d2s2", "unit1", "imu")], 20, "pass-monitor's IMU subscriber")
         procs.start([PYTHON, "-m", "simulator.wearer", "--connect", router, "--nav", "--script", "walk:1,lie:40"])
         wait_for(lambda: alerts.first("alarm"), 20, what=f"the alarm: {alerts.kinds()}")
     snapshot = tmp_path / "team.json"

@@ -160,7 +160,8 @@ def _run(procs, router, bus, tmp_path):
         assert f.fix == 1
         assert abs(f.lat_deg - ep.fix["lat_deg"]) < 1e-6 and abs(f.lon_deg - ep.fix["lon_deg"]) < 1e-6
         assert f.speed_mps == pytest.approx(ep.fix["speed_mps"], abs=0.01)
-        assert f.num_sats == ep.fix["num_sats"]
+        # the satellites come in GGA: a reader that opened its port mid-epoch has a first fix without it
+        assert f.num_sats == ep.fix["num_sats"] or (f is fixes[0] and "GPGGA" not in f.sentences), f
         assert (f.pos_std_m is not None) == sc.gps.gst
     t_g = np.array([f.t_ns for f in fixes], float)
     gps_rate = (len(fixes) - 1) / ((t_g[-1] - t_g[0]) / 1e9)
