@@ -13,10 +13,10 @@ a random walk of ``q`` m^2/s: dead reckoning's drift between fixes; GNSS slow er
 ``sigma_c`` over ``tau``) plus white noise ``sigma_w``, whose model *is* the truth's. Each walk
 draws its receiver as the campaign does (sigma scaled 0.7-1.4, correlation time 20-120 s, 1-10
 Hz; 85 % of the variance slow) and is scored from 25 s on, 200 s long, like test1 and test2.
-``q = 0`` is perfect dead reckoning (the ideal filter's); the campaign's receivers give 0.1-0.5
-m/s of Doppler velocity noise, what a chest unit between fixes drifts by is of the order of
-0.01-0.3 m^2/s. With ``--blunders`` half the fixes are lost in runs of seconds (test1's
-multipath blunders, which the gate refuses). Also printed: the factor on sigma that a
+``q = 0`` is perfect dead reckoning (the ideal filter's); with the campaign's 0.1-0.5 m/s of
+Doppler velocity noise, a chest unit's drift between fixes is of the order of 0.01-0.3 m^2/s,
+and the table spans that. In the test1-like case half the fixes are lost, in runs of seconds
+(the multipath blunders, which the gate refuses). Also printed: the factor on sigma that a
 consistent filter would need for a worst decile of 0.9.
 
     python -m bench.consistency [--walks 2000] [--seed 1]
@@ -60,9 +60,6 @@ def simulate(q_m2ps: float, *, walks: int, rng: np.random.Generator, sigma_m: fl
         z0 = p + b + rng.normal(0.0, 1.0, n) * sw
         xp, xb = z0.copy(), np.zeros(n)
         P00, P01, P11 = sig ** 2, -sc ** 2, sc ** 2
-        P00 = np.full(n, 1.0) * P00
-        P01 = np.full(n, 1.0) * P01
-        P11 = np.full(n, 1.0) * P11
         lost = np.zeros(n, bool)
         errs, sigs = [], []
         for k in range(1, int(duration_s * hz)):
