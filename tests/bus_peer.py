@@ -4,6 +4,7 @@
     python tests/bus_peer.py sub  --count N --out FILE ...          collect N messages, write JSON summary
     python tests/bus_peer.py idle ...                               a service that only lives (liveliness, health)
     python tests/bus_peer.py garbage --count N ...                  publish undecodable bytes, then N good ones
+    python tests/bus_peer.py stall --count N ...                    subscribe with a queue of N, never read it
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ def nav_fields(i: int) -> dict:
 @cli
 def main(argv=None):
     parser = argparse.ArgumentParser()
-    parser.add_argument("mode", choices=["pub", "sub", "idle", "garbage"])
+    parser.add_argument("mode", choices=["pub", "sub", "idle", "garbage", "stall"])
     parser.add_argument("--count", type=int, default=0)
     parser.add_argument("--out")
     parser.add_argument("--name", default="bus-peer")
@@ -43,6 +44,8 @@ def main(argv=None):
     bus = bus_config_from_args(args)
     key = keys.nav(bus.prefix, bus.unit, "fused")
     with Service(args.name, bus) as svc:
+        if args.mode == "stall":        # a consumer that stops reading: the queue fills and stays full
+            stalled = svc.subscriber(key, maxsize=args.count)
         if args.mode != "sub":
             print("ready", flush=True)
         if args.mode in ("pub", "garbage"):
@@ -78,7 +81,9 @@ def main(argv=None):
             print("done", flush=True)
         else:
             while not svc.sleep(0.2):
-                pass
+                if args.mode == "stall" and stalled.queue.full():
+                    print("full", flush=True)
+                    args.mode = "stalled"
     return 0
 
 

@@ -10,7 +10,7 @@ import pytest
 import zenoh
 
 from bus_schema import keys
-from services.common import BusConfig, open_session
+from services.common import BusConfig, Service, open_session
 from support import PYTHON, ROOT, free_port, wait_for
 
 PEER = str(ROOT / "tests" / "bus_peer.py")
@@ -76,6 +76,28 @@ def test_sigterm_ends_a_service_with_status_0(procs, router):
     svc.wait_line("ready")
     svc.signal(signal.SIGTERM)
     assert svc.wait(timeout=10) == 0
+
+
+def test_a_service_whose_queue_is_full_still_ends_on_sigterm(procs, router):
+    # Zenoh's delivery thread waits on the full queue; left waiting, it would keep the process alive
+    stall = peer(procs, "stall", router, "--count", "2", name="stall")
+    stall.wait_line("ready")
+    pub = peer(procs, "pub", router, "--count", "50", "--wait-subscriber", "10", name="source")
+    pub.wait_line('"sent"', timeout=30)
+    stall.wait_line("full", timeout=10)
+    stall.signal(signal.SIGTERM)
+    assert stall.wait(timeout=15) == 0, stall.output
+
+
+def test_a_service_closes_its_session_when_a_part_fails_to_close(router):
+    class Broken:
+        def close(self):
+            raise RuntimeError("cannot close")
+
+    with Service("broken-part", BusConfig(connect=(router,))) as svc:
+        sub = svc.subscriber("test/**")
+        svc._closeables.insert(0, Broken())          # closed last, after the subscriber
+    assert svc.session.is_closed() and sub._closed
 
 
 def test_health_is_published_at_1hz(procs, router):

@@ -140,6 +140,7 @@ class Subscriber:
         self.decode = decode
         self.queue: queue.Queue[Received] = queue.Queue(maxsize)
         self._callback = callback
+        self._closed = False
         self._sub = session.declare_subscriber(keyexpr, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -170,7 +171,15 @@ class Subscriber:
                 self.counters.inc("handler_errors")
                 log.exception("handler failed on %s", key)
             return
-        self.queue.put(item)
+        # A full queue holds Zenoh's delivery thread here, but never past close(): a thread still
+        # waiting then keeps the process from exiting, after the session has closed.
+        while not self._closed:
+            try:
+                self.queue.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+        self.counters.inc("dropped_at_close")
 
     def get(self, timeout: float | None = 0.2) -> Received | None:
         try:
@@ -186,6 +195,7 @@ class Subscriber:
                 return
 
     def close(self) -> None:
+        self._closed = True
         try:
             self._sub.undeclare()
         except zenoh.ZError:
@@ -276,13 +286,20 @@ class Service:
     def __exit__(self, *exc) -> None:
         self.stop.set()
         self._health_thread.join(timeout=2.0)
-        for item in reversed(self._closeables):
-            item.close()
+        # The session is closed whatever fails before: a session left open with a subscriber or a
+        # queryable declared keeps the interpreter from exiting, so the process would hang, not end.
         try:
-            self._token.undeclare()
-        except zenoh.ZError:
-            pass
-        self.session.close()
+            for item in reversed(self._closeables):
+                try:
+                    item.close()
+                except Exception:
+                    log.exception("closing %r failed", item)
+            try:
+                self._token.undeclare()
+            except zenoh.ZError:
+                pass
+        finally:
+            self.session.close()
 
     def publisher(self, key: str, cls: type[Message], *, block: bool = True, priority: zenoh.Priority | None = None,
                   express: bool = False) -> Publisher:
