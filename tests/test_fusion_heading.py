@@ -224,6 +224,40 @@ def test_without_gps_the_mounting_offset_is_considered_not_learnt():
     assert abs(math.degrees(off_end - off_then)) > 0.2 or var_end < 0.9 * var_then
 
 
+def _mounted(name: str, mount_yaw_deg: float, seconds: float):
+    import json as _json
+    from pathlib import Path
+
+    data = _json.loads((Path(scenario.__file__).parent / "scenarios" / f"{name}.json").read_text())
+    data.setdefault("gait", {})["mount_yaw_deg"] = mount_yaw_deg
+    sc = scenario.parse(data)
+    return sc, batch.messages(devices.simulate(sc, 7, seconds))
+
+
+@pytest.mark.parametrize("mount_yaw_deg", [7.0, -5.0])
+def test_with_a_poor_gnss_velocity_the_gait_measures_the_mounting_offset(mount_yaw_deg):
+    """test1: good GNSS for 20 s, then degraded (few satellites, multipath blunders), the box
+    strapped ``mount_yaw_deg`` off. The offset learnt against a poor GNSS velocity takes up its
+    errors; the trunk's surge at the step rate measures it apart from GNSS. With good GNSS
+    (test2) the gait is not used, and the offset is what the GNSS velocity alone teaches."""
+    im = S.index("mount")
+    for name, used in (("test1", True), ("test2", False)):
+        sc, msgs = _mounted(name, mount_yaw_deg, 150.0)
+        final = {}
+        for sigma in (2.0, 0.0):
+            engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg, gait_mount_sigma_deg=sigma))
+            feed(engine, msgs)
+            final[sigma] = (math.degrees(engine.mount_offset), math.degrees(math.sqrt(engine.ekf.P[im, im])),
+                            engine.counters["aid_gait_fused"])
+        (offset, sigma, fused), (off_without, _, _) = final[2.0], final[0.0]
+        # the offset is the walking direction less the box's x axis: -mount_yaw_deg
+        error, error_without = abs(offset + mount_yaw_deg), abs(off_without + mount_yaw_deg)
+        if used:
+            assert fused >= 1 and error < error_without and error < 2.0 * sigma, (name, final)
+        else:
+            assert fused == 0 and offset == off_without, (name, final)
+
+
 def test_dead_reckoning_sigma_carries_the_step_scale(indoors):
     """Indoors from a known start, no GPS: every step's length has the same relative error (K's
     sigma over K) and the walking direction the same mounting error, so the reported horizontal
@@ -304,15 +338,16 @@ def test_the_first_fix_after_dead_reckoning_is_judged_against_the_step_scale(bac
     weighed at 0.3 m/s and white, as before it followed HDOP and its correlation, the GNSS bias
     estimate is held across the outage, as before it decayed there, a rest ends on the force's
     magnitude alone, as before the axes could end it, and a rest's gyro counts update the bias at
-    every update, as before the tilt axes held their attitude instead: with any of these as shipped,
-    this walk's fixes come back close enough to pass either way.)"""
+    every update, as before the tilt axes held their attitude instead, and the gait does not measure
+    the mounting offset, as before it did while the velocity is poor, which 0.27 m/s makes it always:
+    with any of these as shipped, this walk's fixes come back close enough to pass either way.)"""
     sc, msgs = back_from_indoors
     counters = {}
     for flag in (True, False):
         engine = FusionEngine(FusionConfig(declination_deg=sc.magnetic.declination_deg, dr_scale_on_return=flag,
                                            gps_speed_uere_mps=0.27, gps_lever_m=0.0, gps_speed_tau_s=0.0,
                                            gps_bias_decay="held", stationary_axis_exit=False,
-                                           gyro_rest_hold="off"))
+                                           gyro_rest_hold="off", gait_mount_sigma_deg=0.0))
         feed(engine, msgs)
         counters[flag] = engine.counters
     assert counters[True]["dr_scale_widened"] >= 1

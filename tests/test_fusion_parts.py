@@ -9,7 +9,7 @@ import pytest
 
 import geodesy
 from services.fusion.align import Aligner
-from services.fusion.detectors import StationaryDetector, StepDetector
+from services.fusion.detectors import GaitDirection, StationaryDetector, StepDetector
 from services.fusion.engine import FusionConfig, FusionEngine
 from services.fusion.magfield import MagneticFieldMonitor
 from services.fusion.predictor import OutputPredictor
@@ -288,3 +288,34 @@ def test_prediction_error_is_each_navstate_against_the_filter_at_the_same_instan
         sq.append(dn * dn + de * de)
     assert math.sqrt(np.mean(sq)) == pytest.approx(engine.prediction_error.rms_m, rel=1e-3)
     assert 0.0 < engine.prediction_error.rms_m < 2.0
+
+
+@pytest.mark.parametrize("walking_deg", [6.0, -8.0, 0.5])
+def test_gait_direction_is_the_surge_at_the_step_rate_not_the_wider_sway(walking_deg):
+    """A chest surges along the walking direction once per step and sways across it once per
+    stride. The sway here is the larger acceleration (a principal axis of the raw samples would
+    point across the path); at the step rate only the surge remains."""
+    rng = np.random.default_rng(3)
+    step_hz, rate = 1.9, 100.0
+    th = math.radians(walking_deg)
+    g = GaitDirection(8.0)
+    t_s, full = 0.0, False
+    while not full:
+        surge = 0.8 * math.sin(2 * math.pi * step_hz * t_s + 0.7)
+        sway = 1.5 * math.sin(math.pi * step_hz * t_s)
+        ax = surge * math.cos(th) - sway * math.sin(th) + rng.normal(0, 0.3)
+        ay = surge * math.sin(th) + sway * math.cos(th) + rng.normal(0, 0.3)
+        full = g.add(int(t_s * 1e9), ax, ay, steps=int(t_s * step_hz))
+        t_s += 1.0 / rate
+    # the detector's step rate is a few per cent off: the search finds the surge's own
+    angle, sigma, amplitude = g.direction(step_hz * 1.06)
+    # the accelerometer's 0.3 m/s^2 of noise tilts an 8 s window's line by a degree or two, and
+    # the window says so
+    assert abs(math.degrees(angle) - walking_deg) < 3.0 * math.degrees(sigma), (math.degrees(angle), sigma)
+    assert math.degrees(sigma) < 3.0 and abs(amplitude - 0.8) < 0.1, (sigma, amplitude)
+    # a unit with no surge (held in a hand, shuffling): no line, or no amplitude, to speak of
+    g.reset()
+    for i in range(900):
+        g.add(i * 10_000_000, rng.normal(0, 0.3), rng.normal(0, 0.3), steps=i // 50)
+    _, sigma, amplitude = g.direction(step_hz)
+    assert math.degrees(sigma) > 5.0 or amplitude < 0.1, (sigma, amplitude)

@@ -212,6 +212,23 @@ class GpsVelocity(Aid):
 
 
 @dataclass
+class GaitMount(Aid):
+    """The mounting offset measured from the gait (``detectors.GaitDirection``): ``z = mount_hat - angle``.
+
+    ``sigma_rad`` is one window's; ``floor_rad`` how well a gait can tell the walking direction
+    at all (a real trunk's surge is not exactly along its path: an uneven gait, a box that rolls
+    on the chest): the engine fuses it only while the offset is less certain than that."""
+
+    sigma_rad: float = math.radians(2.0)
+    floor_rad: float = math.radians(1.0)
+
+    def matrices(self, mount_hat_rad: float, angle_rad: float):
+        H = np.zeros((1, S.N))
+        H[0, S.index("mount")] = 1.0
+        return np.array([wrap_pi(mount_hat_rad - angle_rad)]), H, np.array([[self.sigma_rad ** 2]])
+
+
+@dataclass
 class CompassHeading(Aid):
     """Heading (true) of the body x axis: ``z = wrap(yaw_hat - yaw_obs)``."""
 

@@ -6,6 +6,8 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
+
 
 def _axis_std(sums: list, n: float) -> tuple:
     """Per-axis standard deviations from sums ``(x, y, z, x^2, y^2, z^2)`` of ``n`` samples."""
@@ -260,3 +262,77 @@ class StepAccumulator:
         self.clear()
         self._start = (c, s)
         return step
+
+
+class GaitDirection:
+    """The walking direction in the unit's levelled frame, from the trunk's fore-aft surge.
+
+    Walking, the trunk surges forward and back once per step and sways left and right once per
+    stride (two steps); its vertical bounce is at the step rate too, but vertical. So at the step
+    frequency the horizontal acceleration of a chest-worn unit is a line along the walking
+    direction, and that line's angle from the unit's x axis (levelled, so that the heading cancels)
+    is the mounting offset, with or without GNSS.
+
+    Samples (``ax``, ``ay``: the specific force along the levelled x and y axes of the unit) are
+    kept over ``window_s`` of walking; :meth:`direction` takes their Fourier component at the step
+    frequency (searched within 15 % of the step detector's) and the principal axis of that complex
+    2-vector. The power across that axis (none for a line) gives the angle's own sigma, and with
+    the amplitude says how much of a surge there was: a unit held in the hand, or shuffling, gives
+    no line.
+    """
+
+    def __init__(self, window_s: float = 8.0):
+        self.window_s = window_s
+        self.t: list[float] = []
+        self.x: list[float] = []
+        self.y: list[float] = []
+        self.start_ns: int | None = None
+        self.steps_at_start = 0
+
+    def add(self, t_ns: int, ax: float, ay: float, steps: int) -> bool:
+        """One sample while walking; True when the window is full (call :meth:`direction`, then :meth:`reset`)."""
+        if self.start_ns is None:
+            self.start_ns, self.steps_at_start = t_ns, steps
+        self.t.append((t_ns - self.start_ns) * 1e-9)
+        self.x.append(ax)
+        self.y.append(ay)
+        return self.t[-1] >= self.window_s
+
+    def reset(self) -> None:
+        self.t.clear(); self.x.clear(); self.y.clear()
+        self.start_ns = None
+
+    def direction(self, step_hz: float):
+        """``(angle_rad, sigma_rad, amplitude_mps2)`` of the surge at about ``step_hz``, or None.
+
+        The angle is of the walking direction from the unit's x axis, in (-pi/2, pi/2]: a line has
+        no sign, and a strapped unit faces forward."""
+        if step_hz <= 0.0 or len(self.t) < 16:
+            return None
+        t = np.asarray(self.t)
+        x = np.asarray(self.x); y = np.asarray(self.y)
+        x = x - x.mean(); y = y - y.mean()
+        # a Hann window: the sway, at half the step rate and often the larger, would otherwise
+        # leak into the step rate's component by a few per cent of itself (degrees of angle)
+        span = max(t[-1] - t[0], 1e-6)
+        win = 0.5 - 0.5 * np.cos(2.0 * np.pi * (t - t[0]) / span)
+        x = x * win; y = y * win
+        freqs = step_hz * np.linspace(0.85, 1.15, 31)
+        E = np.exp(-2j * np.pi * np.outer(freqs, t))
+        X, Y = E @ x, E @ y
+        power = np.abs(X) ** 2 + np.abs(Y) ** 2
+        k = int(np.argmax(power))
+        X, Y = X[k], Y[k]
+        xy = float((X * np.conj(Y)).real)
+        M = np.array([[abs(X) ** 2, xy], [xy, abs(Y) ** 2]])
+        w, V = np.linalg.eigh(M)
+        if w.sum() <= 0.0:
+            return None
+        angle = math.atan2(V[1, 1], V[0, 1])
+        if angle > math.pi / 2:
+            angle -= math.pi
+        elif angle <= -math.pi / 2:
+            angle += math.pi
+        amplitude = 2.0 * math.sqrt(float(power[k])) / float(win.sum())
+        # what lies across the line is noise; it tilts the line by about its ratio to the line
+        return angle, math.sqrt(max(float(w[0]), 0.0) / float(w[1])), amplitude

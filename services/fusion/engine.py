@@ -37,7 +37,7 @@ import numpy as np
 from . import aids as A
 from . import profiles
 from .align import Aligner
-from .detectors import StationaryDetector, StepAccumulator, StepDetector, StepSummary
+from .detectors import GaitDirection, StationaryDetector, StepAccumulator, StepDetector, StepSummary
 from .ekf import CHI2, ErrorStateEKF, chi2_threshold
 from .magfield import MagneticFieldMonitor
 from .predictor import OutputPredictor
@@ -172,6 +172,17 @@ class FusionConfig:
     dr_scale_sigma: bool = True                   # dead reckoning's sigma carries K's and the mounting's uncertainty x the displacement
     dr_scale_on_return: bool = True               # ... and the first GPS fix after it finds that in P
     mount_freeze: bool = True                     # without GPS the offset is a consider state, like K (False: learnt always)
+    # the offset measured from the gait (the trunk's fore-aft surge at the step rate), used while the
+    # GNSS velocity the offset is otherwise learnt against is poor (its sigma above gait_vel_sigma_mps:
+    # few satellites, multipath): one window's sigma besides its own noise's (0: off), how well a gait
+    # tells the offset at all (fused only while the offset is less certain), the window, and what a
+    # window must show to be used (its noise's sigma at most, its surge at least)
+    gait_mount_sigma_deg: float = 2.0
+    gait_mount_floor_deg: float = 2.0
+    gait_vel_sigma_mps: float = 0.25
+    gait_window_s: float = 8.0
+    gait_max_sigma_deg: float = 5.0
+    gait_min_surge_mps2: float = 0.1
     # walker states ("mount", "step") that a GNSS position fix does not update (Schmidt: kept in P)
     gps_pos_consider: tuple[str, ...] = ("mount",)
     adaptive_max_rho: float = 0.9                 # largest step-to-step correlation credited (R x (1+rho)/(1-rho))
@@ -315,6 +326,12 @@ class FusionEngine:
         self.stationary = StationaryDetector(cfg.stationary_accel_std_mps2, cfg.stationary_gyro_rms_radps,
                                              axis_exit=cfg.stationary_axis_exit)
         self.steps = StepDetector(threshold_mps2=cfg.step_threshold_mps2)
+        self.aid_gait = A.GaitMount("gait", 0.999, sigma_rad=cfg.gait_mount_sigma_deg * DEG,
+                                    floor_rad=cfg.gait_mount_floor_deg * DEG)
+        self.gait = GaitDirection(cfg.gait_window_s)
+        # only for a unit whose offset is estimated at all (a strapped one: mount_sigma0_deg > 0)
+        self._gait_on = cfg.gait_mount_sigma_deg > 0.0 and cfg.mount_sigma0_deg > 0.0
+        self._gait_result = None
         # state
         self.ins: Strapdown | None = None
         self.ekf: ErrorStateEKF | None = None
@@ -344,6 +361,7 @@ class FusionEngine:
         self._last_gps_t: int | None = None
         self._gps_interval_s = 1.0            # the GNSS fix interval, learnt from the fixes
         self._last_gps_pos_fused_t: int | None = None
+        self._last_vel_sigma: tuple[int, float] | None = None     # (time, sigma) of the last GNSS velocity used
         self._bias_decayed_t = 0              # the GPS bias estimate is brought to this time (gps_bias_decay)
         # the first fix refused since the last fused one (not _gps_rejects[0]: re-acquisition clears that)
         self._refused_since_t: int | None = None
@@ -491,6 +509,8 @@ class FusionEngine:
             s_ = 2.0 * (qb * qc + qa * qd)
             inv = 1.0 / math.sqrt(c * c + s_ * s_)
             c *= inv; s_ *= inv
+            if self._gait_on:
+                self._gait_add(t, c, s_)
             mc_, ms_ = self._mount_cs
             c, s_ = c * mc_ - s_ * ms_, s_ * mc_ + c * ms_    # the walking direction, not the unit's x axis
             self._step_acc.add(c, s_, ins.vn, ins.ve, ins.vd)
@@ -669,6 +689,8 @@ class FusionEngine:
             self._last_nostep_t = t
             z, H, R = self.aid_nostep.matrices(ins.v_n())
             self.apply(self.aid_nostep, t, (z[:2], H[:2], R[:2, :2]), observation=[0.0, 0.0])
+        if self._gait_result is not None:
+            self._gait_update(t)
         gps_recent = self._last_gps_pos_fused_t is not None and t - self._last_gps_pos_fused_t < 2_000_000_000
         if not gps_recent and t - self._last_height_t >= 1_000_000_000:
             self._last_height_t = t
@@ -682,6 +704,46 @@ class FusionEngine:
             k = S.index("pos", DOWN)
             if self.ekf.P[k, k] > R[0, 0]:
                 self.apply(self.aid_height, t, (z, H, R), observation=[self._h_ref])
+
+    def _gait_wanted(self, t: int) -> bool:
+        """Whether the gait is to measure the mounting offset now: while the GNSS velocity is poor.
+
+        The offset is the angle between the box and its velocity, which the chest constraint
+        measures against the GNSS-aided velocity; a poor GNSS velocity (``gait_vel_sigma_mps``) puts
+        its own errors into it (campaign test1 walk 1015: 7-8 deg learnt against 3 deg true, then the
+        track turned off by that). With good GNSS the offset learnt against it is the better one, and
+        without GNSS the one learnt with it is held: it carries the heading's own error, which keeps
+        an outage's track right ("Results, seventeenth round")."""
+        last = self._last_vel_sigma
+        return last is not None and t - last[0] <= 2_000_000_000 and last[1] > self.cfg.gait_vel_sigma_mps
+
+    def _gait_add(self, t: int, c: float, s_: float) -> None:
+        """One IMU sample for the gait's walking direction (``c``, ``s_``: the unit's heading)."""
+        gait, steps = self.gait, self.steps
+        if steps.idle_s(t) > 1.0 or self.stationary.stationary or not self._gait_wanted(t):
+            if gait.start_ns is not None:
+                gait.reset()                    # a window is of walking only, with a poor GNSS velocity
+            return
+        f = self.ins.f_n
+        if gait.add(t, c * f[0] + s_ * f[1], c * f[1] - s_ * f[0], steps.steps):
+            if steps.steps - gait.steps_at_start >= gait.window_s:      # at least a step a second throughout
+                self._gait_result = gait.direction(steps.frequency_hz)
+            gait.reset()
+
+    def _gait_update(self, t: int) -> None:
+        """Fuse the gait's walking direction as the mounting offset, while that is less certain than
+        the gait can tell (``gait_mount_floor_deg``); a window without a clear surge is only counted
+        (``gait_weak``)."""
+        angle, sigma, amplitude = self._gait_result
+        self._gait_result = None
+        cfg, k = self.cfg, S.index("mount")
+        if self.ekf.P[k, k] <= self.aid_gait.floor_rad ** 2:
+            return
+        if sigma > cfg.gait_max_sigma_deg * DEG or amplitude < cfg.gait_min_surge_mps2:
+            self.counters["gait_weak"] += 1     # no clear surge: a unit in the hand, a shuffle, stairs
+            return
+        z, H, R = self.aid_gait.matrices(self.mount_offset, angle)
+        self.apply(self.aid_gait, t, (z, H, R + sigma * sigma), observation=[angle / DEG])
 
     def _zero_rate(self, t: int) -> None:
         """At rest the mean gyro is the bias plus Earth rate (ZARU), to within what its counts allow.
@@ -777,7 +839,7 @@ class FusionEngine:
         frozen = []
         if not self._walker_observed(t_ns):
             frozen.append(S.index("step"))
-            if self.cfg.mount_freeze:
+            if self.cfg.mount_freeze and aid is not self.aid_gait:
                 frozen.append(S.index("mount"))
         if aid is self.aid_gps_pos:
             # the walker's states a GNSS position does not teach (``gps_pos_consider``): the offset
@@ -913,6 +975,7 @@ class FusionEngine:
             self._heading_from_course(t, float(msg.speed_mps), A.wrap_pi(msg.course_deg * DEG))
         if msg.speed_mps is not None and msg.course_deg is not None and (res.fused or self._velocity_alone_ok()):
             rate = math.sqrt(self.stationary.rate2)      # the body's, at the last IMU sample
+            self._last_vel_sigma = (t, self.aid_gps_vel.sigma(msg.hdop, rate))
             zHR = self.aid_gps_vel.matrices(ins.v_n(), msg.speed_mps, msg.course_deg * DEG, msg.hdop, rate,
                                             self._gps_interval_s)
             self.apply(self.aid_gps_vel, t, zHR, observation=[msg.speed_mps, msg.course_deg])
