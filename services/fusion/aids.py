@@ -220,7 +220,7 @@ class GaitMount(Aid):
     on the chest): the engine fuses it only while the offset is less certain than that."""
 
     sigma_rad: float = math.radians(2.0)
-    floor_rad: float = math.radians(1.0)
+    floor_rad: float = math.radians(2.0)
 
     def matrices(self, mount_hat_rad: float, angle_rad: float):
         H = np.zeros((1, S.N))
