@@ -125,7 +125,7 @@ class FusionConfig:
     # the GPS bias estimate decays over tau_gps_s as its error state does: "gaps" while no GNSS
     # position has been fused for step_freeze_s (an outage, a run of refused fixes), counted from
     # the last one fused; "always"; "held": only fixes move it. Between fixes it is held, which the
-    # campaign's worst decile prefers (docs/fusion.md, eleventh and twelfth rounds)
+    # campaign's worst decile prefers (docs/fusion-results.md, eleventh and twelfth rounds)
     gps_bias_decay: str = "gaps"
     gps_uere_m: float | None = None
     gps_speed_uere_mps: float | None = None       # range-rate error: velocity sigma = HDOP x this (GNSS profile)
