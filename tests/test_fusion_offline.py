@@ -110,3 +110,39 @@ def test_unreadable_input_is_one_line(tmp_path, good_recording, case):
 @pytest.mark.parametrize("out", ["/proc/x.mcap", "/nonexist/x.mcap"])
 def test_unwritable_output_is_one_line(good_recording, out):
     assert out in _offline_error(good_recording, "-o", out)
+
+
+def test_the_ins_only_run_keeps_only_the_zero_velocity_update(tmp_path):
+    """DESIGN §8: the thesis's INS-only track fuses zero-velocity updates and nothing else, even
+    with GPS and a compass in the recording; the full run on the same input fuses them."""
+    import numpy as np
+
+    from bench.evaluate import load, ned_errors
+    from simulator.batch import write_batch
+
+    src = write_batch("demo", 2, tmp_path, duration_s=75.0)
+    runs = {}
+    for aiding in ("ins", "full"):
+        out = tmp_path / f"{aiding}.mcap"
+        proc = subprocess.run([PYTHON, "-m", "services.fusion", "offline", str(src), "-o", str(out),
+                               "--aiding", aiding], capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert proc.returncode == 0, proc.stderr
+        runs[aiding] = out
+    ins_topics = topics(runs["ins"])
+    aids = {t.rsplit("/", 1)[1] for t in ins_topics if "/nav/aid/" in t}
+    assert aids == {"zupt"}, aids
+    assert not any(t.endswith("/nav/fused") for t in ins_topics)
+    navs = [codec.decode(NavState, r.data) for r in iter_records(runs["ins"]) if r.topic.endswith("/nav/ins")]
+    assert len(navs) > 500 and all(set(n.aiding) <= {"zupt"} for n in navs)
+    assert any("zupt" in n.aiding for n in navs)
+    full_aids = {t.rsplit("/", 1)[1] for t in topics(runs["full"]) if "/nav/aid/" in t}
+    assert {"gps_pos", "gps_vel", "heading", "zupt"} <= full_aids, full_aids
+    # 50 s of good GPS: the fused track holds to it, the INS-only one drifts away
+    truth = load(src).truth
+    err = {}
+    for aiding, name in (("ins", "ins"), ("full", "fused")):
+        nav = load(runs[aiding]).nav[name]
+        nav = nav[(nav[:, 0] > truth[0, 0] + 40e9) & (nav[:, 0] < truth[0, 0] + 50e9)]
+        en, ee, _ = ned_errors(nav, truth)
+        err[aiding] = float(np.sqrt(np.mean(en ** 2 + ee ** 2)))
+    assert err["full"] < 6.0 and err["ins"] > 3.0 * err["full"], err

@@ -104,6 +104,42 @@ def test_sink_accounts_gaps_keeps_bad_bytes_and_describes_devices(tmp_path):
     assert summary["lost_total"] == "1" and summary["bad_messages"] == "2"
     assert json.loads(summary["messages_per_topic"])[key] == 6
     assert meta["session"][0]["schema_version"] == "1"
+    _assert_schemas_and_chunks(tmp_path / "a.mcap", "zstd")
+
+
+def _assert_schemas_and_chunks(path: Path, compression: str) -> None:
+    """Every bus channel carries its message type's JSON Schema (what a third party decodes the
+    file with, DESIGN §5) and every chunk is compressed as configured (docs/recording.md)."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    from bus_schema.codec import json_schema
+    from bus_schema.mcap import MESSAGE_TYPES
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    bus = 0
+    for ch in summary.channels.values():
+        schema = summary.schemas.get(ch.schema_id)
+        if ch.message_encoding != "msgpack":
+            continue
+        bus += 1
+        assert schema.encoding == "jsonschema", (ch.topic, schema.encoding)
+        assert json.loads(schema.data) == json_schema(MESSAGE_TYPES[schema.name]), ch.topic
+    assert bus >= 3
+    with open(path, "rb") as f:
+        chunks = [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert chunks and {c.compression for c in chunks} == {compression}
+
+
+def test_sink_writes_lz4_chunks_when_asked(tmp_path):
+    sink = RecordingSink(SinkConfig(path=tmp_path / "l.mcap", fsync=False, compression="lz4"), clock=FakeClock())
+    for k, msg in loadgen.build_messages(loadgen.walk(UNIT, 1_700_000_000_000_000_000,
+                                                      loadgen.WalkConfig(duration_s=2, raw=False)),
+                                         UNIT, "fusion-bbbbbb"):
+        sink.add(k, codec.encode(msg), time.time_ns())
+    sink.close()
+    _assert_schemas_and_chunks(tmp_path / "l.mcap", "lz4")
 
 
 def test_sink_learns_devices_from_device_info_seen_before_the_stream_and_unrecorded(tmp_path):
