@@ -156,3 +156,37 @@ def test_router_bad_options_are_one_line(procs, args, reason):
     assert proc.wait(timeout=20) == 2
     assert len(proc.stderr_lines) == 1 and reason in proc.stderr_lines[0]
     assert proc.stderr_lines[0].startswith("d2s2-router: error:")
+
+
+def test_a_service_takes_its_router_prefix_and_unit_from_the_environment(procs, router, tmp_path):
+    """compose.yaml configures every service through D2S2_CONNECT (DESIGN §3): a publisher given
+    only the environment and a subscriber given only the command line (which wins over a
+    different environment) meet on acme/x/u9."""
+    out = tmp_path / "sub.json"
+    sub = procs.start([PYTHON, PEER, "sub", "--count", "20", "--out", str(out), "--name", "sink",
+                       "--connect", router, "--prefix", "acme/x", "--unit", "u9"],
+                      env={"D2S2_PREFIX": "other", "D2S2_UNIT": "nobody", "D2S2_CONNECT": "tcp/127.0.0.1:1"})
+    sub.wait_line("ready")
+    pub = procs.start([PYTHON, PEER, "pub", "--count", "20", "--wait-subscriber", "10", "--name", "source"],
+                      env={"D2S2_CONNECT": router, "D2S2_PREFIX": "acme/x", "D2S2_UNIT": "u9"})
+    sub.wait_line("done", timeout=30)
+    assert json.loads(out.read_text())["seqs"] == list(range(20))
+    assert pub.wait(timeout=20) == 0
+
+
+def test_bus_options_command_line_then_environment_then_defaults():
+    import argparse
+
+    from services.common import ConfigError, add_bus_arguments, bus_config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_bus_arguments(parser)
+    env = {"D2S2_CONNECT": "tcp/10.0.0.1:7447, tcp/10.0.0.2:7447", "D2S2_PREFIX": "acme", "D2S2_UNIT": "u2"}
+    bus = bus_config_from_args(parser.parse_args([]), env)
+    assert (bus.connect, bus.prefix, bus.unit) == (("tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447"), "acme", "u2")
+    bus = bus_config_from_args(parser.parse_args(["--connect", "tcp/127.0.0.1:9", "--unit", "u3"]), env)
+    assert (bus.connect, bus.prefix, bus.unit) == (("tcp/127.0.0.1:9",), "acme", "u3")
+    bus = bus_config_from_args(parser.parse_args([]), {})
+    assert (bus.connect, bus.prefix, bus.unit) == (("tcp/127.0.0.1:7447",), "d2s2", "unit1")
+    with pytest.raises(ConfigError):
+        bus_config_from_args(parser.parse_args([]), {"D2S2_UNIT": "a/b"})
