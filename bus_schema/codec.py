@@ -73,10 +73,14 @@ def decode(cls: type[M], data: bytes | bytearray | memoryview) -> M:
     MessageError
         Naming the field and the problem: missing field, wrong type, wrong
         vector length, non-finite float, unknown schema version, or bytes that
-        are not msgpack at all.
+        are not msgpack at all (nested too deep to decode among them: msgspec
+        raises ``RecursionError`` there, which one garbled payload must not
+        turn into a crash of whoever reads the bus).
     """
     try:
         return _decoder(cls).decode(data)
+    except RecursionError:
+        raise MessageError(cls.TYPE_NAME, None, "not a msgpack message (nested too deep)") from None
     except msgspec.ValidationError as exc:
         error = _explain(cls, data, exc)
         if error.field == "v":
@@ -104,7 +108,7 @@ def decode_fast(cls: type[M], data: bytes | bytearray | memoryview) -> M:
     """
     try:
         return _decoder(_checked_type(cls)).decode(data)
-    except (msgspec.ValidationError, msgspec.DecodeError, UnicodeDecodeError):
+    except (msgspec.ValidationError, msgspec.DecodeError, UnicodeDecodeError, RecursionError):
         return decode(cls, data)
 
 
@@ -160,7 +164,7 @@ def _checked_type(cls: type[M]) -> type[M]:
 def _explain(cls: type[Message], data, exc: msgspec.ValidationError) -> MessageError:
     try:
         version = _header_decoder.decode(data).v
-    except (msgspec.ValidationError, msgspec.DecodeError, UnicodeDecodeError):
+    except (msgspec.ValidationError, msgspec.DecodeError, UnicodeDecodeError, RecursionError):
         version = None
     if version is None:
         return MessageError(cls.TYPE_NAME, "v", "missing schema version")
@@ -179,7 +183,7 @@ def _explain(cls: type[Message], data, exc: msgspec.ValidationError) -> MessageE
 def _upgrade(cls: type[M], data) -> M | None:
     try:
         plain = msgspec.msgpack.decode(data)
-    except (msgspec.DecodeError, UnicodeDecodeError):
+    except (msgspec.DecodeError, UnicodeDecodeError, RecursionError):
         return None
     if not isinstance(plain, dict):
         return None

@@ -133,6 +133,22 @@ def test_decode_raises_only_message_error(junk):
         pass
 
 
+# one garbled payload nested deeper than the decoder recurses: an array of arrays, a map whose one
+# value is a map ..., and the same inside a message's own field
+_DEEP = [b"\x91" * 200_000 + b"\xc0", b"\x81\xa1a" * 100_000 + b"\xc0",
+         b"\x82\xa1v\x01\xa3seq" + b"\x91" * 200_000 + b"\xc0"]
+
+
+@pytest.mark.parametrize("junk", _DEEP, ids=["arrays", "maps", "in-a-field"])
+@pytest.mark.parametrize("cls", sorted(bs.MESSAGE_TYPES.values(), key=lambda c: c.TYPE_NAME),
+                         ids=lambda c: c.TYPE_NAME)
+def test_a_payload_nested_too_deep_is_a_message_error(cls, junk):
+    with pytest.raises(bs.MessageError):
+        bs.decode(cls, junk)
+    with pytest.raises(bs.MessageError):
+        bs.codec.decode_fast(cls, junk)
+
+
 def test_unknown_fields_are_ignored_for_forward_compatibility():
     wire = _mutated(lambda m: m.update(extra_field_from_the_future=1))
     assert bs.decode(bs.ImuSample, wire) == _example()

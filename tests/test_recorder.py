@@ -635,3 +635,22 @@ def test_sigterm_before_the_router_answers_ends_cleanly_with_a_finished_file(pro
             assert rec.wait(timeout=15) == 0, rec.output
     meta = read_metadata(out)  # finished: summary section and footer readable
     assert meta["summary"][0]["messages"] == "0"
+
+
+def test_sink_counts_a_payload_nested_too_deep_and_goes_on(tmp_path):
+    """One garbled message nested deeper than the decoder recurses is kept as received on the
+    invalid channel and counted; the recording goes on."""
+    sink = RecordingSink(SinkConfig(path=tmp_path / "deep.mcap", fsync=False), clock=FakeClock())
+    key = keys.sensor("d2s2", UNIT, "imu")
+    deep = b"\x91" * 200_000 + b"\xc0"
+    assert sink.add(key, deep, time.time_ns()) == "bad"
+    msgs = loadgen.build_messages(loadgen.walk(UNIT, 1_700_000_000_000_000_000,
+                                               loadgen.WalkConfig(duration_s=1, raw=False)), UNIT, "imu-reader-aaaaaa")
+    good = [(k, m) for k, m in msgs if k == key]
+    for k, m in good:
+        assert sink.add(k, codec.encode(m), time.time_ns()) == "ok"
+    sink.close()
+    got = _all_messages(tmp_path / "deep.mcap")
+    assert [m[2] for m in got if m[1] == INVALID_ENCODING] == [deep]
+    assert sum(m[0] == key and m[1] == "msgpack" for m in got) == len(good) > 0
+    assert sink.bad_messages == 1
