@@ -266,3 +266,21 @@ def test_the_xsd_check_refuses_an_invalid_gpx(tmp_path):
     assert not ok and "lat" in err
     bad.write_text("<gpx>")
     assert not gpx_valid(bad)[0]
+
+
+def test_a_track_on_the_antimeridian_validates_and_a_course_near_north_is_below_360(tmp_path):
+    """The bus allows longitude 180 (the antimeridian), GPX 1.1 only [-180, 180): it is written as
+    -180. A course of 359.999 deg rounds to 0.00, never to 360.00."""
+    import msgspec
+
+    tracks = TrackSet(gap_s=5.0)
+    for i, (lon, course) in enumerate([(179.99995, 90.0), (180.0, 359.999), (180.0, 359.9951)]):
+        tracks.add(msgspec.structs.replace(_gps(i, i), lon_deg=lon, course_deg=course))
+    out = tmp_path / "am.gpx"
+    out.write_text(to_xml(build_gpx(tracks, unit="unit1")))
+    ok, err = gpx_valid(out)
+    assert ok, err
+    pts = ET.parse(out).getroot().findall(f".//{GPX_NS}trkpt")
+    assert [float(p.get("lon")) for p in pts] == [179.99995, -180.0, -180.0]
+    courses = [float(e.text) for e in ET.parse(out).getroot().iter(f"{{{TPX_NS}}}course")]
+    assert courses == [90.0, 0.0, 0.0]

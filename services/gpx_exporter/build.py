@@ -163,6 +163,12 @@ def _time(t_ns: int) -> dt.datetime:
         microsecond=(t_ns % 1_000_000_000) // 1000)
 
 
+def gpx_longitude(lon_deg: float) -> float:
+    """``lon_deg`` in GPX's range, [-180, 180): the bus allows 180 itself (the antimeridian), GPX 1.1's
+    ``longitudeType`` does not, and writes it as -180."""
+    return lon_deg - 360.0 if lon_deg >= 180.0 else lon_deg
+
+
 def _tpx(point: Point) -> ET.Element | None:
     if point.speed_mps is None and point.course_deg is None:
         return None
@@ -171,7 +177,8 @@ def _tpx(point: Point) -> ET.Element | None:
     if point.speed_mps is not None:
         ET.SubElement(ext, f"{{{TPX_NS}}}speed").text = f"{max(point.speed_mps, 0.0):.3f}"
     if point.course_deg is not None:
-        ET.SubElement(ext, f"{{{TPX_NS}}}course").text = f"{point.course_deg % 360.0:.2f}"
+        # rounded first, then wrapped: 359.999 is 0.00, never 360.00 (the extension's range is [0, 360))
+        ET.SubElement(ext, f"{{{TPX_NS}}}course").text = f"{round(point.course_deg % 360.0, 2) % 360.0:.2f}"
     return ext
 
 
@@ -199,7 +206,7 @@ def _add_tracks(gpx: gpxpy.gpx.GPX, tracks: TrackSet, unit: str, *, named_by_uni
         for segment in segments:
             seg = gpxpy.gpx.GPXTrackSegment()
             for p in segment:
-                pt = gpxpy.gpx.GPXTrackPoint(latitude=p.lat_deg, longitude=p.lon_deg,
+                pt = gpxpy.gpx.GPXTrackPoint(latitude=p.lat_deg, longitude=gpx_longitude(p.lon_deg),
                                              elevation=p.ele_m, time=_time(p.t_ns))
                 ext = _tpx(p)
                 if ext is not None:
