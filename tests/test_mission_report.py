@@ -71,6 +71,9 @@ def test_report_opens_in_a_browser_with_every_unit_and_section(team, tmp_path):
             else:
                 assert "none recorded" in alarms
         assert browser.find_element(By.ID, "team-map") and browser.find_element(By.ID, "recorder")
+        # the machine-readable block parses in the browser as the JSON it is
+        data = browser.execute_script("return JSON.parse(document.getElementById('report-data').textContent)")
+        assert data == {"units": units}
         # every picture decoded by the browser (embedded, nothing fetched)
         widths = browser.execute_script("return Array.from(document.images).map(i => i.naturalWidth)")
         assert len(widths) == 1 + len(UNITS) and min(widths) > 300, widths

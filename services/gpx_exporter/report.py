@@ -321,9 +321,16 @@ img {{ max-width: 100%; }}
 <div class="sessions">{_table(sessions, ("session start", "software", "units"))}</div>
 <div class="counters">{_table(rec_rows, ("counter", "value"))}</div>
 </section>
-<script type="application/json" id="report-data">{html.escape(json.dumps({"units": list(units)}))}</script>
+<script type="application/json" id="report-data">{_script_json({"units": list(units)})}</script>
 </body></html>
 """
+
+
+def _script_json(value) -> str:
+    """JSON for a ``<script type="application/json">`` block: a browser does not decode entities
+    there, so it is not HTML-escaped; ``<`` is escaped the JSON way instead, so that no unit name
+    can close the element."""
+    return json.dumps(value).replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
 
 
 def write_report(paths: list[Path], out: Path) -> dict:
