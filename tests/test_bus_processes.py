@@ -161,14 +161,15 @@ def test_router_bad_options_are_one_line(procs, args, reason):
 def test_a_service_takes_its_router_prefix_and_unit_from_the_environment(procs, router, tmp_path):
     """compose.yaml configures every service through D2S2_CONNECT (DESIGN §3): a publisher given
     only the environment and a subscriber given only the command line (which wins over a
-    different environment) meet on acme/x/u9."""
+    different environment) meet on acme/x/u9. The publisher's first router does not answer: it
+    starts on the second."""
     out = tmp_path / "sub.json"
     sub = procs.start([PYTHON, PEER, "sub", "--count", "20", "--out", str(out), "--name", "sink",
                        "--connect", router, "--prefix", "acme/x", "--unit", "u9"],
                       env={"D2S2_PREFIX": "other", "D2S2_UNIT": "nobody", "D2S2_CONNECT": "tcp/127.0.0.1:1"})
     sub.wait_line("ready")
     pub = procs.start([PYTHON, PEER, "pub", "--count", "20", "--wait-subscriber", "10", "--name", "source"],
-                      env={"D2S2_CONNECT": router, "D2S2_PREFIX": "acme/x", "D2S2_UNIT": "u9"})
+                      env={"D2S2_CONNECT": f"tcp/127.0.0.1:1,{router}", "D2S2_PREFIX": "acme/x", "D2S2_UNIT": "u9"})
     sub.wait_line("done", timeout=30)
     assert json.loads(out.read_text())["seqs"] == list(range(20))
     assert pub.wait(timeout=20) == 0

@@ -68,7 +68,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the common bus options (``--connect``, ``--zenoh-config``, ``--prefix``, ``--unit``)."""
     group = parser.add_argument_group("bus")
     group.add_argument("--connect", action="append", metavar="ENDPOINT",
-                       help=f"router endpoint, repeatable (env D2S2_CONNECT, comma-separated; default {DEFAULT_CONNECT})")
+                       help=f"router endpoint, repeatable: the service starts on the first that answers "
+                            f"(env D2S2_CONNECT, comma-separated; default {DEFAULT_CONNECT})")
     group.add_argument("--zenoh-config", metavar="FILE.json5",
                        help="Zenoh JSON5 config file applied before the options above")
     group.add_argument("--prefix", help=f"key prefix (env D2S2_PREFIX; default {DEFAULT_PREFIX})")
@@ -114,7 +115,10 @@ def zenoh_config(bus: BusConfig, *, mode: str = "client", listen: tuple[str, ...
     try:
         conf.insert_json5("mode", json.dumps(mode))
         if bus.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(bus.connect)))
+            endpoints = list(bus.connect)
+            if mode == "client" and len(endpoints) > 1:
+                endpoints = reachable_first(endpoints)
+            conf.insert_json5("connect/endpoints", json.dumps(endpoints))
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
         conf.insert_json5("scouting/multicast/enabled", "false")
@@ -126,6 +130,31 @@ def zenoh_config(bus: BusConfig, *, mode: str = "client", listen: tuple[str, ...
     except zenoh.ZError as exc:
         raise ConfigError(f"bad Zenoh configuration: {_zenoh_reason(exc)}") from None
     return conf
+
+
+def reachable_first(endpoints: list[str], timeout_s: float = 0.5) -> list[str]:
+    """``endpoints`` with those whose host answers on its TCP port first, in their given order.
+
+    A Zenoh 1.10 client retries its first endpoint for ever and never tries the next (eclipse-zenoh
+    issue 1602's family): given a backup router after an unreachable primary it would never
+    connect. So the service starts on the first endpoint that answers now (TCP or TLS: a plain
+    TCP connect, closed at once); after that Zenoh reconnects to that one. Endpoints of other
+    protocols, and a list where none answers, keep their order."""
+    import socket
+
+    def answers(endpoint: str) -> bool:
+        proto, _, rest = endpoint.partition("/")
+        if proto not in ("tcp", "tls"):
+            return False
+        host, _, port = rest.split("#")[0].split("?")[0].rpartition(":")
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+                return True
+        except (OSError, ValueError):
+            return False
+
+    up = [e for e in endpoints if answers(e)]
+    return up + [e for e in endpoints if e not in up]
 
 
 def open_session(bus: BusConfig) -> zenoh.Session:
