@@ -151,6 +151,16 @@ class BusMcapWriter:
         if self._owns:
             self._stream.close()
 
+    def abandon(self) -> None:
+        """Close the file without writing anything more (after a write failed: the file ends
+        where its last complete write did, which ``recorder recover`` reads back)."""
+        self._finished = True
+        if self._owns:
+            try:
+                self._stream.close()
+            except OSError:     # what the failed write left in the buffer fails again: let it go
+                pass
+
     def __enter__(self):
         return self
 

@@ -654,3 +654,27 @@ def test_sink_counts_a_payload_nested_too_deep_and_goes_on(tmp_path):
     assert [m[2] for m in got if m[1] == INVALID_ENCODING] == [deep]
     assert sum(m[0] == key and m[1] == "msgpack" for m in got) == len(good) > 0
     assert sink.bad_messages == 1
+
+
+def test_a_full_disk_stops_the_recorder_with_one_line_and_keeps_what_was_flushed(procs, router, tmp_path):
+    """A write that fails (here the file-size limit, the same OSError as a full disk) ends the
+    recorder with exit status 1 and one line saying what is in the file; what was flushed before
+    stays readable and `recorder recover` salvages it."""
+    from support import PYTHON
+
+    out = tmp_path / "full.mcap"
+    limited = ("import resource, runpy, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, 300_000)); "
+               f"sys.argv = ['recorder', '-o', {str(out)!r}, '--connect', {router!r}]; "
+               "runpy.run_module('services.recorder', run_name='__main__')")
+    rec = procs.start([PYTHON, "-c", limited])
+    rec.wait_line("recorder: recording", timeout=20)
+    _loadgen(procs, router, "--mode", "burst", "--count", "30000", "--rate", "5000")
+    assert rec.wait(timeout=60) == 1, rec.output
+    err = [line for line in rec.stderr_lines if line.strip()]
+    assert len(err) == 1 and err[0].startswith("recorder: error: cannot write") and "recorder recover" in err[0], err
+    assert "Traceback" not in rec.output
+    fixed = tmp_path / "fixed.mcap"
+    proc = procs.module("services.recorder", "recover", str(out), "-o", str(fixed))
+    assert proc.wait(timeout=30) == 0, proc.output
+    flushed = int(err[0].split("; ")[1].split()[0])
+    assert sum(1 for _ in iter_records(fixed)) >= flushed > 1000

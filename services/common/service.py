@@ -337,8 +337,13 @@ class Service:
                 log.exception("health report failed")
 
 
+class RunError(Exception):
+    """A failure at run time that ends the program (a full disk): one line, exit status 1."""
+
+
 def cli(main: Callable[[list[str] | None], int | None]) -> Callable[[list[str] | None], None]:
-    """Wrap a ``main(argv)`` so a bad configuration exits 2 with a one-line reason."""
+    """Wrap a ``main(argv)`` so a bad configuration exits 2 with a one-line reason, and a
+    :class:`RunError` exits 1 with one."""
 
     def wrapper(argv: list[str] | None = None) -> None:
         logging.basicConfig(level=os.environ.get("D2S2_LOG", "WARNING").upper(),
@@ -354,6 +359,9 @@ def cli(main: Callable[[list[str] | None], int | None]) -> Callable[[list[str] |
         except (ConfigError, RecordingError) as exc:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             sys.exit(2)
+        except RunError as exc:
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            sys.exit(1)
         except KeyboardInterrupt:
             code = 0
         sys.exit(code or 0)

@@ -27,7 +27,7 @@ import zenoh
 
 from bus_schema import codec, keys
 from bus_schema.messages import NavState
-from services.common import BusConfig, ConfigError, Received, Service
+from services.common import BusConfig, ConfigError, Received, RunError, Service
 
 from .sink import RecordingSink, SinkConfig
 
@@ -80,18 +80,33 @@ def run(config: RecorderConfig) -> int:
             print(f"recorder: recording {', '.join(config.keyexprs)} to {sink.current_file}", flush=True)
             try:
                 _loop(svc, sink, work, recovery)
+            except OSError as exc:      # the disk is full (or gone): what was flushed stays readable
+                sink.abandon(exc)
             finally:
                 # No new input first (a live bus would keep the queue full forever), then everything
                 # that already arrived goes into the file before it is finished. Whatever a deadline
                 # leaves behind is counted as dropped, in the counters and the summary record.
                 for sub in subs:
                     sub.close()
-                sink.dropped += _drain(sink, work, inflight, deadline=time.monotonic() + DRAIN_S)
+                if sink.write_error is None:
+                    try:
+                        sink.dropped += _drain(sink, work, inflight, deadline=time.monotonic() + DRAIN_S)
+                        sink.close("stopped")
+                    except OSError as exc:
+                        sink.abandon(exc)
+                if sink.write_error is not None:
+                    sink.dropped += _discard(work)
                 _publish_counters(svc, sink, work)
                 received = svc.counters["received"]
-                sink.close("stopped")
     finally:
-        sink.close("stopped")  # also when stopped before the router answered (no-op otherwise)
+        try:
+            sink.close("stopped")  # also when stopped before the router answered (no-op otherwise)
+        except OSError as exc:
+            sink.abandon(exc)
+    if sink.write_error is not None:
+        raise RunError(f"{sink.write_error}; {sink.flushed} messages were flushed to it before "
+                         f"(`recorder recover {sink.current_file} -o FIXED.mcap` salvages them), "
+                         f"{sink.dropped} dropped after")
     print(f"recorder: received {received} messages to record; wrote {sink.recorded} messages "
           f"({sink.bad_messages} undecodable, {sink.loss.duplicates} duplicates, {sink.loss.lost} lost upstream, "
           f"{sink.dropped} dropped at shutdown) to {', '.join(str(p) for p in sink.files)}", flush=True)
@@ -208,6 +223,11 @@ def _drain(sink: RecordingSink, work: queue.SimpleQueue, inflight: _InFlight, de
                 return 0
             continue
         _add(sink, record, item)
+    return _discard(work)
+
+
+def _discard(work: queue.SimpleQueue) -> int:
+    """Empty the queue of what can no longer be written; returns how many recordable items it held."""
     left = 0
     while True:
         try:

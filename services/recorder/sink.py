@@ -263,6 +263,7 @@ class RecordingSink:
         self.devices = DeviceTracker()
         self.recorded = 0
         self.bad_messages = 0
+        self.write_error: str | None = None     # why the file could not be written (abandon)
         self.dropped = 0  # received but not written (queued past the shutdown deadline)
         self.recovered = 0  # written from a nav/history reply after a radio cut
         self.flushed = 0  # of ``recorded``, how many are out of the process (flushed, fsynced unless disabled)
@@ -500,7 +501,16 @@ class RecordingSink:
         self._open_segment()
 
     def close(self, reason: str = "stopped") -> None:
-        self._close_segment(reason)
+        if self.write_error is None:
+            self._close_segment(reason)
+
+    def abandon(self, exc: OSError) -> None:
+        """A write to the file failed (a full disk): nothing more is written to it, not even its
+        summary, so that it ends where its last complete write did."""
+        self.write_error = f"cannot write {self.current_file}: {exc.strerror or exc}"
+        if self._writer is not None:
+            self._writer.abandon()
+            self._writer = None
 
     @property
     def current_file(self) -> Path:
