@@ -678,3 +678,22 @@ def test_a_full_disk_stops_the_recorder_with_one_line_and_keeps_what_was_flushed
     assert proc.wait(timeout=30) == 0, proc.output
     flushed = int(err[0].split("; ")[1].split()[0])
     assert sum(1 for _ in iter_records(fixed)) >= flushed > 1000
+
+
+def test_sink_keeps_distinct_messages_that_repeat_a_seq_and_drops_only_true_duplicates(tmp_path):
+    """A publisher whose seq is stuck loses nothing (counted as repeated_seq); the same bytes
+    twice (overlapping key expressions) are written once."""
+    sink = RecordingSink(SinkConfig(path=tmp_path / "seq.mcap", fsync=False), clock=FakeClock())
+    key = keys.sensor("d2s2", UNIT, "gps")
+    fixes = [GpsFix(v=1, unit=UNIT, src="acme-gps", seq=0, t_ns=1_700_000_000_000_000_000 + i * 1_000_000_000,
+                    t_rx_ns=1_700_000_000_000_000_000 + i * 1_000_000_000, t_utc_ns=None, fix=1,
+                    lat_deg=52.0 + i * 1e-5, lon_deg=5.0, alt_msl_m=1.0, geoid_sep_m=None, num_sats=8, hdop=1.0,
+                    speed_mps=None, course_deg=None, pos_std_m=None, sentences=["GGA"]) for i in range(5)]
+    outcomes = [sink.add(key, codec.encode(f), time.time_ns()) for f in fixes]
+    outcomes.append(sink.add(key, codec.encode(fixes[-1]), time.time_ns()))
+    assert outcomes == ["ok", "repeated", "repeated", "repeated", "repeated", "duplicate"]
+    sink.close()
+    lats = [codec.decode(GpsFix, r.data).lat_deg for r in iter_records(tmp_path / "seq.mcap", topics=[key])]
+    assert lats == [f.lat_deg for f in fixes]
+    summary = read_metadata(tmp_path / "seq.mcap")["summary"][0]
+    assert (summary["repeated_seq_total"], summary["duplicates_total"]) == ("4", "1")

@@ -244,6 +244,7 @@ def _publish_counters(svc: Service, sink: RecordingSink, work: queue.SimpleQueue
     c.set("bad_messages", sink.bad_messages + c["handler_errors"])
     c.set("lost", sink.loss.lost)
     c.set("duplicates", sink.loss.duplicates)
+    c.set("repeated_seq", sink.loss.repeated_seq)
     c.set("reordered", sink.loss.reordered)
     c.set("dropped", sink.dropped)
     c.set("files", len(sink.files))

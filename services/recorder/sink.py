@@ -79,9 +79,13 @@ class PublisherStats:
     lost: int = 0
     reordered: int = 0
     duplicates: int = 0
+    repeated_seq: int = 0      # a different message with the last one's seq: kept, a publisher's fault
+    last_data: bytes = b""
 
-    def see(self, seq: int) -> str:
-        """Account for ``seq``; returns "ok", "gap", "reordered" or "duplicate"."""
+    def see(self, seq: int, data: bytes = b"") -> str:
+        """Account for ``seq``; returns "ok", "gap", "reordered", "duplicate" (the same bytes again)
+        or "repeated" (another message under the last one's seq: written all the same)."""
+        last_data, self.last_data = self.last_data, data
         if seq == self.last_seq + 1:
             self.last_seq = seq
             self.received += 1
@@ -92,9 +96,15 @@ class PublisherStats:
             self.received += 1
             return "gap"
         if seq == self.last_seq:
-            # Overlapping --keys deliver the same sample twice, back to back.
-            self.duplicates += 1
-            return "duplicate"
+            if data == last_data:
+                # Overlapping --keys deliver the same sample twice, back to back.
+                self.duplicates += 1
+                return "duplicate"
+            # A publisher that does not count (a third party's seq stuck at 0): its messages are
+            # kept, the recording loses nothing, and the count says what is wrong upstream.
+            self.repeated_seq += 1
+            self.received += 1
+            return "repeated"
         # Late arrival of a message counted lost: it was not lost after all.
         self.reordered += 1
         self.received += 1
@@ -109,12 +119,12 @@ class LossTracker:
     def __init__(self):
         self.publishers: dict[tuple[str, str], PublisherStats] = {}
 
-    def see(self, key: str, src: str, seq: int) -> str:
+    def see(self, key: str, src: str, seq: int, data: bytes = b"") -> str:
         stats = self.publishers.get((key, src))
         if stats is None:
-            self.publishers[(key, src)] = PublisherStats(key, src, seq, seq)
+            self.publishers[(key, src)] = PublisherStats(key, src, seq, seq, last_data=data)
             return "ok"
-        return stats.see(seq)
+        return stats.see(seq, data)
 
     @property
     def lost(self) -> int:
@@ -127,6 +137,10 @@ class LossTracker:
     @property
     def reordered(self) -> int:
         return sum(p.reordered for p in self.publishers.values())
+
+    @property
+    def repeated_seq(self) -> int:
+        return sum(p.repeated_seq for p in self.publishers.values())
 
     def report(self) -> list[dict]:
         return [{"key": p.key, "src": p.src, "first_seq": p.first_seq, "last_seq": p.last_seq,
@@ -360,6 +374,7 @@ class RecordingSink:
             "lost_in_segment": str(self.loss.lost - self._seg_lost0),
             "lost_total": str(self.loss.lost),
             "duplicates_total": str(self.loss.duplicates),
+            "repeated_seq_total": str(self.loss.repeated_seq),
             "reordered_total": str(self.loss.reordered),
             "publishers": json.dumps(self.loss.report(), sort_keys=True),
             "first_log_time_ns": str(self._seg_first_log or 0),
@@ -393,7 +408,7 @@ class RecordingSink:
             outcome = "recovered"
             self.recovered += 1
         else:
-            outcome = self.loss.see(key, msg.src, msg.seq)
+            outcome = self.loss.see(key, msg.src, msg.seq, bytes(data))
             if outcome == "duplicate":
                 return outcome
         writer = self._writer
