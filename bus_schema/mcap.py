@@ -329,14 +329,39 @@ def _parse(data: bytes, base: int, channels: _Channels, topics: set[str] | None)
     return out
 
 
+class _DamagedChunk(Exception):
+    """A chunk whose bytes do not decompress, or not to what its CRC says."""
+
+
 def _chunk_data(stream: BinaryIO, offset: int) -> bytes:
-    """The uncompressed records of the Chunk record at ``offset``."""
-    stream.seek(offset + 9)
-    (start, end, size, crc) = struct.unpack("<QQQI", stream.read(28))
-    (n,) = _U32.unpack(stream.read(4))
-    compression = stream.read(n).decode()
-    (length,) = _U64.unpack(stream.read(8))
-    return _decompress(compression, stream.read(length), size)
+    """The uncompressed records of the Chunk record at ``offset`` (checked against its CRC)."""
+    try:
+        stream.seek(offset + 9)
+        (start, end, size, crc) = struct.unpack("<QQQI", stream.read(28))
+        (n,) = _U32.unpack(stream.read(4))
+        compression = stream.read(n).decode()
+        (length,) = _U64.unpack(stream.read(8))
+        return _checked(_decompress(compression, stream.read(length), size), crc)
+    except _DamagedChunk:
+        raise
+    except Exception as exc:            # zstd, lz4, struct, unicode: all are damage here
+        raise _DamagedChunk(f"{type(exc).__name__}: {exc}") from None
+
+
+def _checked(data: bytes, crc: int) -> bytes:
+    import zlib
+
+    if crc and zlib.crc32(data) != crc:
+        raise _DamagedChunk("CRC mismatch")
+    return data
+
+
+def _damaged(path, offset: int, reason: str, damaged: list | None) -> None:
+    """Skip a damaged chunk into ``damaged`` (``(offset, reason)``), or refuse the file."""
+    if damaged is None:
+        raise RecordingError(Path(path), f"damaged chunk at byte {offset} ({reason}); `recorder recover` "
+                                         "salvages the rest")
+    damaged.append((offset, reason))
 
 
 def _decompress(compression: str, data: bytes, size: int) -> bytes:
@@ -353,7 +378,8 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
     return data
 
 
-def _items(path, topics: Iterable[str] | None, log_time_order: bool) -> Iterator[tuple[_Item, _Channels]]:
+def _items(path, topics: Iterable[str] | None, log_time_order: bool,
+           damaged: list | None = None) -> Iterator[tuple[_Item, _Channels]]:
     """The one reader of bus messages: ``(item, channels)`` in log-time (then file) order or file order.
 
     An indexed file (every finished recording) is streamed chunk by chunk
@@ -376,10 +402,18 @@ def _items(path, topics: Iterable[str] | None, log_time_order: bool) -> Iterator
         wanted = channels.wanted(chosen)
         chunks = [c for c in summary.chunk_indexes
                   if not c.message_index_offsets or wanted.intersection(c.message_index_offsets)]
+        def chunk_items(chunk, base: int) -> list[_Item]:
+            try:
+                return _parse(_chunk_data(stream, chunk.chunk_start_offset), base, channels, chosen)
+            except _DamagedChunk as exc:
+                _damaged(path, chunk.chunk_start_offset, str(exc), damaged)
+            except Exception as exc:        # records cut short inside a chunk that decompressed
+                _damaged(path, chunk.chunk_start_offset, f"{type(exc).__name__}: {exc}", damaged)
+            return []
+
         if not log_time_order:
             for chunk in sorted(chunks, key=lambda c: c.chunk_start_offset):
-                for item in _parse(_chunk_data(stream, chunk.chunk_start_offset), chunk.chunk_start_offset << 32,
-                                   channels, chosen):
+                for item in chunk_items(chunk, chunk.chunk_start_offset << 32):
                     yield item, channels
             return
         heap: list[_Item] = []
@@ -389,7 +423,7 @@ def _items(path, topics: Iterable[str] | None, log_time_order: bool) -> Iterator
             bound = (chunk.message_start_time, base)
             while heap and heap[0] < bound:
                 yield pop(heap), channels
-            for item in _parse(_chunk_data(stream, chunk.chunk_start_offset), base, channels, chosen):
+            for item in chunk_items(chunk, base):
                 push(heap, item)
         while heap:
             yield pop(heap), channels
@@ -435,13 +469,17 @@ def _items_unindexed(stream: BinaryIO, topics: set[str] | None, log_time_order: 
         yield item, channels
 
 
-def iter_records(path, topics: Iterable[str] | None = None, *, log_time_order: bool = True) -> Iterator[Record]:
+def iter_records(path, topics: Iterable[str] | None = None, *, log_time_order: bool = True,
+                 damaged: list | None = None) -> Iterator[Record]:
     """Every bus message of an MCAP file, streamed in log-time (= ``t_ns``) order or in file order.
 
     Channels that are not bus channels (see :func:`bus_type_name`) are
-    skipped. Equal log times keep their file order.
+    skipped. Equal log times keep their file order. A chunk of an indexed file
+    that is damaged (does not decompress, or not to its CRC) raises
+    :class:`RecordingError`, or, given a list ``damaged``, is skipped and noted
+    there as ``(byte offset, reason)``: the rest of the file is read.
     """
-    for (log_time, _, cid, publish_time, sequence, data), channels in _items(path, topics, log_time_order):
+    for (log_time, _, cid, publish_time, sequence, data), channels in _items(path, topics, log_time_order, damaged):
         topic, type_name = channels.by_id[cid]
         yield Record(topic, type_name, data, log_time, publish_time, sequence)
 

@@ -284,3 +284,46 @@ def test_a_track_on_the_antimeridian_validates_and_a_course_near_north_is_below_
     assert [float(p.get("lon")) for p in pts] == [179.99995, -180.0, -180.0]
     courses = [float(e.text) for e in ET.parse(out).getroot().iter(f"{{{TPX_NS}}}course")]
     assert courses == [90.0, 0.0, 0.0]
+
+
+def test_a_damaged_chunk_is_skipped_with_one_warning_and_the_rest_exported(procs, simulated_run, tmp_path):
+    """A chunk whose bytes no longer match its CRC (a bad sector) is skipped: the GPX and the
+    mission report come from the rest of the file, with one warning line each; a reader not
+    prepared for damage gets the one-line RecordingError."""
+    import shutil
+
+    from bus_schema.mcap import RecordingError, iter_records
+    from mcap.reader import make_reader
+
+    fused = simulated_run[1]
+    damaged = tmp_path / "damaged.mcap"
+    shutil.copy(fused, damaged)
+    with open(damaged, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 3
+    middle = chunks[len(chunks) // 2]
+    with open(damaged, "r+b") as f:       # flip bytes well inside the chunk's compressed records
+        at = middle.chunk_start_offset + middle.chunk_length // 2
+        f.seek(at)
+        byte = f.read(64)
+        f.seek(at)
+        f.write(bytes(b ^ 0x5A for b in byte))
+    with pytest.raises(RecordingError, match="damaged chunk"):
+        sum(1 for _ in iter_records(damaged))
+    skipped: list = []
+    kept = sum(1 for _ in iter_records(damaged, damaged=skipped))
+    assert [offset for offset, _ in skipped] == [middle.chunk_start_offset]
+    assert 0 < kept < sum(1 for _ in iter_records(fused))
+    gpx = tmp_path / "d.gpx"
+    code, proc = _export(procs, str(simulated_run[0]), str(damaged), "-o", str(gpx))
+    assert code == 0, proc.output
+    warnings = [line for line in proc.stderr_lines if "warning" in line]
+    assert len(warnings) == 1 and "skipped 1 damaged chunks" in warnings[0], proc.output
+    ok, err = gpx_valid(gpx)
+    assert ok, err
+    assert "fused" in tracks_of(gpx)
+    report = tmp_path / "d.html"
+    code, proc = _export(procs, str(damaged), "--report", str(report))
+    assert code == 0 and "Traceback" not in proc.output, proc.output
+    assert any("skipped 1 damaged chunks" in line for line in proc.stderr_lines)
+    assert "unit1" in report.read_text()

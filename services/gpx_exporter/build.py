@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+import sys
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 
@@ -161,6 +162,14 @@ class TrackSet:
 def _time(t_ns: int) -> dt.datetime:
     return dt.datetime.fromtimestamp(t_ns // 1_000_000_000, tz=dt.timezone.utc).replace(
         microsecond=(t_ns % 1_000_000_000) // 1000)
+
+
+def warn_damaged(path: Path, damaged: list) -> None:
+    """One line on stderr for the damaged chunks of ``path`` that were skipped (the rest was read)."""
+    if damaged:
+        print(f"gpx-exporter: warning: {path}: skipped {len(damaged)} damaged chunks (the first at byte "
+              f"{damaged[0][0]}: {damaged[0][1]}); `recorder recover` salvages what is left of them",
+              file=sys.stderr)
 
 
 def gpx_longitude(lon_deg: float) -> float:

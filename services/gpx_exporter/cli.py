@@ -27,7 +27,7 @@ from bus_schema import codec, keys
 from bus_schema.messages import Truth
 from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli
 
-from .build import DEFAULT_GAP_S, TrackSet, build_gpx, to_xml
+from .build import DEFAULT_GAP_S, TrackSet, build_gpx, to_xml, warn_damaged
 
 SERVICE = "gpx-exporter"
 
@@ -129,7 +129,9 @@ def load(paths: list[Path], *, unit: str | None, gap_s: float):
     tracks = TrackSet(gap_s=gap_s)
     truth: list[TruthPoint] = []
     bad = 0
-    streams = [iter_records(path, topics=topics, log_time_order=True) for path, topics in per_file.items()]
+    damaged = {path: [] for path in per_file}
+    streams = [iter_records(path, topics=topics, log_time_order=True, damaged=damaged[path])
+               for path, topics in per_file.items()]
     try:
         for record in heapq.merge(*streams, key=lambda r: r.log_time_ns):
             try:
@@ -143,6 +145,8 @@ def load(paths: list[Path], *, unit: str | None, gap_s: float):
                 tracks.add(msg)
     except Exception as exc:
         raise InputError(f"{names}: damaged MCAP data ({type(exc).__name__}: {exc})") from None
+    for path, skipped in damaged.items():
+        warn_damaged(path, skipped)
     tracks.settle()
     return tracks, truth, unit, bad
 

@@ -27,6 +27,8 @@ from bus_schema import codec, keys
 from bus_schema.mcap import iter_records, read_metadata
 from bus_schema.messages import SMOOTHER_SRC, AidReport, Alert, GpsFix, Health, NavState
 
+from .build import warn_damaged
+
 LINK_GAP_S = 2.0
 
 
@@ -56,7 +58,8 @@ def read(paths: list[Path]) -> tuple[dict[str, UnitLog], dict]:
                 meta[name].extend(records)
         except Exception:  # a file without readable metadata still has its messages
             pass
-        for rec in iter_records(path):
+        damaged: list = []
+        for rec in iter_records(path, damaged=damaged):
             try:
                 key = keys.parse(rec.topic)
             except ValueError:
@@ -90,6 +93,7 @@ def read(paths: list[Path]) -> tuple[dict[str, UnitLog], dict]:
                     log.health[m.service] = m.counters
             except codec.MessageError:
                 continue
+        warn_damaged(path, damaged)
     for log in units.values():
         _choose_fusion(log)
         log.fused.sort()
