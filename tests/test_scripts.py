@@ -1,0 +1,30 @@
+"""Every installed command answers --help (DESIGN §3), as a new user would run it from the venv."""
+
+from __future__ import annotations
+
+import subprocess
+import tomllib
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from support import PYTHON, ROOT
+
+SCRIPTS = sorted(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"])
+SUBCOMMANDS = [("fusion", "offline"), ("fusion", "smooth"), ("recorder", "recover"), ("recorder", "replay")]
+
+
+def _help(argv: tuple[str, ...]) -> tuple[tuple[str, ...], subprocess.CompletedProcess]:
+    exe = Path(PYTHON).parent / argv[0]
+    return argv, subprocess.run([str(exe), *argv[1:], "--help"], capture_output=True, text=True, timeout=60,
+                                cwd=ROOT, stdin=subprocess.DEVNULL)
+
+
+def test_every_command_and_subcommand_answers_help():
+    assert len(SCRIPTS) >= 10
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(_help, [(s,) for s in SCRIPTS] + SUBCOMMANDS))
+    for argv, proc in results:
+        assert proc.returncode == 0, (argv, proc.stderr)
+        assert proc.stdout.startswith("usage: "), (argv, proc.stdout[:200])
+        assert argv[-1] in proc.stdout.splitlines()[0], (argv, proc.stdout.splitlines()[0])
+        assert len(proc.stdout.splitlines()) > 3 and not proc.stderr.strip(), (argv, proc.stderr)
