@@ -191,3 +191,42 @@ def test_bus_options_command_line_then_environment_then_defaults():
     assert (bus.connect, bus.prefix, bus.unit) == (("tcp/127.0.0.1:7447",), "d2s2", "unit1")
     with pytest.raises(ConfigError):
         bus_config_from_args(parser.parse_args([]), {"D2S2_UNIT": "a/b"})
+
+
+def test_services_carry_on_across_a_router_restart(procs, tmp_path):
+    """DESIGN §11: a router that restarts is reconnected to. A publisher (loadgen, a walk in real
+    time, stopped at the end) and the recorder stay up while their router is killed and started again on the same
+    port, and what is published after the restart is recorded."""
+    from bus_schema.mcap import iter_records
+    from support import free_port
+
+    port = free_port()
+    router, endpoint = procs.router(port=port)
+    out = tmp_path / "across.mcap"
+    rec = procs.module("services.recorder", "-o", str(out), "--connect", endpoint)
+    rec.wait_line("recorder: recording", timeout=20)
+    gen = procs.module("simulator.loadgen", "--connect", endpoint, "--wait-for", "recorder", "--mode", "walk",
+                       "--duration-s", "600", "--speedup", "1", "--no-raw")
+    with open_session(BusConfig(connect=(endpoint,))) as session:
+        seen = []
+        sub = session.declare_subscriber(keys.sensor("d2s2", "unit1", "imu"), lambda s: seen.append(time.time_ns()))
+        wait_for(lambda: len(seen) > 200, 30, what="samples through the first router")
+        sub.undeclare()
+    router.signal(signal.SIGKILL)
+    router.wait(timeout=10)
+    t_down = time.time_ns()
+    time.sleep(2.0)
+    router2, _ = procs.router(port=port)
+    t_up = time.time_ns()
+    with open_session(BusConfig(connect=(endpoint,))) as session:
+        after = []
+        sub = session.declare_subscriber(keys.sensor("d2s2", "unit1", "imu"), lambda s: after.append(1))
+        wait_for(lambda: len(after) > 200, 30, what="samples through the restarted router")
+        sub.undeclare()
+    gen.signal(signal.SIGTERM)
+    assert gen.wait(timeout=20) == 0, gen.output
+    rec.signal(signal.SIGTERM)
+    assert rec.wait(timeout=20) == 0, rec.output
+    received = [r.publish_time_ns for r in iter_records(out, topics=[keys.sensor("d2s2", "unit1", "imu")])]
+    assert sum(t < t_down for t in received) > 200
+    assert sum(t > t_up for t in received) > 200, "nothing recorded after the restart"
