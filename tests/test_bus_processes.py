@@ -51,22 +51,25 @@ def _alive_tokens(session, prefix="d2s2"):
     return {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
 
 
-def test_liveliness_token_follows_the_process(procs, router):
+def test_liveliness_token_follows_the_process(procs, router, tmp_path):
+    """A killed service's token goes with its closed socket: its session's lease is ten minutes,
+    so a withdrawal within the wait below is not the lease expiring."""
+    long_lease = tmp_path / "lease.json5"
+    long_lease.write_text('{transport: {link: {tx: {lease: 600000}}}}')
     with open_session(BusConfig(connect=(router,))) as session:
         events = []
         listener = session.liveliness().declare_subscriber(
             "d2s2/**", lambda s: events.append((str(s.key_expr), s.kind, time.monotonic())))
-        svc = peer(procs, "idle", router, name="probe")
+        svc = peer(procs, "idle", router, "--zenoh-config", str(long_lease), name="probe")
         svc.wait_line("ready")
         key = keys.alive("d2s2", "unit1", "probe")
         wait_for(lambda: key in _alive_tokens(session), 10, what="liveliness token")
         t_kill = time.monotonic()
         svc.signal(signal.SIGKILL)
-        wait_for(lambda: any(k == key and kind == zenoh.SampleKind.DELETE for k, kind, _ in events), 10,
+        wait_for(lambda: any(k == key and kind == zenoh.SampleKind.DELETE for k, kind, _ in events), 60,
                  what="token withdrawal")
         t_gone = next(t for k, kind, t in events if k == key and kind == zenoh.SampleKind.DELETE)
         print(f"liveliness token withdrawn {1000 * (t_gone - t_kill):.0f} ms after SIGKILL")
-        assert t_gone - t_kill < 5.0     # the closed socket, not the 10 s lease expiry
         assert key not in _alive_tokens(session)
         listener.undeclare()
 
@@ -109,10 +112,13 @@ def test_health_is_published_at_1hz(procs, router):
     with open_session(BusConfig(connect=(router,))) as session:
         sub = session.declare_subscriber(keys.health("d2s2", "unit1", "probe"),
                                          lambda s: got.append(decode(Health, s.payload.to_bytes())))
-        wait_for(lambda: len(got) >= 2, 10, what="two health reports")
+        wait_for(lambda: len(got) >= 5, 30, what="five health reports")
         sub.undeclare()
     assert got[0].service == "probe" and got[0].status == "ok"
-    assert got[1].seq == got[0].seq + 1
+    assert [h.seq for h in got[:5]] == list(range(got[0].seq, got[0].seq + 5))
+    # the period by the service's own stamps, not by this test's clock
+    spacing = sorted(b.t_ns - a.t_ns for a, b in zip(got[:5], got[1:5]))
+    assert 0.8e9 <= spacing[1] <= 1.5e9, spacing
 
 
 def test_two_linked_routers_carry_a_subscription_across(procs, tmp_path):
