@@ -190,6 +190,34 @@ def test_sink_rotates_by_size_and_time_and_flushes(tmp_path):
     assert seqs == list(range(3000))
 
 
+def test_sink_rotates_by_time_alone_and_every_segment_stands_on_its_own(tmp_path):
+    """``rotate_s`` alone rolls the file every that many seconds of the recorder's clock; each
+    segment repeats the devices known so far and names the file before it."""
+    clock = FakeClock()
+    sink = RecordingSink(SinkConfig(path=tmp_path / "t.mcap", rotate_s=1.0, fsync=False), clock=clock)
+    facts = DeviceInfo(v=1, unit=UNIT, src="imu-reader-aaaaaa", seq=0, t_ns=1_700_000_000_000_000_000, device="imu",
+                       model="sparkfun-imu-6dof-v4", port="/dev/pts/7", baud=115200, gpsd=None, format="binary",
+                       calibration="default", channels=["accel", "gyro"], accel_range_g=1.5, mag_units=None,
+                       true_north=None)
+    sink.add(keys.device("d2s2", UNIT, "imu"), codec.encode(facts), time.time_ns())
+    key = keys.sensor("d2s2", UNIT, "imu")
+    for seq in range(450):                  # 4.5 s at 100 Hz
+        sink.add(key, _imu(seq), time.time_ns())
+        clock.t += 0.01
+        sink.tick()
+    sink.close()
+    assert [f.name for f in sink.files] == [f"t-{i:03d}.mcap" for i in range(5)]
+    seqs = []
+    for i, path in enumerate(sink.files):
+        meta = read_metadata(path)
+        assert meta["session"][0]["previous_file"] == (sink.files[i - 1].name if i else "")
+        assert [d["port"] for d in meta["device"]] == ["/dev/pts/7"], (path.name, meta["device"])
+        part = [r.sequence for r in iter_records(path, topics=[key])]
+        assert (40 <= len(part) <= 55) if i == 4 else (95 <= len(part) <= 105), (path.name, len(part))
+        seqs += part
+    assert seqs == list(range(450))
+
+
 def test_recover_salvages_every_complete_chunk_of_a_cut_file(tmp_path):
     clock = FakeClock()
     path = tmp_path / "whole.mcap"
