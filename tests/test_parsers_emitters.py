@@ -5,11 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-emitters = pytest.importorskip("simulator.emitters")
-
-from devices.os5000 import CompassParser, to_fields  # noqa: E402
-from devices.nmea import NmeaDecoder  # noqa: E402
-from devices.sparkfun_6dof import AsciiParser, BinaryParser  # noqa: E402
+from devices.nmea import NmeaDecoder
+from devices.os5000 import CompassParser, to_fields
+from devices.sparkfun_6dof import AsciiParser, BinaryParser
+from simulator import emitters
 
 T_UTC_NS = 1_767_270_600_000_000_000  # 2026-01-01T12:30:00Z
 

@@ -21,8 +21,8 @@ from devices.sparkfun_6dof import Calibration
 from support import PYTHON, wait_for
 from test_readers import Bus
 
-simulator = pytest.importorskip("simulator.devices")
-from simulator import scenario as scenario_mod  # noqa: E402
+from simulator import devices as simulator
+from simulator import scenario as scenario_mod
 
 SCENARIO, SEED, DURATION_S = "demo", 3, 12.0
 

@@ -97,13 +97,15 @@ class Proc:
         return code
 
     def stop(self, timeout: float = 10.0) -> int | None:
-        """SIGTERM, then SIGKILL after ``timeout``; returns the exit status."""
+        """SIGTERM, then SIGKILL after ``timeout``; returns the exit status. The process group is
+        killed in the end either way: a child the process left behind goes with it."""
         if self.popen.poll() is None:
             try:
                 self.signal(signal.SIGTERM)
                 self.popen.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
-                self.kill()
+                pass
+        self.kill()
         return self.popen.poll()
 
     def kill(self) -> None:
