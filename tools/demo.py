@@ -10,7 +10,7 @@ summary is printed: distance walked, GPS-only / INS-only / fused error against
 the simulator's truth, the bytes per second that crossed the radio, what the
 station recorded, and the files written.
 
-    python -m tools.demo [--scenario demo] [--seed 1] [--out out/demo]
+    python -m tools.demo [--scenario demo] [--seed 1] [--duration S] [--out out/demo]
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def _say(text: str) -> None:
     print(text, flush=True)
 
 
-def run(scenario: str, seed: int, out: Path) -> int:
+def run(scenario: str, seed: int, out: Path, duration_s: float | None = None) -> int:
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
@@ -52,7 +52,7 @@ def run(scenario: str, seed: int, out: Path) -> int:
                        name="station-router")
         relay = Relay(sockets / "radio.sock", sockets / "station.sock")
         station.start("recorder-station", "services.recorder", "-o", str(station_mcap), "--unit", "station")
-        kids = start_system(stack, scenario=scenario, seed=seed, mcap=mcap, bft_snapshot=team,
+        kids = start_system(stack, scenario=scenario, seed=seed, mcap=mcap, bft_snapshot=team, duration_s=duration_s,
                             router_args=("--config", str(radio_config(out / "router-cim.json5")),
                                          "--connect", relay.endpoint),
                             bft_endpoint=station.endpoint)
@@ -178,9 +178,13 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="demo", description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="demo")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--duration", type=float, metavar="S",
+                        help="simulate only the first S seconds of the scenario (default: all of it)")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "demo")
     args = parser.parse_args(argv)
-    return run(args.scenario, args.seed, args.out.resolve())
+    if args.duration is not None and not 10.0 <= args.duration <= 3600.0:
+        parser.error("--duration must be 10-3600 s")
+    return run(args.scenario, args.seed, args.out.resolve(), args.duration)
 
 
 if __name__ == "__main__":
