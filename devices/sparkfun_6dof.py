@@ -38,7 +38,8 @@ best estimate of when the frame's own last byte arrived.
 Bad input is counted in ``bad`` by reason (``framing``: bytes that belong to
 no valid frame, one count per run of garbage; ``range``: a frame-shaped run
 with a channel above 1023; ``parse``: an ASCII frame whose fields are not
-decimals or not the expected number) and skipped; the parsers never raise.
+decimals or not the expected number; ``counter``: a corrupted counter, in
+both formats) and skipped; the parsers never raise.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ from .constants import STANDARD_GRAVITY_MPS2
 
 ADC_MAX = 1023
 COUNT_MOD = 65536
+RATE_HZ_MIN, RATE_HZ_MAX = 1.0, 300.0  # the board's configurable sampling rates
 
 
 @dataclass(frozen=True)
@@ -225,7 +227,53 @@ ASCII_MAX_LEN = 2 + 10 * 6 + 8
 
 
 class AsciiParser(_Base):
-    """ASCII 6DOF v4 frames: ``A`` counter and ``n_channels`` decimals, ``Z``, CR LF."""
+    """ASCII 6DOF v4 frames: ``A`` counter and ``n_channels`` decimals, ``Z``, CR LF.
+
+    ASCII frames have no checksum, so the counter gets the binary parser's
+    continuity rule: in step, a frame whose counter jumps while the next frame
+    continues the stream as if it had not is dropped as ``counter``.
+    """
+
+    def _candidate(self, p: int, final: bool) -> tuple[int, tuple[int, ...], int] | tuple[str, int] | None:
+        """The frame whose ``A`` is at ``p``: (count, values, end), (reason, where to go on), or
+        None when more bytes are needed. ``end`` is just past the frame's CR LF."""
+        b = self.buf
+        z = b.find(b"Z", p + 1, p + ASCII_MAX_LEN)
+        nxt_a = b.find(b"A", p + 1, z if z >= 0 else p + ASCII_MAX_LEN)
+        if nxt_a >= 0:  # a new frame starts before this one ended: this one was cut
+            return "framing", nxt_a
+        if z < 0:
+            if len(b) - p < ASCII_MAX_LEN and not final:
+                return None  # the trailer may still come
+            return "garbage", p + 1
+        match = _ASCII_BODY.match(bytes(b[p + 1:z]))
+        fields = match.group(1).split() if match else []
+        if not match or len(fields) != 1 + self.n_channels:
+            return "parse", z + 1
+        count, *values = (int(f) for f in fields)
+        if count >= COUNT_MOD or any(v > ADC_MAX for v in values):
+            return "range", z + 1
+        end = z + 1
+        # The CR LF belongs to the frame; the frame is complete at the LF if it is here.
+        for terminator in (b"\r\n", b"\n", b"\r"):
+            if b.startswith(terminator, end):
+                end += len(terminator)
+                break
+        return count, tuple(values), end
+
+    def _next_count(self, end: int, final: bool) -> int | str | None:
+        """The counter of the frame right after ``end``; "none" if no valid frame follows, None if
+        more bytes are needed to tell."""
+        b = self.buf
+        a = b.find(b"A", end)
+        if a < 0:
+            return "none" if final or b[end:].strip(b"\r\n \t") else None
+        if b[end:a].strip(b"\r\n \t"):
+            return "none"
+        after = self._candidate(a, final)
+        if after is None:
+            return None
+        return after[0] if len(after) == 3 else "none"
 
     def feed(self, data: bytes, t_rx_ns: int = 0, final: bool = False) -> list[ImuFrame]:
         self.buf += data
@@ -242,36 +290,27 @@ class AsciiParser(_Base):
             if b[p:a].strip(b"\r\n \t"):
                 self._garbage()
             p = a
-            z = b.find(b"Z", p + 1, p + ASCII_MAX_LEN)
-            nxt_a = b.find(b"A", p + 1, z if z >= 0 else p + ASCII_MAX_LEN)
-            if nxt_a >= 0:  # a new frame starts before this one ended: this one was cut
-                self._bad_frame("framing")
-                p = nxt_a
+            cand = self._candidate(p, final)
+            if cand is None:
+                break
+            if len(cand) == 2:
+                reason, p = cand
+                if reason == "garbage":
+                    self._garbage()
+                else:
+                    self._bad_frame(reason)
                 continue
-            if z < 0:
-                if len(b) - p < ASCII_MAX_LEN and not final:
-                    break  # the trailer may still come
-                self._garbage()
-                p += 1
-                continue
-            match = _ASCII_BODY.match(bytes(b[p + 1:z]))
-            fields = match.group(1).split() if match else []
-            if not match or len(fields) != 1 + self.n_channels:
-                self._bad_frame("parse")
-                p = z + 1
-                continue
-            count, *values = (int(f) for f in fields)
-            if count >= COUNT_MOD or any(v > ADC_MAX for v in values):
-                self._bad_frame("range")
-                p = z + 1
-                continue
-            end = z + 1
-            # The CR LF belongs to the frame; the frame is complete at the LF if it is here.
-            for terminator in (b"\r\n", b"\n", b"\r"):
-                if b.startswith(terminator, end):
-                    end += len(terminator)
-                    break
-            self._emit(out, count, tuple(values), end, end - p, t_rx_ns)
+            count, values, end = cand
+            if self.last_count is not None and not self._continues(count):
+                following = self._next_count(end, final)
+                if following is None:
+                    break  # the next frame decides
+                if following == (self.last_count + 2) % COUNT_MOD:
+                    self._bad_frame("counter")
+                    self.last_count = (self.last_count + 1) % COUNT_MOD
+                    p = end
+                    continue
+            self._emit(out, count, values, end, end - p, t_rx_ns)
             p = end
         del b[:p]
         self._trim()

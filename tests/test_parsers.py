@@ -126,8 +126,25 @@ def test_ascii_parser_formats_and_errors():
     data = (b"A 1 2 3 4 Z\r\n" b"A5 6 7 8Z\r\n" b"A 9 1024 7 8 Z\r\n" b"A 10 1 2 Z\r\n" b"A 11 1 x 3 Z\r\n"
             b"A 1 2 3 4" b"A 12 0 0 0 Z\r\n")
     frames = p.feed(data, 0)
+    assert [(f.count, f.values) for f in frames] == [(1, (2, 3, 4)), (5, (6, 7, 8))]
+    frames += p.feed(b"", 0, final=True)  # after a gap the parser looks at the next frame first
     assert [(f.count, f.values) for f in frames] == [(1, (2, 3, 4)), (5, (6, 7, 8)), (12, (0, 0, 0))]
     assert p.bad["range"] == 1 and p.bad["parse"] == 2 and p.bad["framing"] == 1
+
+
+@PROPS
+@given(st.integers(0, 65535), st.integers(1, 8), st.integers(1, 65534), st.lists(st.integers(0, 10_000), max_size=5))
+def test_ascii_parser_drops_a_corrupted_counter(start, k, wrong, cuts):
+    """ASCII frames have no checksum: a counter that jumps while the next frame continues the
+    stream is dropped as ``counter``, never handed to the clock model."""
+    counts = [(start + i) % 65536 for i in range(10)]
+    sent = list(counts)
+    sent[k] = (counts[k] + wrong) % 65536
+    stream = b"".join(encode_ascii(c, [512] * 9) for c in sent)
+    p = AsciiParser(9)
+    got = [f.count for f in feed_in_pieces(p, stream, cuts)]
+    assert got == counts[:k] + counts[k + 1:]
+    assert p.bad == {"counter": 1}
 
 
 # ------------------------------------------------------------------ OS5000

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from devices.sparkfun_6dof import AsciiParser, encode_ascii
 from services.common.reader import byte_time_ns
 from services.gps_reader.timing import GpsClock
 from services.imu_reader.clock import CounterClock
@@ -54,9 +55,9 @@ def test_counter_clock_long_silence_with_hidden_wraps_and_restart():
     gap = 120_000
     later = clock.update(int((counts[-1] + gap) % 65536), int(t_rx[-1] + gap * 1e7))
     assert later.dropped == gap - 1 and clock.resets == 0
-    # the device restarts: its counter starts again at 0
-    clock.update(0, int(t_rx[-1] + (gap + 5) * 1e7))
-    assert clock.resets == 1
+    # the device restarts: its counter starts again at 0; the model restarts once three frames agree
+    restart = [clock.update(k, int(t_rx[-1] + (gap + 5 + k) * 1e7)) for k in range(3)]
+    assert restart[:2] == [None, None] and restart[2].n == 2 and clock.resets == 1 and clock.outliers == 0
 
 
 def test_counter_clock_survives_stall_then_burst():
@@ -70,6 +71,53 @@ def test_counter_clock_survives_stall_then_burst():
     assert clock.resets == 0
     steps = np.diff([s.t_ns for s in stamps[1500:]])
     assert np.ptp(steps) < 1e6  # t_ns kept the device's own spacing through the burst
+
+
+@pytest.mark.parametrize("k, wrong", [(1200, 100), (1200, -100), (1200, 30_000), (1200, 40_000), (0, 100),
+                                      (0, 5000)])
+def test_counter_clock_one_corrupted_counter_is_an_outlier(k, wrong):
+    """One frame with a corrupted counter (an ASCII digit, a flipped bit) is held back and leaves
+    rate, dropped and t_ns as they were; as the very first frame it does not anchor the model."""
+    counts, t_rx, t_true, _ = simulate(100.0, 3000, 6, start_count=1000)
+    counts = counts.copy()
+    counts[k] = (counts[k] + wrong) % 65536
+    clock = CounterClock()
+    stamps = [clock.update(int(c), int(t)) for c, t in zip(counts, t_rx)]
+    if k:
+        assert stamps[k] is None and clock.outliers == 1 and clock.resets == 0
+        assert clock.dropped == 1  # the frame whose counter was lost
+    else:  # nothing tells yet; the frames after it agree with one another, not with it: a new start
+        assert stamps[1:3] == [None, None] and clock.resets == 1 and clock.dropped == 0
+    assert clock.rate_hz == pytest.approx(100.0, rel=1e-4)
+    t_ns = np.array([s.t_ns for s in stamps if s is not None])
+    assert np.all(np.diff(t_ns) > 0)
+    kept = np.array([s is not None for s in stamps])
+    err = (t_ns - t_true[kept])[1000:]
+    assert np.ptp(err) < 2e6
+
+
+def test_ascii_imu_with_one_corrupted_counter_digit_keeps_its_clock():
+    """The ASCII parser drops the frame (frames_bad_counter), so the clock never sees it."""
+    byte_ns = byte_time_ns(115200)
+    parser, clock = AsciiParser(9, byte_ns), CounterClock()
+    stamps = []
+    for i in range(1000, 7000):
+        frame = encode_ascii(1300 if i == 1200 else i, [512] * 9)
+        t = T0 + (i - 1000) * 10_000_000 + len(frame) * byte_ns + 300_000
+        for f in parser.feed(frame, t):
+            stamps.append(clock.update(f.count, f.t_rx_ns, f.size * byte_ns))
+    assert parser.bad == {"counter": 1}
+    assert clock.dropped == 1 and clock.resets == 0 and clock.outliers == 0
+    assert clock.rate_hz == pytest.approx(100.0, rel=1e-6)
+    assert all(b.t_ns > a.t_ns for a, b in zip(stamps, stamps[1:]))
+
+
+def test_counter_clock_refuses_a_rate_the_device_cannot_have():
+    fast, ok = CounterClock(), CounterClock()  # the 6DOF v4 samples at 1..300 Hz
+    for k in range(200):
+        fast.update(k, T0 + k * 1_000_000)  # 1 kHz
+        ok.update(k, T0 + k * 4_000_000)  # 250 Hz
+    assert fast.rate_hz is None and ok.rate_hz == pytest.approx(250.0, rel=1e-6)
 
 
 def test_counter_clock_duplicates():

@@ -6,7 +6,7 @@ z down, ``t_ns`` from the counter clock model), ``{prefix}/{unit}/raw/imu``
 (RawChunk, the bytes as read), ``health/imu-reader`` (frames_ok, frames_bad
 and frames_bad_<reason>: the parser's reasons, and ``invalid`` for a frame
 that could not be published, bytes, reconnects, dropped, duplicates,
-clock_resets; rates_hz: frames_ok and sample_rate_hz, the device's measured
+clock_resets, clock_outliers; rates_hz: frames_ok and sample_rate_hz, the device's measured
 rate), ``{prefix}/{unit}/device/imu`` (DeviceInfo: model, port, baud,
 format, calibration, channels) and the liveliness token ``alive/imu-reader``.
 """
@@ -116,6 +116,7 @@ def run(config: ImuConfig) -> int:
             svc.counters.set("dropped", clock.dropped)
             svc.counters.set("duplicates", clock.duplicates)
             svc.counters.set("clock_resets", clock.resets)
+            svc.counters.set("clock_outliers", clock.outliers)
 
         read_loop(svc, config.port, on_data)
     return 0

@@ -21,10 +21,20 @@ jitter left.
 Counter handling: a step of the counter by more than one counts the missing
 samples as ``dropped``; the counter wraps at 65536 and is unwrapped, and
 when the model knows the period, the host time since the last frame decides
-how many wraps a long silence hid. A counter that goes back, or a frame far
-off the line (the device restarted, the host clock was stepped), resets the
-model (``resets``); so does a run of frames far above it that lasts longer
-than a stall followed by a catch-up burst can.
+how many wraps a long silence hid. The fitted period is bounded by what the
+device can do (DESIGN 7: 1-300 Hz, with a margin): a fit outside that is
+refused and the previous model kept.
+
+A frame that does not fit the model -- its counter goes back, it lies far
+below the line, or its counter moved further than the device could have
+counted in the host time since the last frame -- is held back (not stamped,
+``update`` returns None): one corrupted counter (an ASCII digit, a flipped
+bit) must not throw the model away, and must not become the first point of
+a new one. If the next frame continues the old model, the held frame was an
+``outliers``; if ``confirm`` frames in a row continue one another instead
+(the device restarted, the host clock was stepped), the model restarts from
+them (``resets``). A run of frames far above the line that lasts longer than
+a stall followed by a catch-up burst can also resets it.
 """
 
 from __future__ import annotations
@@ -32,7 +42,10 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
+from devices.sparkfun_6dof import RATE_HZ_MAX, RATE_HZ_MIN
+
 COUNT_MOD = 65536
+RATE_MARGIN = 0.1  # beyond the device's nominal rate range: crystal tolerance and then some
 
 
 @dataclass(frozen=True)
@@ -58,19 +71,34 @@ class CounterClock:
     min_points : int
         Points needed before the fit is used.
     reset_ns : int
-        A frame this far below the line resets the model; this far above it,
-        for ``stale_ns`` of host time in a row, too.
+        A frame this far below the line does not fit the model (held back, see
+        the module docstring); this far above it, for ``stale_ns`` of host time
+        in a row, the model resets.
+    min_rate_hz, max_rate_hz : float
+        The device's possible sampling rates: a fitted period outside
+        ``1e9 / max_rate_hz .. 1e9 / min_rate_hz`` ns is refused, and a counter
+        step larger than ``max_rate_hz`` allows in the elapsed host time (plus
+        ``stale_ns`` of bunching) does not fit.
+    confirm : int
+        Frames in a row, continuing one another but not the model, that restart it.
     """
 
     def __init__(self, window: int = 2000, refit_every: int = 20, min_points: int = 8,
-                 reset_ns: int = 500_000_000, stale_ns: int = 2_000_000_000):
+                 reset_ns: int = 500_000_000, stale_ns: int = 2_000_000_000,
+                 min_rate_hz: float = RATE_HZ_MIN * (1 - RATE_MARGIN),
+                 max_rate_hz: float = RATE_HZ_MAX * (1 + RATE_MARGIN), confirm: int = 3):
         self.window = window
         self.refit_every = refit_every
         self.min_points = min_points
         self.reset_ns = reset_ns
         self.stale_ns = stale_ns
+        self.min_period_ns = 1e9 / max_rate_hz
+        self.max_period_ns = 1e9 / min_rate_hz
+        self.max_rate_hz = max_rate_hz
+        self.confirm = confirm
         self.dropped = 0
         self.duplicates = 0
+        self.outliers = 0
         self.resets = 0
         self._reset()
 
@@ -85,6 +113,7 @@ class CounterClock:
         self._b = None  # line: t - t0 = b + T * (n - n0), float ns
         self._T = None
         self._since_fit = 0
+        self._held: list[tuple[int, int]] = []  # (count, t_rx_ns) of frames that do not fit the model
 
     @property
     def period_ns(self) -> float | None:
@@ -101,27 +130,34 @@ class CounterClock:
     def update(self, count: int, t_rx_ns: int, tx_ns: int = 0) -> Stamp | None:
         """Add one frame: counter ``count`` (0..65535) read at ``t_rx_ns``, ``tx_ns`` on the wire.
 
-        Returns None for a repeated counter (the same sample twice), which is counted in ``duplicates``.
+        Returns None for a repeated counter (the same sample twice, counted in
+        ``duplicates``) and for a frame that does not fit the model (held back:
+        an ``outliers``, or one of the first frames of a restart).
         """
-        dropped = 0
         if self._last_count is None:
             n = count
             self._n0, self._t0 = n, t_rx_ns
-        else:
-            delta = (count - self._last_count) % COUNT_MOD
-            if delta == 0:
-                self.duplicates += 1
-                return None
-            if self._T:
-                expected = (t_rx_ns - self._last_t) / self._T
-                delta += COUNT_MOD * round((expected - delta) / COUNT_MOD)
-            n = self._last_n + delta
-            if delta <= 0 or self._off_line(n, t_rx_ns):
-                self.resets += 1
-                self._reset()
-                return self.update(count, t_rx_ns, tx_ns)
-            dropped = delta - 1
-            self.dropped += dropped
+            return self._accept(count, n, t_rx_ns, tx_ns, 0)
+        delta = (count - self._last_count) % COUNT_MOD
+        if delta == 0:
+            self.duplicates += 1
+            return None
+        if self._T:
+            expected = (t_rx_ns - self._last_t) / self._T
+            delta += COUNT_MOD * round((expected - delta) / COUNT_MOD)
+        n = self._last_n + delta
+        if delta <= 0 or not self._possible(delta, t_rx_ns) or self._below(n, t_rx_ns):
+            return self._hold(count, t_rx_ns, tx_ns)
+        if self._stale(n, t_rx_ns):
+            self.outliers += len(self._held)
+            self._restart([])
+            return self.update(count, t_rx_ns, tx_ns)
+        self.outliers += len(self._held)
+        self._held.clear()
+        self.dropped += delta - 1
+        return self._accept(count, n, t_rx_ns, tx_ns, delta - 1)
+
+    def _accept(self, count: int, n: int, t_rx_ns: int, tx_ns: int, dropped: int) -> Stamp:
         self._last_count, self._last_n, self._last_t = count, n, t_rx_ns
         self._pts.append((n, t_rx_ns))
         self._since_fit += 1
@@ -132,20 +168,44 @@ class CounterClock:
             return Stamp(t_rx_ns - tx_ns, n, dropped, False)
         return Stamp(round(self._predict(n)) - tx_ns, n, dropped, True)
 
-    def _off_line(self, n: int, t_rx_ns: int) -> bool:
-        """Does this frame say the model no longer holds?
+    def _hold(self, count: int, t_rx_ns: int, tx_ns: int) -> Stamp | None:
+        """A frame that does not fit the model: an outlier, unless ``confirm`` such frames continue one another."""
+        held = self._held
+        if held and count == (held[-1][0] + 1) % COUNT_MOD and t_rx_ns >= held[-1][1]:
+            held.append((count, t_rx_ns))
+        else:
+            self.outliers += len(held)
+            held[:] = [(count, t_rx_ns)]
+        if len(held) < self.confirm:
+            return None
+        run = list(held)
+        self._restart(run[:-1])
+        return self.update(count, t_rx_ns, tx_ns)
 
-        Far below the line is impossible under the delay model (the host clock
-        stepped back or the device restarted): reset at once. Far above can be
-        a stall followed by a burst (Bluetooth): reset only when it lasts
-        ``stale_ns`` of host time.
-        """
+    def _restart(self, run: list[tuple[int, int]]) -> None:
+        """A new model, its first points ``run`` (held frames, already known to continue one another)."""
+        self.resets += 1
+        self._reset()
+        for c, t in run:
+            self.update(c, t)
+
+    def _possible(self, delta: int, t_rx_ns: int) -> bool:
+        """Could the device have counted ``delta`` samples since the last frame? Frames can
+        bunch up after a stall, so ``stale_ns`` of host time is allowed on top."""
+        elapsed_ns = max(t_rx_ns - self._last_t, 0) + self.stale_ns
+        return delta <= 1 + self.max_rate_hz * elapsed_ns / 1e9
+
+    def _below(self, n: int, t_rx_ns: int) -> bool:
+        """Far below the line: impossible under the delay model (a corrupted counter, the
+        host clock stepped back, the device restarted)."""
+        return bool(self._T) and t_rx_ns - self._predict(n) < -self.reset_ns
+
+    def _stale(self, n: int, t_rx_ns: int) -> bool:
+        """Far above the line for ``stale_ns`` of host time in a row. Far above can be a stall
+        followed by a burst (Bluetooth), so a shorter run does not count."""
         if not self._T:
             return False
-        residual = t_rx_ns - self._predict(n)
-        if residual < -self.reset_ns:
-            return True
-        if residual > self.reset_ns:
+        if t_rx_ns - self._predict(n) > self.reset_ns:
             if self._late_since is None:
                 self._late_since = t_rx_ns
             return t_rx_ns - self._late_since > self.stale_ns
@@ -174,8 +234,8 @@ class CounterClock:
             if xs[k] >= mean_x:
                 break
         slope = (ys[k] - ys[j]) / (xs[k] - xs[j])
-        if slope <= 0:
-            return
+        if not self.min_period_ns <= slope <= self.max_period_ns:
+            return  # not a rate the device can have: keep the model as it was
         self._n0, self._t0 = n0, t0
         self._T = slope
         self._b = ys[j] - slope * xs[j]
