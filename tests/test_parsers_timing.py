@@ -150,5 +150,23 @@ def test_gps_clock_follows_a_host_clock_step():
     assert clock.resets == 1 and last == T0 + 49 * 10**9 + 10**8 + 60 * 10**9
 
 
+def test_gps_clock_never_stamps_with_an_offset_the_epoch_contradicts():
+    """After a host clock step, fixes are stamped with their arrival until the new offset is
+    confirmed, never with the old clock; one epoch with a wrong UTC time changes nothing."""
+    latency = 3 * 10**8
+    clock = GpsClock()
+    for k in range(16):
+        t_utc = T0 + k * 10**9
+        t_rx = t_utc + latency + (3600 * 10**9 if k >= 10 else 0)  # the host steps 1 h ahead at epoch 10
+        assert abs(clock.update(t_utc, t_rx) - t_rx) < 10**9, k
+    assert clock.resets == 1
+    clock = GpsClock()
+    for k in range(10):
+        t_utc = T0 + k * 10**9
+        reported = t_utc + (86400 * 10**9 if k == 3 else 0)  # a date one day ahead
+        assert clock.update(reported, t_utc + latency) == t_utc + latency, k
+    assert clock.resets == 0 and clock.offset_ns == latency
+
+
 def test_byte_time():
     assert byte_time_ns(19200) == 520833 and byte_time_ns(4800) == 2083333 and byte_time_ns(115200) == 86806

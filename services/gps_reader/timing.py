@@ -13,9 +13,14 @@ processing jitter. Until an epoch with a full UTC time has been seen, and
 for epochs without a date, ``t_ns`` is the first sentence's ``t_rx`` minus
 its transmission time.
 
-A host clock step or a receiver that jumps its time makes new offsets sit
-far above the window's minimum; after ``stale_after`` such epochs in a row
-the window restarts (``resets``).
+A host clock step, a receiver that jumps its time, or one epoch with a
+wrong UTC time (a bad date, a wrong day-rollover guess) gives an offset
+more than ``step_ns`` away from the current one, above or below. Such an
+epoch is stamped with its arrival time (``t_rx`` minus transmission time,
+as before the offset was known), never with an offset it contradicts, and
+its offset is only a candidate: it enters the window when ``stale_after``
+epochs in a row agree on the new offset, and the window then restarts
+from them (``resets``). An epoch that disagrees alone changes nothing.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ class GpsClock:
         self.step_ns = step_ns
         self.stale_after = stale_after
         self._offsets: deque[int] = deque(maxlen=window)
-        self._high = 0
+        self._candidates: list[int] = []  # offsets that contradict the window, not yet confirmed
         self.resets = 0
 
     @property
@@ -44,13 +49,17 @@ class GpsClock:
             return arrival
         sample = arrival - t_utc_ns
         current = self.offset_ns
-        if current is not None and sample - current > self.step_ns:
-            self._high += 1
-            if self._high >= self.stale_after:
-                self._offsets.clear()
-                self.resets += 1
-                self._high = 0
-        else:
-            self._high = 0
-        self._offsets.append(sample)
+        if current is None or abs(sample - current) <= self.step_ns:
+            self._candidates.clear()
+            self._offsets.append(sample)
+            return t_utc_ns + self.offset_ns
+        if self._candidates and abs(sample - min(self._candidates)) > self.step_ns:
+            self._candidates.clear()  # the candidates do not agree with one another: start again
+        self._candidates.append(sample)
+        if len(self._candidates) < self.stale_after:
+            return arrival
+        self._offsets.clear()
+        self._offsets.extend(self._candidates)
+        self._candidates.clear()
+        self.resets += 1
         return t_utc_ns + self.offset_ns
