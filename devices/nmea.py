@@ -30,6 +30,13 @@ one cycle late). Every field the receiver did not give is None:
   same epoch, else the last date seen (rolled over at midnight), else None:
   a time of day without a date is not a time.
 
+A checksum only says the sentence arrived as sent, not that the receiver
+sent sense. A value no receiver can mean (:data:`RANGES`: a negative HDOP,
+a course of 999 deg, an altitude of 1e300 m) becomes None and counts one
+``range_errors``; the rest of the fix is kept. A position that cannot be one
+(latitude above 90 deg, minutes of 60 or more, a hemisphere other than
+N/S and E/W, a GGA quality outside 0..9) gives no position, also counted.
+
 :func:`encode_epoch` is the other way: the sentences a receiver sends for one
 fix (the simulator's receiver; tests).
 """
@@ -50,6 +57,11 @@ MAX_SENTENCE = 120  # NMEA says 82 characters; receivers exceed it, nothing sane
 USED = frozenset({"GGA", "RMC", "GLL", "VTG", "GSA", "GST", "ZDA"})
 TIMED = frozenset({"GGA", "RMC", "GLL", "GST", "ZDA"})
 MODE_FIX = {"A": 1, "D": 2, "E": 6, "R": 4, "F": 5, "N": 0, "M": 0, "S": 0}
+# What a receiver can mean, per GpsFix field (inclusive); outside it the field is nil and counted.
+# HDOP 99.99 is what receivers send for "unknown"; altitude and speed are the COCOM limits and then some.
+RANGES = {"hdop": (0.0, 100.0), "course_deg": (0.0, 360.0), "speed_mps": (0.0, 1000.0),
+          "alt_msl_m": (-1000.0, 20000.0), "geoid_sep_m": (-200.0, 200.0)}
+POSITION_AT = {"GGA": 1, "RMC": 2, "GLL": 0}  # where lat, N/S, lon, E/W start among a sentence's fields
 
 
 @dataclass(frozen=True)
@@ -62,6 +74,8 @@ class Sentence:
     t_rx_ns: int
     size: int
     index: int  # position in the stream of valid used sentences, 0, 1, ...
+    fields: tuple[bytes, ...] = ()  # the raw fields after the address
+
 
     @property
     def name(self) -> str:
@@ -131,7 +145,8 @@ class NmeaParser:
             self.bad["parse"] += 1
             return
         self.ok += 1
-        out.append(Sentence(address[:2].decode(), kind, msg, t_rx_ns, size, self._index))
+        out.append(Sentence(address[:2].decode(), kind, msg, t_rx_ns, size, self._index,
+                            tuple(body.split(b",")[1:])))
         self._index += 1
 
 
@@ -164,6 +179,29 @@ class Fix:
     tx_first_ns: int
     t_rx_last_ns: int
     indices: tuple[int, ...]
+
+
+def _minutes_ok(text: bytes) -> bool:
+    """``ddmm.mmmm`` / ``dddmm.mmmm``: are the minutes below 60?"""
+    dot = text.find(b".")
+    whole = text if dot < 0 else text[:dot]
+    try:
+        return float(text[len(whole) - 2:]) < 60.0
+    except ValueError:
+        return False
+
+
+def _position(s: Sentence) -> tuple[float, float] | str | None:
+    """The sentence's position in degrees, "range" if it cannot be one, None if it has none."""
+    lat, lon = _value(s.msg, "lat"), _value(s.msg, "lon")
+    if not (isinstance(lat, float) and isinstance(lon, float)):
+        return None
+    at = POSITION_AT[s.kind]
+    raw = s.fields[at:at + 4]
+    if (len(raw) == 4 and raw[1] in (b"N", b"S") and raw[3] in (b"E", b"W") and _minutes_ok(raw[0])
+            and _minutes_ok(raw[2]) and abs(lat) <= 90.0 and abs(lon) <= 180.0):
+        return lat, lon
+    return "range"
 
 
 def _tod_of(s: Sentence) -> dt.time | None:
@@ -239,8 +277,11 @@ class EpochAssembler:
         f: dict = dict(fix=0, lat_deg=None, lon_deg=None, alt_msl_m=None, geoid_sep_m=None, num_sats=None,
                        hdop=None, speed_mps=None, course_deg=None, pos_std_m=None)
         quality = _value(gga.msg, "quality") if gga else None
+        if quality is not None and not 0 <= int(quality) <= 9:
+            self.range_errors += 1  # not a GGA quality: GGA has not said whether its position holds
+            quality = None
         if quality is not None:
-            f["fix"] = int(quality) if 0 <= int(quality) <= 9 else 0
+            f["fix"] = int(quality)
         else:
             for s in (rmc, gll):
                 if s is None:
@@ -253,16 +294,17 @@ class EpochAssembler:
                 elif _value(s.msg, "status") == "A":
                     f["fix"] = 1
                 break
+        claimed = f["fix"]
         for s, valid in ((gga, bool(quality)), (rmc, rmc is not None and _value(rmc.msg, "status") == "A"),
                          (gll, gll is not None and _value(gll.msg, "status") == "A")):
             if s is None or not valid:
                 continue
-            lat, lon = _value(s.msg, "lat"), _value(s.msg, "lon")
-            if isinstance(lat, float) and isinstance(lon, float):
-                if abs(lat) <= 90.0 and abs(lon) <= 180.0:
-                    f["lat_deg"], f["lon_deg"] = lat, lon
-                else:
-                    self.range_errors += 1
+            position = _position(s)
+            if position == "range":
+                self.range_errors += 1  # and the next sentence with a position may still give one
+                f["fix"] = 0  # a fix is a position: none unless that next sentence gives one
+            elif position is not None:
+                f["lat_deg"], f["lon_deg"], f["fix"] = *position, claimed
                 break
         if gga is not None:
             f["alt_msl_m"] = _float(_value(gga.msg, "alt"))
@@ -284,8 +326,12 @@ class EpochAssembler:
         if gst is not None:
             std = [_float(_value(gst.msg, n)) for n in ("stdLat", "stdLong", "stdAlt")]
             f["pos_std_m"] = std if all(v is not None and v >= 0 for v in std) else None
-        if f["speed_mps"] is not None and f["speed_mps"] < 0:
-            f["speed_mps"] = None
+        for name, (low, high) in RANGES.items():
+            if f[name] is not None and not low <= f[name] <= high:
+                f[name] = None
+                self.range_errors += 1
+        if f["course_deg"] == 360.0:
+            f["course_deg"] = 0.0
         seen: list[str] = []
         for s in ep.sentences:
             if s.name not in seen:

@@ -351,3 +351,53 @@ def test_absurd_position_is_dropped_and_counted():
     (fix,) = dec.feed(sentence("GPGGA,101500.00,9500.0000,N,00514.5800,E,1,09,0.9,48.2,M,43.1,M,,"), 0, final=True)
     assert fix.fields["lat_deg"] is None and fix.fields["lon_deg"] is None
     assert dec.assembler.range_errors == 1
+
+
+GOOD_GGA = "GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"
+GOOD_RMC = "GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,230394,003.1,W"
+
+
+@pytest.mark.parametrize("bodies, nil", [
+    ([GOOD_GGA.replace(",0.9,", ",-5,"), GOOD_RMC], "hdop"),
+    ([GOOD_GGA.replace(",545.4,", ",1e300,"), GOOD_RMC], "alt_msl_m"),
+    ([GOOD_GGA.replace(",46.9,", ",-4690,"), GOOD_RMC], "geoid_sep_m"),
+    ([GOOD_GGA, GOOD_RMC.replace(",084.4,", ",999.4,")], "course_deg"),
+    ([GOOD_GGA, GOOD_RMC.replace(",084.4,", ",-84.4,")], "course_deg"),
+    ([GOOD_GGA, GOOD_RMC.replace(",022.4,", ",-22.4,")], "speed_mps"),
+])
+def test_impossible_field_is_nil_and_counted_the_position_kept(bodies, nil):
+    """A valid checksum does not make a value sensible: the field alone is lost, and counted."""
+    dec = NmeaDecoder()
+    (fix,) = dec.feed(b"".join(sentence(b) for b in bodies), 0, final=True)
+    assert fix.fields[nil] is None and dec.assembler.range_errors == 1
+    assert fix.fields["fix"] == 1 and fix.fields["lat_deg"] == pytest.approx(48.1173)
+    assert fix.fields["lon_deg"] == pytest.approx(11.5166666667)
+
+
+@pytest.mark.parametrize("gga", [
+    GOOD_GGA.replace("4807.038", "4899.999"),  # 99 minutes
+    GOOD_GGA.replace("01131.000", "01160.000"),  # 60 minutes
+    GOOD_GGA.replace(",N,", ",X,"), GOOD_GGA.replace(",E,", ",Q,"),  # no such hemisphere
+    GOOD_GGA.replace(",E,1,", ",E,-1,"), GOOD_GGA.replace(",E,1,", ",E,12,"),  # no such quality
+])
+def test_impossible_position_gives_no_position_and_is_counted(gga):
+    dec = NmeaDecoder()
+    (alone,) = dec.feed(sentence(gga), 0, final=True)
+    assert alone.fields["lat_deg"] is None and alone.fields["lon_deg"] is None and alone.fields["fix"] == 0
+    assert dec.assembler.range_errors == 1
+    dec = NmeaDecoder()  # the RMC of the same epoch still gives the position, and the fix its quality
+    (fix,) = dec.feed(sentence(gga) + sentence(GOOD_RMC), 0, final=True)
+    assert fix.fields["lat_deg"] == pytest.approx(48.1173) and fix.fields["fix"] == 1
+    assert dec.assembler.range_errors == 1
+
+
+def test_gpsd_impossible_field_is_nil_and_counted_the_position_kept():
+    dec = GpsdDecoder()
+    data = (b'{"class":"SKY","hdop":-3.0,"uSat":7}\n'
+            b'{"class":"TPV","mode":3,"time":"2015-04-13T20:26:40.000Z","lat":44.0,"lon":-121.0,'
+            b'"altMSL":1e300,"speed":0.5,"track":-720.0}\n')
+    (fix,) = dec.feed(data, 0)
+    f = fix.fields
+    assert f["alt_msl_m"] is None and f["course_deg"] is None and f["hdop"] is None
+    assert f["lat_deg"] == 44.0 and f["lon_deg"] == -121.0 and f["fix"] == 1 and f["num_sats"] == 7
+    assert f["speed_mps"] == 0.5 and dec.bad["range"] == 3

@@ -87,7 +87,8 @@ def run(config: GpsConfig) -> int:
 
         def on_nmea(data: bytes, t_rx_ns: int) -> None:
             publish_nmea(nmea.feed(data, t_rx_ns))
-            # a position outside +-90 / +-180 deg is dropped from its fix and counted
+            # an impossible value (a position beyond +-90 / +-180 deg, a negative HDOP, ...) is
+            # dropped from its fix and counted
             count(nmea.parser, {"range": nmea.assembler.range_errors} if nmea.assembler.range_errors else None)
 
         def on_idle(now_ns: int) -> None:

@@ -9,7 +9,10 @@ GST of the same time. gpsd's ``mode`` (0/1 no fix, 2 2D, 3 3D) and
 map to the GGA quality of ``fix``: no fix 0, DGPS 2, RTK 4, float RTK 5,
 DR 6, anything else with a fix 1. Position only when ``mode >= 2``,
 altitude only when ``mode == 3``. Lines that are not JSON objects count as
-``parse`` errors; objects of other classes are ignored.
+``parse`` errors; objects of other classes are ignored. A value no receiver
+can mean (the ranges of :data:`devices.nmea.RANGES`, a position beyond
++-90 / +-180 deg) becomes nil and counts one ``range``; the rest of the fix
+is kept.
 """
 
 from __future__ import annotations
@@ -19,6 +22,8 @@ import json
 import math
 from collections import Counter
 from dataclasses import dataclass
+
+from devices.nmea import RANGES
 
 WATCH = b'?WATCH={"enable":true,"json":true}\n'
 STATUS_FIX = {2: 2, 3: 4, 4: 5, 5: 6, 6: 6}
@@ -111,6 +116,8 @@ class GpsdDecoder:
             if lat is not None and lon is not None and abs(lat) <= 90 and abs(lon) <= 180:
                 f["lat_deg"], f["lon_deg"] = lat, lon
                 f["fix"] = STATUS_FIX.get(status, 1) if isinstance(status, int) else 1
+            elif lat is not None and lon is not None:
+                self.bad["range"] += 1
         if mode >= 3:
             f["alt_msl_m"] = _num(tpv, "altMSL") if "altMSL" in tpv else _num(tpv, "alt")
         f["geoid_sep_m"] = _num(tpv, "geoidSep")
@@ -130,5 +137,11 @@ class GpsdDecoder:
             if all(v is not None and v >= 0 for v in std):
                 f["pos_std_m"] = std
                 used.append("GST")
+        for name, (low, high) in RANGES.items():
+            if f[name] is not None and not low <= f[name] <= high:
+                f[name] = None
+                self.bad["range"] += 1
+        if f["course_deg"] == 360.0:
+            f["course_deg"] = 0.0
         f["sentences"] = used
         return GpsdFix(f, t_utc_ns, t_rx_ns)
