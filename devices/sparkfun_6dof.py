@@ -589,11 +589,18 @@ class Calibration:
 
     @classmethod
     def load(cls, path: str | Path) -> "Calibration":
-        """Read a JSON calibration file; missing keys keep the thesis defaults."""
+        """Read a JSON calibration file (UTF-8, a byte-order mark allowed); missing keys keep the thesis defaults."""
         try:
-            data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+            text = Path(path).read_bytes().decode("utf-8-sig")
+            data = json.loads(text)
+        except OSError as exc:
             raise CalibrationError(f"calibration {path}: {exc}") from None
+        except UnicodeDecodeError as exc:  # UTF-16 from a Windows editor, or not text at all
+            raise CalibrationError(f"calibration {path}: not UTF-8 JSON ({exc.reason} at byte {exc.start})") from None
+        except json.JSONDecodeError as exc:
+            raise CalibrationError(f"calibration {path}: {exc}") from None
+        except RecursionError:
+            raise CalibrationError(f"calibration {path}: JSON nested too deeply") from None
         if not isinstance(data, dict):
             raise CalibrationError(f"calibration {path}: expected a JSON object")
         return cls.from_dict(data)

@@ -424,6 +424,26 @@ def test_bad_calibration_file_exits_2_with_one_line(procs, tmp_path, content, ke
     assert len(lines) == 1 and "error" in lines[0] and key in lines[0], lines
 
 
+@pytest.mark.parametrize("content, reason", [
+    (json.dumps({"accel_range_g": 2.0}).encode("utf-16"), "not UTF-8"),  # Windows Notepad's "Unicode"
+    (b"[" * 100_000, "nested too deeply"),
+    (b"\xff\xfe\x00garbage", "not UTF-8"),
+], ids=["utf16", "deep", "binary"])
+def test_calibration_file_that_is_not_utf8_json_exits_2_with_one_line(procs, tmp_path, content, reason):
+    path = tmp_path / "cal.json"
+    path.write_bytes(content)
+    proc = procs.module("services.imu_reader", "--port", "/dev/null", "--calibration", str(path))
+    assert proc.wait(20) == 2
+    lines = [l for l in proc.stderr_lines if l.strip()]
+    assert len(lines) == 1 and reason in lines[0] and str(path) in lines[0], lines
+
+
+def test_calibration_file_with_a_byte_order_mark_is_read(tmp_path):
+    path = tmp_path / "cal.json"
+    path.write_bytes(json.dumps({"accel_range_g": 2.0}).encode("utf-8-sig"))
+    assert Calibration.load(path).accel_range_g == 2.0
+
+
 def test_gps_reader_one_unpublishable_fix_loses_only_itself(procs, router, bus, pty):
     """A fix the bus cannot carry (a satellite count beyond 64 bits) costs that fix, not its chunk."""
     reader = _reader(procs, "services.gps_reader", "--port", pty.path, "--baud", "9600", router=router)
