@@ -383,6 +383,12 @@ def test_pty_closed_and_reopened_reconnects_once_and_loses_nothing(procs, router
     ["services.imu_reader", "--port", "/dev/null", "--channels", "mag"],
     ["services.compass_reader", "--port", ""],
     ["services.gps_reader", "--gpsd", "nohostport"],
+    ["services.gps_reader", "--gpsd", "::1:2947"],  # an IPv6 host without its brackets
+    ["services.gps_reader", "--gpsd", "[::1]2947"],
+    ["services.gps_reader", "--gpsd", "host/x:2947"],
+    ["services.gps_reader", "--gpsd", "h?x=1:2947"],
+    ["services.gps_reader", "--gpsd", "h x:2947"],
+    ["services.gps_reader", "--gpsd", "host:\u0663"],  # an Arabic-Indic 3 is a digit to str.isdigit
     ["services.gps_reader"],
     ["services.imu_reader", "--port", "/dev/null", "--format", "hex"],
     ["services.imu_reader", "--port", "/dev/null", "--calibration", "/nonexistent.json"],
@@ -392,6 +398,13 @@ def test_bad_configuration_exits_2_with_one_line(procs, args):
     assert proc.wait(20) == 2
     lines = [l for l in proc.stderr_lines if l.strip()]
     assert len(lines) == 1 and "error" in lines[0]
+
+
+@pytest.mark.parametrize("text, url", [("localhost:2947", "socket://localhost:2947"),
+                                       ("[::1]:2947", "socket://[::1]:2947"), ("10.0.0.2:02947", "socket://10.0.0.2:2947")])
+def test_gpsd_host_port_forms(text, url):
+    from services.gps_reader.cli import config_from_args, parse_args
+    assert config_from_args(parse_args(["--gpsd", text])).port.url == url
 
 
 BAD_NETWORK_URLS = ["socket://nohost", "socket://h:99999", "socket://h:0", "rfc2217://nohost", "rfc2217://h:99999",

@@ -15,6 +15,7 @@ bytes, reconnects; rates_hz: frames_ok, fixes), ``{prefix}/{unit}/device/gps``
 from __future__ import annotations
 
 import argparse
+import urllib.parse
 from dataclasses import dataclass
 
 from bus_schema import keys
@@ -23,7 +24,7 @@ from devices.nmea import NmeaDecoder
 from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
 from services.common.reader import (FrameBook, PortConfig, ReaderService, add_port_arguments,
-                                    byte_time_ns, device_facts, port_config_from_args, read_loop)
+                                    byte_time_ns, check_port, device_facts, port_config_from_args, read_loop)
 
 from .gpsd import WATCH, GpsdDecoder
 from .timing import GpsClock
@@ -43,7 +44,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = ArgumentParser(prog=NAME, description=__doc__.splitlines()[0])
     source = parser.add_mutually_exclusive_group(required=True)
     add_port_arguments(parser, "gps", 4800, port_group=source)
-    source.add_argument("--gpsd", metavar="HOST:PORT", help="take fixes from a running gpsd (JSON TPV)")
+    source.add_argument("--gpsd", metavar="HOST:PORT",
+                        help="take fixes from a running gpsd (JSON TPV); an IPv6 host in brackets: [::1]:2947")
     add_bus_arguments(parser)
     return parser.parse_args(argv)
 
@@ -51,12 +53,36 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def config_from_args(args: argparse.Namespace) -> GpsConfig:
     bus = bus_config_from_args(args)
     if args.gpsd is not None:
-        host, sep, port = args.gpsd.rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise ConfigError(f"--gpsd {args.gpsd!r}: expected HOST:PORT, e.g. localhost:2947")
-        url = f"socket://{host}:{int(port)}"
-        return GpsConfig(bus, PortConfig(url, 115200, "gps", raw=False), gpsd=True)
+        return GpsConfig(bus, PortConfig(gpsd_url(args.gpsd), 115200, "gps", raw=False), gpsd=True)
     return GpsConfig(bus, port_config_from_args(args, "gps"), gpsd=False)
+
+
+def gpsd_url(text: str) -> str:
+    """``HOST:PORT`` or ``[IPV6]:PORT`` -> the ``socket://`` URL of gpsd (ConfigError if it cannot be one)."""
+    bad = f"--gpsd {text!r}: expected HOST:PORT, e.g. localhost:2947 or [::1]:2947"
+    bracketed = text.startswith("[")
+    if bracketed:
+        host, sep, port = text[1:].partition("]:")
+    else:
+        host, sep, port = text.rpartition(":")
+        if ":" in host:
+            raise ConfigError(f"--gpsd {text!r}: an IPv6 address goes in brackets, e.g. [::1]:2947")
+    if not sep or not host or not (port.isascii() and port.isdigit()) or not 0 < int(port) < 65536:
+        raise ConfigError(bad)
+    url = f"socket://[{host}]:{int(port)}" if bracketed else f"socket://{host}:{int(port)}"
+    try:  # a host with a '/', '?', '#', '@' or a blank would be read as another URL
+        parts = urllib.parse.urlsplit(url)
+        same = (parts.hostname == host.lower() and parts.port == int(port)
+                and not (parts.path or parts.query or parts.fragment or parts.username))
+    except ValueError:
+        same = False
+    if not same or any(c.isspace() for c in host):
+        raise ConfigError(bad)
+    try:
+        check_port(url, 115200)
+    except ConfigError as exc:
+        raise ConfigError(f"--gpsd {text!r}: {exc}") from None
+    return url
 
 
 def run(config: GpsConfig) -> int:
