@@ -110,6 +110,10 @@ class NmeaParser:
         # a log may end without CR LF: its last sentence still counts
         self.lines = LineSplitter(self.bad, MAX_SENTENCE, byte_ns, partial_is_line=True)
 
+    def reset(self) -> None:
+        """A new connection: an unfinished sentence is dropped (``framing``)."""
+        self.lines.reset()
+
     def feed(self, data: bytes, t_rx_ns: int = 0, final: bool = False) -> list[Sentence]:
         out: list[Sentence] = []
         for line, t_line_ns, size in self.lines.feed(data, t_rx_ns, final):
@@ -374,6 +378,12 @@ class NmeaDecoder:
         return out
 
     def flush(self) -> list[Fix]:
+        return self.assembler.flush()
+
+    def reset(self) -> list[Fix]:
+        """A new connection: drop the unfinished sentence, and close the open epoch (its
+        sentences are complete, but the new connection's must not join it): its fix, if any."""
+        self.parser.reset()
         return self.assembler.flush()
 
 

@@ -106,6 +106,10 @@ class CompassParser:
         self.ok = 0
         self.lines = LineSplitter(self.bad, MAX_SENTENCE, byte_ns)
 
+    def reset(self) -> None:
+        """A new connection: an unfinished sentence is dropped (``framing``)."""
+        self.lines.reset()
+
     def feed(self, data: bytes, t_rx_ns: int = 0, final: bool = False) -> list[CompassSentence]:
         out: list[CompassSentence] = []
         for line, t_line_ns, size in self.lines.feed(data, t_rx_ns, final):

@@ -93,6 +93,13 @@ class LineSplitter:
             self.bad["framing"] += 1
             self._in_garbage = True
 
+    def reset(self) -> None:
+        """A new connection: the bytes of an unfinished line belong to no line (one ``framing``)."""
+        if self.buf.strip(_BLANK):
+            self.bad["framing"] += 1
+        self.buf.clear()
+        self._in_garbage = False
+
     def feed(self, data: bytes, t_rx_ns: int = 0, final: bool = False) -> list[tuple[bytes, int, int]]:
         """Complete lines of the stream so far: ``(line, t_rx_ns, size)``.
 

@@ -89,6 +89,15 @@ class _Base:
             self.bad[reason] += 1
             self._in_garbage = True
 
+    def reset(self) -> None:
+        """A new connection (the port was reopened): the bytes of an unfinished frame belong to
+        no frame (one ``framing``), and the next frame need not continue the last one."""
+        if self.buf.strip(b"\r\n \t"):
+            self.bad["framing"] += 1
+        self.buf.clear()
+        self.last_count = None
+        self._in_garbage = False
+
     def _continues(self, count: int) -> bool:
         return self.last_count is not None and count == (self.last_count + 1) % COUNT_MOD
 

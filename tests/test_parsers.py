@@ -401,3 +401,21 @@ def test_gpsd_impossible_field_is_nil_and_counted_the_position_kept():
     assert f["alt_msl_m"] is None and f["course_deg"] is None and f["hdop"] is None
     assert f["lat_deg"] == 44.0 and f["lon_deg"] == -121.0 and f["fix"] == 1 and f["num_sats"] == 7
     assert f["speed_mps"] == 0.5 and dec.bad["range"] == 3
+
+
+def test_reset_drops_the_unfinished_frame_and_closes_the_epoch():
+    """What the readers do when the port is reopened: nothing of the old connection joins the new one's bytes."""
+    dec = NmeaDecoder()
+    assert dec.feed(sentence(GOOD_GGA) + sentence(GOOD_RMC)[:20], 0) == []
+    (fix,) = dec.reset()  # the open epoch is published as it stands
+    assert fix.fields["sentences"] == ["GPGGA"] and dec.parser.bad["framing"] == 1
+    assert dec.feed(sentence(GOOD_RMC)[20:] + sentence(GOOD_RMC), 0, final=True)[0].fields["sentences"] == ["GPRMC"]
+    compass = CompassParser()
+    compass.feed(THESIS[:30], 0)
+    compass.reset()
+    assert compass.feed(THESIS[30:], 0) == [] and compass.bad["framing"] == 2  # the half, then the other half
+    imu = BinaryParser(9)
+    imu.feed(encode_binary(0, [1] * 9) + encode_binary(1, [1] * 9) + encode_binary(2, [100] * 9)[:10], 0)
+    imu.reset()
+    assert imu.last_count is None and imu.bad["framing"] == 1
+    assert [f.count for f in imu.feed(encode_binary(7, [900] * 9)[10:] + encode_binary(8, [900] * 9), 0, final=True)] == [8]

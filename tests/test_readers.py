@@ -377,6 +377,43 @@ def test_pty_closed_and_reopened_reconnects_once_and_loses_nothing(procs, router
         first.close()
 
 
+def test_reopened_port_never_splices_old_and_new_bytes_into_a_frame(procs, router, bus, tmp_path):
+    """The device goes away in the middle of a frame; the new connection starts in the middle of
+    another. Neither half makes a sample with the other: the parser starts afresh on reopen."""
+    link = tmp_path / "ttyIMU"
+    first = Pty()
+    os.symlink(first.path, link)
+    reader = _reader(procs, "services.imu_reader", "--port", str(link), router=router)
+    cal = Calibration()
+    try:
+        bus.wait_health("imu-reader", lambda h: h.status == "ok")
+        paced(first, [encode_binary(i, _counts(cal, i)) for i in range(50)])
+        first.write(encode_binary(50, [100] * 9)[:10])  # half a frame, then the cable is pulled
+        wait_for(lambda: len(bus.of(ImuSample)) >= 50, 10, what="50 samples before the close")
+        link.unlink()
+        first.close()
+        bus.wait_health("imu-reader", lambda h: h.status == "degraded")
+        second = Pty()
+        os.symlink(second.path, link)
+        try:
+            bus.wait_health("imu-reader", lambda h: h.status == "ok" and h.counters.get("reconnects", 0) >= 1)
+            # the restarted device, first read mid-frame: the tail of frame 0 completes the old half
+            # into 22 bytes that look like a frame with count 50, continuing the old stream
+            tail = encode_binary(0, [900] * 9)[10:]
+            paced(second, [tail] + [encode_binary(i, [900] * 9) for i in range(1, 60)])
+            wait_for(lambda: any(s.count == 59 for s in bus.of(ImuSample)), 10, what="the new device's samples")
+            after = [s for s in bus.of(ImuSample)[50:]]
+            assert all(s.raw == [900] * 9 for s in after), [s.count for s in after if s.raw != [900] * 9]
+            assert [s.count for s in after] == list(range(3, 60))  # a restart: the clock restarts on 1, 2, 3
+            h = bus.wait_health("imu-reader", lambda h: h.counters.get("frames_ok", 0) >= 107)
+            assert h.counters["frames_bad_framing"] >= 1 and h.counters["clock_resets"] == 1
+        finally:
+            second.close()
+    finally:
+        reader.stop()
+        first.close()
+
+
 @pytest.mark.parametrize("args", [
     ["services.imu_reader", "--port", "nope://x"],
     ["services.imu_reader", "--port", "/dev/null", "--baud", "-1"],

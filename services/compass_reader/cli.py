@@ -70,7 +70,11 @@ def run(config: CompassConfig) -> int:
             book.each(parser.feed(data, t_rx_ns), publish)
             book.count_bad(parser.bad)
 
-        read_loop(svc, config.port, on_data)
+        def on_open(port) -> None:
+            parser.reset()  # an unfinished sentence of the old connection must not join the new one's bytes
+            book.count_bad(parser.bad)
+
+        read_loop(svc, config.port, on_data, on_open=on_open)
     return 0
 
 

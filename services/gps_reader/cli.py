@@ -135,10 +135,16 @@ def run(config: GpsConfig) -> int:
             gpsd.buf.clear()
             port.write(WATCH)
 
+        def on_open_nmea(port) -> None:
+            # the epoch open when the port was lost is complete as far as it goes: publish it now,
+            # before the new connection's sentences could join it
+            publish_nmea(nmea.reset())
+            count(nmea.parser)
+
         if config.gpsd:
             read_loop(svc, config.port, on_gpsd, on_open=on_open_gpsd)
         else:
-            read_loop(svc, config.port, on_nmea, on_idle=on_idle)
+            read_loop(svc, config.port, on_nmea, on_open=on_open_nmea, on_idle=on_idle)
     return 0
 
 

@@ -118,7 +118,14 @@ def run(config: ImuConfig) -> int:
             svc.counters.set("clock_resets", clock.resets)
             svc.counters.set("clock_outliers", clock.outliers)
 
-        read_loop(svc, config.port, on_data)
+        def on_open(port) -> None:
+            # Bytes of the old connection must not be spliced with the new one's into a frame. The
+            # clock model stays: a device that was away kept counting, and its counter says how much
+            # was lost (dropped); one that restarted resets the model by its counter.
+            parser.reset()
+            book.count_bad(parser.bad)
+
+        read_loop(svc, config.port, on_data, on_open=on_open)
     return 0
 
 
