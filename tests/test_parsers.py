@@ -126,8 +126,25 @@ def test_ascii_parser_formats_and_errors():
     data = (b"A 1 2 3 4 Z\r\n" b"A5 6 7 8Z\r\n" b"A 9 1024 7 8 Z\r\n" b"A 10 1 2 Z\r\n" b"A 11 1 x 3 Z\r\n"
             b"A 1 2 3 4" b"A 12 0 0 0 Z\r\n")
     frames = p.feed(data, 0)
+    assert [(f.count, f.values) for f in frames] == [(1, (2, 3, 4)), (5, (6, 7, 8))]
+    frames += p.feed(b"", 0, final=True)  # after a gap the parser looks at the next frame first
     assert [(f.count, f.values) for f in frames] == [(1, (2, 3, 4)), (5, (6, 7, 8)), (12, (0, 0, 0))]
     assert p.bad["range"] == 1 and p.bad["parse"] == 2 and p.bad["framing"] == 1
+
+
+@PROPS
+@given(st.integers(0, 65535), st.integers(1, 8), st.integers(1, 65534), st.lists(st.integers(0, 10_000), max_size=5))
+def test_ascii_parser_drops_a_corrupted_counter(start, k, wrong, cuts):
+    """ASCII frames have no checksum: a counter that jumps while the next frame continues the
+    stream is dropped as ``counter``, never handed to the clock model."""
+    counts = [(start + i) % 65536 for i in range(10)]
+    sent = list(counts)
+    sent[k] = (counts[k] + wrong) % 65536
+    stream = b"".join(encode_ascii(c, [512] * 9) for c in sent)
+    p = AsciiParser(9)
+    got = [f.count for f in feed_in_pieces(p, stream, cuts)]
+    assert got == counts[:k] + counts[k + 1:]
+    assert p.bad == {"counter": 1}
 
 
 # ------------------------------------------------------------------ OS5000
@@ -334,3 +351,71 @@ def test_absurd_position_is_dropped_and_counted():
     (fix,) = dec.feed(sentence("GPGGA,101500.00,9500.0000,N,00514.5800,E,1,09,0.9,48.2,M,43.1,M,,"), 0, final=True)
     assert fix.fields["lat_deg"] is None and fix.fields["lon_deg"] is None
     assert dec.assembler.range_errors == 1
+
+
+GOOD_GGA = "GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"
+GOOD_RMC = "GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,230394,003.1,W"
+
+
+@pytest.mark.parametrize("bodies, nil", [
+    ([GOOD_GGA.replace(",0.9,", ",-5,"), GOOD_RMC], "hdop"),
+    ([GOOD_GGA.replace(",545.4,", ",1e300,"), GOOD_RMC], "alt_msl_m"),
+    ([GOOD_GGA.replace(",46.9,", ",-4690,"), GOOD_RMC], "geoid_sep_m"),
+    ([GOOD_GGA, GOOD_RMC.replace(",084.4,", ",999.4,")], "course_deg"),
+    ([GOOD_GGA, GOOD_RMC.replace(",084.4,", ",-84.4,")], "course_deg"),
+    ([GOOD_GGA, GOOD_RMC.replace(",022.4,", ",-22.4,")], "speed_mps"),
+])
+def test_impossible_field_is_nil_and_counted_the_position_kept(bodies, nil):
+    """A valid checksum does not make a value sensible: the field alone is lost, and counted."""
+    dec = NmeaDecoder()
+    (fix,) = dec.feed(b"".join(sentence(b) for b in bodies), 0, final=True)
+    assert fix.fields[nil] is None and dec.assembler.range_errors == 1
+    assert fix.fields["fix"] == 1 and fix.fields["lat_deg"] == pytest.approx(48.1173)
+    assert fix.fields["lon_deg"] == pytest.approx(11.5166666667)
+
+
+@pytest.mark.parametrize("gga", [
+    GOOD_GGA.replace("4807.038", "4899.999"),  # 99 minutes
+    GOOD_GGA.replace("01131.000", "01160.000"),  # 60 minutes
+    GOOD_GGA.replace(",N,", ",X,"), GOOD_GGA.replace(",E,", ",Q,"),  # no such hemisphere
+    GOOD_GGA.replace(",E,1,", ",E,-1,"), GOOD_GGA.replace(",E,1,", ",E,12,"),  # no such quality
+])
+def test_impossible_position_gives_no_position_and_is_counted(gga):
+    dec = NmeaDecoder()
+    (alone,) = dec.feed(sentence(gga), 0, final=True)
+    assert alone.fields["lat_deg"] is None and alone.fields["lon_deg"] is None and alone.fields["fix"] == 0
+    assert dec.assembler.range_errors == 1
+    dec = NmeaDecoder()  # the RMC of the same epoch still gives the position, and the fix its quality
+    (fix,) = dec.feed(sentence(gga) + sentence(GOOD_RMC), 0, final=True)
+    assert fix.fields["lat_deg"] == pytest.approx(48.1173) and fix.fields["fix"] == 1
+    assert dec.assembler.range_errors == 1
+
+
+def test_gpsd_impossible_field_is_nil_and_counted_the_position_kept():
+    dec = GpsdDecoder()
+    data = (b'{"class":"SKY","hdop":-3.0,"uSat":7}\n'
+            b'{"class":"TPV","mode":3,"time":"2015-04-13T20:26:40.000Z","lat":44.0,"lon":-121.0,'
+            b'"altMSL":1e300,"speed":0.5,"track":-720.0}\n')
+    (fix,) = dec.feed(data, 0)
+    f = fix.fields
+    assert f["alt_msl_m"] is None and f["course_deg"] is None and f["hdop"] is None
+    assert f["lat_deg"] == 44.0 and f["lon_deg"] == -121.0 and f["fix"] == 1 and f["num_sats"] == 7
+    assert f["speed_mps"] == 0.5 and dec.bad["range"] == 3
+
+
+def test_reset_drops_the_unfinished_frame_and_closes_the_epoch():
+    """What the readers do when the port is reopened: nothing of the old connection joins the new one's bytes."""
+    dec = NmeaDecoder()
+    assert dec.feed(sentence(GOOD_GGA) + sentence(GOOD_RMC)[:20], 0) == []
+    (fix,) = dec.reset()  # the open epoch is published as it stands
+    assert fix.fields["sentences"] == ["GPGGA"] and dec.parser.bad["framing"] == 1
+    assert dec.feed(sentence(GOOD_RMC)[20:] + sentence(GOOD_RMC), 0, final=True)[0].fields["sentences"] == ["GPRMC"]
+    compass = CompassParser()
+    compass.feed(THESIS[:30], 0)
+    compass.reset()
+    assert compass.feed(THESIS[30:], 0) == [] and compass.bad["framing"] == 2  # the half, then the other half
+    imu = BinaryParser(9)
+    imu.feed(encode_binary(0, [1] * 9) + encode_binary(1, [1] * 9) + encode_binary(2, [100] * 9)[:10], 0)
+    imu.reset()
+    assert imu.last_count is None and imu.bad["framing"] == 1
+    assert [f.count for f in imu.feed(encode_binary(7, [900] * 9)[10:] + encode_binary(8, [900] * 9), 0, final=True)] == [8]

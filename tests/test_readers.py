@@ -377,12 +377,55 @@ def test_pty_closed_and_reopened_reconnects_once_and_loses_nothing(procs, router
         first.close()
 
 
+def test_reopened_port_never_splices_old_and_new_bytes_into_a_frame(procs, router, bus, tmp_path):
+    """The device goes away in the middle of a frame; the new connection starts in the middle of
+    another. Neither half makes a sample with the other: the parser starts afresh on reopen."""
+    link = tmp_path / "ttyIMU"
+    first = Pty()
+    os.symlink(first.path, link)
+    reader = _reader(procs, "services.imu_reader", "--port", str(link), router=router)
+    cal = Calibration()
+    try:
+        bus.wait_health("imu-reader", lambda h: h.status == "ok")
+        paced(first, [encode_binary(i, _counts(cal, i)) for i in range(50)])
+        first.write(encode_binary(50, [100] * 9)[:10])  # half a frame, then the cable is pulled
+        wait_for(lambda: len(bus.of(ImuSample)) >= 50, 10, what="50 samples before the close")
+        link.unlink()
+        first.close()
+        bus.wait_health("imu-reader", lambda h: h.status == "degraded")
+        second = Pty()
+        os.symlink(second.path, link)
+        try:
+            bus.wait_health("imu-reader", lambda h: h.status == "ok" and h.counters.get("reconnects", 0) >= 1)
+            # the restarted device, first read mid-frame: the tail of frame 0 completes the old half
+            # into 22 bytes that look like a frame with count 50, continuing the old stream
+            tail = encode_binary(0, [900] * 9)[10:]
+            paced(second, [tail] + [encode_binary(i, [900] * 9) for i in range(1, 60)])
+            wait_for(lambda: any(s.count == 59 for s in bus.of(ImuSample)), 10, what="the new device's samples")
+            after = [s for s in bus.of(ImuSample)[50:]]
+            assert all(s.raw == [900] * 9 for s in after), [s.count for s in after if s.raw != [900] * 9]
+            assert [s.count for s in after] == list(range(3, 60))  # a restart: the clock restarts on 1, 2, 3
+            h = bus.wait_health("imu-reader", lambda h: h.counters.get("frames_ok", 0) >= 107)
+            assert h.counters["frames_bad_framing"] >= 1 and h.counters["clock_resets"] == 1
+        finally:
+            second.close()
+    finally:
+        reader.stop()
+        first.close()
+
+
 @pytest.mark.parametrize("args", [
     ["services.imu_reader", "--port", "nope://x"],
     ["services.imu_reader", "--port", "/dev/null", "--baud", "-1"],
     ["services.imu_reader", "--port", "/dev/null", "--channels", "mag"],
     ["services.compass_reader", "--port", ""],
     ["services.gps_reader", "--gpsd", "nohostport"],
+    ["services.gps_reader", "--gpsd", "::1:2947"],  # an IPv6 host without its brackets
+    ["services.gps_reader", "--gpsd", "[::1]2947"],
+    ["services.gps_reader", "--gpsd", "host/x:2947"],
+    ["services.gps_reader", "--gpsd", "h?x=1:2947"],
+    ["services.gps_reader", "--gpsd", "h x:2947"],
+    ["services.gps_reader", "--gpsd", "host:\u0663"],  # an Arabic-Indic 3 is a digit to str.isdigit
     ["services.gps_reader"],
     ["services.imu_reader", "--port", "/dev/null", "--format", "hex"],
     ["services.imu_reader", "--port", "/dev/null", "--calibration", "/nonexistent.json"],
@@ -392,6 +435,13 @@ def test_bad_configuration_exits_2_with_one_line(procs, args):
     assert proc.wait(20) == 2
     lines = [l for l in proc.stderr_lines if l.strip()]
     assert len(lines) == 1 and "error" in lines[0]
+
+
+@pytest.mark.parametrize("text, url", [("localhost:2947", "socket://localhost:2947"),
+                                       ("[::1]:2947", "socket://[::1]:2947"), ("10.0.0.2:02947", "socket://10.0.0.2:2947")])
+def test_gpsd_host_port_forms(text, url):
+    from services.gps_reader.cli import config_from_args, parse_args
+    assert config_from_args(parse_args(["--gpsd", text])).port.url == url
 
 
 BAD_NETWORK_URLS = ["socket://nohost", "socket://h:99999", "socket://h:0", "rfc2217://nohost", "rfc2217://h:99999",
@@ -422,6 +472,26 @@ def test_bad_calibration_file_exits_2_with_one_line(procs, tmp_path, content, ke
     assert proc.wait(20) == 2
     lines = [l for l in proc.stderr_lines if l.strip()]
     assert len(lines) == 1 and "error" in lines[0] and key in lines[0], lines
+
+
+@pytest.mark.parametrize("content, reason", [
+    (json.dumps({"accel_range_g": 2.0}).encode("utf-16"), "not UTF-8"),  # Windows Notepad's "Unicode"
+    (b"[" * 100_000, "nested too deeply"),
+    (b"\xff\xfe\x00garbage", "not UTF-8"),
+], ids=["utf16", "deep", "binary"])
+def test_calibration_file_that_is_not_utf8_json_exits_2_with_one_line(procs, tmp_path, content, reason):
+    path = tmp_path / "cal.json"
+    path.write_bytes(content)
+    proc = procs.module("services.imu_reader", "--port", "/dev/null", "--calibration", str(path))
+    assert proc.wait(20) == 2
+    lines = [l for l in proc.stderr_lines if l.strip()]
+    assert len(lines) == 1 and reason in lines[0] and str(path) in lines[0], lines
+
+
+def test_calibration_file_with_a_byte_order_mark_is_read(tmp_path):
+    path = tmp_path / "cal.json"
+    path.write_bytes(json.dumps({"accel_range_g": 2.0}).encode("utf-8-sig"))
+    assert Calibration.load(path).accel_range_g == 2.0
 
 
 def test_gps_reader_one_unpublishable_fix_loses_only_itself(procs, router, bus, pty):
