@@ -198,6 +198,19 @@ def parse(key: str) -> Key:
     return Key(prefix, unit, "truth", None)
 
 
+def same_unit(key: str, msg: Message) -> bool:
+    """Whether ``msg`` names the unit its key names.
+
+    Access control lets a unit publish only under its own ``{prefix}/{unit}/**``;
+    it does not read the body. A subscriber that files messages by unit takes
+    the unit from the key and drops a message whose body says another one.
+    """
+    try:
+        return parse(key).unit == msg.unit
+    except ValueError:
+        return False
+
+
 def build(key: Key) -> str:
     """Inverse of :func:`parse`."""
     if key.kind == "sensor":

@@ -121,3 +121,46 @@ def test_the_stations_own_id_is_not_a_row_of_the_team():
     plain = TeamPicture(own_unit="unit1")
     plain.on_alive("unit1", "fusion", True)
     assert [r["unit"] for r in plain.rows(0)] == []
+
+
+def test_the_station_files_a_message_under_its_keys_unit(procs, router, tmp_path):
+    """Access control lets a unit publish only under its own key; the body's ``unit`` is not checked by it.
+    A clear of unit2's alarm published by unit1 (its own key, unit2 in the body) must not end it, and a
+    control character in a body must not make a ghost unit: both are counted (bad_unit) and dropped."""
+    import msgspec
+
+    from bus_schema import Alert, Health, codec, keys
+    from services.common.bus import BusConfig, open_session
+    from support import wait_subscribed
+
+    snapshot = tmp_path / "team.json"
+    procs.module("services.bft", "--connect", router, "--unit", "station", "--snapshot", str(snapshot),
+                 "--table-period", "0.2")
+
+    def rows():
+        try:
+            return {r["unit"]: r for r in json.loads(snapshot.read_text())}
+        except (OSError, ValueError):
+            return {}
+
+    def alert(unit, kind, seq):
+        return codec.encode(Alert(v=1, unit=unit, src="pass-monitor-x", seq=seq, t_ns=1_000 + seq, kind=kind,
+                                  reason=kind, lat_deg=None, lon_deg=None, h_m=None))
+
+    with open_session(BusConfig(connect=(router,))) as session:
+        health = []
+        session.declare_subscriber(keys.health("d2s2", "station", "bft"),
+                                   lambda s: health.append(codec.decode(Health, s.payload.to_bytes())))
+        wait_subscribed(session, [keys.nav("d2s2", "unit1", "fused"), keys.alert("d2s2", "unit1")], 20,
+                        "bft's nav and alert subscribers")
+        session.put(keys.alert("d2s2", "unit2"), alert("unit2", "alarm", 0))
+        wait_for(lambda: (rows().get("unit2") or {}).get("alert"), 10, what="unit2's alarm at the station")
+        session.put(keys.alert("d2s2", "unit1"), alert("unit2", "cleared", 1))          # unit1 speaks for unit2
+        bad = msgspec.structs.replace(_nav(), unit="bad\x01unit")
+        session.put(keys.nav("d2s2", "unit1", "fused"), codec.encode(bad))              # a control character
+        session.put(keys.nav("d2s2", "unit3", "fused"), codec.encode(_nav(unit="unit3")))  # then a good one
+        team = wait_for(lambda: "unit3" in rows() and rows(), 10, what="unit3 at the station")
+        assert sorted(team) == ["unit2", "unit3"]
+        assert team["unit2"]["alert"]["kind"] == "alarm"
+        wait_for(lambda: health and health[-1].counters.get("bad_unit") == 2, 10,
+                 what=f"two bad_unit in bft's health: {health[-1:]}")

@@ -266,3 +266,32 @@ def test_the_xsd_check_refuses_an_invalid_gpx(tmp_path):
     assert not ok and "lat" in err
     bad.write_text("<gpx>")
     assert not gpx_valid(bad)[0]
+
+
+def test_live_mode_files_a_track_under_its_keys_unit_not_the_body_one(procs, router, tmp_path):
+    """A unit may publish only under its own key (access control); the body's ``unit`` is not trusted: a
+    control character there would make the team's GPX not well-formed, another unit's id a false track."""
+    import msgspec
+
+    from bus_schema import codec, keys
+    from services.common.bus import BusConfig, open_session
+    from support import wait_subscribed
+
+    gpx = tmp_path / "live.gpx"
+    live = procs.module("services.gpx_exporter", "--live", "-o", str(gpx), "--interval-s", "0.3",
+                        "--connect", router, "--unit", "station")
+    live.wait_line("following the team", timeout=20)
+    with open_session(BusConfig(connect=(router,))) as session:
+        wait_subscribed(session, [keys.nav("d2s2", "unit1", "fused")], 20, "gpx-exporter's nav subscriber")
+        for seq in range(3):
+            nav = _nav(seq, seq, "gps")
+            session.put(keys.nav("d2s2", "unit1", "fused"), codec.encode(msgspec.structs.replace(nav, unit="bad\x01unit")))
+            session.put(keys.nav("d2s2", "unit1", "fused"), codec.encode(msgspec.structs.replace(nav, unit="unit2")))
+            session.put(keys.nav("d2s2", "unit3", "fused"), codec.encode(msgspec.structs.replace(nav, unit="unit3")))
+        wait_for(lambda: gpx_valid(gpx)[0] and tracks_of(gpx).get("unit3 fused") == [3], 10,
+                 what=f"unit3's three points in the live GPX: {gpx_valid(gpx)}")
+    live.signal(signal.SIGTERM)
+    assert live.wait(timeout=20) == 0, live.output
+    ok, err = gpx_valid(gpx)
+    assert ok, err
+    assert {name.split()[0] for name in tracks_of(gpx)} == {"unit3"}

@@ -150,7 +150,8 @@ def run(config: BftConfig) -> int:
         except OSError as exc:
             raise ConfigError(f"--web {config.web[0]}:{config.web[1]}: {exc.strerror or exc}") from None
     with Service("bft", config.bus) as svc:
-        sub = svc.subscriber(keys.team(svc.prefix, "nav/fused"))
+        # a unit is who its key says (access control checks keys, not bodies): check_unit drops the rest
+        sub = svc.subscriber(keys.team(svc.prefix, "nav/fused"), check_unit=True)
 
         alert_news = threading.Event()
 
@@ -159,7 +160,7 @@ def run(config: BftConfig) -> int:
             svc.counters.inc("alerts_in")
             alert_news.set()
 
-        svc.subscriber(keys.team(svc.prefix, "alert"), callback=on_alert)
+        svc.subscriber(keys.team(svc.prefix, "alert"), callback=on_alert, check_unit=True)
 
         def ask(what: str, cls, take) -> None:
             """Query the team's ``what`` and hand every decodable reply to ``take``."""
@@ -167,9 +168,15 @@ def run(config: BftConfig) -> int:
                 if reply.ok is None:
                     continue
                 try:
-                    take(codec.decode(cls, reply.ok.payload.to_bytes()))
+                    msg = codec.decode(cls, reply.ok.payload.to_bytes())
                 except MessageError:
                     svc.counters.inc("bad_messages")
+                    continue
+                if not keys.same_unit(str(reply.ok.key_expr), msg):
+                    svc.counters.inc("bad_messages")
+                    svc.counters.inc("bad_unit")
+                    continue
+                take(msg)
 
         def on_last_nav(nav) -> None:
             # A reply is not news: it is as old as its sample (capped at now for a CIM clock ahead of ours).

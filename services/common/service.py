@@ -131,13 +131,19 @@ class Subscriber:
     never raised into the caller's loop. Messages are queued without loss:
     when ``maxsize`` is reached the Zenoh delivery thread waits, which pushes
     back on reliable, blocking publishers.
+
+    ``check_unit``: a message whose body names another unit than its key
+    (:func:`bus_schema.keys.same_unit`) is bad too (counted also as
+    ``bad_unit``); for subscribers that file the team's messages by unit.
     """
 
     def __init__(self, session: zenoh.Session, keyexpr: str, counters: Counters, *,
-                 decode: bool = True, maxsize: int = 0, callback: Callable[[Received], None] | None = None):
+                 decode: bool = True, maxsize: int = 0, callback: Callable[[Received], None] | None = None,
+                 check_unit: bool = False):
         self.keyexpr = keyexpr
         self.counters = counters
         self.decode = decode
+        self.check_unit = check_unit
         self.queue: queue.Queue[Received] = queue.Queue(maxsize)
         self._callback = callback
         self._closed = False
@@ -161,6 +167,11 @@ class Subscriber:
             except Exception as exc:  # e.g. RecursionError on a payload nested 100k deep: still just bad
                 self.counters.inc("bad_messages")
                 log.debug("dropped undecodable message on %s: %r", key, exc)
+                return
+            if self.check_unit and not keys.same_unit(key, msg):
+                self.counters.inc("bad_messages")
+                self.counters.inc("bad_unit")
+                log.debug("dropped a message on %s naming unit %r", key, msg.unit)
                 return
         self.counters.inc("messages_in")
         item = Received(key, msg, data, t_recv_ns)

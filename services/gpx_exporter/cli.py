@@ -238,7 +238,8 @@ def run_live(args: argparse.Namespace) -> int:
         else:
             wanted = [keys.team(svc.prefix, what) for what in ("sensor/gps", "nav/fused", "nav/ins")]
         for key in wanted:
-            svc.subscriber(key, callback=inbox.put)
+            # tracks are filed by unit: one whose body names another unit than its key is dropped (bad_unit)
+            svc.subscriber(key, callback=inbox.put, check_unit=True)
         write()
         svc.counters.set("writes", 1)
         whom = ", ".join(sorted(follow)) if follow else "the team"
