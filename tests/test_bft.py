@@ -13,7 +13,7 @@ from support import PYTHON, ROOT, free_port, wait_for
 
 
 def _nav(unit="unit1", t_ns=1_000, mode="gps", lat=52.0):
-    return NavState(v=1, unit=unit, src="fusion-x", seq=0, t_ns=t_ns, source="fused", mode=mode, aiding=[],
+    return NavState(v=1, unit=unit, src="fusion-x", seq=t_ns, t_ns=t_ns, source="fused", mode=mode, aiding=[],
                     lat_deg=lat, lon_deg=4.0, h_m=1.0, vel_ned_mps=[1.0, 1.0, 0.0], roll_deg=0.0, pitch_deg=0.0,
                     yaw_deg=-90.0, pos_std_ned_m=[3.0, 4.0, 2.0], vel_std_ned_mps=[0.1] * 3,
                     att_std_deg=[1.0] * 3, gyro_bias_radps=[0.0] * 3, accel_bias_mps2=[0.0] * 3, dist_m=12.0)

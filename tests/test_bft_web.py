@@ -21,15 +21,20 @@ T0 = 1_800_000_000 * S
 SHOTS = ROOT / "bench" / "out" / "screenshots"
 
 
+def _seq(t_ns: int) -> int:
+    """One publisher numbers its messages in sample-time order (a millisecond each here)."""
+    return max(0, (t_ns - T0) // 1_000_000)
+
+
 def _nav(unit="unit1", t_ns=T0, lat=52.0, lon=4.0, mode="gps", std=(3.0, 4.0, 2.0)):
-    return NavState(v=1, unit=unit, src="fusion-x", seq=0, t_ns=t_ns, source="fused", mode=mode, aiding=[],
+    return NavState(v=1, unit=unit, src="fusion-x", seq=_seq(t_ns), t_ns=t_ns, source="fused", mode=mode, aiding=[],
                     lat_deg=lat, lon_deg=lon, h_m=None if lat is None else 1.0, vel_ned_mps=[1.0, 0.0, 0.0],
                     roll_deg=0.0, pitch_deg=0.0, yaw_deg=0.0, pos_std_ned_m=list(std), vel_std_ned_mps=[0.1] * 3,
                     att_std_deg=[1.0] * 3, gyro_bias_radps=[0.0] * 3, accel_bias_mps2=[0.0] * 3, dist_m=0.0)
 
 
 def _alert(unit, kind, t_ns, reason="no motion", lat=52.001, lon=4.002):
-    return Alert(v=1, unit=unit, src="pass-monitor-x", seq=0, t_ns=t_ns, kind=kind, reason=reason,
+    return Alert(v=1, unit=unit, src="pass-monitor-x", seq=_seq(t_ns), t_ns=t_ns, kind=kind, reason=reason,
                  lat_deg=lat, lon_deg=lon, h_m=1.0)
 
 
@@ -325,3 +330,39 @@ def test_a_lost_unit_is_greyed_dashed_and_says_lost(browser):
         assert units["near"]["map"]["n"] == pytest.approx(0.0002 * math.pi / 180 * 6378137, abs=0.01)
     finally:
         web.shutdown()
+
+
+def test_a_units_clock_step_or_restart_neither_freezes_it_nor_hides_its_alarm():
+    """Newest is the publisher's order (src, seq), not t_ns: a CIM clock stepped back, one message stamped
+    an hour ahead, or a restarted service whose clock is behind the last one's, all go on being shown."""
+    import msgspec
+
+    def nav(seq, t_ns, lat, src="fusion-a"):
+        return msgspec.structs.replace(_nav(t_ns=t_ns, lat=lat), seq=seq, src=src)
+
+    def alert(seq, t_ns, kind, src="pass-monitor-a"):
+        return msgspec.structs.replace(_alert("unit1", kind, t_ns), seq=seq, src=src)
+
+    team = TeamPicture()
+    team.on_nav(nav(0, T0, 52.0), T0)
+    team.on_nav(nav(1, T0 + 3600 * S, 52.5), T0)                  # one message an hour ahead
+    team.on_nav(nav(2, T0 + 2 * S, 52.2), T0 + 2 * S)
+    assert _by_unit(team, T0 + 2 * S)["unit1"]["lat_deg"] == 52.2
+    team.on_nav(nav(1, T0 + 3600 * S, 52.5), T0 + 3 * S)          # ... arriving again late: not news
+    assert _by_unit(team, T0 + 3 * S)["unit1"]["lat_deg"] == 52.2
+    team.on_nav(nav(3, T0 - 600 * S, 52.3), T0 + 4 * S)           # the clock stepped back 10 min
+    team.on_nav(nav(4, T0 - 598 * S, 52.4), T0 + 6 * S)
+    row = _by_unit(team, T0 + 6 * S)["unit1"]
+    assert row["lat_deg"] == 52.4 and row["state"] == "ok" and row["messages"] == 5
+    assert [p[1] for p in team.units["unit1"].track][-2:] == [52.3, 52.4]   # the track goes on too
+    team.on_nav(nav(0, T0 - 1200 * S, 52.6, src="fusion-b"), T0 + 7 * S)   # fusion restarted, clock further back
+    assert _by_unit(team, T0 + 7 * S)["unit1"]["lat_deg"] == 52.6
+
+    team.on_alert(alert(0, T0 + 3600 * S, "cleared"), T0)          # a clear stamped an hour ahead ...
+    team.on_alert(alert(1, T0 + S, "alarm"), T0 + S)               # ... does not hide the alarm after it
+    assert _by_unit(team, T0 + S)["unit1"]["alert"]["kind"] == "alarm"
+    team.on_alert(alert(0, T0 + 3600 * S, "cleared"), T0 + 2 * S)  # the old clear again, late: not news
+    assert _by_unit(team, T0 + 2 * S)["unit1"]["alert"]["kind"] == "alarm"
+    team.on_alert(alert(2, T0 + 2 * S, "cleared"), T0 + 3 * S)
+    team.on_alert(alert(0, 0, "manual", src="pass-monitor-b"), T0 + 4 * S)   # restarted, no clock at all
+    assert _by_unit(team, T0 + 4 * S)["unit1"]["alert"]["kind"] == "manual"

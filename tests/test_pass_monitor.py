@@ -9,7 +9,7 @@ import pytest
 
 from bus_schema import Alert, codec, keys
 from services.common.bus import BusConfig, open_session
-from services.pass_monitor.detector import PassConfig, PassMonitor
+from services.pass_monitor.detector import NS, PassConfig, PassMonitor
 from support import PYTHON, wait_for, wait_subscribed
 from simulator.wearer import script_samples
 
@@ -193,3 +193,41 @@ def test_a_station_that_starts_after_the_alarm_shows_it_at_once(procs, router, t
 
     row = wait_for(alarm_shown, 15, what="the alarm in bft's table")
     assert row["alert"]["reason"] == "no motion for 3 s"
+
+
+STILL = ([0.0, 0.0, -9.81], [0.0, 0.0, 0.0])
+
+
+def _still_with_a_step(step_s: float, at_s: float, total_s: float, mono=True, rate_hz=100):
+    """A motionless wearer whose CIM clock steps by ``step_s`` after ``at_s`` of real time: events as
+    (real seconds, kind); the monitor is given the monotonic clock unless ``mono`` is False."""
+    monitor, t0, events = PassMonitor(), 1_700_000_000 * NS, []
+    for i in range(int(total_s * rate_hz)):
+        real_ns = i * NS // rate_hz
+        t_ns = t0 + real_ns + (int(step_s * NS) if real_ns >= at_s * NS else 0)
+        monitor.on_imu(t_ns, *STILL, mono_ns=real_ns if mono else None)
+        events += [(round(real_ns / NS, 2), e.kind) for e in monitor.take()]
+    return events, monitor
+
+
+def test_the_timers_survive_a_step_of_the_cims_clock():
+    events, _ = _still_with_a_step(0, 10, 40)
+    changes = [e for i, e in enumerate(events) if i == 0 or e[1] != events[i - 1][1]]
+    assert changes == [(20.0, "pre_alarm"), (30.0, "alarm")]
+    for step_s in (-600, -5, +3, +60, +3600):
+        stepped, monitor = _still_with_a_step(step_s, 10, 40)
+        assert stepped == events, step_s             # neither silenced for the step nor raised by it
+        assert monitor.clock_steps == 1
+    # without a monotonic clock a step is taken as no time at all: a few samples' time lost, no more
+    stepped, _ = _still_with_a_step(-600, 10, 40, mono=False)
+    alarm_s = next(t for t, k in stepped if k == "alarm")
+    assert {k for _, k in stepped} == {"pre_alarm", "alarm"} and 30.0 <= alarm_s <= 30.1
+
+
+def test_a_pause_of_the_imu_counts_as_time_still_when_the_real_time_is_known():
+    monitor, t0 = PassMonitor(), 1_700_000_000 * NS
+    for i in range(500):                                   # 5 s still
+        monitor.on_imu(t0 + i * NS // 100, *STILL, mono_ns=i * NS // 100)
+    monitor.on_imu(t0 + 40 * NS, *STILL, mono_ns=40 * NS)  # the IMU was silent 35 s: the wearer did not move
+    monitor.on_imu(t0 + 40 * NS + NS // 100, *STILL, mono_ns=40 * NS + NS // 100)
+    assert [e.kind for e in monitor.take()] == ["alarm"]

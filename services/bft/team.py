@@ -9,6 +9,13 @@ A unit's *state* is the age of its last position at the station (receipt
 time): ``ok`` up to ``STALE_S``, ``stale`` after, ``lost`` after ``LOST_S``;
 ``no_fix`` while it has never had one. Its *alert* is its newest ``Alert``
 message until a ``cleared`` one ends it.
+
+*Newest* is the publisher's own order, never ``t_ns``: a message replaces
+the one before when it has a later ``seq`` from the same ``src``, or comes
+from another ``src`` (a restarted fusion or pass-monitor). A CIM's clock can
+step (set from GPS at boot, or a glitch stamping one message an hour ahead);
+comparing sample times across such a step froze the unit's position and
+hid its alarms until the clock caught up.
 """
 
 from __future__ import annotations
@@ -83,6 +90,17 @@ class UnitView:
         return start, points
 
 
+def is_newer(msg: NavState | Alert, last: NavState | Alert | None) -> bool:
+    """Whether ``msg`` comes after ``last`` (the unit's newest of its kind so far).
+
+    The same publisher's later ``seq`` (no clock step reorders it), or any
+    message of another publisher: a restarted service starts again at 0 and
+    its clock may be behind or ahead of the one before. A late duplicate or a
+    nav/last reply older than what the station has is not newer.
+    """
+    return last is None or msg.src != last.src or msg.seq > last.seq
+
+
 def _rank(view: UnitView) -> tuple[int, str]:
     alert = view.active_alert()
     return (_ALERT_RANK[alert.kind] if alert else 2, view.unit)
@@ -140,24 +158,29 @@ class TeamPicture:
     def on_nav(self, nav: NavState, t_recv_ns: int) -> None:
         with self._lock:
             view = self._unit(nav.unit)
-            if view.nav is not None and nav.t_ns <= view.nav.t_ns:
-                return  # late or repeated (replay, reconnect, a nav/last reply): keep the newest
+            if not is_newer(nav, view.nav):
+                return  # late or repeated (reconnect, a nav/last reply): keep the newest
             view.nav = nav
             view.count += 1
             if nav.lat_deg is not None and nav.lon_deg is not None:
                 if self.origin is None:
                     self.origin = (nav.lat_deg, nav.lon_deg)
-                if not view.track or nav.t_ns - view.track[-1][0] >= TRACK_PERIOD_NS:
+                # abs: after the unit's clock stepped back the track goes on, not after it caught up
+                if not view.track or abs(nav.t_ns - view.track[-1][0]) >= TRACK_PERIOD_NS:
                     view.track.append((nav.t_ns, nav.lat_deg, nav.lon_deg))
                     view.track_n += 1
                 view.fix, view.fix_t_recv_ns = nav, t_recv_ns
             self._changed(view)
 
     def on_alert(self, alert: Alert, t_recv_ns: int) -> None:
-        """The unit's alert becomes ``alert`` unless an alert with a later sample time is already in."""
+        """The unit's alert becomes ``alert`` unless it is older than the one in (:func:`is_newer`).
+
+        Never judged by ``t_ns``: an alarm from a monitor whose clock is behind,
+        or stamped before a message from a clock that ran ahead, is shown.
+        """
         with self._lock:
             view = self._unit(alert.unit)
-            if view.alert is not None and alert.t_ns < view.alert.t_ns:
+            if not is_newer(alert, view.alert):
                 return  # an older message arriving late must not revive or end an alert
             if view.alert is None or view.alert.kind != alert.kind:
                 view.alert_since, view.alert_since_recv_ns = alert, t_recv_ns

@@ -128,9 +128,11 @@ def run_monitor(a: MonitorArgs) -> int:
             if first is not None:
                 for item in itertools.chain((first,), imu.drain()):
                     msg = item.msg
-                    monitor.on_imu(msg.t_ns, msg.accel_mps2, msg.gyro_radps)
+                    # the monotonic clock tells a step of the CIM's clock from a pause of the IMU
+                    monitor.on_imu(msg.t_ns, msg.accel_mps2, msg.gyro_radps, mono_ns=time.monotonic_ns())
                     svc.counters.inc("imu_in")
                 last_imu[0] = time.monotonic()
+                svc.counters.set("clock_steps", monitor.clock_steps)
             for cmd in cmds.drain():
                 c = cmd.msg
                 svc.counters.inc(f"cmd_{c.command}")

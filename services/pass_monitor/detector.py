@@ -28,6 +28,13 @@ alarm (a panic button) stays until it is cleared; a manual alarm whose
 wearer then stops moving becomes the alarm. While an alert is active it is
 repeated every ``repeat_s``, so a station that joins late or lost a message
 over the radio learns it.
+
+The timers run on sample time, but survive a step of the CIM's clock (set
+from GPS at boot, or corrected): a sample more than ``STEP_S`` before or
+after the one before is a discontinuity, and the timers move with it, by the
+jump less the time that really passed (the caller's monotonic clock, when it
+gives one). A clock stepped back must not silence the alarm for the size of
+the step, one stepped ahead must not raise it at once.
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ from dataclasses import dataclass, field
 
 NS = 1_000_000_000
 ACTIVE = ("pre_alarm", "alarm", "manual")
+STEP_S = 2.0        # samples further apart than this (or going back) in t_ns: the clock stepped, or the IMU paused
 
 
 @dataclass(frozen=True)
@@ -86,7 +94,8 @@ class PassMonitor:
         self.state = "ok"
         self.reason = ""
         self.t_ns: int | None = None            # newest sample time
-        self.last_motion_ns: int | None = None
+        self.last_motion_ns: int | None = None  # on the sample clock (moved with its steps)
+        self._mono_ns: int | None = None        # the caller's monotonic clock at the newest sample
         self._block: _Block | None = None
         self._rest_gravity: tuple[float, float, float] | None = None   # gravity direction since the last stop
         self._moved_since_alarm = False
@@ -95,9 +104,15 @@ class PassMonitor:
         self.events: list[Event] = []
         self.blocks = 0
         self.motion_blocks = 0
+        self.clock_steps = 0
 
     # ------------------------------------------------------------------ input
-    def on_imu(self, t_ns: int, accel_mps2, gyro_radps) -> None:
+    def on_imu(self, t_ns: int, accel_mps2, gyro_radps, mono_ns: int | None = None) -> None:
+        """One IMU sample at sample time ``t_ns``; ``mono_ns``: the caller's monotonic clock when it came
+        (optional: it tells a clock step from a pause of the IMU, whose time counts as still)."""
+        if self.t_ns is not None and not 0 <= t_ns - self.t_ns <= STEP_S * NS:
+            self._step(t_ns - self.t_ns, None if mono_ns is None or self._mono_ns is None else mono_ns - self._mono_ns)
+        self._mono_ns = mono_ns
         blk = self._block
         if blk is None or t_ns - blk.t0 >= self.cfg.block_s * NS or t_ns < blk.t0:
             if blk is not None and blk.n:
@@ -140,6 +155,15 @@ class PassMonitor:
             self._to("manual", t, "manual", reason or "manual alarm")
 
     # ------------------------------------------------------------------ logic
+    def _step(self, jump_ns: int, elapsed_ns: int | None) -> None:
+        """The sample clock jumped by ``jump_ns`` while ``elapsed_ns`` really passed (None: unknown, taken
+        as none): the timers move with the clock, so that only the time that passed counts."""
+        self.clock_steps += 1
+        shift = jump_ns - max(0, elapsed_ns or 0)
+        if self.last_motion_ns is not None:
+            self.last_motion_ns += shift
+        self._last_sent_ns += shift
+
     def _close_block(self, blk: _Block, t_end: int) -> None:
         cfg = self.cfg
         n = blk.n
