@@ -26,6 +26,7 @@ def _run(script: str, monitor: PassMonitor | None = None, actions=None):
         while actions and min(actions) <= (t - t0) / 1e9:
             actions.pop(min(actions))(monitor)
         monitor.on_imu(t, f, w)
+        monitor.tick(t)                 # the service loop's clock, here the samples' own
     return [((e.t_ns - t0) / 1e9, e.kind, e.reason) for e in monitor.take()]
 
 
@@ -154,6 +155,50 @@ def test_pass_monitor_process_alarm_clear_and_manual(procs, router):
         assert "manual (trapped under debris)" in manual.output
     assert monitor.stop(timeout=10) == 0
     assert "alarm" in monitor.output
+
+
+def test_a_manual_alarm_while_the_imu_is_silent_is_stamped_and_repeated():
+    """No IMU sample at all (the reader is dead, the monitor restarted): the panic button must still go out
+    with a time, and be repeated from the service's loop while it lasts."""
+    monitor = PassMonitor(PassConfig(repeat_s=5))
+    before = time.time_ns()
+    monitor.manual("panic button")
+    [event] = monitor.take()
+    assert event.kind == "manual" and before <= event.t_ns <= time.time_ns()   # the host clock, not 0
+    t0 = 1_800_000_000 * NS
+    for t_s in range(0, 16):
+        monitor.tick(t0 + t_s * NS)
+    assert [((e.t_ns - t0) / NS, e.kind) for e in monitor.take()] == [(5.0, "manual"), (10.0, "manual"),
+                                                                      (15.0, "manual")]
+    monitor.clear("bft", t_ns=t0 + 16 * NS)
+    assert [(e.t_ns, e.kind) for e in monitor.take()] == [(t0 + 16 * NS, "cleared")]
+    for t_s in range(17, 40):
+        monitor.tick(t0 + t_s * NS)
+    assert monitor.take() == []                                                # nothing active: no repeat
+    # a clock that goes back does not stop the repeats
+    monitor.manual("again", t_ns=t0 + 40 * NS)
+    monitor.tick(t0 + 40 * NS)
+    monitor.tick(t0 - 600 * NS)
+    assert [e.t_ns for e in monitor.take()][1:] == [t0 - 600 * NS]
+
+
+@pytest.mark.timeout(120)
+def test_pass_monitor_without_imu_repeats_a_manual_alarm(procs, router):
+    """A real pass-monitor that never had an IMU sample: ``--manual`` is answered, stamped on the host
+    clock, and repeated every --repeat-s (from the service loop, not from samples)."""
+    procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--repeat-s", "1"])
+    with open_session(BusConfig(connect=(router,))) as session:
+        alerts = _Alerts(session)
+        wait_subscribed(session, [keys.alert_cmd("d2s2", "unit1")], 20, "pass-monitor's command subscriber")
+        before = time.time_ns()
+        manual = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--manual",
+                              "--reason", "panic button"])
+        assert manual.wait(timeout=15) == 0, manual.output
+        wait_for(lambda: alerts.kinds().count("manual") >= 3, 20, what=f"three manual alerts: {alerts.kinds()}")
+        with alerts.lock:
+            manuals = [a for a in alerts.items if a.kind == "manual"]
+        assert all(a.t_ns >= before and a.reason == "panic button" for a in manuals), manuals
+        assert [a.seq for a in manuals] == sorted({a.seq for a in manuals})
 
 
 def test_pass_monitor_command_without_a_monitor_says_so(procs, router):

@@ -54,7 +54,7 @@ def parse_args(argv) -> MonitorArgs:
     parser.add_argument("--motion-tilt", type=float, default=d.tilt_deg, metavar="DEG",
                         help=f"motion: gravity turned in the body by more than this since the last stop (default {d.tilt_deg:g})")
     parser.add_argument("--repeat-s", type=float, default=d.repeat_s, metavar="S",
-                        help=f"repeat an active alert this often (default {d.repeat_s:g})")
+                        help=f"repeat an active alert this often, IMU samples or not (default {d.repeat_s:g})")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--clear", action="store_true", help="send a clear to the unit's monitor and print its answer")
     mode.add_argument("--manual", action="store_true", help="raise a manual alarm on the unit's monitor")
@@ -137,10 +137,12 @@ def run_monitor(a: MonitorArgs) -> int:
                 c = cmd.msg
                 svc.counters.inc(f"cmd_{c.command}")
                 who = c.src.rsplit("-", 1)[0] if c.src else ""
+                # stamped now on the host clock: the newest sample may be long ago, or none may have come
                 if c.command == "clear":
-                    monitor.clear(who)
+                    monitor.clear(who, t_ns=time.time_ns())
                 else:
-                    monitor.manual(c.reason or f"manual alarm from {who}")
+                    monitor.manual(c.reason or f"manual alarm from {who}", t_ns=time.time_ns())
+            monitor.tick(time.time_ns())    # repeats go on while the IMU is silent (a panic button then)
             for ev in monitor.take():
                 lat, lon, h = last_fix.get()
                 msg = out.put(t_ns=ev.t_ns, kind=ev.kind, reason=ev.reason, lat_deg=lat, lon_deg=lon, h_m=h)

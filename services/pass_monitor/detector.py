@@ -26,8 +26,9 @@ until the wearer has moved *and* someone cleared it (the wearer's own
 a clear while the wearer is still motionless is held until motion. A manual
 alarm (a panic button) stays until it is cleared; a manual alarm whose
 wearer then stops moving becomes the alarm. While an alert is active it is
-repeated every ``repeat_s``, so a station that joins late or lost a message
-over the radio learns it.
+repeated every ``repeat_s`` (:meth:`PassMonitor.tick`, from the service's
+loop, so that it goes on when the IMU falls silent), so a station that joins
+late or lost a message over the radio learns it.
 
 The timers run on sample time, but survive a step of the CIM's clock (set
 from GPS at boot, or corrected): a sample more than ``STEP_S`` before or
@@ -40,6 +41,7 @@ the step, one stepped ahead must not raise it at once.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 NS = 1_000_000_000
@@ -100,7 +102,8 @@ class PassMonitor:
         self._rest_gravity: tuple[float, float, float] | None = None   # gravity direction since the last stop
         self._moved_since_alarm = False
         self._clear_pending: str | None = None
-        self._last_sent_ns = 0
+        self._sent = False                      # an alert went out since the last tick
+        self._repeat_from_ns: int | None = None  # tick clock: when the last alert went out
         self.events: list[Event] = []
         self.blocks = 0
         self.motion_blocks = 0
@@ -132,9 +135,25 @@ class PassMonitor:
             self.last_motion_ns = t_ns          # the monitor starts counting when the samples start
         self._tick(t_ns)
 
-    def clear(self, who: str = "") -> None:
-        """An explicit clear (the wearer's button, or the station)."""
-        t = self.t_ns or 0
+    def tick(self, now_ns: int) -> None:
+        """Repeat the active alert every ``repeat_s`` of ``now_ns`` (the caller's clock, e.g. the host's
+        ``time.time_ns()``; the repeat is stamped with it). Called from the service loop, samples or not;
+        a clock that goes back or jumps ahead gives one repeat early, never none."""
+        if self._sent or self._repeat_from_ns is None:
+            self._sent, self._repeat_from_ns = False, now_ns   # the period starts from the last alert sent
+        elif self.state in ACTIVE and not 0 <= now_ns - self._repeat_from_ns < self.cfg.repeat_s * NS:
+            self._emit(now_ns, self.state, self.reason)
+            self._sent, self._repeat_from_ns = False, now_ns
+
+    def _stamp(self, t_ns: int | None) -> int:
+        """A command's time: as given, else the newest sample time, else the host clock (IMU silent)."""
+        if t_ns is not None:
+            return t_ns
+        return self.t_ns if self.t_ns is not None else time.time_ns()
+
+    def clear(self, who: str = "", t_ns: int | None = None) -> None:
+        """An explicit clear (the wearer's button, or the station); ``t_ns``: when (see :meth:`_stamp`)."""
+        t = self._stamp(t_ns)
         by = f" by {who}" if who else ""
         if self.state == "alarm":
             if self._moved_since_alarm:
@@ -143,26 +162,27 @@ class PassMonitor:
                 self._clear_pending = who
                 self._emit(t, "alarm", f"{self.reason}; clear{by} held until the wearer moves")
         elif self.state in ("manual", "pre_alarm"):
-            self.last_motion_ns = t             # the still timer starts again from the clear
+            if self.t_ns is not None:
+                self.last_motion_ns = self.t_ns  # the still timer (sample clock) starts again from the clear
             self._to("ok", t, "cleared", f"{self.state.replace('_', '-')} cleared{by}")
         else:
             self._emit(t, "cleared", f"nothing to clear{by}")     # an answer for whoever asked
 
-    def manual(self, reason: str = "") -> None:
-        """A manual alarm (a panic button)."""
-        t = self.t_ns or 0
+    def manual(self, reason: str = "", t_ns: int | None = None) -> None:
+        """A manual alarm (a panic button); ``t_ns``: when (see :meth:`_stamp`)."""
+        t = self._stamp(t_ns)
         if self.state != "alarm":
             self._to("manual", t, "manual", reason or "manual alarm")
 
     # ------------------------------------------------------------------ logic
     def _step(self, jump_ns: int, elapsed_ns: int | None) -> None:
         """The sample clock jumped by ``jump_ns`` while ``elapsed_ns`` really passed (None: unknown, taken
-        as none): the timers move with the clock, so that only the time that passed counts."""
+        as none): the timers move with the clock, so that only the time that passed counts (the repeats run
+        on the caller's clock, :meth:`tick`)."""
         self.clock_steps += 1
         shift = jump_ns - max(0, elapsed_ns or 0)
         if self.last_motion_ns is not None:
             self.last_motion_ns += shift
-        self._last_sent_ns += shift
 
     def _close_block(self, blk: _Block, t_end: int) -> None:
         cfg = self.cfg
@@ -207,8 +227,6 @@ class PassMonitor:
             self._to("alarm", t, "alarm", f"no motion for {cfg.alarm_s:g} s")
         elif self.state == "ok" and still_s >= cfg.pre_alarm_s:
             self._to("pre_alarm", t, "pre_alarm", f"no motion for {cfg.pre_alarm_s:g} s")
-        elif self.state in ACTIVE and t - self._last_sent_ns >= cfg.repeat_s * NS:
-            self._emit(t, self.state, self.reason)
 
     def _to(self, state: str, t: int, kind: str, reason: str) -> None:
         self.state = state
@@ -218,7 +236,7 @@ class PassMonitor:
         self._emit(t, kind, reason)
 
     def _emit(self, t: int, kind: str, reason: str) -> None:
-        self._last_sent_ns = t
+        self._sent = True
         self.events.append(Event(t, kind, reason))
 
     def take(self) -> list[Event]:
