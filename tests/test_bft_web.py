@@ -366,3 +366,34 @@ def test_a_units_clock_step_or_restart_neither_freezes_it_nor_hides_its_alarm():
     team.on_alert(alert(2, T0 + 2 * S, "cleared"), T0 + 3 * S)
     team.on_alert(alert(0, 0, "manual", src="pass-monitor-b"), T0 + 4 * S)   # restarted, no clock at all
     assert _by_unit(team, T0 + 4 * S)["unit1"]["alert"]["kind"] == "manual"
+
+
+@pytest.mark.timeout(60)
+def test_one_bad_row_does_not_stop_the_page(browser):
+    """An alert with a latitude but no longitude (each is nil-able on its own in the schema) is shown at the
+    unit's last fix, and a row that cannot be drawn leaves the banner, the other rows and the map going."""
+    now = time.time_ns()
+    team = TeamPicture()
+    team.on_nav(_nav("u1", t_ns=T0), now)
+    team.on_nav(_nav("u2", t_ns=T0, lat=52.001), now)
+    web = serve("127.0.0.1", free_port(), team)
+    try:
+        browser.get(f"http://127.0.0.1:{web.server_address[1]}/")
+        wait_for(lambda: _on_map(browser, "u1", "u2"), 10, what="both units on the page")
+        team.on_alert(_alert("u2", "alarm", T0, lat=52.0015, lon=None), time.time_ns())
+        team.on_nav(_nav("u1", t_ns=T0 + S, lat=52.0005), time.time_ns())           # u1 moves after it
+
+        def banner():
+            text = _dom(browser, "return document.getElementById('alarm-banner').innerText")
+            return text if text.startswith("ALARM u2") else None
+
+        assert "52.001000, 4.000000 (last fix)" in wait_for(banner, 10, what="u2's alarm in the banner")
+        wait_for(lambda: _units(browser)["u1"]["map"]["n"] > 50, 10, what="u1 moved on the map")
+        # a row the page cannot draw (here made so by hand): the rest is still drawn, and updated
+        _dom(browser, "team.units.get('u1').row.sigma_h_m = 'not a number'; render();")
+        units = _units(browser)
+        assert list(units) == ["u2"] and units["u2"]["alert"] == "alarm" and banner()
+        team.on_nav(_nav("u2", t_ns=T0 + 2 * S, lat=52.002), time.time_ns())
+        wait_for(lambda: _units(browser)["u2"]["map"]["n"] > 200, 10, what="u2 moved on the map")
+    finally:
+        web.shutdown()

@@ -290,6 +290,13 @@ const team = {units: new Map(), order: [], origin: null, staleS: 5, lostS: 60, t
 function esc(text) {
   return String(text).replace(/[&<>"']/g, c => ({"&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;"}[c]));
 }
+function position(p) {                                     // [lat, lon] when both are there, else null
+  return p && p.lat_deg !== null && p.lat_deg !== undefined && p.lon_deg !== null && p.lon_deg !== undefined
+    ? [p.lat_deg, p.lon_deg] : null;
+}
+function safely(draw, item, fallback = "") {               // one bad row must not blank the page
+  try { return draw(item); } catch (err) { console.error("cannot draw", item, err); return fallback; }
+}
 function fmt(value, digits, unit = "") { return value === null || value === undefined ? "-" : value.toFixed(digits) + unit; }
 
 // ---- the team as sent ----
@@ -366,9 +373,9 @@ function gridSvg(view) {
 function unitSvg(unit, view) {
   const r = unit.row, state = stateOf(unit), alert = alertOf(unit);
   const path = unit.track.map(([lat, lon]) => project(lat, lon));
-  const here = r.lat_deg !== null ? project(r.lat_deg, r.lon_deg)
-             : r.alert && r.alert.lat_deg !== null ? project(r.alert.lat_deg, r.alert.lon_deg) : null;
-  if (here === null) return "";
+  const where = position(r) || position(r.alert);
+  if (where === null) return "";
+  const here = project(...where);
   path.push(here);
   const [x, y] = [view.x(here[0]), view.y(here[1])];
   const sigmaPx = Math.max(3, (r.sigma_h_m || 0) * view.scale);
@@ -396,16 +403,17 @@ function renderMap() {
   const points = [[0, 0]];
   for (const u of units) {
     for (const [lat, lon] of u.track) points.push(project(lat, lon));
-    if (u.row.lat_deg !== null) points.push(project(u.row.lat_deg, u.row.lon_deg));
+    const where = position(u.row);
+    if (where !== null) points.push(project(...where));
   }
   const view = fitView(points);
   units.sort((a, b) => drawOrder(a) - drawOrder(b));
-  svg.innerHTML = gridSvg(view) + units.map(u => unitSvg(u, view)).join("");
+  svg.innerHTML = gridSvg(view) + units.map(u => safely(v => unitSvg(v, view), u)).join("");
 }
 
 // ---- the table and the banner ----
 function renderTable() {
-  const rows = team.order.filter(id => team.units.has(id)).map(id => {
+  const rows = team.order.filter(id => team.units.has(id)).map(id => safely(id => {
     const unit = team.units.get(id), r = unit.row, state = stateOf(unit), alert = alertOf(unit);
     const alertText = alert ? `${ALERT_WORDS[alert]} ${fmt(r.alert.age_s + elapsedS(unit), 0, " s")}` : "";
     const heading = r.yaw_deg === null ? "-" : ((r.yaw_deg % 360 + 360) % 360).toFixed(0) + "°";
@@ -414,7 +422,7 @@ function renderTable() {
       `<td class="mode">${esc(MODE_WORDS[r.mode] || r.mode || "-")}</td><td>${fmt(r.sigma_h_m, 1)}</td>` +
       `<td class="age">${fmt(ageS(unit), 1, " s")}</td><td>${fmt(r.speed_mps, 1, " m/s")}</td><td>${heading}</td>` +
       `<td>${fmt(r.dist_m, 0, " m")}</td></tr>`;
-  });
+  }, id));
   document.querySelector("#team tbody").innerHTML = rows.join("");
   document.getElementById("count").textContent = `${team.units.size} units`;
 }
@@ -424,20 +432,24 @@ function renderBanner() {
     const unit = team.units.get(id);
     if (!unit || !unit.row.alert) continue;
     const a = unit.row.alert, r = unit.row;
-    const [lat, lon, whose] = a.lat_deg !== null ? [a.lat_deg, a.lon_deg, ""] : [r.lat_deg, r.lon_deg, " (last fix)"];
+    // the alert's own position when it has both coordinates, else the unit's last fix
+    const [pos, whose] = position(a) ? [position(a), ""] : [position(r), " (last fix)"];
     let where = "position unknown";
-    if (lat !== null) {
+    if (pos !== null) {
+      const [lat, lon] = pos;
       where = `at ${lat.toFixed(6)}, ${lon.toFixed(6)}${whose}`;
       if (team.origin) { const [e, n] = project(lat, lon); where += ` — grid ${e.toFixed(0)} m E, ${n.toFixed(0)} m N`; }
     }
-    lines.push(`<div class="banner-line alert-${a.kind}" data-unit="${esc(id)}" data-alert="${a.kind}">` +
-      `${ALERT_WORDS[a.kind]} ${esc(id)}: ${esc(a.reason)} — ${where} — raised ${fmt(a.age_s + elapsedS(unit), 0, " s")} ago</div>`);
+    lines.push(`<div class="banner-line alert-${esc(a.kind)}" data-unit="${esc(id)}" data-alert="${esc(a.kind)}">` +
+      `${ALERT_WORDS[a.kind] || esc(a.kind)} ${esc(id)}: ${esc(a.reason)} — ${where} — raised ${fmt(a.age_s + elapsedS(unit), 0, " s")} ago</div>`);
   }
   const banner = document.getElementById("alarm-banner");
   banner.innerHTML = lines.join("");
   banner.classList.toggle("on", lines.length > 0);
 }
-function render() { renderBanner(); renderTable(); renderMap(); }
+function render() {                                       // each part on its own: one that throws leaves the others drawn
+  for (const part of [renderBanner, renderTable, renderMap]) safely(part, undefined);
+}
 
 // ---- the stream ----
 function connect() {
