@@ -201,6 +201,33 @@ def test_pass_monitor_without_imu_repeats_a_manual_alarm(procs, router):
         assert [a.seq for a in manuals] == sorted({a.seq for a in manuals})
 
 
+@pytest.mark.timeout(120)
+def test_pass_monitor_ignores_a_command_from_long_ago(procs, router):
+    """A recording replayed onto the live bus carries its commands' old t_ns: an hour-old manual alarm is
+    not raised (counted, cmd_stale); a fresh command after it is obeyed as ever."""
+    from bus_schema import AlertCommand, Health
+
+    monitor = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router])
+    with open_session(BusConfig(connect=(router,))) as session:
+        alerts = _Alerts(session)
+        health = []
+        session.declare_subscriber(keys.health("d2s2", "unit1", "pass-monitor"),
+                                   lambda s: health.append(codec.decode(Health, s.payload.to_bytes())))
+        wait_subscribed(session, [keys.alert_cmd("d2s2", "unit1")], 20, "pass-monitor's command subscriber")
+
+        def command(seq, t_ns, what):
+            return codec.encode(AlertCommand(v=1, unit="unit1", src="bft-replayed", seq=seq, t_ns=t_ns, command=what))
+
+        session.put(keys.alert_cmd("d2s2", "unit1"), command(0, time.time_ns() - 3600 * NS, "manual"))
+        session.put(keys.alert_cmd("d2s2", "unit1"), command(1, time.time_ns(), "clear"))
+        answer = wait_for(lambda: alerts.first("cleared"), 15, what=f"the answer to the clear: {alerts.kinds()}")
+        assert answer.reason == "nothing to clear by bft" and alerts.kinds() == ["cleared"]
+        wait_for(lambda: health and health[-1].counters.get("cmd_stale") == 1, 10,
+                 what=f"cmd_stale in pass-monitor's health: {health[-1:]}")
+    assert monitor.stop(timeout=10) == 0
+    assert "ignored a manual command 3600 s old" in monitor.output
+
+
 def test_pass_monitor_command_without_a_monitor_says_so(procs, router):
     cmd = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--clear", "--wait", "1"])
     assert cmd.wait(timeout=15) == 3

@@ -221,6 +221,25 @@ def test_recover_salvages_every_complete_chunk_of_a_cut_file(tmp_path):
         recover(tmp_path / "junk.mcap", tmp_path / "out.mcap")
 
 
+def test_replay_leaves_alert_commands_out_unless_asked(tmp_path):
+    """A recorded clear replayed onto a bus where the unit is live would end its real alarm."""
+    from bus_schema.messages import Alert, AlertCommand
+    from services.recorder.replay import ReplayConfig, plan
+
+    path = tmp_path / "mission.mcap"
+    t_ns = 1_797_000_000_000_000_000
+    with BusMcapWriter(path) as writer:
+        writer.write(keys.alert_cmd("d2s2", UNIT), AlertCommand(v=1, unit=UNIT, src="bft-abc", seq=0, t_ns=t_ns,
+                                                               command="clear"))
+        writer.write(keys.alert("d2s2", UNIT), Alert(v=1, unit=UNIT, src="pass-monitor-abc", seq=0, t_ns=t_ns,
+                                                     kind="cleared", reason="", lat_deg=None, lon_deg=None, h_m=None))
+        writer.write(keys.sensor("d2s2", UNIT, "imu"), codec.decode(ImuSample, _imu(0)))
+    assert plan(ReplayConfig(path=path, bus=None, speed=None)) == (
+        [keys.alert("d2s2", UNIT), keys.sensor("d2s2", UNIT, "imu")], [])
+    asked = ReplayConfig(path=path, bus=None, speed=None, topics=("d2s2/*/alert/**",))
+    assert plan(asked) == ([keys.alert("d2s2", UNIT), keys.alert_cmd("d2s2", UNIT)], [])
+
+
 def test_replay_pacing_follows_log_time_scaled_by_speed():
     from services.recorder.replay import Pacer
 

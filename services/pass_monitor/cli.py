@@ -5,7 +5,8 @@ Watches ``{prefix}/{unit}/sensor/imu`` and publishes ``{prefix}/{unit}/alert``
 cleared) with the unit's last fused position from ``nav/fused`` (nil when
 fusion has given none: the alarm does not wait for it). Answers a query on
 that key with the newest alert (a station that starts late sees an alarm at
-once). Takes ``clear`` and ``manual`` commands on ``{prefix}/{unit}/alert/cmd``.
+once). Takes ``clear`` and ``manual`` commands on ``{prefix}/{unit}/alert/cmd``,
+ignoring (counting as ``cmd_stale``) one stamped more than 10 s ago.
 
     pass-monitor [--pre-alarm-s 20] [--alarm-s 30] ...        the monitor
     pass-monitor --clear [--reason TEXT]                       send a clear, print the answer
@@ -29,6 +30,7 @@ from services.common.service import Counters, Publisher, Subscriber
 from .detector import PassConfig, PassMonitor
 
 IMU_SILENT_S = 3.0      # no IMU sample for this long: the monitor cannot judge motion (health error)
+CMD_MAX_AGE_S = 10.0    # a command stamped longer ago is not obeyed (a replayed recording's clear)
 
 
 @dataclass(frozen=True)
@@ -135,6 +137,12 @@ def run_monitor(a: MonitorArgs) -> int:
                 svc.counters.set("clock_steps", monitor.clock_steps)
             for cmd in cmds.drain():
                 c = cmd.msg
+                age_s = (time.time_ns() - c.t_ns) / 1e9
+                if age_s > CMD_MAX_AGE_S:
+                    # a recording replayed onto the live bus must not end a real alarm or raise an old one
+                    svc.counters.inc("cmd_stale")
+                    print(f"pass-monitor {svc.unit}: ignored a {c.command} command {age_s:.0f} s old", flush=True)
+                    continue
                 svc.counters.inc(f"cmd_{c.command}")
                 who = c.src.rsplit("-", 1)[0] if c.src else ""
                 # stamped now on the host clock: the newest sample may be long ago, or none may have come

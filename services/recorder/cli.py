@@ -69,7 +69,8 @@ def _replay_parser() -> argparse.ArgumentParser:
     parser.add_argument("--speed", default="1", metavar="1|N|max",
                         help="pacing: 1 = real time, N = N times faster, max = as fast as possible")
     parser.add_argument("--topics", action="append", default=[], metavar="KEY",
-                        help="key or key expression to replay, repeatable (default: everything but health)")
+                        help="key or key expression to replay, repeatable (default: everything but health and alert/cmd, "
+                             "whose recorded clears would reach a live pass-monitor)")
     parser.add_argument("--unit", metavar="NEW",
                         help="republish as unit NEW: keys and each message's unit field (decode, replace, re-encode)")
     parser.add_argument("--raw-to-pty", action="store_true",

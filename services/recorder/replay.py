@@ -7,7 +7,9 @@ to the replay gets the same messages. ``--unit NEW`` decodes each message,
 replaces ``unit`` and re-encodes it, and publishes it under NEW's key.
 
 Health messages are not replayed unless ``--topics`` asks for them: the
-services that sent them are not running.
+services that sent them are not running. Nor are alert commands
+(``alert/cmd``): on a bus where the unit is live, a recorded clear would end
+its real alarm (pass-monitor ignores old commands too, see its docs).
 
 ``--raw-to-pty`` opens one pseudo-terminal per recorded ``raw/{device}`` and
 writes each RawChunk's bytes there at its time, so the readers themselves can
@@ -87,7 +89,7 @@ def plan(config: ReplayConfig) -> tuple[list[str], list[str]]:
                 publish.append(topic)
         elif config.raw_to_pty:
             continue
-        elif parsed.kind not in ("health", "alive", "nav_last"):
+        elif parsed.kind not in ("health", "alive", "nav_last", "alert_cmd"):
             publish.append(topic)
     return publish, pty
 
