@@ -73,7 +73,10 @@ def test_bft_bad_options_are_one_line(procs, tmp_path):
     for args, reason in ((["--web", f"127.0.0.1:{busy.getsockname()[1]}"], "--web"),
                          (["--web", "nohost.invalid:8080"], "--web"),
                          (["--snapshot", str(tmp_path / "missing" / "team.json")], "folder does not exist"),
-                         (["--cot", "ftp://x:1"], "--cot must be")):
+                         (["--cot", "ftp://x:1"], "--cot must be"),
+                         (["--table-period", "nan"], "--table-period must be a finite number"),  # never printed
+                         (["--table-period", "inf"], "--table-period must be a finite number"),
+                         (["--cot", "udp://127.0.0.1:9", "--cot-stale", "inf"], "stale times must be finite")):
         proc = procs.module("services.bft", *args)
         assert proc.wait(timeout=20) == 2, args
         assert len(proc.stderr_lines) == 1 and reason in proc.stderr_lines[0], proc.stderr_lines

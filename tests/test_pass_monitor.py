@@ -236,9 +236,15 @@ def test_pass_monitor_command_without_a_monitor_says_so(procs, router):
 
 def test_pass_monitor_bad_options_one_line():
     import subprocess
-    r = subprocess.run([PYTHON, "-m", "services.pass_monitor", "--pre-alarm-s", "40"], capture_output=True,
-                       text=True, timeout=20)
-    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "before the alarm" in r.stderr
+    for args, reason in ((["--pre-alarm-s", "40"], "before the alarm"),
+                         (["--alarm-s", "inf"], "alarm_s must be a finite number"),   # would never raise the alarm
+                         (["--repeat-s", "inf"], "repeat_s must be a finite number"),
+                         (["--pre-alarm-s", "nan"], "pre_alarm_s must be a finite number"),
+                         (["--clear", "--wait", "nan"], "--wait must be a finite number"),
+                         (["--manual", "--wait", "inf"], "--wait must be a finite number")):
+        r = subprocess.run([PYTHON, "-m", "services.pass_monitor", *args, "--connect", "tcp/127.0.0.1:1"],
+                           capture_output=True, text=True, timeout=20)
+        assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and reason in r.stderr, (args, r.stderr)
 
 
 def test_a_station_that_starts_after_the_alarm_shows_it_at_once(procs, router, tmp_path):

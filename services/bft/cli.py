@@ -10,6 +10,7 @@ events to TAK clients and servers (``--cot udp://…``, ``tcp://…``, ``tls://�
 from __future__ import annotations
 
 import json
+import math
 import os
 import threading
 import time
@@ -75,8 +76,8 @@ def parse_args(argv) -> BftConfig:
                                                role=args.cot_role, stale_s=args.cot_stale))
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
-    if args.table_period < 0:
-        raise ConfigError("--table-period must be >= 0")
+    if not (math.isfinite(args.table_period) and args.table_period >= 0):
+        raise ConfigError(f"--table-period must be a finite number of seconds >= 0, got {args.table_period}")
     if args.snapshot and not Path(args.snapshot).resolve().parent.is_dir():
         raise ConfigError(f"--snapshot {args.snapshot}: its folder does not exist")
     return BftConfig(bus=bus_config_from_args(args), web=_host_port(args.web, "--web") if args.web else None,

@@ -113,8 +113,8 @@ class CotOptions:
             raise ValueError(f"team colour must be one of {', '.join(TEAM_COLOURS)}; got {self.group!r}")
         if self.role not in TEAM_ROLES:
             raise ValueError(f"role must be one of {', '.join(TEAM_ROLES)}; got {self.role!r}")
-        if not (self.stale_s > 0 and self.alert_stale_s > 0):
-            raise ValueError("stale times must be > 0 s")
+        if not all(math.isfinite(s) and s > 0 for s in (self.stale_s, self.alert_stale_s)):
+            raise ValueError("stale times must be finite numbers of seconds > 0")
 
     def callsign(self, unit: str) -> str:
         return f"{self.callsign_prefix}{unit}"

@@ -16,6 +16,7 @@ ignoring (counting as ``cmd_stale``) one stamped more than 10 s ago.
 from __future__ import annotations
 
 import itertools
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -70,8 +71,8 @@ def parse_args(argv) -> MonitorArgs:
                               gyro_std_radps=args.motion_gyro, tilt_deg=args.motion_tilt, repeat_s=args.repeat_s)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    if args.wait <= 0:
-        raise ConfigError("--wait must be > 0")
+    if not (math.isfinite(args.wait) and args.wait > 0):
+        raise ConfigError(f"--wait must be a finite number of seconds above zero, got {args.wait}")
     return MonitorArgs(bus=bus_config_from_args(args), pass_cfg=pass_cfg,
                        command="clear" if args.clear else "manual" if args.manual else None,
                        reason=args.reason, wait_s=args.wait)

@@ -61,6 +61,10 @@ class PassConfig:
     repeat_s: float = 5.0
 
     def __post_init__(self):
+        for name in ("pre_alarm_s", "alarm_s", "accel_std_mps2", "gyro_std_radps", "gyro_mean_radps", "tilt_deg",
+                     "block_s", "repeat_s"):
+            if not math.isfinite(getattr(self, name)):      # an infinite alarm time is no alarm at all
+                raise ValueError(f"{name} must be a finite number, not {getattr(self, name)}")
         if not 0.0 < self.pre_alarm_s < self.alarm_s:
             raise ValueError(f"the pre-alarm ({self.pre_alarm_s} s) must come before the alarm ({self.alarm_s} s)")
         for name in ("accel_std_mps2", "gyro_std_radps", "gyro_mean_radps", "tilt_deg", "block_s", "repeat_s"):
