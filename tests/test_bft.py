@@ -13,7 +13,7 @@ from support import PYTHON, ROOT, free_port, wait_for
 
 
 def _nav(unit="unit1", t_ns=1_000, mode="gps", lat=52.0):
-    return NavState(v=1, unit=unit, src="fusion-x", seq=0, t_ns=t_ns, source="fused", mode=mode, aiding=[],
+    return NavState(v=1, unit=unit, src="fusion-x", seq=t_ns, t_ns=t_ns, source="fused", mode=mode, aiding=[],
                     lat_deg=lat, lon_deg=4.0, h_m=1.0, vel_ned_mps=[1.0, 1.0, 0.0], roll_deg=0.0, pitch_deg=0.0,
                     yaw_deg=-90.0, pos_std_ned_m=[3.0, 4.0, 2.0], vel_std_ned_mps=[0.1] * 3,
                     att_std_deg=[1.0] * 3, gyro_bias_radps=[0.0] * 3, accel_bias_mps2=[0.0] * 3, dist_m=12.0)
@@ -73,7 +73,10 @@ def test_bft_bad_options_are_one_line(procs, tmp_path):
     for args, reason in ((["--web", f"127.0.0.1:{busy.getsockname()[1]}"], "--web"),
                          (["--web", "nohost.invalid:8080"], "--web"),
                          (["--snapshot", str(tmp_path / "missing" / "team.json")], "folder does not exist"),
-                         (["--cot", "ftp://x:1"], "--cot must be")):
+                         (["--cot", "ftp://x:1"], "--cot must be"),
+                         (["--table-period", "nan"], "--table-period must be a finite number"),  # never printed
+                         (["--table-period", "inf"], "--table-period must be a finite number"),
+                         (["--cot", "udp://127.0.0.1:9", "--cot-stale", "inf"], "stale times must be finite")):
         proc = procs.module("services.bft", *args)
         assert proc.wait(timeout=20) == 2, args
         assert len(proc.stderr_lines) == 1 and reason in proc.stderr_lines[0], proc.stderr_lines
@@ -121,3 +124,46 @@ def test_the_stations_own_id_is_not_a_row_of_the_team():
     plain = TeamPicture(own_unit="unit1")
     plain.on_alive("unit1", "fusion", True)
     assert [r["unit"] for r in plain.rows(0)] == []
+
+
+def test_the_station_files_a_message_under_its_keys_unit(procs, router, tmp_path):
+    """Access control lets a unit publish only under its own key; the body's ``unit`` is not checked by it.
+    A clear of unit2's alarm published by unit1 (its own key, unit2 in the body) must not end it, and a
+    control character in a body must not make a ghost unit: both are counted (bad_unit) and dropped."""
+    import msgspec
+
+    from bus_schema import Alert, Health, codec, keys
+    from services.common.bus import BusConfig, open_session
+    from support import wait_subscribed
+
+    snapshot = tmp_path / "team.json"
+    procs.module("services.bft", "--connect", router, "--unit", "station", "--snapshot", str(snapshot),
+                 "--table-period", "0.2")
+
+    def rows():
+        try:
+            return {r["unit"]: r for r in json.loads(snapshot.read_text())}
+        except (OSError, ValueError):
+            return {}
+
+    def alert(unit, kind, seq):
+        return codec.encode(Alert(v=1, unit=unit, src="pass-monitor-x", seq=seq, t_ns=1_000 + seq, kind=kind,
+                                  reason=kind, lat_deg=None, lon_deg=None, h_m=None))
+
+    with open_session(BusConfig(connect=(router,))) as session:
+        health = []
+        session.declare_subscriber(keys.health("d2s2", "station", "bft"),
+                                   lambda s: health.append(codec.decode(Health, s.payload.to_bytes())))
+        wait_subscribed(session, [keys.nav("d2s2", "unit1", "fused"), keys.alert("d2s2", "unit1")], 20,
+                        "bft's nav and alert subscribers")
+        session.put(keys.alert("d2s2", "unit2"), alert("unit2", "alarm", 0))
+        wait_for(lambda: (rows().get("unit2") or {}).get("alert"), 10, what="unit2's alarm at the station")
+        session.put(keys.alert("d2s2", "unit1"), alert("unit2", "cleared", 1))          # unit1 speaks for unit2
+        bad = msgspec.structs.replace(_nav(), unit="bad\x01unit")
+        session.put(keys.nav("d2s2", "unit1", "fused"), codec.encode(bad))              # a control character
+        session.put(keys.nav("d2s2", "unit3", "fused"), codec.encode(_nav(unit="unit3")))  # then a good one
+        team = wait_for(lambda: "unit3" in rows() and rows(), 10, what="unit3 at the station")
+        assert sorted(team) == ["unit2", "unit3"]
+        assert team["unit2"]["alert"]["kind"] == "alarm"
+        wait_for(lambda: health and health[-1].counters.get("bad_unit") == 2, 10,
+                 what=f"two bad_unit in bft's health: {health[-1:]}")

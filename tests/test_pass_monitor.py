@@ -9,7 +9,7 @@ import pytest
 
 from bus_schema import Alert, codec, keys
 from services.common.bus import BusConfig, open_session
-from services.pass_monitor.detector import PassConfig, PassMonitor
+from services.pass_monitor.detector import NS, PassConfig, PassMonitor
 from support import PYTHON, wait_for, wait_subscribed
 from simulator.wearer import script_samples
 
@@ -26,6 +26,7 @@ def _run(script: str, monitor: PassMonitor | None = None, actions=None):
         while actions and min(actions) <= (t - t0) / 1e9:
             actions.pop(min(actions))(monitor)
         monitor.on_imu(t, f, w)
+        monitor.tick(t)                 # the service loop's clock, here the samples' own
     return [((e.t_ns - t0) / 1e9, e.kind, e.reason) for e in monitor.take()]
 
 
@@ -156,6 +157,77 @@ def test_pass_monitor_process_alarm_clear_and_manual(procs, router):
     assert "alarm" in monitor.output
 
 
+def test_a_manual_alarm_while_the_imu_is_silent_is_stamped_and_repeated():
+    """No IMU sample at all (the reader is dead, the monitor restarted): the panic button must still go out
+    with a time, and be repeated from the service's loop while it lasts."""
+    monitor = PassMonitor(PassConfig(repeat_s=5))
+    before = time.time_ns()
+    monitor.manual("panic button")
+    [event] = monitor.take()
+    assert event.kind == "manual" and before <= event.t_ns <= time.time_ns()   # the host clock, not 0
+    t0 = 1_800_000_000 * NS
+    for t_s in range(0, 16):
+        monitor.tick(t0 + t_s * NS)
+    assert [((e.t_ns - t0) / NS, e.kind) for e in monitor.take()] == [(5.0, "manual"), (10.0, "manual"),
+                                                                      (15.0, "manual")]
+    monitor.clear("bft", t_ns=t0 + 16 * NS)
+    assert [(e.t_ns, e.kind) for e in monitor.take()] == [(t0 + 16 * NS, "cleared")]
+    for t_s in range(17, 40):
+        monitor.tick(t0 + t_s * NS)
+    assert monitor.take() == []                                                # nothing active: no repeat
+    # a clock that goes back does not stop the repeats
+    monitor.manual("again", t_ns=t0 + 40 * NS)
+    monitor.tick(t0 + 40 * NS)
+    monitor.tick(t0 - 600 * NS)
+    assert [e.t_ns for e in monitor.take()][1:] == [t0 - 600 * NS]
+
+
+@pytest.mark.timeout(120)
+def test_pass_monitor_without_imu_repeats_a_manual_alarm(procs, router):
+    """A real pass-monitor that never had an IMU sample: ``--manual`` is answered, stamped on the host
+    clock, and repeated every --repeat-s (from the service loop, not from samples)."""
+    procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--repeat-s", "1"])
+    with open_session(BusConfig(connect=(router,))) as session:
+        alerts = _Alerts(session)
+        wait_subscribed(session, [keys.alert_cmd("d2s2", "unit1")], 20, "pass-monitor's command subscriber")
+        before = time.time_ns()
+        manual = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--manual",
+                              "--reason", "panic button"])
+        assert manual.wait(timeout=15) == 0, manual.output
+        wait_for(lambda: alerts.kinds().count("manual") >= 3, 20, what=f"three manual alerts: {alerts.kinds()}")
+        with alerts.lock:
+            manuals = [a for a in alerts.items if a.kind == "manual"]
+        assert all(a.t_ns >= before and a.reason == "panic button" for a in manuals), manuals
+        assert [a.seq for a in manuals] == sorted({a.seq for a in manuals})
+
+
+@pytest.mark.timeout(120)
+def test_pass_monitor_ignores_a_command_from_long_ago(procs, router):
+    """A recording replayed onto the live bus carries its commands' old t_ns: an hour-old manual alarm is
+    not raised (counted, cmd_stale); a fresh command after it is obeyed as ever."""
+    from bus_schema import AlertCommand, Health
+
+    monitor = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router])
+    with open_session(BusConfig(connect=(router,))) as session:
+        alerts = _Alerts(session)
+        health = []
+        session.declare_subscriber(keys.health("d2s2", "unit1", "pass-monitor"),
+                                   lambda s: health.append(codec.decode(Health, s.payload.to_bytes())))
+        wait_subscribed(session, [keys.alert_cmd("d2s2", "unit1")], 20, "pass-monitor's command subscriber")
+
+        def command(seq, t_ns, what):
+            return codec.encode(AlertCommand(v=1, unit="unit1", src="bft-replayed", seq=seq, t_ns=t_ns, command=what))
+
+        session.put(keys.alert_cmd("d2s2", "unit1"), command(0, time.time_ns() - 3600 * NS, "manual"))
+        session.put(keys.alert_cmd("d2s2", "unit1"), command(1, time.time_ns(), "clear"))
+        answer = wait_for(lambda: alerts.first("cleared"), 15, what=f"the answer to the clear: {alerts.kinds()}")
+        assert answer.reason == "nothing to clear by bft" and alerts.kinds() == ["cleared"]
+        wait_for(lambda: health and health[-1].counters.get("cmd_stale") == 1, 10,
+                 what=f"cmd_stale in pass-monitor's health: {health[-1:]}")
+    assert monitor.stop(timeout=10) == 0
+    assert "ignored a manual command 3600 s old" in monitor.output
+
+
 def test_pass_monitor_command_without_a_monitor_says_so(procs, router):
     cmd = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router, "--clear", "--wait", "1"])
     assert cmd.wait(timeout=15) == 3
@@ -164,9 +236,15 @@ def test_pass_monitor_command_without_a_monitor_says_so(procs, router):
 
 def test_pass_monitor_bad_options_one_line():
     import subprocess
-    r = subprocess.run([PYTHON, "-m", "services.pass_monitor", "--pre-alarm-s", "40"], capture_output=True,
-                       text=True, timeout=20)
-    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "before the alarm" in r.stderr
+    for args, reason in ((["--pre-alarm-s", "40"], "before the alarm"),
+                         (["--alarm-s", "inf"], "alarm_s must be a finite number"),   # would never raise the alarm
+                         (["--repeat-s", "inf"], "repeat_s must be a finite number"),
+                         (["--pre-alarm-s", "nan"], "pre_alarm_s must be a finite number"),
+                         (["--clear", "--wait", "nan"], "--wait must be a finite number"),
+                         (["--manual", "--wait", "inf"], "--wait must be a finite number")):
+        r = subprocess.run([PYTHON, "-m", "services.pass_monitor", *args, "--connect", "tcp/127.0.0.1:1"],
+                           capture_output=True, text=True, timeout=20)
+        assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and reason in r.stderr, (args, r.stderr)
 
 
 def test_a_station_that_starts_after_the_alarm_shows_it_at_once(procs, router, tmp_path):
@@ -193,3 +271,41 @@ def test_a_station_that_starts_after_the_alarm_shows_it_at_once(procs, router, t
 
     row = wait_for(alarm_shown, 15, what="the alarm in bft's table")
     assert row["alert"]["reason"] == "no motion for 3 s"
+
+
+STILL = ([0.0, 0.0, -9.81], [0.0, 0.0, 0.0])
+
+
+def _still_with_a_step(step_s: float, at_s: float, total_s: float, mono=True, rate_hz=100):
+    """A motionless wearer whose CIM clock steps by ``step_s`` after ``at_s`` of real time: events as
+    (real seconds, kind); the monitor is given the monotonic clock unless ``mono`` is False."""
+    monitor, t0, events = PassMonitor(), 1_700_000_000 * NS, []
+    for i in range(int(total_s * rate_hz)):
+        real_ns = i * NS // rate_hz
+        t_ns = t0 + real_ns + (int(step_s * NS) if real_ns >= at_s * NS else 0)
+        monitor.on_imu(t_ns, *STILL, mono_ns=real_ns if mono else None)
+        events += [(round(real_ns / NS, 2), e.kind) for e in monitor.take()]
+    return events, monitor
+
+
+def test_the_timers_survive_a_step_of_the_cims_clock():
+    events, _ = _still_with_a_step(0, 10, 40)
+    changes = [e for i, e in enumerate(events) if i == 0 or e[1] != events[i - 1][1]]
+    assert changes == [(20.0, "pre_alarm"), (30.0, "alarm")]
+    for step_s in (-600, -5, +3, +60, +3600):
+        stepped, monitor = _still_with_a_step(step_s, 10, 40)
+        assert stepped == events, step_s             # neither silenced for the step nor raised by it
+        assert monitor.clock_steps == 1
+    # without a monotonic clock a step is taken as no time at all: a few samples' time lost, no more
+    stepped, _ = _still_with_a_step(-600, 10, 40, mono=False)
+    alarm_s = next(t for t, k in stepped if k == "alarm")
+    assert {k for _, k in stepped} == {"pre_alarm", "alarm"} and 30.0 <= alarm_s <= 30.1
+
+
+def test_a_pause_of_the_imu_counts_as_time_still_when_the_real_time_is_known():
+    monitor, t0 = PassMonitor(), 1_700_000_000 * NS
+    for i in range(500):                                   # 5 s still
+        monitor.on_imu(t0 + i * NS // 100, *STILL, mono_ns=i * NS // 100)
+    monitor.on_imu(t0 + 40 * NS, *STILL, mono_ns=40 * NS)  # the IMU was silent 35 s: the wearer did not move
+    monitor.on_imu(t0 + 40 * NS + NS // 100, *STILL, mono_ns=40 * NS + NS // 100)
+    assert [e.kind for e in monitor.take()] == ["alarm"]

@@ -10,6 +10,7 @@ events to TAK clients and servers (``--cot udp://…``, ``tcp://…``, ``tls://�
 from __future__ import annotations
 
 import json
+import math
 import os
 import threading
 import time
@@ -75,8 +76,8 @@ def parse_args(argv) -> BftConfig:
                                                role=args.cot_role, stale_s=args.cot_stale))
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
-    if args.table_period < 0:
-        raise ConfigError("--table-period must be >= 0")
+    if not (math.isfinite(args.table_period) and args.table_period >= 0):
+        raise ConfigError(f"--table-period must be a finite number of seconds >= 0, got {args.table_period}")
     if args.snapshot and not Path(args.snapshot).resolve().parent.is_dir():
         raise ConfigError(f"--snapshot {args.snapshot}: its folder does not exist")
     return BftConfig(bus=bus_config_from_args(args), web=_host_port(args.web, "--web") if args.web else None,
@@ -150,7 +151,8 @@ def run(config: BftConfig) -> int:
         except OSError as exc:
             raise ConfigError(f"--web {config.web[0]}:{config.web[1]}: {exc.strerror or exc}") from None
     with Service("bft", config.bus) as svc:
-        sub = svc.subscriber(keys.team(svc.prefix, "nav/fused"))
+        # a unit is who its key says (access control checks keys, not bodies): check_unit drops the rest
+        sub = svc.subscriber(keys.team(svc.prefix, "nav/fused"), check_unit=True)
 
         alert_news = threading.Event()
 
@@ -159,7 +161,7 @@ def run(config: BftConfig) -> int:
             svc.counters.inc("alerts_in")
             alert_news.set()
 
-        svc.subscriber(keys.team(svc.prefix, "alert"), callback=on_alert)
+        svc.subscriber(keys.team(svc.prefix, "alert"), callback=on_alert, check_unit=True)
 
         def ask(what: str, cls, take) -> None:
             """Query the team's ``what`` and hand every decodable reply to ``take``."""
@@ -167,9 +169,15 @@ def run(config: BftConfig) -> int:
                 if reply.ok is None:
                     continue
                 try:
-                    take(codec.decode(cls, reply.ok.payload.to_bytes()))
+                    msg = codec.decode(cls, reply.ok.payload.to_bytes())
                 except MessageError:
                     svc.counters.inc("bad_messages")
+                    continue
+                if not keys.same_unit(str(reply.ok.key_expr), msg):
+                    svc.counters.inc("bad_messages")
+                    svc.counters.inc("bad_unit")
+                    continue
+                take(msg)
 
         def on_last_nav(nav) -> None:
             # A reply is not news: it is as old as its sample (capped at now for a CIM clock ahead of ours).

@@ -5,7 +5,8 @@ Watches ``{prefix}/{unit}/sensor/imu`` and publishes ``{prefix}/{unit}/alert``
 cleared) with the unit's last fused position from ``nav/fused`` (nil when
 fusion has given none: the alarm does not wait for it). Answers a query on
 that key with the newest alert (a station that starts late sees an alarm at
-once). Takes ``clear`` and ``manual`` commands on ``{prefix}/{unit}/alert/cmd``.
+once). Takes ``clear`` and ``manual`` commands on ``{prefix}/{unit}/alert/cmd``,
+ignoring (counting as ``cmd_stale``) one stamped more than 10 s ago.
 
     pass-monitor [--pre-alarm-s 20] [--alarm-s 30] ...        the monitor
     pass-monitor --clear [--reason TEXT]                       send a clear, print the answer
@@ -15,6 +16,7 @@ once). Takes ``clear`` and ``manual`` commands on ``{prefix}/{unit}/alert/cmd``.
 from __future__ import annotations
 
 import itertools
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -29,6 +31,7 @@ from services.common.service import Counters, Publisher, Subscriber
 from .detector import PassConfig, PassMonitor
 
 IMU_SILENT_S = 3.0      # no IMU sample for this long: the monitor cannot judge motion (health error)
+CMD_MAX_AGE_S = 10.0    # a command stamped longer ago is not obeyed (a replayed recording's clear)
 
 
 @dataclass(frozen=True)
@@ -54,7 +57,7 @@ def parse_args(argv) -> MonitorArgs:
     parser.add_argument("--motion-tilt", type=float, default=d.tilt_deg, metavar="DEG",
                         help=f"motion: gravity turned in the body by more than this since the last stop (default {d.tilt_deg:g})")
     parser.add_argument("--repeat-s", type=float, default=d.repeat_s, metavar="S",
-                        help=f"repeat an active alert this often (default {d.repeat_s:g})")
+                        help=f"repeat an active alert this often, IMU samples or not (default {d.repeat_s:g})")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--clear", action="store_true", help="send a clear to the unit's monitor and print its answer")
     mode.add_argument("--manual", action="store_true", help="raise a manual alarm on the unit's monitor")
@@ -68,8 +71,8 @@ def parse_args(argv) -> MonitorArgs:
                               gyro_std_radps=args.motion_gyro, tilt_deg=args.motion_tilt, repeat_s=args.repeat_s)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    if args.wait <= 0:
-        raise ConfigError("--wait must be > 0")
+    if not (math.isfinite(args.wait) and args.wait > 0):
+        raise ConfigError(f"--wait must be a finite number of seconds above zero, got {args.wait}")
     return MonitorArgs(bus=bus_config_from_args(args), pass_cfg=pass_cfg,
                        command="clear" if args.clear else "manual" if args.manual else None,
                        reason=args.reason, wait_s=args.wait)
@@ -128,17 +131,27 @@ def run_monitor(a: MonitorArgs) -> int:
             if first is not None:
                 for item in itertools.chain((first,), imu.drain()):
                     msg = item.msg
-                    monitor.on_imu(msg.t_ns, msg.accel_mps2, msg.gyro_radps)
+                    # the monotonic clock tells a step of the CIM's clock from a pause of the IMU
+                    monitor.on_imu(msg.t_ns, msg.accel_mps2, msg.gyro_radps, mono_ns=time.monotonic_ns())
                     svc.counters.inc("imu_in")
                 last_imu[0] = time.monotonic()
+                svc.counters.set("clock_steps", monitor.clock_steps)
             for cmd in cmds.drain():
                 c = cmd.msg
+                age_s = (time.time_ns() - c.t_ns) / 1e9
+                if age_s > CMD_MAX_AGE_S:
+                    # a recording replayed onto the live bus must not end a real alarm or raise an old one
+                    svc.counters.inc("cmd_stale")
+                    print(f"pass-monitor {svc.unit}: ignored a {c.command} command {age_s:.0f} s old", flush=True)
+                    continue
                 svc.counters.inc(f"cmd_{c.command}")
                 who = c.src.rsplit("-", 1)[0] if c.src else ""
+                # stamped now on the host clock: the newest sample may be long ago, or none may have come
                 if c.command == "clear":
-                    monitor.clear(who)
+                    monitor.clear(who, t_ns=time.time_ns())
                 else:
-                    monitor.manual(c.reason or f"manual alarm from {who}")
+                    monitor.manual(c.reason or f"manual alarm from {who}", t_ns=time.time_ns())
+            monitor.tick(time.time_ns())    # repeats go on while the IMU is silent (a panic button then)
             for ev in monitor.take():
                 lat, lon, h = last_fix.get()
                 msg = out.put(t_ns=ev.t_ns, kind=ev.kind, reason=ev.reason, lat_deg=lat, lon_deg=lon, h_m=h)
