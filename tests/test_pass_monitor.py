@@ -203,8 +203,9 @@ def test_pass_monitor_without_imu_repeats_a_manual_alarm(procs, router):
 
 @pytest.mark.timeout(120)
 def test_pass_monitor_ignores_a_command_from_long_ago(procs, router):
-    """A recording replayed onto the live bus carries its commands' old t_ns: an hour-old manual alarm is
-    not raised (counted, cmd_stale); a fresh command after it is obeyed as ever."""
+    """A recording replayed onto the live bus carries its commands' old t_ns: an hour-old clear is
+    ignored (counted, cmd_stale); a fresh one is obeyed as ever. A manual alarm is raised however
+    old its stamp (its sender's clock may be behind)."""
     from bus_schema import AlertCommand, Health
 
     monitor = procs.start([PYTHON, "-m", "services.pass_monitor", "--connect", router])
@@ -218,14 +219,17 @@ def test_pass_monitor_ignores_a_command_from_long_ago(procs, router):
         def command(seq, t_ns, what):
             return codec.encode(AlertCommand(v=1, unit="unit1", src="bft-replayed", seq=seq, t_ns=t_ns, command=what))
 
-        session.put(keys.alert_cmd("d2s2", "unit1"), command(0, time.time_ns() - 3600 * NS, "manual"))
+        session.put(keys.alert_cmd("d2s2", "unit1"), command(0, time.time_ns() - 3600 * NS, "clear"))
+        wait_for(lambda: health and health[-1].counters.get("cmd_stale") == 1, 10,
+                 what=f"cmd_stale in pass-monitor's health: {health[-1:]}")
         session.put(keys.alert_cmd("d2s2", "unit1"), command(1, time.time_ns(), "clear"))
         answer = wait_for(lambda: alerts.first("cleared"), 15, what=f"the answer to the clear: {alerts.kinds()}")
         assert answer.reason == "nothing to clear by bft" and alerts.kinds() == ["cleared"]
-        wait_for(lambda: health and health[-1].counters.get("cmd_stale") == 1, 10,
-                 what=f"cmd_stale in pass-monitor's health: {health[-1:]}")
+        session.put(keys.alert_cmd("d2s2", "unit1"), command(2, time.time_ns() - 3600 * NS, "manual"))
+        wait_for(lambda: alerts.first("manual"), 15, what=f"the hour-old manual alarm: {alerts.kinds()}")
     assert monitor.stop(timeout=10) == 0
-    assert "ignored a manual command 3600 s old" in monitor.output
+    assert "ignored a clear command 3600 s old" in monitor.output
+    assert "obeyed a manual command 3600 s old" in monitor.output
 
 
 def test_pass_monitor_command_without_a_monitor_says_so(procs, router):

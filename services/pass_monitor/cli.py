@@ -6,7 +6,8 @@ cleared) with the unit's last fused position from ``nav/fused`` (nil when
 fusion has given none: the alarm does not wait for it). Answers a query on
 that key with the newest alert (a station that starts late sees an alarm at
 once). Takes ``clear`` and ``manual`` commands on ``{prefix}/{unit}/alert/cmd``,
-ignoring (counting as ``cmd_stale``) one stamped more than 10 s ago.
+ignoring (counting as ``cmd_stale``) a clear stamped more than 10 s ago; a manual alarm
+is raised however old its stamp.
 
     pass-monitor [--pre-alarm-s 20] [--alarm-s 30] ...        the monitor
     pass-monitor --clear [--reason TEXT]                       send a clear, print the answer
@@ -31,7 +32,7 @@ from services.common.service import Counters, Publisher, Subscriber
 from .detector import PassConfig, PassMonitor
 
 IMU_SILENT_S = 3.0      # no IMU sample for this long: the monitor cannot judge motion (health error)
-CMD_MAX_AGE_S = 10.0    # a command stamped longer ago is not obeyed (a replayed recording's clear)
+CMD_MAX_AGE_S = 10.0    # a clear stamped longer ago is not obeyed (a replayed recording's clear)
 
 
 @dataclass(frozen=True)
@@ -139,11 +140,16 @@ def run_monitor(a: MonitorArgs) -> int:
             for cmd in cmds.drain():
                 c = cmd.msg
                 age_s = (time.time_ns() - c.t_ns) / 1e9
-                if age_s > CMD_MAX_AGE_S:
-                    # a recording replayed onto the live bus must not end a real alarm or raise an old one
+                if age_s > CMD_MAX_AGE_S and c.command == "clear":
+                    # a recording replayed onto the live bus must not end a real alarm
                     svc.counters.inc("cmd_stale")
-                    print(f"pass-monitor {svc.unit}: ignored a {c.command} command {age_s:.0f} s old", flush=True)
+                    print(f"pass-monitor {svc.unit}: ignored a clear command {age_s:.0f} s old", flush=True)
                     continue
+                if age_s > CMD_MAX_AGE_S:
+                    # an alarm is raised however old its command looks: a sender whose clock is behind
+                    # the CIM's must not have its alarm lost (a false alarm is the lesser harm)
+                    print(f"pass-monitor {svc.unit}: obeyed a manual command {age_s:.0f} s old "
+                          "(its sender's clock and this one disagree)", flush=True)
                 svc.counters.inc(f"cmd_{c.command}")
                 who = c.src.rsplit("-", 1)[0] if c.src else ""
                 # stamped now on the host clock: the newest sample may be long ago, or none may have come
