@@ -32,8 +32,9 @@ one cycle late). Every field the receiver did not give is None:
 
 A checksum only says the sentence arrived as sent, not that the receiver
 sent sense. A value no receiver can mean (:data:`RANGES`: a negative HDOP,
-a course of 999 deg, an altitude of 1e300 m) becomes None and counts one
-``range_errors``; the rest of the fix is kept. A position that cannot be one
+a course of 999 deg, an altitude of 1e300 m, a satellite count beyond 255; a
+date outside :data:`UTC_YEARS`) becomes None and counts one ``range_errors``;
+the rest of the fix is kept. A position that cannot be one
 (latitude above 90 deg, minutes of 60 or more, a hemisphere other than
 N/S and E/W, a GGA quality outside 0..9) gives no position, also counted.
 
@@ -60,7 +61,8 @@ MODE_FIX = {"A": 1, "D": 2, "E": 6, "R": 4, "F": 5, "N": 0, "M": 0, "S": 0}
 # What a receiver can mean, per GpsFix field (inclusive); outside it the field is nil and counted.
 # HDOP 99.99 is what receivers send for "unknown"; altitude and speed are the COCOM limits and then some.
 RANGES = {"hdop": (0.0, 100.0), "course_deg": (0.0, 360.0), "speed_mps": (0.0, 1000.0),
-          "alt_msl_m": (-1000.0, 20000.0), "geoid_sep_m": (-200.0, 200.0)}
+          "alt_msl_m": (-1000.0, 20000.0), "geoid_sep_m": (-200.0, 200.0), "num_sats": (0, 255)}
+UTC_YEARS = (1980, 2100)   # a date outside (a ZDA's two-digit year read as 94 AD) is no date at all
 POSITION_AT = {"GGA": 1, "RMC": 2, "GLL": 0}  # where lat, N/S, lon, E/W start among a sentence's fields
 
 
@@ -265,8 +267,11 @@ class EpochAssembler:
         elif zda is not None:
             try:
                 date = dt.date(int(zda.msg.year), int(zda.msg.month), int(zda.msg.day))
-            except (TypeError, ValueError, AttributeError):
+            except (TypeError, ValueError, AttributeError, OverflowError):
                 date = None
+        if date is not None and not UTC_YEARS[0] <= date.year <= UTC_YEARS[1]:
+            self.range_errors += 1
+            date = None
         if date is None and self.last_date is not None and ep.tod is not None:
             date = self.last_date
             if self.last_tod is not None and _seconds(ep.tod) < _seconds(self.last_tod) - 43200:

@@ -403,6 +403,32 @@ def test_gpsd_impossible_field_is_nil_and_counted_the_position_kept():
     assert f["speed_mps"] == 0.5 and dec.bad["range"] == 3
 
 
+def test_a_date_no_receiver_means_is_no_date_and_a_huge_satellite_count_no_count():
+    """A ZDA's two-digit year (94 AD), gpsd's year 1 and a satellite count beyond 64 bits would make
+    a fix the bus cannot carry (or a t_utc_ns before 1970): each is nil and counted, the position
+    kept, and the fix encodes."""
+    from bus_schema import GpsFix, codec
+
+    def encodes(fix):
+        codec.encode(GpsFix(v=1, unit="u", src="s", seq=0, t_ns=1, t_rx_ns=1, t_utc_ns=fix.t_utc_ns, **fix.fields))
+
+    dec = NmeaDecoder()
+    zda = "GPZDA,123519.00,23,03,94,00,00"
+    (fix,) = dec.feed(sentence(GOOD_GGA.replace(",08,", ",99999999999999999999999,")) + sentence(zda), 0, final=True)
+    f = fix.fields
+    assert f["num_sats"] is None and fix.t_utc_ns is None and dec.assembler.range_errors == 2
+    assert f["lat_deg"] == pytest.approx(48.1173) and f["fix"] == 1
+    encodes(fix)
+    dec = GpsdDecoder()
+    data = (b'{"class":"SKY","hdop":0.9,"uSat":1000000000000000000000000000000}\n'
+            b'{"class":"TPV","mode":3,"time":"0001-01-01T00:00:00Z","lat":44.0,"lon":-121.0,"altMSL":10.0}\n')
+    (fix,) = dec.feed(data, 0)
+    f = fix.fields
+    assert f["num_sats"] is None and fix.t_utc_ns is None and dec.bad["range"] == 2
+    assert f["lat_deg"] == 44.0 and f["fix"] == 1
+    encodes(fix)
+
+
 def test_reset_drops_the_unfinished_frame_and_closes_the_epoch():
     """What the readers do when the port is reopened: nothing of the old connection joins the new one's bytes."""
     dec = NmeaDecoder()

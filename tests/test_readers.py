@@ -494,8 +494,9 @@ def test_calibration_file_with_a_byte_order_mark_is_read(tmp_path):
     assert Calibration.load(path).accel_range_g == 2.0
 
 
-def test_gps_reader_one_unpublishable_fix_loses_only_itself(procs, router, bus, pty):
-    """A fix the bus cannot carry (a satellite count beyond 64 bits) costs that fix, not its chunk."""
+def test_gps_reader_a_satellite_count_beyond_any_receiver_costs_only_that_field(procs, router, bus, pty):
+    """A satellite count beyond 64 bits (which the bus cannot even carry) is nil and counted; the
+    fix and its position are published as the others are."""
     reader = _reader(procs, "services.gps_reader", "--port", pty.path, "--baud", "9600", router=router)
     bus.wait_health("gps-reader", lambda h: h.status == "ok")
     sats = ["08", "99999999999999999999999", "09", "99999999999999999999999", "10", "11"]
@@ -505,12 +506,14 @@ def test_gps_reader_one_unpublishable_fix_loses_only_itself(procs, router, bus, 
         rmc = f"GPRMC,12000{k}.00,A,4807.038,N,01131.000,E,0.0,0.0,230394,,,A".encode()
         data += b"".join(b"$" + body + b"*%02X\r\n" % _xor(body) for body in (gga, rmc))
     pty.write(data)  # one write: the fixes arrive in one or few chunks
-    wait_for(lambda: len(bus.of(GpsFix)) >= 4, 10, what="4 fixes")
-    health = bus.wait_health("gps-reader", lambda h: h.counters.get("fixes", 0) >= 4)
-    assert [f.num_sats for f in bus.of(GpsFix)] == [8, 9, 10, 11]
-    assert health.counters["frames_bad_invalid"] == 2 and health.counters.get("parser_errors", 0) == 0
+    wait_for(lambda: len(bus.of(GpsFix)) >= 5, 10, what="5 fixes")    # the sixth's epoch is still open
+    health = bus.wait_health("gps-reader", lambda h: h.counters.get("fixes", 0) >= 5)
+    fixes = bus.of(GpsFix)
+    assert [f.num_sats for f in fixes[:5]] == [8, None, 9, None, 10]
+    assert all(f.fix == 1 and f.lat_deg is not None for f in fixes)
+    assert health.counters.get("frames_bad_range") == 2 and health.counters.get("frames_bad_invalid", 0) == 0
     reader.stop()
-    assert sum("Traceback" in line for line in reader.stderr_lines) == 1  # the first failure only
+    assert not any("Traceback" in line for line in reader.stderr_lines)
 
 
 class TcpDevice:

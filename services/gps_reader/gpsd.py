@@ -23,7 +23,7 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-from devices.nmea import RANGES
+from devices.nmea import RANGES, UTC_YEARS
 
 WATCH = b'?WATCH={"enable":true,"json":true}\n'
 STATUS_FIX = {2: 2, 3: 4, 4: 5, 5: 6, 6: 6}
@@ -47,6 +47,8 @@ def parse_time(text) -> int | None:
         return None
     if stamp.tzinfo is None:
         stamp = stamp.replace(tzinfo=dt.timezone.utc)
+    if not UTC_YEARS[0] <= stamp.year <= UTC_YEARS[1]:
+        return None
     seconds = int(stamp.replace(microsecond=0).timestamp())
     return seconds * 1_000_000_000 + stamp.microsecond * 1000
 
@@ -125,6 +127,8 @@ class GpsdDecoder:
         f["speed_mps"] = speed if speed is not None and speed >= 0 else None
         f["course_deg"] = _num(tpv, "track")
         t_utc_ns = parse_time(tpv.get("time"))
+        if t_utc_ns is None and isinstance(tpv.get("time"), str):
+            self.bad["range"] += 1      # a time no receiver means (year 1): no time, the position kept
         if self.sky is not None:
             f["hdop"] = _num(self.sky, "hdop")
             n_used = self.sky.get("uSat")
