@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
 import time
 
 import pytest
@@ -236,3 +237,13 @@ def test_services_carry_on_across_a_router_restart(procs, tmp_path):
     received = [r.publish_time_ns for r in iter_records(out, topics=[keys.sensor("d2s2", "unit1", "imu")])]
     assert sum(t < t_down for t in received) > 200
     assert sum(t > t_up for t in received) > 200, "nothing recorded after the restart"
+
+
+def test_a_zenoh_config_that_does_not_parse_is_one_line(tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text('{mode: "client", bogus')
+    proc = subprocess.run([PYTHON, PEER, "idle", "--zenoh-config", str(bad), "--connect", "tcp/127.0.0.1:1"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert f"config {bad}: line 1, column 8:" in lines[0], lines

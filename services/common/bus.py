@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 from dataclasses import dataclass, field
 
 import zenoh
@@ -61,7 +62,14 @@ def check_endpoint(endpoint: str, option: str) -> str:
 
 
 def _zenoh_reason(exc: Exception) -> str:
-    return str(exc).split(" at /")[0]
+    """Zenoh's error as one line: a JSON5 parse error comes as a drawing of the line with a caret
+    under the column (``--> 1:8``, ``= expected boolean or null``), said here as words."""
+    text = str(exc).split(" at /")[0]
+    where = re.search(r"-->\s*(\d+):(\d+)", text)
+    what = re.search(r"^\s*=\s*(.+)$", text, re.MULTILINE)
+    if where and what:
+        return f"line {where.group(1)}, column {where.group(2)}: {what.group(1).strip()}"
+    return " ".join(line.strip() for line in text.splitlines() if line.strip())
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
