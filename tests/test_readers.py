@@ -179,6 +179,36 @@ def test_imu_reader_with_channels_disabled(procs, router, bus, pty, tmp_path):
     assert reader.wait(10) == 0
 
 
+def test_a_reader_that_gets_only_garbage_says_degraded_and_why(procs, router, bus, pty):
+    """A wrong baud or format streams bytes and no valid frame: Health says "degraded" with the
+    reason, and "ok" again once valid frames come."""
+    import threading
+
+    import numpy as np
+
+    reader = _reader(procs, "services.imu_reader", "--port", pty.path, "--no-raw", router=router)
+    bus.wait_health("imu-reader", lambda h: h.status == "ok")
+    stop = threading.Event()
+
+    def garbage():          # what an IMU at another baud looks like: bytes, never a frame
+        rng = np.random.default_rng(3)
+        while not stop.wait(0.05):
+            pty.write(bytes(rng.integers(0, 256, 120, dtype=np.uint8).tolist()).replace(b"A", b"a"))
+
+    feeder = threading.Thread(target=garbage, daemon=True)
+    feeder.start()
+    try:
+        bad = bus.wait_health("imu-reader", lambda h: h.status == "degraded", timeout=30)
+    finally:
+        stop.set()
+        feeder.join(timeout=5)
+    assert "no valid frame" in bad.detail and "wrong baud" in bad.detail, bad.detail
+    paced(pty, [encode_binary(i, [512] * 9) for i in range(300)])
+    bus.wait_health("imu-reader", lambda h: h.status == "ok" and h.counters.get("frames_ok", 0) >= 100, timeout=30)
+    reader.signal(15)
+    assert reader.wait(10) == 0
+
+
 def test_compass_reader(procs, router, bus, pty):
     reader = _reader(procs, "services.compass_reader", "--port", pty.path, router=router)
     bus.wait_health("compass-reader", lambda h: h.status == "ok")

@@ -48,6 +48,7 @@ from .service import Service
 log = logging.getLogger("d2s2.reader")
 
 RECONNECT_PROOF_S = 1.0
+NO_VALID_FRAME_S = 5.0  # bytes without one valid frame this long: "degraded" (a wrong baud, format or channels)
 DEVICE_INFO_FIRST_S = 1.0  # the first repeats come soon: a subscriber's declaration may still be on its way
 DEVICE_INFO_PERIOD_S = 10.0  # then this often, for a subscriber that joins late
 NETWORK_SCHEMES = ("socket", "rfc2217")  # URL schemes that name a TCP host and port
@@ -177,7 +178,8 @@ class ReaderService(Service):
     follow the arrival of bytes. ``device`` (from :func:`device_facts`) is
     published as a DeviceInfo when the service starts, again after
     :data:`DEVICE_INFO_FIRST_S`, doubling up to every
-    :data:`DEVICE_INFO_PERIOD_S`. Status is "degraded" while the port is not open.
+    :data:`DEVICE_INFO_PERIOD_S`. Status is "degraded" while the port is not open, and while
+    bytes come but no valid frame has for :data:`NO_VALID_FRAME_S`.
     """
 
     def __init__(self, *args, extra_rates: Callable[[], dict[str, float]] | None = None,
@@ -189,6 +191,9 @@ class ReaderService(Service):
         self.device = device
         self.status_fn = self._status
         self._device_thread: threading.Thread | None = None
+        self._good_since: float | None = None       # when frames_ok last moved (monotonic s)
+        self._good_count = 0
+        self._bytes_at_good = 0
 
     def __enter__(self) -> "ReaderService":
         super().__enter__()
@@ -223,8 +228,24 @@ class ReaderService(Service):
                 return
             wait_s = min(2 * wait_s, DEVICE_INFO_PERIOD_S)
 
+    def opened(self, detail: str) -> None:
+        """The port is open: status "ok" until it is lost or only garbage comes from it."""
+        self.port_open, self.port_detail = True, detail
+        self._good_since = None
+
     def _status(self) -> tuple[str, str]:
-        return ("ok", self.port_detail) if self.port_open else ("degraded", self.port_detail)
+        if not self.port_open:
+            return "degraded", self.port_detail
+        # bytes keep coming and not one valid frame among them: a wrong baud, format or channel
+        # setting (a reader that says "ok" while it publishes nothing misleads whoever watches it)
+        counts = self.counters.snapshot()
+        now, good, got = time.monotonic(), counts.get("frames_ok", 0), counts.get("bytes", 0)
+        if self._good_since is None or good != self._good_count:
+            self._good_since, self._good_count, self._bytes_at_good = now, good, got
+        elif got > self._bytes_at_good and now - self._good_since >= NO_VALID_FRAME_S:
+            return "degraded", (f"{got - self._bytes_at_good} bytes in {now - self._good_since:.0f} s and no valid "
+                                f"frame: wrong baud, format or channels? ({self.port_detail})")[:200]
+        return "ok", self.port_detail
 
     def _rates_now(self, counters: dict[str, int]) -> dict[str, float]:
         rates = super()._rates_now(counters)
@@ -274,7 +295,7 @@ def read_loop(svc: ReaderService, port: PortConfig, on_data: Callable[[bytes, in
             backoff = min(backoff * 2, port.backoff_max_s)
             continue
         backoff = port.backoff_min_s
-        svc.port_open, svc.port_detail = True, f"reading {_describe(port.url)}"
+        svc.opened(f"reading {_describe(port.url)}")
         try:
             _pump(svc, ser, port, raw_pub, on_data, on_idle, reconnecting=was_open)
         except (OSError, serial.SerialException) as exc:
