@@ -326,7 +326,11 @@ class Service:
 
     def health_now(self) -> Health:
         counters = self.counters.snapshot()
-        status, detail = self.status_fn() if self.status_fn else ("ok", "")
+        try:
+            status, detail = self.status_fn() if self.status_fn else ("ok", "")
+        except Exception as exc:    # the report still goes out, and says what is wrong with it
+            log.exception("status failed")
+            status, detail = "error", f"status unknown: {type(exc).__name__}: {exc}"[:200]
         return self._health_pub.build(t_ns=time.time_ns(), service=self.name, status=status, detail=detail,
                                       counters=counters, rates_hz=self._rates_now(counters))
 
