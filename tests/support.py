@@ -7,6 +7,10 @@ from pathlib import Path
 from tools.procs import PYTHON, Proc, Procs, wait_for  # noqa: F401  (shared with bench)
 from tools.stack import free_port  # noqa: F401  (one free-port helper for tests and tools)
 
+#: where a test that expects a program to stop before it connects points it: nobody listens on
+#: port 1, so a program that wrongly went on would wait there, not on someone's live router
+NO_ROUTER = "tcp/127.0.0.1:1"
+
 ROOT = Path(__file__).resolve().parent.parent
 SHARED = ROOT.parent / "shared"
 

@@ -9,7 +9,7 @@ import xml.etree.ElementTree as ET
 
 from bus_schema import NavState
 from services.bft.team import TeamPicture
-from support import PYTHON, ROOT, free_port, wait_for
+from support import free_port, NO_ROUTER, PYTHON, ROOT, wait_for
 
 
 def _nav(unit="unit1", t_ns=1_000, mode="gps", lat=52.0):
@@ -77,7 +77,7 @@ def test_bft_bad_options_are_one_line(procs, tmp_path):
                          (["--table-period", "nan"], "--table-period must be a finite number"),  # never printed
                          (["--table-period", "inf"], "--table-period must be a finite number"),
                          (["--cot", "udp://127.0.0.1:9", "--cot-stale", "inf"], "stale times must be finite")):
-        proc = procs.module("services.bft", *args)
+        proc = procs.module("services.bft", *args, "--connect", NO_ROUTER)
         assert proc.wait(timeout=20) == 2, args
         assert len(proc.stderr_lines) == 1 and reason in proc.stderr_lines[0], proc.stderr_lines
     busy.close()

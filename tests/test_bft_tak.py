@@ -36,7 +36,7 @@ from hypothesis import strategies as st  # noqa: E402
 
 from services.bft import cot  # noqa: E402
 from services.common.bus import BusConfig, open_session  # noqa: E402
-from support import PYTHON, ROOT, free_port, wait_for, wait_subscribed  # noqa: E402
+from support import free_port, NO_ROUTER, PYTHON, ROOT, wait_for, wait_subscribed  # noqa: E402
 from tools.tak import TakClient, write_taky_config  # noqa: E402
 
 needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
@@ -498,7 +498,7 @@ def test_bft_bad_cot_options_are_one_line(procs, tmp_path):
                          (["--cot", "tls://127.0.0.1:8089", "--cot-ca", str(tmp_path / "junk.pem")],
                           "cannot load the TLS files"),
                          (["--cot", "udp://127.0.0.1:6969", "--cot-group", "Pink"], "team colour")):
-        proc = procs.module("services.bft", *args)
+        proc = procs.module("services.bft", *args, "--connect", NO_ROUTER)
         assert proc.wait(timeout=20) == 2, args
         assert len(proc.stderr_lines) == 1 and reason in proc.stderr_lines[0], proc.stderr_lines
 

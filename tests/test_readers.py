@@ -23,7 +23,7 @@ from devices.os5000 import encode as encode_compass
 from devices.sparkfun_6dof import Calibration, encode_ascii, encode_binary
 from services.common.bus import BusConfig, open_session
 from services.gps_reader.corpus import receiver_lines
-from support import SHARED, wait_for
+from support import NO_ROUTER, SHARED, wait_for
 
 GPSD_DIR = SHARED / "data" / "gpsd"
 
@@ -461,7 +461,7 @@ def test_reopened_port_never_splices_old_and_new_bytes_into_a_frame(procs, route
     ["services.imu_reader", "--port", "/dev/null", "--calibration", "/nonexistent.json"],
 ])
 def test_bad_configuration_exits_2_with_one_line(procs, args):
-    proc = procs.module(*args)
+    proc = procs.module(*args, "--connect", NO_ROUTER)
     assert proc.wait(20) == 2
     lines = [l for l in proc.stderr_lines if l.strip()]
     assert len(lines) == 1 and "error" in lines[0]
