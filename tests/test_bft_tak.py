@@ -244,7 +244,9 @@ def test_send_never_blocks_while_the_server_is_away():
                                      times_ns[-1] / 1e3)
         print(f"send() with the TAK server away: median {median_us:.1f} us, p99 {p99_us:.1f} us, "
               f"max {max_us:.0f} us over {len(times_ns)} calls")
-        assert median_us < 50 and p99_us < 500 and max_us < 500_000  # the old sender: 2 s per call
+        # not a speed bound (how fast send() is belongs in bench/): the old sender blocked 2 s per
+        # call on the connect, so every call returning in under a quarter of that is the behaviour
+        assert max_us < 500_000
         counts = wait_for(lambda: (c := out.counters())["errors"] >= 2 and c, 5, what="connect errors counted")
         assert counts["connected"] == 1 and counts["sent"] > 0        # udp is "up"; the two tcp ones are not
         assert counts["dropped"] >= 2 * (5000 - 64)                   # the two tcp queues kept the newest 64

@@ -138,12 +138,10 @@ def test_a_browser_that_falls_behind_is_resynchronized_not_waited_for():
     feed = Broadcaster(team)
     reader, sleeper = feed.join(), feed.join()
     got = []
-    t_start = time.monotonic()
-    for i in range(QUEUE_MAX + 5):
+    for i in range(QUEUE_MAX + 5):     # a broadcaster that waited for the sleeper would hang here
         team.on_nav(_nav(t_ns=T0 + i * S), T0 + i * S)
         feed.tick()
         got.append(reader.take(timeout=0))
-    assert time.monotonic() - t_start < 1.0
     assert all(chunk.startswith(b"event: update\n") for chunk in got) and not reader.behind.is_set()
     assert [json.loads(c.split(b"data: ", 1)[1])["units"][0]["track_from"] for c in got] == list(range(QUEUE_MAX + 5))
     assert sleeper.behind.is_set()          # its handler sends a fresh snapshot instead of the backlog
