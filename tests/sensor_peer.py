@@ -2,6 +2,7 @@
 
     python tests/sensor_peer.py pub --seconds S [--bulk] ...   ImuSample at 100 Hz, GpsFix at 4 Hz, NavState at 10 Hz
     python tests/sensor_peer.py sub --seconds S --out FILE ... count what arrives per key (after the unit)
+                                                               for S seconds from the first message
 """
 
 from __future__ import annotations
@@ -84,12 +85,17 @@ def main(argv=None):
         first = collections.defaultdict(lambda: None)
         last = {}
         gap = collections.defaultdict(float)
-        deadline = time.monotonic() + args.seconds
+        # the window opens at the first message, not at "ready": a publisher that is slow to start
+        # (a loaded machine) must not eat into it; nothing at all for a minute ends it too
+        deadline = time.monotonic() + args.seconds + 60.0
+        opened = False
         while time.monotonic() < deadline and not svc.stopping:
             items = [i for sub in subs for i in sub.drain()]
             if not items:
                 time.sleep(0.02)
                 continue
+            if not opened:
+                opened, deadline = True, time.monotonic() + args.seconds
             for item in items:
                 name = item.key.split("/", 2)[2]
                 got[name] += 1
