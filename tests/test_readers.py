@@ -23,7 +23,7 @@ from devices.os5000 import encode as encode_compass
 from devices.sparkfun_6dof import Calibration, encode_ascii, encode_binary
 from services.common.bus import BusConfig, open_session
 from services.gps_reader.corpus import receiver_lines
-from support import NO_ROUTER, SHARED, wait_for
+from support import NO_ROUTER, SHARED, free_port, wait_for
 
 GPSD_DIR = SHARED / "data" / "gpsd"
 
@@ -571,7 +571,7 @@ class TcpDevice:
 
 
 def test_socket_port_server_restart_reconnects_once(procs, router, bus):
-    dev = TcpDevice()
+    dev = TcpDevice(free_port())    # outside the ephemeral range: nothing else takes it while the server is away
     reader = _reader(procs, "services.compass_reader", "--port", f"socket://127.0.0.1:{dev.port}", router=router)
     try:
         dev.accept()
