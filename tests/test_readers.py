@@ -344,6 +344,48 @@ def test_gps_reader_gpsd_mode(procs, router, bus):
         server.close()
 
 
+def test_gps_reader_through_a_real_gpsd(procs, router, bus, pty, tmp_path):
+    """Debian's gpsd reads a receiver's real capture from a pseudo-terminal; gps-reader --gpsd
+    turns its reports into GpsFix: every position is one gpsd's own regression output (.chk) has."""
+    import shutil
+
+    gpsd = shutil.which("gpsd") or next((p for p in ("/usr/sbin/gpsd", "/sbin/gpsd") if os.path.exists(p)), None)
+    if gpsd is None:
+        pytest.skip("no gpsd: `make test` installs Debian's gpsd as root")
+    port = free_port()
+    procs.start([gpsd, "-N", "-n", "-b", "-S", str(port), "-F", str(tmp_path / "gpsd.sock"), pty.path])
+    log = GPSD_DIR / "haicom-305N.log"
+    sentences = [line for line in log.read_bytes().splitlines(keepends=True) if line.startswith(b"$")]
+    expected = {(round(r["lat"], 6), round(r["lon"], 6))
+                for r in (json.loads(line) for line in log.with_suffix(".log.chk").read_text().splitlines()
+                          if '"TPV"' in line) if r.get("mode", 0) >= 2}
+    stop = threading.Event()
+
+    def receiver():         # the capture at about its own pace, over and over, until the test has enough
+        while not stop.is_set():
+            for line in sentences:
+                if stop.wait(0.01):
+                    return
+                pty.write(line)
+
+    feeder = threading.Thread(target=receiver, daemon=True)
+    feeder.start()
+    try:
+        reader = _reader(procs, "services.gps_reader", "--gpsd", f"127.0.0.1:{port}", router=router)
+        wait_for(lambda: sum(f.lat_deg is not None for f in bus.of(GpsFix)) >= 30, 60, what="30 fixes from gpsd")
+    finally:
+        stop.set()
+        feeder.join(timeout=5)
+    fixes = [f for f in bus.of(GpsFix) if f.lat_deg is not None]
+    assert all(f.fix >= 1 and (round(f.lat_deg, 6), round(f.lon_deg, 6)) in expected for f in fixes), \
+        [(f.lat_deg, f.lon_deg) for f in fixes if (round(f.lat_deg, 6), round(f.lon_deg, 6)) not in expected][:3]
+    assert len({(f.lat_deg, f.lon_deg) for f in fixes}) >= 10
+    info = bus.of(DeviceInfo)[-1]
+    assert (info.model, info.gpsd) == ("gpsd", f"127.0.0.1:{port}")
+    reader.stop()
+    assert reader.popen.returncode == 0
+
+
 def test_missing_port_keeps_retrying_then_reads(procs, router, bus, tmp_path):
     """A port that does not exist at start is not a configuration error: degraded, then it appears."""
     link = tmp_path / "ttyCOMPASS"
