@@ -21,11 +21,15 @@
 #   D2S2_GPS_DEV=/dev/ttyACM0 D2S2_GPS_PORT=/dev/d2s2-gps docker compose --profile cim up
 # (the TLS variant of the router configs is in config/tls; README "Deploying the CIM and the station").
 
+# The CIM's services share its router's network and reach it on loopback: the router's radio rules
+# (sensor streams never cross, nav/fused at 1 Hz) apply to every link but loopback, and a service
+# that reached its router over the container network would be held to them.
 x-cim: &cim
   image: d2s2-nav:latest
   profiles: [cim, sim]
+  network_mode: "service:d2s2-router"
   environment:
-    D2S2_CONNECT: tcp/d2s2-router:7447
+    D2S2_CONNECT: tcp/127.0.0.1:7447
     D2S2_UNIT: ${D2S2_UNIT:-unit1}
   depends_on:
     d2s2-router: {condition: service_started}
@@ -37,11 +41,12 @@ x-reader: &reader
     d2s2-router: {condition: service_started}
     device-sim: {condition: service_started, required: false}    # only in the sim profile
 
-x-station: &station
+x-station: &station                  # the same at the station: on its router's network, on loopback
   image: d2s2-nav:latest
   profiles: [station]
+  network_mode: "service:d2s2-router-station"
   environment:
-    D2S2_CONNECT: tcp/d2s2-router-station:7447
+    D2S2_CONNECT: tcp/127.0.0.1:7447
     D2S2_UNIT: station                 # the station services' own health id
   depends_on:
     d2s2-router-station: {condition: service_started}
@@ -52,8 +57,9 @@ services:
     image: d2s2-nav:latest
     build: .
     profiles: [cim, sim]
-    # downsampling and QoS toward the radio are in the config; they apply to every link but loopback
-    command: ["d2s2-router", "--config", "config/router-cim.json5", "--listen", "tcp/0.0.0.0:7447",
+    # downsampling and QoS toward the radio are in the config; they apply to every link but loopback.
+    # It listens on loopback only (the config): its services share its network, nothing else dials in
+    command: ["d2s2-router", "--config", "config/router-cim.json5",
               "--connect", "${D2S2_STATION:-tcp/d2s2-router-station:7447}"]
     restart: unless-stopped
 
@@ -61,8 +67,8 @@ services:
     image: d2s2-nav:latest
     build: .
     profiles: [station]
-    command: ["d2s2-router", "--config", "config/router-station.json5", "--listen", "tcp/0.0.0.0:7447"]
-    ports: ["7447:7447"]
+    command: ["d2s2-router", "--config", "config/router-station.json5"]      # listens on 0.0.0.0:7447
+    ports: ["7447:7447", "8080:8080"]      # the CIMs' links, and bft's page (bft shares this network)
     restart: unless-stopped
 
   device-sim:
@@ -107,7 +113,6 @@ services:
   bft:
     <<: *station
     command: ["bft", "--web", "0.0.0.0:8080"]
-    ports: ["8080:8080"]
 
   recorder-station:
     <<: *station

@@ -56,11 +56,15 @@ def test_compose_profiles_cim_station_sim():
     assert by_profile["cim"] == cim
     assert by_profile["sim"] == cim | {"device-sim"}
     assert by_profile["station"] == {"d2s2-router-station", "bft", "recorder-station", "gpx-exporter"}
-    # the CIM's services talk to the CIM's router, the station's to the station's
-    for name in cim - {"d2s2-router"}:
-        assert services[name]["environment"]["D2S2_CONNECT"] == "tcp/d2s2-router:7447", name
-    for name in by_profile["station"] - {"d2s2-router-station"}:
-        assert services[name]["environment"]["D2S2_CONNECT"] == "tcp/d2s2-router-station:7447", name
+    # the CIM's services talk to the CIM's router, the station's to the station's, each on its
+    # router's own network over loopback: the radio rules apply to every link but loopback
+    for routed, names in (("d2s2-router", cim - {"d2s2-router"}),
+                          ("d2s2-router-station", by_profile["station"] - {"d2s2-router-station"})):
+        for name in names:
+            assert services[name]["network_mode"] == f"service:{routed}", name
+            assert services[name]["environment"]["D2S2_CONNECT"] == "tcp/127.0.0.1:7447", name
+            assert "ports" not in services[name], name       # published on the router's container
+    assert "8080:8080" in services["d2s2-router-station"]["ports"]
     cmd = services["d2s2-router"]["command"]
     assert _env_default(cmd[cmd.index("--connect") + 1]) == "tcp/d2s2-router-station:7447"
     # sim: device-sim serves imu, compass, gps on consecutive TCP ports and each reader opens its own
@@ -72,6 +76,19 @@ def test_compose_profiles_cim_station_sim():
         assert services[f"{dev}-reader"]["depends_on"]["device-sim"]["required"] is False
         # cim: the real serial device comes in through a variable (never hard-coded)
         assert services[f"{dev}-reader"]["devices"][0].startswith(f"${{D2S2_{dev.upper()}_DEV:-")
+
+
+def test_the_image_holds_every_package_the_project_installs():
+    """The Dockerfile copies each top-level package that pyproject.toml installs: one left out is a
+    service that dies at its first import, in every container."""
+    import tomllib
+
+    include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    packages = {p.rstrip("*") for p in include}
+    copied = {line.split()[1] for line in (ROOT / "Dockerfile").read_text().splitlines() if line.startswith("COPY ")}
+    assert packages <= copied, packages - copied
+    for package in packages:
+        assert (ROOT / package / "__init__.py").exists(), package
 
 
 def test_the_compose_check_refuses_a_broken_file():
