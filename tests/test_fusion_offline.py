@@ -6,7 +6,7 @@ import pytest
 
 from bus_schema import codec, keys
 from bus_schema.mcap import BusMcapWriter, iter_records, topics
-from bus_schema.messages import NavState
+from bus_schema.messages import AidReport, NavState
 from simulator.synth import SynthSpec, generate
 from support import PYTHON, ROOT
 
@@ -146,3 +146,42 @@ def test_the_ins_only_run_keeps_only_the_zero_velocity_update(tmp_path):
         en, ee, _ = ned_errors(nav, truth)
         err[aiding] = float(np.sqrt(np.mean(en ** 2 + ee ** 2)))
     assert err["full"] < 6.0 and err["ins"] > 3.0 * err["full"], err
+
+
+@pytest.mark.parametrize("which", ["two", "all"])
+def test_compass_samples_with_no_magnetic_field_are_refused_not_fatal(tmp_path, which):
+    """A compass that reports a zero field (a broken magnetometer, a bad frame that passed its
+    checksum) is refused for its field; navigation goes on to the end of the walk as without it."""
+    import msgspec
+
+    from bus_schema.mcap import read_metadata
+    from simulator.batch import write_batch
+
+    src = write_batch("demo", 1, tmp_path, duration_s=30.0)
+    bad = tmp_path / "nofield.mcap"
+    n = 0
+    with BusMcapWriter(bad) as w:
+        for name, recs in read_metadata(src).items():
+            for r in recs:
+                w.add_metadata(name, r)
+        for rec in iter_records(src):
+            msg = rec.decode()
+            if rec.topic.endswith("/sensor/compass"):
+                n += 1
+                if which == "all" or n in (200, 201):
+                    msg = msgspec.structs.replace(msg, mag_ut=[0.0, 0.0, 0.0])
+            w.write(rec.topic, msg)
+    navs = {}
+    for name, path in (("clean", src), ("bad", bad)):
+        out = tmp_path / f"{name}-out.mcap"
+        proc = subprocess.run([PYTHON, "-m", "services.fusion", "offline", str(path), "-o", str(out)],
+                              capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        navs[name] = [codec.decode(NavState, r.data) for r in iter_records(out) if r.topic.endswith("/nav/fused")]
+        if name == "bad":
+            reports = [codec.decode(AidReport, r.data) for r in iter_records(out) if r.topic.endswith("/nav/aid/heading")]
+            refused = [a for a in reports if a.rejected and a.reason == "field"]
+            # the compass is fused at most every compass_min_interval_s: one of the two may be skipped
+            assert len(refused) >= (1 if which == "two" else 50), len(refused)
+    assert len(navs["bad"]) == len(navs["clean"]) > 250
+    assert navs["bad"][-1].lat_deg is not None

@@ -1149,8 +1149,10 @@ class FusionEngine:
         C = self.ins.C_nb()
         closeness, field = self.field.closeness(msg.mag_ut, C)
         z, H, R = self.aid_heading.matrices(C, yaw_obs)
-        # a field a little off the reference is a little disturbed: widen R with it
-        R = R + (closeness * self.cfg.compass_field_deg * DEG) ** 2
+        # a field a little off the reference is a little disturbed: widen R with it (a field far off
+        # is refused below; no field at all, closeness inf, must not make R NaN)
+        if closeness <= 1.0:
+            R = R + (closeness * self.cfg.compass_field_deg * DEG) ** 2
         zHR = (z, H, R)
         innov = float(z[0])
         reacq = self._compass_reacq

@@ -192,21 +192,32 @@ def run(config: LiveConfig) -> int:
         stamper = OutputStamper(prefix, unit, svc.src, engine.source)
 
         def publish_outputs():
-            for key, msg in stamper.messages(engine.drain()):
-                if key == stamper.nav_key:
-                    data = codec.encode(msg)
-                    nav_pub.put_bytes(data)
-                    history.add(msg.t_ns, data)
-                    with lock:
-                        latest["data"] = data
-                    svc.counters.inc("nav_out")
-                    continue
-                pub = aid_pubs.get(key)
-                if pub is None:
-                    pub = aid_pubs[key] = svc.publisher(key, AidReport)
-                pub.put_message(msg)
+            items, done = engine.drain(), 0
+            while done < len(items):
+                try:        # an output the bus refuses (a non-finite value) is counted, never fatal
+                    for key, msg in stamper.messages(items[done:]):
+                        publish_one(key, msg)
+                        done += 1
+                except (ValueError, OverflowError, codec.MessageError):
+                    svc.counters.inc("output_errors")
+                    log.exception("an output could not be published")
+                    done += 1
             for k, v in engine.counters.items():
                 svc.counters.set(k, v)
+
+        def publish_one(key, msg):
+            if key == stamper.nav_key:
+                data = codec.encode(msg)
+                nav_pub.put_bytes(data)
+                history.add(msg.t_ns, data)
+                with lock:
+                    latest["data"] = data
+                svc.counters.inc("nav_out")
+                return
+            pub = aid_pubs.get(key)
+            if pub is None:
+                pub = aid_pubs[key] = svc.publisher(key, AidReport)
+            pub.put_message(msg)
 
         last_rx = time.monotonic()
         flushed = True
