@@ -33,14 +33,24 @@ def test_profiles_set_the_config_and_an_explicit_value_wins():
     ('{"kind": "imu", "accel_psd_m2ps3": "x"}', "accel_psd_m2ps3 must be a finite number"),
     ('{"kind": "imu", "warp_drive": 1}', "unknown key 'warp_drive'"),
     ('{"kind": "imu", "accel_psd_m2ps3": 1e-3}', "missing"),
-])
+    ('{"kind": "imu", "tau_ba_s": 0}', "tau_ba_s is a time constant and must be above 0"),
+    ('{"kind": "imu", "accel_psd_m2ps3": 1' + "0" * 400 + '}', "accel_psd_m2ps3 must be a finite number"),
+    ('{"kind": "imu", "name": "caf\u00e9"}'.encode("utf-16"), "not UTF-8 text"),
+    ("[" * 100_000, "nested too deep"),
+    ('{"kind": "gnss", "gps_max_delay_s": 20}', "gps_max_delay_s must be within 0..10"),
+], ids=["truncated", "other-kind", "string", "unknown-key", "missing", "tau-zero", "huge-int", "utf16", "deep",
+        "delay-beyond-horizon"])
 def test_a_bad_profile_stops_fusion_with_one_line(tmp_path, content, needle):
     import subprocess
 
-    path = tmp_path / "imu.json"
-    path.write_text(content)
-    out = subprocess.run([PYTHON, "-m", "services.fusion", "--imu-profile", str(path)], capture_output=True,
-                         text=True, timeout=60, cwd=ROOT)
+    path = tmp_path / "profile.json"
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        path.write_text(content)
+    kind = "gnss" if '"gnss"' in str(content) and "max_delay" in str(content) else "imu"
+    out = subprocess.run([PYTHON, "-m", "services.fusion", f"--{kind}-profile", str(path), "--connect",
+                          "tcp/127.0.0.1:1"], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], out.stderr

@@ -43,17 +43,25 @@ def resolve(kind: str, name: str) -> Path:
     raise ProfileError(f"no {kind} profile {name!r} (shipped: {known}; or give a .json path)")
 
 
+#: bounds beyond ">= 0" (and "> 0" for every ``tau_``): the filter's delayed horizon is at most 10 s
+LIMITS = {"gps_max_delay_s": (0.0, 10.0)}
+
+
 def load(kind: str, name: str) -> dict[str, float]:
     """The FusionConfig fields of one profile, checked."""
     if kind not in FIELDS:
         raise ProfileError(f"unknown profile kind {kind!r}")
     path = resolve(kind, name)
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ProfileError(f"{kind} profile {path}: cannot read ({exc.strerror or exc})") from None
     except json.JSONDecodeError as exc:
         raise ProfileError(f"{kind} profile {path}: bad JSON at line {exc.lineno}: {exc.msg}") from None
+    except UnicodeDecodeError:
+        raise ProfileError(f"{kind} profile {path}: not UTF-8 text") from None
+    except RecursionError:
+        raise ProfileError(f"{kind} profile {path}: nested too deep to be a profile") from None
     if not isinstance(data, dict):
         raise ProfileError(f"{kind} profile {path}: must be a JSON object")
     if data.get("kind") != kind:
@@ -64,9 +72,18 @@ def load(kind: str, name: str) -> dict[str, float]:
             continue
         if key not in FIELDS[kind]:
             raise ProfileError(f"{kind} profile {path}: unknown key {key!r} (allowed: {', '.join(sorted(FIELDS[kind]))})")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-            raise ProfileError(f"{kind} profile {path}: {key} must be a finite number >= 0, not {value!r}")
-        out[key] = float(value)
+        try:
+            number = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
+        except OverflowError:       # an integer beyond any float
+            number = math.nan
+        if not math.isfinite(number) or number < 0:
+            raise ProfileError(f"{kind} profile {path}: {key} must be a finite number >= 0, not {value!r}"[:300])
+        low, high = LIMITS.get(key, (0.0, math.inf))
+        if key.startswith("tau_") and number <= 0:
+            raise ProfileError(f"{kind} profile {path}: {key} is a time constant and must be above 0, not {value!r}")
+        if not low <= number <= high:
+            raise ProfileError(f"{kind} profile {path}: {key} must be within {low:g}..{high:g}, not {value!r}")
+        out[key] = number
     missing = FIELDS[kind] - out.keys()
     if missing:
         raise ProfileError(f"{kind} profile {path}: missing {', '.join(sorted(missing))}")
