@@ -278,3 +278,37 @@ def test_ins_instance_runs_beside_fused(procs, router):
         sub.undeclare()
     assert fused.popen.poll() is None and ins.popen.poll() is None
     assert ins.stop(timeout=10) == 0 and fused.stop(timeout=10) == 0
+
+
+def test_nav_history_answers_at_one_a_second_unless_asked_and_refuses_a_bad_period(procs, router, tmp_path):
+    """A query without period_s must not send 15 minutes at 10 Hz down a 1 kB/s radio; a period
+    that is not a number >= 0 is refused and counted, and fusion goes on answering."""
+    from simulator.batch import write_batch
+
+    rec = write_batch("demo", 1, tmp_path, duration_s=20.0)
+    procs.module("services.fusion", "--connect", router)
+    with open_session(BusConfig(connect=(router,))) as session:
+        _wait_fusion_ready(session)
+        replay = procs.module("services.recorder", "replay", str(rec), "--speed", "max", "--connect", router,
+                              "--topics", "d2s2/unit1/sensor/**")
+        assert replay.wait(timeout=120) == 0, replay.output
+        health = []
+        session.declare_subscriber(keys.health("d2s2", "unit1", "fusion"),
+                                   lambda s: health.append(codec.decode(Health, s.payload.to_bytes())))
+
+        def ask(params: str) -> list:
+            key = keys.nav_history("d2s2", "unit1")
+            return [codec.decode(NavState, r.ok.payload.to_bytes())
+                    for r in session.get(f"{key}?{params}" if params else key, timeout=10.0,
+                                         consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
+
+        every = wait_for(lambda: len(ask("period_s=0")) > 150 and ask("period_s=0"), 30, what="the whole history")
+        default = ask("")
+        assert 10 <= len(default) <= len(every) / 5, (len(default), len(every))
+        spacing = sorted(b.t_ns - a.t_ns for a, b in zip(default, default[1:]))
+        assert spacing[len(spacing) // 2] >= 0.9e9
+        for bad in ("period_s=nan", "period_s=inf", "period_s=-1", "period_s=x"):
+            assert ask(bad) == [], bad
+        assert len(ask("period_s=1e-12")) == len(every)
+        wait_for(lambda: health and health[-1].counters.get("history_bad_queries") == 4, 15,
+                 what=f"history_bad_queries in fusion's health: {health[-1:]}")

@@ -24,6 +24,7 @@ buffer when nothing at all arrives for ``idle_flush_s`` (end of a replay).
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -167,7 +168,12 @@ def run(config: LiveConfig) -> int:
                 params = query.parameters
                 since = int(params.get("since") or 0)
                 until = int(params.get("until") or (1 << 62))
-                period_s = float(params.get("period_s") or 0.0)
+                # absent: one a second, what a radio link carries (period_s=0 asks for every one);
+                # under a millisecond is every one too
+                period_s = float(params.get("period_s") if params.get("period_s") is not None else 1.0)
+                if not math.isfinite(period_s) or period_s < 0.0:
+                    raise ValueError(period_s)
+                period_s = period_s if period_s >= 0.001 else 0.0
             except (TypeError, ValueError):
                 svc.counters.inc("history_bad_queries")
                 return
