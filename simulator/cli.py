@@ -20,13 +20,12 @@ pty has to be shared (compose.yaml's ``sim`` profile).
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 import time
 from pathlib import Path
 
-from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli
+from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli, stop_on_signals
 
 from . import scenario as scenario_mod
 
@@ -100,12 +99,7 @@ def _realtime(args, sc, bus) -> int:
     from . import realtime
 
     stop = threading.Event()
-
-    def on_signal(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stop_on_signals(stop)
 
     def log(line: str) -> None:
         print(line, flush=True)

@@ -247,3 +247,21 @@ def test_a_zenoh_config_that_does_not_parse_is_one_line(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
     assert f"config {bad}: line 1, column 8:" in lines[0], lines
+
+
+def test_a_signal_that_lands_while_the_stop_event_is_locked_still_stops(tmp_path):
+    """SIGTERM's handler runs in the main thread, which may hold the lock inside stop.wait() at
+    that instant (re-acquired on waking): a handler that set the event itself would wait for that
+    lock for ever. The handler is called here with the lock held, as that instant would."""
+    script = tmp_path / "locked.py"
+    script.write_text(
+        "import signal, sys, threading\n"
+        f"sys.path.insert(0, {str(ROOT)!r})\n"
+        "from services.common import stop_on_signals\n"
+        "stop = threading.Event()\n"
+        "stop_on_signals(stop)\n"
+        "with stop._cond:\n"                      # the main thread inside wait(), holding its lock
+        "    signal.getsignal(signal.SIGTERM)(signal.SIGTERM, None)\n"
+        "print('stopped' if stop.wait(10) else 'not stopped', flush=True)\n")
+    proc = subprocess.run([PYTHON, str(script)], capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 0 and proc.stdout.strip() == "stopped", (proc.stdout, proc.stderr)

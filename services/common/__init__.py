@@ -2,8 +2,8 @@
 
 from .bus import (DEFAULT_CONNECT, ArgumentParser, check_endpoint, DEFAULT_PREFIX, DEFAULT_UNIT, BusConfig, ConfigError, add_bus_arguments,
                   bus_config_from_args, open_session, zenoh_config)
-from .service import Counters, Publisher, Received, RunError, Service, Subscriber, cli
+from .service import Counters, Publisher, Received, RunError, Service, Subscriber, cli, stop_on_signals
 
 __all__ = ["DEFAULT_CONNECT", "ArgumentParser", "check_endpoint", "DEFAULT_PREFIX", "DEFAULT_UNIT", "BusConfig", "ConfigError", "add_bus_arguments",
            "bus_config_from_args", "open_session", "zenoh_config", "Counters", "Publisher", "Received",
-           "RunError", "Service", "Subscriber", "cli"]
+           "RunError", "Service", "Subscriber", "cli", "stop_on_signals"]

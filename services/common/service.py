@@ -254,13 +254,9 @@ class Service:
         """Sleep unless asked to stop; True if stopping."""
         return self.stop.wait(seconds)
 
-    def _on_signal(self, signum, frame):
-        self.stop.set()
-
     def __enter__(self) -> "Service":
         if self._install_signals and threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, self._on_signal)
-            signal.signal(signal.SIGINT, self._on_signal)
+            stop_on_signals(self.stop)
         self.session = self._open_session()
         self._token = self.session.liveliness().declare_token(keys.alive(self.prefix, self.unit, self.name))
         self._health_pub = Publisher(self.session, keys.health(self.prefix, self.unit, self.name), Health,
@@ -350,6 +346,34 @@ class Service:
                 self.counters.inc("health_errors")
             except Exception:
                 log.exception("health report failed")
+
+
+def stop_on_signals(event: threading.Event) -> None:
+    """SIGTERM and SIGINT set ``event``: from a thread of its own, never from the handler.
+
+    A handler runs in the main thread between two bytecodes, and that thread may hold the
+    lock inside ``event.wait()`` just then (re-acquired on waking, before it returns):
+    ``Event.set()`` in the handler would wait for that lock for ever, and the process never
+    ends on SIGTERM (seen once in d2s2-router, with its stack). The handler only writes a byte
+    to a pipe; the thread reading it sets the event.
+    """
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+
+    def relay() -> None:
+        while os.read(read_fd, 1):
+            event.set()
+
+    threading.Thread(target=relay, name="signals", daemon=True).start()
+
+    def handler(signum, frame) -> None:
+        try:
+            os.write(write_fd, b"!")
+        except OSError:         # the pipe is full of earlier signals: the event is set already
+            pass
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
 
 
 class RunError(Exception):

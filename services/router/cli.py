@@ -18,14 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import socket
 import threading
 from pathlib import Path
 
 import zenoh
 
-from services.common import ArgumentParser, BusConfig, ConfigError, check_endpoint, cli, zenoh_config
+from services.common import ArgumentParser, BusConfig, ConfigError, check_endpoint, cli, stop_on_signals, zenoh_config
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -112,8 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"d2s2-router downsampling and QoS rules apply to the links on {', '.join(interfaces) or 'no interface'}"
               " (not loopback)", flush=True)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop_on_signals(stop)
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
