@@ -165,3 +165,31 @@ def test_both_cim_router_configs_throttle_the_radio_the_same_way():
     # a wildcard rule shares one timer among its keys: only blocking rules (freq 0) may use one
     assert all(freq == 0.0 for key, freq in rules.items() if key.endswith("/**"))
     assert rules["d2s2/*/raw/**"] == rules["d2s2/*/sensor/**"] == 0.0
+
+
+@pytest.mark.timeout(300)
+def test_a_built_wheel_holds_every_data_file_the_packages_read(tmp_path):
+    """`pip install .` (the image's install, not make's editable one) carries the fusion's device
+    profiles and the simulator's scenarios: every file in a package that is not Python."""
+    import shutil
+    import subprocess
+    import tomllib
+    import zipfile
+
+    from support import PYTHON
+
+    include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    data = set()
+    for package in (p.rstrip("*") for p in include):
+        shutil.copytree(ROOT / package, src / package, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        data |= {str(f.relative_to(src)) for f in (src / package).rglob("*") if f.is_file() and f.suffix != ".py"}
+    assert any(d.startswith("services/fusion/profiles/") for d in data)
+    proc = subprocess.run([PYTHON, "-m", "pip", "wheel", ".", "--no-deps", "-q", "-w", str(tmp_path / "dist")],
+                          cwd=src, capture_output=True, text=True, timeout=280)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    (wheel,) = (tmp_path / "dist").glob("*.whl")
+    assert data <= set(zipfile.ZipFile(wheel).namelist()), data - set(zipfile.ZipFile(wheel).namelist())
