@@ -24,7 +24,7 @@ from .sink import DEFAULT_FLUSH_S, SinkConfig
 
 def _record_parser() -> argparse.ArgumentParser:
     parser = ArgumentParser(
-        prog="recorder", description="Record the bus to MCAP (DESIGN.md section 9).",
+        prog="recorder", description="Record the bus to MCAP (docs/recording.md).",
         epilog="Subcommands: `recorder recover BROKEN.mcap -o FIXED.mcap`, "
                "`recorder replay FILE.mcap ...` (see `recorder replay --help`).")
     parser.add_argument("-o", "--output", metavar="PATH",
