@@ -15,7 +15,7 @@
 #   docker compose --profile station up                    on the station
 #
 # On a CIM, say where the station's router is and which serial devices the readers get, e.g.
-#   D2S2_UNIT=alpha D2S2_STATION=tls/station.example:7448 \
+#   D2S2_UNIT=alpha D2S2_STATION=tls/station.example:7448 D2S2_DECLINATION_DEG=2.1 \
 #   D2S2_IMU_DEV=/dev/ttyUSB0 D2S2_IMU_PORT=/dev/d2s2-imu \
 #   D2S2_COMPASS_DEV=/dev/ttyUSB1 D2S2_COMPASS_PORT=/dev/d2s2-compass \
 #   D2S2_GPS_DEV=/dev/ttyACM0 D2S2_GPS_PORT=/dev/d2s2-gps docker compose --profile cim up
@@ -93,13 +93,13 @@ services:
     command: ["gps-reader", "--port", "${D2S2_GPS_PORT:-socket://device-sim:4003}", "--baud", "4800"]
     devices: ["${D2S2_GPS_DEV:-/dev/null}:/dev/d2s2-gps"]
 
-  fusion:
+  fusion:                 # the compass is magnetic: give the site's declination (east positive, deg)
     <<: *cim
-    command: ["fusion", "--aiding", "full"]
+    command: ["fusion", "--aiding", "full", "--declination-deg", "${D2S2_DECLINATION_DEG:-0}"]
 
   fusion-ins:
     <<: *cim
-    command: ["fusion", "--aiding", "ins"]
+    command: ["fusion", "--aiding", "ins", "--declination-deg", "${D2S2_DECLINATION_DEG:-0}"]
 
   pass-monitor:
     <<: *cim
