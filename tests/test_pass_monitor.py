@@ -313,3 +313,11 @@ def test_a_pause_of_the_imu_counts_as_time_still_when_the_real_time_is_known():
     monitor.on_imu(t0 + 40 * NS, *STILL, mono_ns=40 * NS)  # the IMU was silent 35 s: the wearer did not move
     monitor.on_imu(t0 + 40 * NS + NS // 100, *STILL, mono_ns=40 * NS + NS // 100)
     assert [e.kind for e in monitor.take()] == ["alarm"]
+
+
+def test_pass_monitor_command_without_a_router_gives_up_after_its_wait():
+    import subprocess
+
+    r = subprocess.run([PYTHON, "-m", "services.pass_monitor", "--clear", "--connect", "tcp/127.0.0.1:1",
+                        "--wait", "2"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 3 and "no router answered at tcp/127.0.0.1:1 within 2 s" in r.stdout, (r.stdout, r.stderr)

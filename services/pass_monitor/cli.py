@@ -169,8 +169,17 @@ def run_monitor(a: MonitorArgs) -> int:
 
 
 def send_command(a: MonitorArgs) -> int:
-    """Publish one AlertCommand and print the monitor's answer (the Alert it publishes after it)."""
-    session = open_session(a.bus)
+    """Publish one AlertCommand and print the monitor's answer (the Alert it publishes after it).
+
+    Exit status 0 with the answer, 3 when no router (within ``--wait``) or no monitor answered."""
+    box: dict = {}
+    opener = threading.Thread(target=lambda: box.update(session=open_session(a.bus)), daemon=True)
+    opener.start()          # a Zenoh client retries an unreachable router for ever: wait --wait at most
+    opener.join(a.wait_s)
+    session = box.get("session")
+    if session is None:
+        print(f"pass-monitor: no router answered at {', '.join(a.bus.connect)} within {a.wait_s:g} s")
+        return 3
     try:
         answers = Subscriber(session, keys.alert(a.bus.prefix, a.bus.unit), Counters())
         pub = Publisher(session, keys.alert_cmd(a.bus.prefix, a.bus.unit), AlertCommand, unit=a.bus.unit,
