@@ -30,6 +30,7 @@ import math
 import sys
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import gpxpy
 import gpxpy.gpx
