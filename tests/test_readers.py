@@ -500,6 +500,7 @@ def test_reopened_port_never_splices_old_and_new_bytes_into_a_frame(procs, route
     ["services.gps_reader", "--gpsd", "host:\u0663"],  # an Arabic-Indic 3 is a digit to str.isdigit
     ["services.gps_reader"],
     ["services.imu_reader", "--port", "/dev/null", "--format", "hex"],
+    ["services.compass_reader", "--port", "/dev/tty\udcff"],     # a path that is not UTF-8 (os.fsdecode)
     ["services.imu_reader", "--port", "/dev/null", "--calibration", "/nonexistent.json"],
 ])
 def test_bad_configuration_exits_2_with_one_line(procs, args):

@@ -121,6 +121,11 @@ def check_port(url: str, baud: int) -> None:
     """
     if not url or not url.strip():
         raise ConfigError("--port must not be empty")
+    try:        # the path travels in DeviceInfo and Health, which are UTF-8 text
+        url.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ConfigError(f"--port {url.encode('utf-8', 'surrogateescape')!r}: not a UTF-8 path; "
+                          "give the device a name that is (a udev symlink)") from None
     if baud <= 0 or baud > 4_000_000:
         raise ConfigError(f"--baud {baud}: must be a positive line rate up to 4000000")
     if "://" not in url:
