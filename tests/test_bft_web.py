@@ -180,11 +180,9 @@ def test_events_stream_opens_with_a_snapshot_and_pushes_updates():
         kind, snapshot = next_event()
         assert kind == "snapshot" and snapshot["units"][0]["unit"] == "unit1"
         assert snapshot["stale_s"] == STALE_S and snapshot["lost_s"] == LOST_S
-        t_sent = time.monotonic()
         team.on_alert(_alert("unit1", "alarm", time.time_ns()), time.time_ns())
-        kind, update = next_event()
+        kind, update = next_event()       # the next event is the alarm (how soon: bench/station.py)
         assert kind == "update" and update["units"][0]["alert"]["kind"] == "alarm"
-        assert time.monotonic() - t_sent < 1.5
         stream.close()
         rows = json.loads(urllib.request.urlopen(f"{base}/units.json", timeout=5).read())
         assert rows[0]["alert"]["kind"] == "alarm"
