@@ -265,3 +265,13 @@ def test_a_signal_that_lands_while_the_stop_event_is_locked_still_stops(tmp_path
         "print('stopped' if stop.wait(10) else 'not stopped', flush=True)\n")
     proc = subprocess.run([PYTHON, str(script)], capture_output=True, text=True, timeout=30)
     assert proc.returncode == 0 and proc.stdout.strip() == "stopped", (proc.stdout, proc.stderr)
+
+
+def test_a_router_config_with_a_negative_rate_is_one_line(tmp_path):
+    conf = tmp_path / "neg.json5"
+    conf.write_text('{downsampling: [{messages: ["put"], flows: ["egress"], '
+                    'rules: [{key_expr: "d2s2/*/nav/fused", freq: -1.0}]}]}')
+    proc = subprocess.run([PYTHON, "-m", "services.router", "--config", str(conf), "--listen",
+                           f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "freq must be a rate >= 0" in lines[0], proc.stderr

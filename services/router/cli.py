@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import socket
 import threading
@@ -60,8 +61,21 @@ def build_config(args: argparse.Namespace) -> zenoh.Config:
     # taking it would make every router also bind 7447 on all interfaces.
     listen = (_endpoints(base, "listen/endpoints") if args.config else []) + list(args.listen)
     connect = _endpoints(base, "connect/endpoints") + list(args.connect)
-    return zenoh_config(BusConfig(connect=tuple(dict.fromkeys(connect)), zenoh_config=args.config), mode="router",
+    conf = zenoh_config(BusConfig(connect=tuple(dict.fromkeys(connect)), zenoh_config=args.config), mode="router",
                         listen=tuple(dict.fromkeys(listen or [DEFAULT_LISTEN])))
+    check_downsampling(conf, args.config)
+    return conf
+
+
+def check_downsampling(conf: zenoh.Config, source: str | None) -> None:
+    """Every downsampling rule's ``freq`` is a finite rate >= 0 (0: nothing crosses); Zenoh takes a
+    negative one without a word, and the radio budget would then be whatever it makes of it."""
+    for item in json.loads(conf.get_json("downsampling") or "null") or []:
+        for rule in item.get("rules") or []:
+            freq = rule.get("freq")
+            if not isinstance(freq, (int, float)) or isinstance(freq, bool) or not math.isfinite(freq) or freq < 0:
+                raise ConfigError(f"{source or 'config'}: downsampling rule for {rule.get('key_expr')!r}: "
+                                  f"freq must be a rate >= 0 (Hz), not {freq!r}")
 
 
 _IFF_LOOPBACK = 0x8
