@@ -131,3 +131,18 @@ def test_any_json_calibration_is_accepted_or_a_calibration_error(data):
     assert cal.gyro_v_per_dps > 0 and cal.mag_ut_per_v > 0
     if not cal.allow_reflection:
         assert np.linalg.det(cal.mat_bs_gyro) > 0 and np.linalg.det(cal.mat_bs_accel) > 0
+
+
+def test_the_shipped_example_calibration_is_every_key_at_its_default():
+    """config/imu-calibration.example.json, the file a new board's calibration starts from, names
+    every key and holds the defaults: a default that changes must change the example too."""
+    import dataclasses
+    import json
+
+    from devices.sparkfun_6dof import Calibration
+    from support import ROOT
+
+    path = ROOT / "config" / "imu-calibration.example.json"
+    keys = {f.name for f in dataclasses.fields(Calibration) if f.init} - {"allow_reflection"}
+    assert set(json.loads(path.read_text())) == keys
+    assert Calibration.load(path) == Calibration()
