@@ -12,6 +12,8 @@ import argparse
 import json
 import os
 import re
+import threading
+import time
 from dataclasses import dataclass, field
 
 import zenoh
@@ -168,3 +170,33 @@ def reachable_first(endpoints: list[str], timeout_s: float = 0.5) -> list[str]:
 def open_session(bus: BusConfig) -> zenoh.Session:
     """Open a client session to the local router."""
     return zenoh.open(zenoh_config(bus))
+
+
+def open_session_within(bus: BusConfig, timeout_s: float, stop: threading.Event | None = None) -> zenoh.Session | None:
+    """:func:`open_session`, given up after ``timeout_s`` or once ``stop`` is set: None then.
+
+    ``zenoh.open`` retries an unreachable router for ever inside native code, where Python
+    signal handlers cannot run, so it runs in a helper thread and this one waits. An error
+    opening (a bad configuration) is raised here.
+    """
+    box: dict = {}
+
+    def target():
+        try:
+            box["session"] = open_session(bus)
+        except BaseException as exc:  # handed to the caller below
+            box["error"] = exc
+
+    thread = threading.Thread(target=target, name="zenoh-open", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + timeout_s
+    while thread.is_alive() and time.monotonic() < deadline:
+        if stop is None:
+            thread.join(0.1)
+        elif stop.wait(0.1):
+            break
+    if thread.is_alive():
+        return None
+    if "error" in box:
+        raise box["error"]
+    return box["session"]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import faulthandler
 import logging
+import math
 import os
 import queue
 import secrets
@@ -34,7 +35,7 @@ from bus_schema import codec, keys
 from bus_schema.mcap import RecordingError
 from bus_schema.messages import Health, Message
 
-from .bus import BusConfig, ConfigError, open_session
+from .bus import BusConfig, ConfigError, open_session_within
 
 log = logging.getLogger("d2s2")
 
@@ -267,28 +268,11 @@ class Service:
         return self
 
     def _open_session(self) -> zenoh.Session:
-        """Open the session; SIGTERM/SIGINT while the router is unreachable ends the process (exit 0).
-
-        ``zenoh.open`` keeps retrying the router inside native code, where
-        Python signal handlers cannot run, so it runs in a helper thread and
-        this thread watches ``stop``.
-        """
-        box: dict = {}
-
-        def target():
-            try:
-                box["session"] = open_session(self.bus)
-            except BaseException as exc:  # handed to the caller below
-                box["error"] = exc
-
-        thread = threading.Thread(target=target, name="zenoh-open", daemon=True)
-        thread.start()
-        while thread.is_alive():
-            if self.stop.wait(0.1) and thread.is_alive():
-                raise SystemExit(0)
-        if "error" in box:
-            raise box["error"]
-        return box["session"]
+        """Open the session; SIGTERM/SIGINT while the router is unreachable ends the process (exit 0)."""
+        session = open_session_within(self.bus, math.inf, self.stop)
+        if session is None:
+            raise SystemExit(0)
+        return session
 
     def __exit__(self, *exc) -> None:
         self.stop.set()

@@ -26,7 +26,7 @@ import zenoh
 
 from bus_schema import Alert, AlertCommand, codec, keys
 from services.common import (ArgumentParser, BusConfig, ConfigError, Service, add_bus_arguments,
-                             bus_config_from_args, cli, open_session)
+                             bus_config_from_args, cli, open_session_within)
 from services.common.service import Counters, Publisher, Subscriber
 
 from .detector import PassConfig, PassMonitor
@@ -172,11 +172,7 @@ def send_command(a: MonitorArgs) -> int:
     """Publish one AlertCommand and print the monitor's answer (the Alert it publishes after it).
 
     Exit status 0 with the answer, 3 when no router (within ``--wait``) or no monitor answered."""
-    box: dict = {}
-    opener = threading.Thread(target=lambda: box.update(session=open_session(a.bus)), daemon=True)
-    opener.start()          # a Zenoh client retries an unreachable router for ever: wait --wait at most
-    opener.join(a.wait_s)
-    session = box.get("session")
+    session = open_session_within(a.bus, a.wait_s)
     if session is None:
         print(f"pass-monitor: no router answered at {', '.join(a.bus.connect)} within {a.wait_s:g} s")
         return 3
