@@ -7,6 +7,9 @@ from . import keys
 from .codec import MessageError, decode, decode_any, encode, json_schema, to_dict
 from .messages import (
     MESSAGE_TYPES,
+    OFFLINE_INS_SRC,
+    OFFLINE_SRC,
+    RERUN_SRCS,
     SCHEMA_VERSION,
     SMOOTHER_SRC,
     AidReport,
@@ -25,6 +28,6 @@ from .messages import (
 
 __all__ = [
     "keys", "MessageError", "decode", "decode_any", "encode", "json_schema", "to_dict",
-    "MESSAGE_TYPES", "SCHEMA_VERSION", "SMOOTHER_SRC", "AidReport", "Alert", "AlertCommand", "CompassSample", "DeviceInfo", "GpsFix",
+    "MESSAGE_TYPES", "OFFLINE_INS_SRC", "OFFLINE_SRC", "RERUN_SRCS", "SCHEMA_VERSION", "SMOOTHER_SRC", "AidReport", "Alert", "AlertCommand", "CompassSample", "DeviceInfo", "GpsFix",
     "Health", "ImuSample", "Message", "NavState", "RawChunk", "Truth",
 ]

@@ -484,14 +484,60 @@ def iter_records(path, topics: Iterable[str] | None = None, *, log_time_order: b
         yield Record(topic, type_name, data, log_time, publish_time, sequence)
 
 
-def iter_message_data(path, topics: Iterable[str]) -> Iterator[tuple[str, bytes]]:
+def _one_file(index: int, path, topics, damaged: list | None):
+    """``(log_time, file index, file order, topic, type name, item)`` of one file, in log-time order."""
+    for item, channels in _items(path, topics, True, damaged):
+        topic, type_name = channels.by_id[item[2]]
+        yield item[0], index, item[1], topic, type_name, item
+
+
+def _merged(paths, topics, damaged: dict | None):
+    """The messages of several files in one log-time order (then the order the files were given),
+    each message once: the same topic, log time and bytes in two files is one message."""
+    streams = [_one_file(i, path, topics, None if damaged is None else damaged.setdefault(path, []))
+               for i, path in enumerate(paths)]
+    last_time, seen = None, set()
+    for entry in heapq.merge(*streams):
+        if entry[0] != last_time:
+            last_time = entry[0]
+            seen.clear()
+        key = (entry[3], entry[5][5])
+        if key in seen:
+            continue
+        seen.add(key)
+        yield entry
+
+
+def iter_merged(paths, topics: Iterable[str] | None = None, *, damaged: dict | None = None) -> Iterator[Record]:
+    """The bus messages of several recordings as one: in log-time order, each message once.
+
+    For a recording's rotated segments, the recordings of the team's CIMs, or
+    a re-run beside its input. A message found in more than one file (the same
+    topic, log time and bytes: another unit's nav that crossed the radio into
+    this CIM's recording as well as its own, or a file given twice) is given
+    once; equal log times keep the order the files were given in. ``topics``:
+    only these (a topic a file lacks is no error). ``damaged``: as for
+    :func:`iter_records`, a dict that collects each file's skipped chunks
+    under its path; without it a damaged chunk raises :class:`RecordingError`.
+    """
+    chosen = None if topics is None else set(topics)
+    for _, _, _, topic, type_name, item in _merged(list(paths), chosen, damaged):
+        yield Record(topic, type_name, item[5], item[0], item[3], item[4])
+
+
+def iter_message_data(paths, topics: Iterable[str]) -> Iterator[tuple[str, bytes]]:
     """The fast path for ``fusion offline``: ``(topic, data)`` of the bus messages on ``topics``.
 
-    The messages of :func:`iter_records` in the same order, without building a
-    record object per message.
+    The messages of :func:`iter_records` (one path) or of :func:`iter_merged`
+    (a list of paths) in the same order, without building a record object per
+    message.
     """
-    for item, channels in _items(path, topics, True):
-        yield channels.by_id[item[2]][0], item[5]
+    if isinstance(paths, (str, os.PathLike)):
+        for item, channels in _items(paths, topics, True):
+            yield channels.by_id[item[2]][0], item[5]
+        return
+    for entry in _merged(list(paths), set(topics), None):
+        yield entry[3], entry[5][5]
 
 
 def read_metadata(path) -> dict[str, list[dict[str, str]]]:

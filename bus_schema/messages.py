@@ -28,6 +28,10 @@ SCHEMA_VERSION = 1
 # the src of everything `fusion smooth` writes, its forward run's nav/fused and AidReports too: a
 # file's, not a live publisher's (no per-start suffix), so readers can tell a re-run from the unit's fusion
 SMOOTHER_SRC = "fusion-smooth"
+# the src of `fusion offline`'s outputs, of the full filter and of the INS-only track
+OFFLINE_SRC, OFFLINE_INS_SRC = "fusion-offline", "fusion-ins-offline"
+# a re-run of a recording: read beside that recording, its nav is a second track of the same unit
+RERUN_SRCS = frozenset({SMOOTHER_SRC, OFFLINE_SRC, OFFLINE_INS_SRC})
 
 Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
 NonNegInt = Annotated[int, msgspec.Meta(ge=0)]

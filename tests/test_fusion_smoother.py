@@ -182,3 +182,44 @@ def test_gpx_and_plot_carry_the_smoothed_track(two_units, tmp_path):
     tracks = tracks_of(gpx)
     assert sum(tracks["smoothed"]) > 500 and sum(tracks["fused"]) > 500
     assert png.stat().st_size > 10_000
+
+
+def _nav_outputs(path) -> dict:
+    out: dict = {}
+    for rec in iter_records(path):
+        out.setdefault(rec.topic, []).append(rec.data)
+    return out
+
+
+def test_the_team_smoothed_from_each_cims_own_recording_in_segments(two_units, tmp_path):
+    """After a mission the station is given each CIM's recording: bravo's in three segments (a
+    recorder rotating its file), with alpha's nav that crossed the radio into it. Read as one, given
+    in any order, they smooth to exactly what the one team file smooths to."""
+    from bus_schema.mcap import BusMcapWriter
+
+    scenario = json.loads((Path(__file__).parents[1] / "simulator" / "scenarios" / "demo.json").read_text())
+    dec = str(scenario["magnetic"]["declination_deg"])
+    (alpha,) = (two_units.parent / f"{two_units.stem}-alpha").glob("*.mcap")
+    (bravo,) = (two_units.parent / f"{two_units.stem}-bravo").glob("*.mcap")
+    records = list(iter_records(bravo))
+    times = sorted({r.log_time_ns for r in records})
+    cuts = [times[0], times[len(times) // 3], times[2 * len(times) // 3], times[-1] + 1]
+    crossed = [r for r in iter_records(alpha) if "/nav/" in r.topic or "/sensor/gps" in r.topic][::10]
+    segments = []
+    for i in range(3):
+        segments.append(tmp_path / f"bravo-{i:03d}.mcap")
+        with BusMcapWriter(segments[-1]) as writer:
+            for r in records + (crossed if i == 1 else []):
+                if cuts[i] <= r.log_time_ns < cuts[i + 1]:
+                    writer.write_bytes(r.topic, r.data, log_time_ns=r.log_time_ns, sequence=r.sequence,
+                                       publish_time_ns=r.publish_time_ns, type_name=r.type_name)
+    whole, parts = tmp_path / "whole.mcap", tmp_path / "parts.mcap"
+    for inputs, out in (([two_units], whole), ([segments[2], alpha, segments[0], segments[1]], parts)):
+        run = subprocess.run([PYTHON, "-m", "services.fusion", "smooth", *map(str, inputs), "-o", str(out),
+                              "--declination-deg", dec], capture_output=True, text=True, timeout=240)
+        assert run.returncode == 0, run.stderr
+        assert run.stdout.count("fusion smooth:") == 2, run.stdout
+    expected, got = _nav_outputs(whole), _nav_outputs(parts)
+    assert {keys.parse(t).unit for t in expected} == {"alpha", "bravo"}
+    assert len(expected["d2s2/bravo/nav/smoothed"]) > 500
+    assert got == expected

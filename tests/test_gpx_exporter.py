@@ -356,3 +356,37 @@ def test_live_mode_files_a_track_under_its_keys_unit_not_the_body_one(procs, rou
     ok, err = gpx_valid(gpx)
     assert ok, err
     assert {name.split()[0] for name in tracks_of(gpx)} == {"unit3"}
+
+
+def test_a_rerun_beside_the_recording_it_was_run_on_does_not_double_a_track(procs, simulated_run, tmp_path):
+    """A CIM's recording holds its own fusion's nav; ``fusion offline``'s output read beside it is a second
+    run of the same unit. Its tracks stand in only where the recording has none, and the exporter says so."""
+    from bus_schema import codec
+    from bus_schema.mcap import BusMcapWriter, iter_records
+
+    sim, full, ins = simulated_run
+    cim = tmp_path / "cim.mcap"
+    with BusMcapWriter(cim) as writer:          # the sensors and the unit's own fusion, as recorded live
+        for path, live_src in ((sim, None), (full, "fusion-3f2a")):
+            for r in iter_records(path):
+                data = r.data
+                if live_src and "/nav/" in r.topic:
+                    msg = r.decode()
+                    msg.src = live_src
+                    data = codec.encode(msg)
+                writer.write_bytes(r.topic, data, log_time_ns=r.log_time_ns, publish_time_ns=r.publish_time_ns,
+                                   sequence=r.sequence, type_name=r.type_name)
+    alone, both = tmp_path / "alone.gpx", tmp_path / "both.gpx"
+    code, proc = _export(procs, str(cim), "-o", str(alone))
+    assert code == 0, proc.output
+    code, proc = _export(procs, str(cim), str(full), str(ins), "-o", str(both))
+    assert code == 0, proc.output
+    assert "the re-run's fused track is left out" in proc.output
+    assert "ins track" not in proc.output           # the recording has no INS-only track of its own
+    t_alone, t_both = tracks_of(alone), tracks_of(both)
+    assert sum(t_both["fused"]) == sum(t_alone["fused"]) > 500
+    assert sum(t_both["ins"]) > 500 and "ins" not in t_alone
+    from services.gpx_exporter import report
+    units_alone, _ = report.read([cim])
+    units_both, _ = report.read([cim, full])
+    assert len(units_both["unit1"].fused) == len(units_alone["unit1"].fused) > 500

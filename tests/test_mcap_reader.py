@@ -108,3 +108,69 @@ def test_keys_of_channels_without_a_bus_type_are_skipped():
     assert mcap.bus_type_name("d2s2/unit1/sensor/imu", "json", "ImuSample") is None
     assert mcap.bus_type_name("not a key", "msgpack", "foo") is None
     assert mcap.bus_type_name(keys.sensor("d2s2", "u", "gps"), "msgpack", "x.Gps") == "GpsFix"
+
+
+def _copy(path, records):
+    with mcap.BusMcapWriter(path, chunk_size=2048) as writer:
+        for r in records:
+            writer.write_bytes(r.topic, r.data, log_time_ns=r.log_time_ns, publish_time_ns=r.publish_time_ns,
+                               sequence=r.sequence, type_name=r.type_name)
+    return path
+
+
+def test_several_files_read_as_one_in_log_time_order_each_message_once(tmp_path):
+    """A recording cut in segments, given out of order, and a second file that holds some of the same
+    messages (another unit's nav that crossed the radio into it): read as the whole file was."""
+    whole = tmp_path / "whole.mcap"
+    _write(whole)
+    records = list(mcap.iter_records(whole))
+    times = sorted({r.log_time_ns for r in records})
+    cut1, cut2 = times[len(times) // 3], times[2 * len(times) // 3]
+    first = _copy(tmp_path / "000.mcap", [r for r in records if r.log_time_ns < cut1])
+    second = _copy(tmp_path / "001.mcap", [r for r in records if cut1 <= r.log_time_ns < cut2])
+    third = _copy(tmp_path / "002.mcap", [r for r in records if r.log_time_ns >= cut2])
+    echo = _copy(tmp_path / "echo.mcap", records[::7])
+    merged = list(mcap.iter_merged([third, first, second, echo]))
+    # the whole file's messages, each once, in log-time order; a tie keeps the order of the files given
+    # (the segments do not share a time), then each file's own
+    assert sorted(merged, key=lambda r: r.log_time_ns) == merged
+    assert sorted(merged, key=lambda r: (r.topic, r.log_time_ns, r.data)) == \
+        sorted(records, key=lambda r: (r.topic, r.log_time_ns, r.data))
+    assert [(r.topic, r.data) for r in merged if r.topic == IMU] == \
+        [(r.topic, r.data) for r in mcap.iter_records(whole, [IMU])]
+    assert list(mcap.iter_message_data([second, first, third, echo], [IMU])) == \
+        list(mcap.iter_message_data(whole, [IMU]))
+    # a file given twice is read once
+    assert list(mcap.iter_merged([whole, whole], [GPS])) == list(mcap.iter_records(whole, [GPS]))
+
+
+def test_messages_that_differ_are_all_kept_when_merged(tmp_path):
+    """Only the same bytes make a duplicate: the same time and seq with another payload is another message."""
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    with mcap.BusMcapWriter(a) as writer:
+        writer.write(IMU, _imu(1, 5_000))
+    with mcap.BusMcapWriter(b) as writer:
+        other = _imu(1, 5_000)
+        other.temp_c = 21.0
+        writer.write(IMU, other)
+        writer.write(IMU, _imu(1, 5_000))
+    merged = list(mcap.iter_merged([a, b]))
+    assert [codec.decode(ImuSample, r.data).temp_c for r in merged] == [None, 21.0]
+
+
+def test_a_damaged_chunk_of_one_file_is_noted_under_its_path(tmp_path):
+    good, bad = tmp_path / "good.mcap", tmp_path / "bad.mcap"
+    _write(good, n=500)
+    _copy(bad, [mcap.Record(r.topic.replace("unit1", "unit2"), r.type_name, r.data, r.log_time_ns,
+                            r.publish_time_ns, r.sequence) for r in mcap.iter_records(good)])
+    chunk = make_reader(open(bad, "rb")).get_summary().chunk_indexes[3]
+    with open(bad, "r+b") as f:               # flip bytes inside one chunk's records
+        f.seek(chunk.chunk_start_offset + chunk.chunk_length - 40)
+        f.write(b"\xff" * 8)
+    with pytest.raises(mcap.RecordingError, match="damaged chunk"):
+        list(mcap.iter_merged([good, bad]))
+    damaged: dict = {}
+    merged = list(mcap.iter_merged([good, bad], damaged=damaged))
+    assert damaged[good] == [] and len(damaged[bad]) == 1
+    kept = len(list(mcap.iter_records(bad, damaged=[])))
+    assert kept < len(list(mcap.iter_records(good))) and len(merged) == len(list(mcap.iter_records(good))) + kept

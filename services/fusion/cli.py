@@ -46,6 +46,10 @@ def _common(parser: argparse.ArgumentParser) -> None:
                             help=f"{kind} device profile: a shipped name or a JSON file (default {profiles.DEFAULTS[kind]})")
 
 
+_INPUT_HELP = ("the recording: one file, or several read as one in t_ns order (its rotated segments, "
+               "the recordings of the team's CIMs); a message in more than one file is read once")
+
+
 def _fusion_config(args) -> FusionConfig:
     if not 0.1 <= args.rate <= 100.0:
         raise ConfigError(f"--rate {args.rate}: must be within 0.1..100 Hz")
@@ -72,10 +76,11 @@ def _file_config(args) -> FusionConfig:
 
     from .offline import scenario_declination_deg
 
-    src, out = Path(args.input), Path(args.output)
-    open_recording(src)       # missing, empty, not MCAP, truncated: one line, before any work
-    if out.resolve() == src.resolve() or (out.exists() and os.path.samefile(out, src)):
-        raise ConfigError(f"-o {args.output}: is the input file; it would be overwritten before it is read")
+    out = Path(args.output)
+    for src in map(Path, args.input):
+        open_recording(src)       # missing, empty, not MCAP, truncated: one line, before any work
+        if out.resolve() == src.resolve() or (out.exists() and os.path.samefile(out, src)):
+            raise ConfigError(f"-o {args.output}: is the input file {src}; it would be overwritten before it is read")
     if not out.resolve().parent.is_dir():
         raise ConfigError(f"-o {args.output}: no such folder {out.resolve().parent}")
     config = _fusion_config(args)
@@ -90,8 +95,8 @@ def offline_main(argv: list[str]) -> int:
     from .offline import NoImuError, OutputError, run_offline
 
     parser = ArgumentParser(prog="fusion offline",
-                                     description="Run the fusion engine on a recording as fast as possible.")
-    parser.add_argument("input", metavar="IN.mcap")
+                            description="Run the fusion engine on a recording as fast as possible.")
+    parser.add_argument("input", metavar="IN.mcap", nargs="+", help=_INPUT_HELP)
     parser.add_argument("-o", "--output", metavar="OUT.mcap", required=True)
     parser.add_argument("--unit", help="unit to navigate when the recording holds several (default: the first)")
     _common(parser)
@@ -115,7 +120,7 @@ def smooth_main(argv: list[str]) -> int:
     parser = ArgumentParser(prog="fusion smooth",
                             description="After the mission: the forward filter and a fixed-interval (RTS) smoother "
                                         "over a recording, for every unit in it; writes nav/fused and nav/smoothed.")
-    parser.add_argument("input", metavar="IN.mcap")
+    parser.add_argument("input", metavar="IN.mcap", nargs="+", help=_INPUT_HELP)
     parser.add_argument("-o", "--output", metavar="OUT.mcap", required=True)
     _common(parser)
     args = parser.parse_args(argv)

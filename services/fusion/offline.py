@@ -1,5 +1,7 @@
 """``fusion offline``: the engine on a recording, as fast as the CPU allows.
 
+A recording is one MCAP file or several read as one (a recording's rotated
+segments, the recordings of the team's CIMs: :func:`bus_schema.mcap.iter_merged`).
 Reads any contract-following MCAP (any prefix and unit; extra channels
 ignored; a missing compass or GPS channel is fine; channels recorded under
 another publisher's schema name are accepted when the key says what they
@@ -12,9 +14,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass, field
 
-from bus_schema import SMOOTHER_SRC, codec, keys
+from bus_schema import OFFLINE_INS_SRC, OFFLINE_SRC, SMOOTHER_SRC, codec, keys
 from bus_schema.mcap import BusMcapWriter, iter_message_data, read_metadata, topics
 
 from .engine import FusionConfig, FusionEngine
@@ -39,16 +42,33 @@ class OutputError(ValueError):
     """The output file cannot be created."""
 
 
-def sensor_channels(path, unit: str | None = None) -> tuple[str, str, dict[str, str]]:
+def _paths(recording) -> list:
+    """The files of a recording: one path, or a list of them."""
+    return [recording] if isinstance(recording, (str, os.PathLike)) else list(recording)
+
+
+def _names(recording) -> str:
+    return ", ".join(str(p) for p in _paths(recording))
+
+
+def sensor_channels(recording, unit: str | None = None) -> tuple[str, str, dict[str, str]]:
     """(prefix, unit, {device: topic}) of the recording's sensor channels (the first unit, or ``unit``)."""
-    candidates = [c for c in all_units(path, required=False) if unit is None or c[1] == unit]
+    candidates = [c for c in all_units(recording, required=False) if unit is None or c[1] == unit]
     if not candidates:
-        raise NoImuError(f"{path}: no sensor/imu channel" + (f" for unit {unit}" if unit else ""))
+        raise NoImuError(f"{_names(recording)}: no sensor/imu channel" + (f" for unit {unit}" if unit else ""))
     return candidates[0]
 
 
-def scenario_declination_deg(path) -> float | None:
-    """Declination from a simulator recording's "scenario" metadata, when it has one."""
+def scenario_declination_deg(recording) -> float | None:
+    """Declination from a simulator recording's "scenario" metadata, when it has one (the first file's that has)."""
+    for path in _paths(recording):
+        value = _file_declination_deg(path)
+        if value is not None:
+            return value
+    return None
+
+
+def _file_declination_deg(path) -> float | None:
     try:
         meta = read_metadata(path)
     except Exception:  # a recording without a readable summary has no metadata to give
@@ -79,7 +99,7 @@ def _open_writer(out_path) -> BusMcapWriter:
         raise OutputError(f"{out_path}: cannot write ({exc.strerror or exc})") from None
 
 
-def _forward(in_path, writer: BusMcapWriter, engine: FusionEngine, prefix: str, unit: str,
+def _forward(recording, writer: BusMcapWriter, engine: FusionEngine, prefix: str, unit: str,
              devs: dict[str, str], src: str) -> OfflineResult:
     """One unit through the engine, its outputs written as they come."""
     stamper = OutputStamper(prefix, unit, src, engine.source)
@@ -99,7 +119,8 @@ def _forward(in_path, writer: BusMcapWriter, engine: FusionEngine, prefix: str, 
                 result.aid_reports += 1
 
     count = 0
-    for topic, data in iter_message_data(in_path, kind_of):
+    paths = _paths(recording)
+    for topic, data in iter_message_data(paths[0] if len(paths) == 1 else paths, kind_of):
         try:
             msg = decode(cls_of[topic], data)
         except MessageError:
@@ -117,14 +138,14 @@ def _forward(in_path, writer: BusMcapWriter, engine: FusionEngine, prefix: str, 
     return result
 
 
-def run_offline(in_path, out_path, config: FusionConfig, *, unit: str | None = None,
+def run_offline(recording, out_path, config: FusionConfig, *, unit: str | None = None,
                 src: str | None = None, engine: FusionEngine | None = None) -> OfflineResult:
-    """Run the engine over ``in_path`` and write its outputs to ``out_path``."""
-    prefix, unit, devs = sensor_channels(in_path, unit)
+    """Run the engine over ``recording`` (a path, or a list of them read as one) and write its outputs to ``out_path``."""
+    prefix, unit, devs = sensor_channels(recording, unit)
     engine = engine or FusionEngine(config)
-    src = src or ("fusion-offline" if engine.full else "fusion-ins-offline")
+    src = src or (OFFLINE_SRC if engine.full else OFFLINE_INS_SRC)
     with _open_writer(out_path) as writer:
-        return _forward(in_path, writer, engine, prefix, unit, devs, src)
+        return _forward(recording, writer, engine, prefix, unit, devs, src)
 
 
 @dataclass
@@ -136,10 +157,10 @@ class SmoothResult(OfflineResult):
     backward_s: float = 0.0
 
 
-def all_units(path, required: bool = True) -> list[tuple[str, str, dict[str, str]]]:
+def all_units(recording, required: bool = True) -> list[tuple[str, str, dict[str, str]]]:
     """(prefix, unit, {device: topic}) of every unit with a sensor/imu channel (``required``: none is an error)."""
     found: dict[tuple[str, str], dict[str, str]] = {}
-    for topic in topics(path):
+    for topic in {t for path in _paths(recording) for t in topics(path)}:
         try:
             key = keys.parse(topic)
         except ValueError:
@@ -148,13 +169,13 @@ def all_units(path, required: bool = True) -> list[tuple[str, str, dict[str, str
             found.setdefault((key.prefix, key.unit), {})[key.name] = topic
     units = [(p, u, devs) for (p, u), devs in sorted(found.items()) if "imu" in devs]
     if not units and required:
-        raise NoImuError(f"{path}: no sensor/imu channel")
+        raise NoImuError(f"{_names(recording)}: no sensor/imu channel")
     return units
 
 
-def run_smooth(in_path, out_path, config: FusionConfig, *, src: str = SMOOTHER_SRC,
+def run_smooth(recording, out_path, config: FusionConfig, *, src: str = SMOOTHER_SRC,
                engines: list[FusionEngine] | None = None) -> list[SmoothResult]:
-    """Forward filter and fixed-interval smoother for every unit of ``in_path``.
+    """Forward filter and fixed-interval smoother for every unit of ``recording`` (a path or a list of them).
 
     Writes each unit's forward ``nav/fused`` and AidReports (as ``fusion offline``) and its
     ``nav/smoothed`` (NavState, ``source`` "smoothed") to ``out_path``. ``engines``: one
@@ -168,7 +189,7 @@ def run_smooth(in_path, out_path, config: FusionConfig, *, src: str = SMOOTHER_S
         raise ValueError("smoothing needs the full aiding")
     results = []
     with _open_writer(out_path) as writer:
-        for i, (prefix, unit, devs) in enumerate(all_units(in_path)):
+        for i, (prefix, unit, devs) in enumerate(all_units(recording)):
             if engines is not None and i < len(engines):
                 engine = engines[i]
                 log = engine.smoother_log
@@ -176,7 +197,7 @@ def run_smooth(in_path, out_path, config: FusionConfig, *, src: str = SMOOTHER_S
                 log = SmootherLog()
                 engine = FusionEngine(config, smoother_log=log)
             t0 = time.perf_counter()
-            fwd = _forward(in_path, writer, engine, prefix, unit, devs, src)
+            fwd = _forward(recording, writer, engine, prefix, unit, devs, src)
             t1 = time.perf_counter()
             res = SmoothResult(**vars(fwd))
             res.forward_s = t1 - t0

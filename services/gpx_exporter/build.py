@@ -35,7 +35,7 @@ from pathlib import Path
 import gpxpy
 import gpxpy.gpx
 
-from bus_schema.messages import SMOOTHER_SRC, GpsFix, Message, NavState
+from bus_schema.messages import RERUN_SRCS, GpsFix, Message, NavState
 
 TPX_NS = "http://www.garmin.com/xmlschemas/TrackPointExtension/v2"
 TPX_XSD = "https://www8.garmin.com/xmlschemas/TrackPointExtensionv2.xsd"
@@ -93,7 +93,7 @@ class TrackSet:
 
     def __init__(self, gap_s: float = DEFAULT_GAP_S):
         self.tracks = {name: Track(name, gap_s) for name in TRACK_NAMES}
-        self._rerun_fused = Track("fused", gap_s)   # a smoothed file's forward run (see settle)
+        self._rerun = {name: Track(name, gap_s) for name in ("fused", "ins")}   # a re-run's (see settle)
         self.units: set[str] = set()
         self.geoid_sep_m: float | None = None
         self.nav_seen = False
@@ -127,17 +127,27 @@ class TrackSet:
                                      fix.course_deg))
         return True
 
-    def settle(self) -> None:
-        """After the last message: the fused track is the unit's own fusion's. A smoothed file
-        holds its forward run's nav/fused as well (src ``fusion-smooth``); read beside the
-        recording it would interleave a second fused track with the first, so it stands in only
-        where the recordings have no fused track of their own."""
-        if not self.tracks["fused"].points and self._rerun_fused.points:
-            self.tracks["fused"] = self._rerun_fused
+    def settle(self) -> list[str]:
+        """After the last message: the fused and ins tracks are the unit's own fusion's.
+
+        A re-run of the recording (``fusion offline``'s output, or a smoothed file's forward
+        run: ``RERUN_SRCS``) read beside it would interleave a second track with the first,
+        so it stands in only where the recordings have no such track of their own. Returns
+        the names of the re-run tracks left out for that.
+        """
+        left_out = []
+        for name, rerun in self._rerun.items():
+            if not rerun.points:
+                continue
+            if self.tracks[name].points:
+                left_out.append(name)
+            else:
+                self.tracks[name] = rerun
+        return left_out
 
     def _add_nav(self, nav: NavState) -> bool:
-        rerun = nav.source == "fused" and nav.src == SMOOTHER_SRC
-        track = self._rerun_fused if rerun else self.tracks[nav.source]
+        rerun = nav.source in self._rerun and nav.src in RERUN_SRCS
+        track = self._rerun[nav.source] if rerun else self.tracks[nav.source]
         mode_key = "rerun" if rerun else nav.source
         previous = self._mode.get(mode_key)
         self._mode[mode_key] = nav.mode

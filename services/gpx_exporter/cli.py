@@ -16,7 +16,6 @@ new arrived, and once more on SIGINT/SIGTERM.
 from __future__ import annotations
 
 import argparse
-import heapq
 import math
 import os
 import queue
@@ -98,11 +97,12 @@ def _channels(path: Path) -> list[str]:
 
 
 def load(paths: list[Path], *, unit: str | None, gap_s: float):
-    """Read one or more recordings (e.g. device-sim's and fusion offline's outputs) merged in t_ns order.
+    """Read one or more recordings (e.g. device-sim's and fusion offline's outputs) as one, in t_ns order,
+    each message once (:func:`bus_schema.mcap.iter_merged`).
 
     Returns (TrackSet, truth points, unit, count of undecodable messages skipped).
     """
-    from bus_schema.mcap import iter_records
+    from bus_schema.mcap import iter_merged
 
     from .plot import TruthPoint
 
@@ -122,18 +122,14 @@ def load(paths: list[Path], *, unit: str | None, gap_s: float):
         unit = units[0]
     elif unit not in by_unit:
         raise InputError(f"{names}: no channel of unit {unit!r} (units: {', '.join(units) or 'none'})")
-    per_file: dict[Path, list[str]] = {}
-    for items in by_unit[unit].values():
-        for path, topic in items:
-            per_file.setdefault(path, []).append(topic)
+    files = list(dict.fromkeys(path for items in by_unit[unit].values() for path, _ in items))
+    wanted = {topic for items in by_unit[unit].values() for _, topic in items}
     tracks = TrackSet(gap_s=gap_s)
     truth: list[TruthPoint] = []
     bad = 0
-    damaged = {path: [] for path in per_file}
-    streams = [iter_records(path, topics=topics, log_time_order=True, damaged=damaged[path])
-               for path, topics in per_file.items()]
+    damaged: dict = {}
     try:
-        for record in heapq.merge(*streams, key=lambda r: r.log_time_ns):
+        for record in iter_merged(files, wanted, damaged=damaged):
             try:
                 msg = record.decode()
             except codec.MessageError:
@@ -147,7 +143,9 @@ def load(paths: list[Path], *, unit: str | None, gap_s: float):
         raise InputError(f"{names}: damaged MCAP data ({type(exc).__name__}: {exc})") from None
     for path, skipped in damaged.items():
         warn_damaged(path, skipped)
-    tracks.settle()
+    for name in tracks.settle():
+        print(f"gpx-exporter: {names}: the re-run's {name} track is left out beside the unit's own "
+              f"(export its file alone for the re-run)")
     return tracks, truth, unit, bad
 
 

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from bus_schema import codec, keys
-from bus_schema.mcap import iter_records, read_metadata
-from bus_schema.messages import SMOOTHER_SRC, AidReport, Alert, GpsFix, Health, NavState
+from bus_schema.mcap import iter_merged, read_metadata
+from bus_schema.messages import RERUN_SRCS, AidReport, Alert, GpsFix, Health, NavState
 
 from .build import warn_damaged
 
@@ -58,42 +58,43 @@ def read(paths: list[Path]) -> tuple[dict[str, UnitLog], dict]:
                 meta[name].extend(records)
         except Exception:  # a file without readable metadata still has its messages
             pass
-        damaged: list = []
-        for rec in iter_records(path, damaged=damaged):
-            try:
-                key = keys.parse(rec.topic)
-            except ValueError:
-                continue
-            log = units.get(key.unit)
-            if log is None:
-                log = units[key.unit] = UnitLog(key.unit)
-            try:
-                if key.kind == "nav" and key.name in ("fused", "smoothed"):
-                    m = codec.decode(NavState, rec.data)
-                    if m.lat_deg is None or m.mode == "initializing":
-                        continue
-                    s_h = float(np.hypot(m.pos_std_ned_m[0], m.pos_std_ned_m[1]))
-                    if key.name == "fused":
-                        log.fused_by_src[m.src].append((m.t_ns, m.lat_deg, m.lon_deg, s_h, m.mode, m.dist_m))
-                    else:
-                        log.smoothed.append((m.t_ns, m.lat_deg, m.lon_deg, s_h))
-                elif key.kind == "sensor" and key.name == "gps":
-                    m = codec.decode(GpsFix, rec.data)
-                    if m.fix and m.lat_deg is not None:
-                        log.gps.append((m.t_ns, m.lat_deg, m.lon_deg))
-                elif key.kind == "aid":
-                    m = codec.decode(AidReport, rec.data)
-                    outcome = "fused" if m.fused else f"refused ({m.reason or 'gate'})" if m.rejected else "skipped"
-                    log.aids_by_src[m.src][(m.aid, outcome)] += 1
-                elif key.kind == "alert":
-                    m = codec.decode(Alert, rec.data)
-                    log.alerts.append((m.t_ns, m.kind, m.reason, m.lat_deg, m.lon_deg))
-                elif key.kind == "health":
-                    m = codec.decode(Health, rec.data)
-                    log.health[m.service] = m.counters
-            except codec.MessageError:
-                continue
-        warn_damaged(path, damaged)
+    damaged: dict = {}
+    for rec in iter_merged(paths, damaged=damaged):
+        try:
+            key = keys.parse(rec.topic)
+        except ValueError:
+            continue
+        log = units.get(key.unit)
+        if log is None:
+            log = units[key.unit] = UnitLog(key.unit)
+        try:
+            if key.kind == "nav" and key.name in ("fused", "smoothed"):
+                m = codec.decode(NavState, rec.data)
+                if m.lat_deg is None or m.mode == "initializing":
+                    continue
+                s_h = float(np.hypot(m.pos_std_ned_m[0], m.pos_std_ned_m[1]))
+                if key.name == "fused":
+                    log.fused_by_src[m.src].append((m.t_ns, m.lat_deg, m.lon_deg, s_h, m.mode, m.dist_m))
+                else:
+                    log.smoothed.append((m.t_ns, m.lat_deg, m.lon_deg, s_h))
+            elif key.kind == "sensor" and key.name == "gps":
+                m = codec.decode(GpsFix, rec.data)
+                if m.fix and m.lat_deg is not None:
+                    log.gps.append((m.t_ns, m.lat_deg, m.lon_deg))
+            elif key.kind == "aid":
+                m = codec.decode(AidReport, rec.data)
+                outcome = "fused" if m.fused else f"refused ({m.reason or 'gate'})" if m.rejected else "skipped"
+                log.aids_by_src[m.src][(m.aid, outcome)] += 1
+            elif key.kind == "alert":
+                m = codec.decode(Alert, rec.data)
+                log.alerts.append((m.t_ns, m.kind, m.reason, m.lat_deg, m.lon_deg))
+            elif key.kind == "health":
+                m = codec.decode(Health, rec.data)
+                log.health[m.service] = m.counters
+        except codec.MessageError:
+            continue
+    for path, skipped in damaged.items():
+        warn_damaged(path, skipped)
     for log in units.values():
         _choose_fusion(log)
         log.fused.sort()
@@ -107,12 +108,13 @@ def _choose_fusion(log: UnitLog) -> None:
     """The fused track and the aid reports of the unit's own fusion.
 
     A smoothed file holds its forward run's ``nav/fused`` and aid reports too
-    (src ``fusion-smooth``), and the INS-only reference (``fusion-ins``) reports
-    its zero-velocity updates on the same keys as the fusion. The report shows
-    what the unit's fusion did (every instance of it, across restarts); the
-    smoother's forward run only where the recordings have no fusion of their own.
+    (src ``fusion-smooth``), ``fusion offline``'s output is a re-run as well
+    (``RERUN_SRCS``), and the INS-only reference (``fusion-ins``) reports its
+    zero-velocity updates on the same keys as the fusion. The report shows what
+    the unit's fusion did (every instance of it, across restarts); a re-run only
+    where the recordings have no fusion of their own.
     """
-    live = {src for src in log.fused_by_src if src != SMOOTHER_SRC}
+    live = {src for src in log.fused_by_src if src not in RERUN_SRCS}
     chosen = live or set(log.fused_by_src)
     log.fused = [row for src in chosen for row in log.fused_by_src[src]]
     log.aids = Counter()
