@@ -41,7 +41,7 @@ from .detectors import GaitDirection, StationaryDetector, StepAccumulator, StepD
 from .ekf import CHI2, ErrorStateEKF, chi2_threshold
 from .magfield import MagneticFieldMonitor
 from .predictor import OutputPredictor
-from .reorder import DelayBuffer, FutureGuard
+from .reorder import ClockSteps, DelayBuffer, FutureGuard
 from .state import DOWN, EAST, NORTH, S
 from .strapdown import Strapdown, dcm_to_euler, quat_to_dcm
 UNKNOWN_STD = 1.0e4   # reported sigma while a quantity is not initialised yet
@@ -79,6 +79,8 @@ class FusionConfig:
     predictor_tau_att_s: float = 0.5
     max_gap_s: float = 0.5                        # longer IMU gaps are not integrated
     future_s: float = 5.0                         # a sample this far ahead of its stream is held as suspect
+    clock_step_s: float = 1.0                     # the CIM's clock stepped back at least this much: re-based
+    clock_step_confirm: int = 5                   # ... when this many IMU samples in a row say so
     align_s: float = 1.0
     yaw_wait_s: float = 3.0                       # wait this long for a compass heading
     # the align window is "at rest" (its gyro mean is the bias) only when it is this quiet
@@ -289,6 +291,8 @@ class FusionEngine:
         self._buffer = DelayBuffer()
         self._arrived: deque = deque()        # admitted IMU samples not processed yet (live: waiting for advance)
         self._newest_imu_t: int | None = None
+        self._imu_interval_ns = 10_000_000      # the latest IMU sample interval (a step back is re-based by it)
+        self._clock = ClockSteps(int(cfg.clock_step_s * 1e9), cfg.clock_step_confirm)
         # what the prediction costs: each output's position against the filter's when it gets there
         self._emitted: deque = deque()        # (t_ns, lat, lon) of NavStates the filter has not reached yet
         self.prediction_error = PredictionError()
@@ -395,31 +399,61 @@ class FusionEngine:
         moves exactly one of the :data:`REFUSED` counters. A refused message
         must not advance a watermark either. (GPS and compass messages out of
         order among themselves are counted when they reach the filter.)
+
+        A taken message's ``t_ns`` is set to the filter's time, which differs
+        from the CIM's clock only after that clock stepped back
+        (:class:`~.reorder.ClockSteps`, counted in ``clock_steps``): IMU
+        samples that make such a step are held (False) until enough of them
+        say so, then taken together (True).
         """
-        t = msg.t_ns
         t_rx = getattr(msg, "t_rx_ns", None)
-        # ahead of its own receipt time (the very first message of all included), or of its stream
-        if (t_rx is not None and t - t_rx > self._future.ahead_ns) or not self._future.admit(kind, t):
+        # ahead of its own receipt time (the very first message of all included)
+        if t_rx is not None and msg.t_ns - t_rx > self._future.ahead_ns:
             self.counters[f"{kind}_future"] += 1
             return False
-        if kind != "imu":
-            if not _plausible(kind, msg):
-                self.counters[f"{kind}_absurd"] += 1
-                return False
-            if not self._buffer.add(kind, msg):
-                self.counters[f"{kind}_late"] += 1      # older than the filter's horizon
-                return False
-            return True
-        last = self._newest_imu_t
-        if last is not None and t <= last:
-            self.counters["imu_out_of_order"] += 1
+        clock = self._clock
+        if kind == "imu":
+            newest = self._newest_imu_t
+            if newest is not None and msg.t_ns + clock.offset <= newest:
+                released = clock.hold(msg, newest, self._imu_interval_ns)
+                if released is None:
+                    self.counters["imu_out_of_order"] += 1
+                    return False
+                if not released:
+                    return False                    # held: taken or counted out of order later
+                self.counters["clock_steps"] += 1
+                return [self._push_imu(m, m.t_ns + clock.offset) for m in released][-1]
+            if clock.held:
+                self.counters["imu_out_of_order"] += clock.drop_held()
+            return self._push_imu(msg, msg.t_ns + clock.offset)
+        t = clock.measurement_t(msg.t_ns, self._newest_imu_t)
+        if not self._future.admit(kind, t):           # ahead of every stream
+            self.counters[f"{kind}_future"] += 1
             return False
+        msg.t_ns = t
+        if not _plausible(kind, msg):
+            self.counters[f"{kind}_absurd"] += 1
+            return False
+        if not self._buffer.add(kind, msg):
+            self.counters[f"{kind}_late"] += 1      # older than the filter's horizon
+            return False
+        return True
+
+    def _push_imu(self, msg, t: int) -> bool:
+        """An IMU message in order, at filter time ``t``: the future guard, the plausibility check, taken."""
+        if not self._future.admit("imu", t):
+            self.counters["imu_future"] += 1
+            return False
+        last = self._newest_imu_t
         a, g = msg.accel_mps2, msg.gyro_radps
         fx, fy, fz, wx, wy, wz = a[0], a[1], a[2], g[0], g[1], g[2]
         if not (abs(fx) < 200.0 and abs(fy) < 200.0 and abs(fz) < 200.0
                 and abs(wx) < 40.0 and abs(wy) < 40.0 and abs(wz) < 40.0):   # also false for NaN
             self.counters["imu_absurd"] += 1
             return False
+        msg.t_ns = t
+        if last is not None and t - last <= self._imu_interval_ns * 4:
+            self._imu_interval_ns = t - last
         self._newest_imu_t = t
         self._arrived.append((t, fx, fy, fz, wx, wy, wz, 0.0 if last is None else (t - last) * 1e-9))
         if self.auto_release:
@@ -1287,6 +1321,14 @@ class FusionEngine:
         self.outputs.append(("nav", nav))
 
     def drain(self) -> list:
+        """The outputs since the last drain, their times on the CIM's clock (see :meth:`host_time`)."""
         out = self.outputs
         self.outputs = []
+        if self._clock.steps:
+            host = self._clock.host_time
+            out = [item[:-1] + (dict(item[-1], t_ns=host(item[-1]["t_ns"])),) for item in out]
         return out
+
+    def host_time(self, t_ns: int) -> int:
+        """A time of the filter on the CIM's clock of its moment (they differ after the clock stepped back)."""
+        return self._clock.host_time(t_ns)

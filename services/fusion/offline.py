@@ -204,7 +204,8 @@ def run_smooth(recording, out_path, config: FusionConfig, *, src: str = SMOOTHER
             if engine.ekf is not None:
                 stamper = OutputStamper(prefix, unit, src, "smoothed")
                 navs = smoothed_navs(log, engine.ekf.P)
-                for key, msg in stamper.messages(("nav", nav) for nav in navs):
+                host = engine.host_time            # the filter's time back on the recording's clock
+                for key, msg in stamper.messages(("nav", dict(nav, t_ns=host(nav["t_ns"]))) for nav in navs):
                     writer.write(key, msg)
                 res.smoothed_messages = len(navs)
             res.steps, res.log_bytes = log.steps, log.nbytes

@@ -104,3 +104,75 @@ class DelayBuffer:
                 break
         if upto_t > self.horizon_t:
             self.horizon_t = upto_t
+
+
+class ClockSteps:
+    """The filter's own time, continuous across a step back of the CIM's clock.
+
+    The readers stamp samples on the host clock; when it steps back (set from
+    GPS, corrected by a time service) every stream's ``t_ns`` does, at moments
+    of its own (the IMU reader when its clock model has re-fitted, the
+    compass at once, the GPS when its offset has re-tracked). Time that goes
+    back is never real, so the filter runs on ``t_ns + offset``: when
+    ``confirm`` IMU samples in a row come at least ``min_step_ns`` behind the
+    newest one, in order among themselves, the offset grows so that the first
+    of them follows the newest by one sample interval. A measurement is then
+    put on whichever of the last offsets brings it nearest the newest IMU
+    sample (a stream that has not stepped yet keeps the old one). An output's
+    time is given back on the clock its moment had (:meth:`host_time`).
+
+    Fewer behind in a row is a sample out of order, refused as before; a step
+    back shorter than ``min_step_ns`` loses at most that much IMU. A step
+    ahead is left alone: it cannot be told from every stream stopping for a
+    while, and a longer gap only makes the filter less certain. With no step
+    the offset is 0 and nothing changes.
+    """
+
+    KEEP = 3          # offsets a late measurement may still be on
+
+    def __init__(self, min_step_ns: int, confirm: int = 5):
+        self.min_step_ns = min_step_ns
+        self.confirm = confirm
+        self.offset = 0
+        self.steps: list[tuple[int, int]] = []     # (filter time from which, offset)
+        self.held: list = []                       # IMU messages behind, in order among themselves
+
+    def measurement_t(self, t_ns: int, newest_t: int | None) -> int:
+        """``t_ns`` on the filter's time: the offset that puts it nearest the newest IMU sample."""
+        if not self.steps:
+            return t_ns
+        if newest_t is None:
+            return t_ns + self.offset
+        offsets = [0] + [off for _, off in self.steps[-self.KEEP:]]
+        return min((t_ns + off for off in offsets), key=lambda t: abs(t - newest_t))
+
+    def hold(self, msg, newest_t: int, interval_ns: int) -> list | None:
+        """An IMU message at or behind the newest (``newest_t``, filter time): None when it is
+        refused as out of order; [] while held; the held messages, now on the new offset, once
+        ``confirm`` of them make a step."""
+        t = msg.t_ns + self.offset
+        held = self.held
+        if newest_t - t < self.min_step_ns or (held and not 0 < msg.t_ns - held[-1].t_ns <= self.min_step_ns):
+            return None
+        held.append(msg)
+        if len(held) < self.confirm:
+            return []
+        self.offset += newest_t + interval_ns - held[0].t_ns - self.offset
+        self.steps.append((newest_t + interval_ns, self.offset))
+        self.held = []
+        return held
+
+    def drop_held(self) -> int:
+        """Forget the held messages (a sample in order came: they were out of order); how many."""
+        n = len(self.held)
+        self.held = []
+        return n
+
+    def host_time(self, t_ns: int) -> int:
+        """A filter time back on the host clock of its moment."""
+        off = 0
+        for start, value in self.steps:
+            if t_ns < start:
+                break
+            off = value
+        return t_ns - off

@@ -1,0 +1,132 @@
+"""The CIM's clock stepping back (set from GPS, corrected by a time service): the filter's time runs
+on, nav/fused goes on at once, on the clock the CIM has now."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from bus_schema import codec, keys
+from bus_schema.mcap import iter_records
+from services.fusion.engine import FusionConfig, FusionEngine
+
+pytestmark = pytest.mark.timeout(300)
+
+STEP_S = 120.0          # the clock goes back two minutes ...
+AT_S = 40.0             # ... this far into the walk, for the compass first:
+LAG_S = {"compass": 0.0, "imu": 0.3, "gps": 1.5}   # each reader follows the clock at a moment of its own
+
+
+@pytest.fixture(scope="module")
+def walk(tmp_path_factory):
+    from simulator.batch import write_batch
+    path = write_batch("demo", 7, tmp_path_factory.mktemp("clock"), duration_s=75.0)
+    return [(keys.parse(r.topic).name, r) for r in iter_records(path) if keys.parse(r.topic).kind == "sensor"]
+
+
+def stepped(walk, step_s=STEP_S, lag_s=LAG_S):
+    """The walk's sensor messages in the order they came, each stream's times stepped back by
+    ``step_s`` from AT_S (plus its lag) on."""
+    t0 = walk[0][1].log_time_ns
+    out = []
+    for kind, rec in walk:
+        msg = rec.decode()
+        if msg.t_ns - t0 >= (AT_S + lag_s[kind]) * 1e9:
+            msg.t_ns -= int(step_s * 1e9)
+            msg.t_rx_ns -= int(step_s * 1e9)
+        out.append((kind, msg))
+    return out
+
+
+def run(messages):
+    engine = FusionEngine(FusionConfig(declination_deg=2.1))
+    navs = []
+    for kind, msg in messages:
+        engine.push(kind, msg)
+        navs.extend(item[1] for item in engine.drain() if item[0] == "nav")
+    engine.finish()
+    navs.extend(item[1] for item in engine.drain() if item[0] == "nav")
+    return engine, navs
+
+
+def _distance_m(a, b):
+    return math.hypot((a["lat_deg"] - b["lat_deg"]) * 111_320.0,
+                      (a["lon_deg"] - b["lon_deg"]) * 111_320.0 * math.cos(math.radians(a["lat_deg"])))
+
+
+def test_a_step_back_of_the_clock_neither_stops_nor_moves_the_track(walk):
+    t0 = walk[0][1].log_time_ns
+    _, plain = run([(kind, rec.decode()) for kind, rec in walk])
+    engine, navs = run(stepped(walk))
+    assert engine.counters["clock_steps"] == 1
+    assert engine.counters["imu_out_of_order"] == 0
+    step = int(STEP_S * 1e9)
+    at = t0 + int((AT_S + LAG_S["imu"]) * 1e9)
+    before = [n for n in navs if at - step // 2 <= n["t_ns"] < at]
+    after = [n for n in navs if n["t_ns"] < at - step // 2]
+    # every output the clean run made, before the step on the old clock, after it on the new one
+    assert len(before) + len(after) == len(navs) and len(navs) >= len(plain) - 2
+    assert len(after) > 300 and all(a["t_ns"] < b["t_ns"] for a, b in zip(after, after[1:]))
+    clean = {n["t_ns"]: n for n in plain}
+    moved = [_distance_m(n, clean[n["t_ns"] + step]) for n in after
+             if n["t_ns"] + step in clean and n["lat_deg"] is not None]
+    assert len(moved) > 300 and max(moved) < 0.5, max(moved)
+    # the compass samples stamped on the new clock before the IMU followed it are all it lost
+    assert 0 < engine.counters["compass_late"] <= 5
+
+
+def test_samples_out_of_order_are_refused_not_taken_for_a_step(walk):
+    msgs = [(kind, rec.decode()) for kind, rec in walk]
+    imu = [i for i, (kind, _) in enumerate(msgs) if kind == "imu"]
+    late = msgs[imu[3000]][1]
+    for j in range(4):               # four samples from two minutes ago, between the real ones
+        old = codec.decode(type(late), codec.encode(late))
+        old.t_ns -= int(STEP_S * 1e9) - j * 10_000_000
+        msgs.insert(imu[3000] + 1 + j, ("imu", old))
+    engine, navs = run(msgs)
+    assert engine.counters["clock_steps"] == 0 and engine.counters["imu_out_of_order"] == 4
+    assert all(a["t_ns"] < b["t_ns"] for a, b in zip(navs, navs[1:]))
+
+
+def test_a_short_step_back_loses_no_more_than_its_length(walk):
+    engine, navs = run(stepped(walk, step_s=0.5, lag_s={k: 0.0 for k in LAG_S}))
+    assert engine.counters["clock_steps"] == 0
+    assert 0 < engine.counters["imu_out_of_order"] <= 51
+
+
+def test_live_fusion_goes_on_through_a_step_back(procs, router, walk):
+    """The service, a real process behind a real router, given the readers' messages with the step."""
+    from services.common.bus import BusConfig, open_session
+    from services.common.service import Publisher
+    from bus_schema.messages import Health, NavState
+    from support import PYTHON, wait_for
+    from test_fusion_live import Collector, _wait_fusion_ready
+
+    messages = stepped(walk)
+    _, offline = run(stepped(walk))
+    fusion = procs.start([PYTHON, "-m", "services.fusion", "--connect", router, "--declination-deg", "2.1"])
+    fusion.wait_line("running on", timeout=30)
+    with open_session(BusConfig(connect=(router,))) as session:
+        col = Collector(session, keys.nav("d2s2", "unit1", "fused"))
+        health = []
+        hsub = session.declare_subscriber(keys.health("d2s2", "unit1", "fusion"),
+                                          lambda s: health.append(codec.decode(Health, s.payload.to_bytes())))
+        _wait_fusion_ready(session)
+        pubs = {kind: Publisher(session, keys.sensor("d2s2", "unit1", kind), type(msg), unit="unit1", src="test")
+                for kind, msg in messages}
+        for kind, msg in messages:
+            pubs[kind].put_bytes(codec.encode(msg))
+        imu_sent = sum(1 for kind, _ in messages if kind == "imu")
+        wait_for(lambda: health and sum(health[-1].counters.get(n, 0) for n in ("imu", "imu_out_of_order"))
+                 >= imu_sent, 120, what="fusion to take (or refuse) every IMU sample")
+        wait_for(lambda: col.count() >= health[-1].counters.get("nav_out", 0) > 0, 30, what="its nav")
+        counters = health[-1].counters
+        hsub.undeclare()
+    assert counters["clock_steps"] == 1 and counters.get("imu_out_of_order", 0) == 0
+    t0 = walk[0][1].log_time_ns
+    new_clock = [m for m in col.items if m.t_ns < t0 + int((AT_S - STEP_S / 2) * 1e9)]
+    assert len(new_clock) > 300
+    same = {n["t_ns"]: n for n in offline}
+    moved = [_distance_m(codec.to_dict(m), same[m.t_ns]) for m in new_clock if m.t_ns in same and m.lat_deg is not None]
+    assert len(moved) > 300 and max(moved) < 0.5, max(moved)
