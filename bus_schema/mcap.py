@@ -525,6 +525,37 @@ def iter_merged(paths, topics: Iterable[str] | None = None, *, damaged: dict | N
         yield Record(topic, type_name, item[5], item[0], item[3], item[4])
 
 
+def steps_back(path, topic: str, min_step_ns: int) -> int:
+    """How often ``topic``'s log times go back by ``min_step_ns`` or more in the order they were
+    recorded: the publisher's clock stepped back (a recording then holds two stretches of the same
+    time, which log-time order would mix)."""
+    newest, steps = None, 0
+    for item, _ in _items(path, [topic], False):
+        t = item[0]
+        if newest is not None and newest - t >= min_step_ns:
+            steps += 1
+            newest = t              # the clock has stepped: go on from where it is now
+        elif newest is None or t > newest:
+            newest = t
+    return steps
+
+
+def iter_recorded_order(paths, topics: Iterable[str]) -> Iterator[tuple[str, bytes]]:
+    """``(topic, data)`` of the files in the order they were recorded: the files in the order
+    given, each in its own order; a message already given (the same topic, log time and bytes)
+    is left out. For a recording across a step back of the clock, which log-time order mixes."""
+    chosen = set(topics)
+    seen: set = set()
+    for path in paths:
+        for item, channels in _items(path, chosen, False):
+            topic, data = channels.by_id[item[2]][0], item[5]
+            key = (topic, item[0], hash(data))
+            if key in seen:
+                continue
+            seen.add(key)
+            yield topic, data
+
+
 def iter_message_data(paths, topics: Iterable[str]) -> Iterator[tuple[str, bytes]]:
     """The fast path for ``fusion offline``: ``(topic, data)`` of the bus messages on ``topics``.
 

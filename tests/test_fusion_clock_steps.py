@@ -130,3 +130,58 @@ def test_live_fusion_goes_on_through_a_step_back(procs, router, walk):
     same = {n["t_ns"]: n for n in offline}
     moved = [_distance_m(codec.to_dict(m), same[m.t_ns]) for m in new_clock if m.t_ns in same and m.lat_deg is not None]
     assert len(moved) > 300 and max(moved) < 0.5, max(moved)
+
+
+@pytest.mark.parametrize("lead_s", [0.7, 4.0])
+def test_one_imu_sample_stamped_ahead_costs_that_sample(walk, lead_s):
+    """A sample a few seconds ahead of the IMU's own (a misread counter, a clock outlier) is refused
+    when the next one does not follow it: nothing pauses, nothing moves."""
+    _, plain = run([(kind, rec.decode()) for kind, rec in walk])
+    msgs = [(kind, rec.decode()) for kind, rec in walk]
+    outlier = [msg for kind, msg in msgs if kind == "imu"][4000]
+    outlier.t_ns += int(lead_s * 1e9)
+    outlier.t_rx_ns += int(lead_s * 1e9)
+    engine, navs = run(msgs)
+    assert engine.counters["imu_future"] == 1 and engine.counters["clock_steps"] == 0
+    assert engine.counters["imu_out_of_order"] == 0 and engine.counters["imu_gaps"] == 0
+    assert len(navs) == len(plain)
+    clean = {n["t_ns"]: n for n in plain}
+    moved = [_distance_m(n, clean[n["t_ns"]]) for n in navs
+             if n["t_ns"] in clean and n["lat_deg"] is not None and clean[n["t_ns"]]["lat_deg"] is not None]
+    assert len(moved) > 600 and max(moved) < 0.2
+
+
+def test_a_recording_across_the_step_is_renavigated_as_it_came(walk, tmp_path):
+    """The recorder files messages by t_ns, and a file across a step back holds the same two minutes
+    twice; fusion offline reads it in the order it was recorded and gives what the live fusion gave."""
+    import subprocess
+
+    from bus_schema.mcap import BusMcapWriter
+    from support import PYTHON
+
+    messages = stepped(walk)
+    recording = tmp_path / "cim.mcap"
+    with BusMcapWriter(recording) as writer:
+        for (kind, msg), (_, rec) in zip(messages, walk):
+            writer.write_bytes(keys.sensor("d2s2", "unit1", kind), codec.encode(msg), log_time_ns=msg.t_ns,
+                               publish_time_ns=rec.publish_time_ns, type_name=type(msg).__name__)
+    _, live = run(stepped(walk))
+    for command in ("offline", "smooth"):
+        out = tmp_path / f"{command}.mcap"
+        proc = subprocess.run([PYTHON, "-m", "services.fusion", command, str(recording), "-o", str(out),
+                               "--declination-deg", "2.1"], capture_output=True, text=True, timeout=240)
+        assert proc.returncode == 0, proc.stderr
+        assert "clock stepped back in" in proc.stdout
+        navs = {}
+        for rec in iter_records(out):
+            if "/nav/" in rec.topic and "/aid/" not in rec.topic:
+                navs.setdefault(keys.parse(rec.topic).name, []).append(codec.to_dict(rec.decode()))
+        fused = sorted(navs["fused"], key=lambda n: n["t_ns"])
+        assert [(n["t_ns"], n["lat_deg"], n["lon_deg"]) for n in fused] == \
+            sorted((n["t_ns"], n["lat_deg"], n["lon_deg"]) for n in live)
+    smoothed = navs["smoothed"]
+    t0 = walk[0][1].log_time_ns
+    assert sum(n["t_ns"] < t0 + int((AT_S - STEP_S / 2) * 1e9) for n in smoothed) > 300   # on the new clock
+    clean = {n["t_ns"]: n for n in fused if n["lat_deg"] is not None}
+    moved = [_distance_m(n, clean[n["t_ns"]]) for n in smoothed if n["t_ns"] in clean]
+    assert len(moved) > 600 and max(moved) < 10.0

@@ -91,6 +91,13 @@ def _file_config(args) -> FusionConfig:
     return config
 
 
+def _say_stepped(prog: str, res) -> None:
+    if res.stepped:
+        print(f"{prog}: {res.prefix}/{res.unit}: the CIM's clock stepped back in {', '.join(res.stepped)}: "
+              f"read in the order recorded (files in the order given), the filter's time running on across "
+              f"the step")
+
+
 def offline_main(argv: list[str]) -> int:
     from .offline import NoImuError, OutputError, run_offline
 
@@ -108,6 +115,7 @@ def offline_main(argv: list[str]) -> int:
     except (NoImuError, OutputError) as exc:
         raise ConfigError(str(exc)) from None
     dt = time.perf_counter() - t0
+    _say_stepped("fusion offline", res)
     print(f"fusion offline: {res.prefix}/{res.unit}: {res.imu_samples} IMU samples in {dt:.2f} s "
           f"({res.imu_samples / max(dt, 1e-9):.0f}/s), {res.nav_messages} nav, {res.aid_reports} aid reports, "
           f"{res.bad_messages} bad messages -> {args.output}")
@@ -132,6 +140,7 @@ def smooth_main(argv: list[str]) -> int:
     except (NoImuError, OutputError) as exc:
         raise ConfigError(str(exc)) from None
     for r in results:
+        _say_stepped("fusion smooth", r)
         print(f"fusion smooth: {r.prefix}/{r.unit}: {r.imu_samples} IMU samples, forward {r.forward_s:.1f} s, "
               f"backward {r.backward_s:.1f} s over {r.steps} steps ({r.log_bytes / 1e6:.0f} MB), "
               f"{r.nav_messages} nav/fused, {r.smoothed_messages} nav/smoothed -> {args.output}")

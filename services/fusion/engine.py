@@ -287,6 +287,9 @@ class FusionEngine:
         if not 0.0 <= cfg.horizon_s <= 10.0:
             raise ValueError(f"horizon_s must be within 0-10 s, not {cfg.horizon_s}")
         self._future = FutureGuard(int(cfg.future_s * 1e9))
+        # the IMU against its own newest sample: one sample stamped ahead (a counter misread, a clock
+        # outlier) is refused unless the next one follows it; a real gap costs its first sample
+        self._imu_lead = FutureGuard(int(cfg.max_gap_s * 1e9))
         self._horizon_ns = int(round(cfg.horizon_s * 1e9))
         self._buffer = DelayBuffer()
         self._arrived: deque = deque()        # admitted IMU samples not processed yet (live: waiting for advance)
@@ -441,7 +444,8 @@ class FusionEngine:
 
     def _push_imu(self, msg, t: int) -> bool:
         """An IMU message in order, at filter time ``t``: the future guard, the plausibility check, taken."""
-        if not self._future.admit("imu", t):
+        in_line = self._imu_lead.admit("imu", t)       # both see every sample: a gap confirms in both
+        if not (self._future.admit("imu", t) and in_line):
             self.counters["imu_future"] += 1
             return False
         last = self._newest_imu_t
