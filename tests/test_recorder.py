@@ -341,7 +341,8 @@ def test_recover_and_replay_cli_give_one_line_errors(tmp_path, procs, small_reco
     for args, proc in running:
         assert proc.wait(timeout=20) == 2, (args, proc.output)
         err = [line for line in proc.stderr_lines if line.strip()]
-        assert len(err) == 1 and err[0].startswith("recorder: error:"), (args, proc.output)
+        prog = f"recorder {args[0]}" if args[0] in ("recover", "replay") else "recorder"   # named as in --help
+        assert len(err) == 1 and err[0].startswith(f"{prog}: error:"), (args, proc.output)
         assert "Traceback" not in proc.output
     assert cut.read_bytes() == small_recording[: len(small_recording) // 2]
     assert not (tmp_path / "o.mcap").exists()

@@ -28,3 +28,29 @@ def test_every_command_and_subcommand_answers_help():
         assert proc.stdout.startswith("usage: "), (argv, proc.stdout[:200])
         assert argv[-1] in proc.stdout.splitlines()[0], (argv, proc.stdout.splitlines()[0])
         assert len(proc.stdout.splitlines()) > 3 and not proc.stderr.strip(), (argv, proc.stderr)
+
+
+def _run(argv: tuple[str, ...]) -> tuple[tuple[str, ...], subprocess.CompletedProcess]:
+    exe = Path(PYTHON).parent / argv[0]
+    return argv, subprocess.run([str(exe), *argv[1:]], capture_output=True, text=True, timeout=60, cwd=ROOT,
+                                stdin=subprocess.DEVNULL)
+
+
+def test_a_subcommand_names_itself_in_its_one_line_errors(tmp_path):
+    """`fusion smooth --no-such-option` says `fusion smooth: error: ...`, as its usage line does: a user who
+    ran `fusion smooth` is not told about `fusion`'s options. The same for an error found after the
+    arguments were parsed (an input that is not there)."""
+    missing = str(tmp_path / "missing.mcap")
+    cases = [(*sub, "--no-such-option") for sub in SUBCOMMANDS]
+    cases += [("fusion", "smooth", missing, "-o", str(tmp_path / "out.mcap")),
+              ("fusion", "offline", missing, "-o", str(tmp_path / "out.mcap"))]
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(_run, cases))
+    for argv, proc in results:
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1, (argv, proc.stderr)
+        assert lines[0].startswith(f"{argv[0]} {argv[1]}: error: "), (argv, lines[0])
+    assert "no such file" in results[-1][1].stderr
+    # the command itself keeps its own name
+    argv, proc = _run(("fusion", "--rate", "x"))
+    assert proc.returncode == 2 and proc.stderr.startswith("fusion: error: argument --rate"), proc.stderr

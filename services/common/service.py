@@ -27,7 +27,7 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Mapping
 
 import zenoh
 
@@ -364,9 +364,16 @@ class RunError(Exception):
     """A failure at run time that ends the program (a full disk): one line, exit status 1."""
 
 
-def cli(main: Callable[[list[str] | None], int | None]) -> Callable[[list[str] | None], None]:
+def cli(main: Callable[[list[str] | None], int | None], /, *,
+        subcommands: Mapping[str, Callable[[list[str]], int | None]] | None = None,
+        ) -> Callable[[list[str] | None], None]:
     """Wrap a ``main(argv)`` so a bad configuration exits 2 with a one-line reason, and a
-    :class:`RunError` exits 1 with one."""
+    :class:`RunError` exits 1 with one.
+
+    ``subcommands`` (``{"offline": offline_main}``): a first argument that names one runs it on
+    the other arguments instead of ``main``, and its one-line errors name it (``fusion offline:
+    error: ...``), as its ``--help`` does.
+    """
 
     def wrapper(argv: list[str] | None = None) -> None:
         logging.basicConfig(level=os.environ.get("D2S2_LOG", "WARNING").upper(),
@@ -377,8 +384,12 @@ def cli(main: Callable[[list[str] | None], int | None]) -> Callable[[list[str] |
         if prog == "__main__.py":  # python -m services.xyz -> the script's name
             folder = os.path.basename(os.path.dirname(sys.argv[0]))
             prog = {"router": "d2s2-router", "simulator": "device-sim"}.get(folder, folder.replace("_", "-"))
+        args = list(sys.argv[1:] if argv is None else argv)
+        run = main
+        if subcommands and args and args[0] in subcommands:
+            prog, run, args = f"{prog} {args[0]}", subcommands[args[0]], args[1:]
         try:
-            code = main(argv)
+            code = run(args)
         except (ConfigError, RecordingError) as exc:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             sys.exit(2)

@@ -1,11 +1,10 @@
-"""Command line of ``fusion`` (live) and ``fusion offline IN.mcap -o OUT.mcap``."""
+"""Command line of ``fusion`` (live), ``fusion offline IN.mcap -o OUT.mcap`` and ``fusion smooth IN.mcap -o OUT.mcap``."""
 
 from __future__ import annotations
 
 import argparse
 import math
 import os
-import sys
 import time
 
 from services.common.bus import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args
@@ -90,7 +89,7 @@ def offline_main(argv: list[str]) -> int:
     from .offline import NoImuError, OutputError, run_offline
 
     parser = ArgumentParser(prog="fusion offline",
-                                     description="Run the fusion engine on a recording as fast as possible.")
+                            description="Run the fusion engine on a recording as fast as possible.")
     parser.add_argument("input", metavar="IN.mcap")
     parser.add_argument("-o", "--output", metavar="OUT.mcap", required=True)
     parser.add_argument("--unit", help="unit to navigate when the recording holds several (default: the first)")
@@ -147,11 +146,4 @@ def live_main(argv: list[str]) -> int:
     return run(LiveConfig(bus=bus_config_from_args(args), fusion=_fusion_config(args)))
 
 
-@cli
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "offline":
-        return offline_main(argv[1:])
-    if argv and argv[0] == "smooth":
-        return smooth_main(argv[1:])
-    return live_main(argv)
+main = cli(live_main, subcommands={"offline": offline_main, "smooth": smooth_main})

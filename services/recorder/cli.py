@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from pathlib import Path
 
 from bus_schema import keys
@@ -231,11 +230,4 @@ def _check_not_same(src: Path, dst: Path) -> None:
         raise ConfigError(f"-o {dst} is the input file; write the salvaged copy elsewhere")
 
 
-@cli
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "recover":
-        return recover_main(argv[1:])
-    if argv and argv[0] == "replay":
-        return replay_main(argv[1:])
-    return record_main(argv)
+main = cli(record_main, subcommands={"recover": recover_main, "replay": replay_main})
