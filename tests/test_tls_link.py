@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 
 import pytest
 
@@ -27,6 +28,20 @@ def _radio_rules(path):
 def test_secured_station_routers_treat_the_radio_as_the_plain_one(variant):
     plain = _radio_rules(ROOT / "config" / "router-station.json5")
     assert plain["downsampling"] and plain == _radio_rules(variant)
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
+def test_make_certs_names_every_file_it_made(tmp_path):
+    """Its last line is what to copy where: every certificate and key, by name, each one there."""
+    out = tmp_path / "pki"
+    proc = subprocess.run(["bash", str(TLS / "make-certs.sh"), str(out), "unit1", "unit2", "station-services"],
+                          capture_output=True, text=True, timeout=60, check=True)
+    head, _, names = proc.stdout.strip().splitlines()[-1].partition(": ")
+    assert head == f"certificates in {out}"
+    expected = ["ca.pem"] + [f"{n}.{ext}" for n in ("station", "unit1", "unit2", "station-services")
+                             for ext in ("pem", "key")]
+    assert names.split() == expected
+    assert all((out / name).is_file() for name in expected)
 
 
 @pytest.mark.timeout(120)

@@ -19,5 +19,9 @@ issue() {  # name, subjectAltName
   rm -f "$1.csr" "$1.ext"
 }
 issue station "DNS:localhost,DNS:station,IP:127.0.0.1"
-for unit in "${units[@]}"; do issue "$unit" "DNS:$unit"; done
-echo "certificates in $out: ca.pem station.{pem,key} ${units[*]/%/.{pem,key}}"
+made=(ca.pem station.pem station.key)
+for unit in "${units[@]}"; do
+  issue "$unit" "DNS:$unit"
+  made+=("$unit.pem" "$unit.key")
+done
+echo "certificates in $out: ${made[*]}"
