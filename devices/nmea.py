@@ -55,6 +55,7 @@ from .sentences import LineSplitter, checked_body
 
 KNOT_MPS = 1852.0 / 3600.0
 MAX_SENTENCE = 120  # NMEA says 82 characters; receivers exceed it, nothing sane exceeds this
+BAD_REASONS = ("no_checksum", "checksum", "parse", "framing")   # what NmeaParser counts in ``bad``
 USED = frozenset({"GGA", "RMC", "GLL", "VTG", "GSA", "GST", "ZDA"})
 TIMED = frozenset({"GGA", "RMC", "GLL", "GST", "ZDA"})
 MODE_FIX = {"A": 1, "D": 2, "E": 6, "R": 4, "F": 5, "N": 0, "M": 0, "S": 0}

@@ -46,6 +46,7 @@ from .sentences import LineSplitter, checked_body, frame
 UT_PER_MILLIGAUSS = 0.1
 TO_BODY = (1.0, -1.0, -1.0)     # the OS5000's axes are forward, left, up; the bus body frame forward, right, down
 MAX_SENTENCE = 200
+BAD_REASONS = ("checksum", "no_checksum", "parse", "framing", "range")   # what the parser counts in ``bad``
 
 _TOKEN = re.compile(rb"([A-Za-z]{1,2})([-+]?(?:\d+\.?\d*|\.\d+))")
 _NUMBER = re.compile(rb"[-+]?(?:\d+\.?\d*|\.\d+)")

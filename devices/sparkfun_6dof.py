@@ -57,6 +57,7 @@ from .constants import STANDARD_GRAVITY_MPS2
 
 ADC_MAX = 1023
 COUNT_MOD = 65536
+BAD_REASONS = ("framing", "range", "parse", "counter")   # what the parsers count in ``bad``
 RATE_HZ_MIN, RATE_HZ_MAX = 1.0, 300.0  # the board's configurable sampling rates
 
 

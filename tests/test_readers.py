@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import threading
 import time
@@ -23,7 +24,7 @@ from devices.os5000 import encode as encode_compass
 from devices.sparkfun_6dof import Calibration, encode_ascii, encode_binary
 from services.common.bus import BusConfig, open_session
 from services.gps_reader.corpus import receiver_lines
-from support import NO_ROUTER, SHARED, free_port, wait_for
+from support import NO_ROUTER, ROOT, SHARED, free_port, wait_for
 
 GPSD_DIR = SHARED / "data" / "gpsd"
 
@@ -384,6 +385,37 @@ def test_gps_reader_through_a_real_gpsd(procs, router, bus, pty, tmp_path):
     assert (info.model, info.gpsd) == ("gpsd", f"127.0.0.1:{port}")
     reader.stop()
     assert reader.popen.returncode == 0
+
+
+def _documented_counters(reader: str) -> list[str]:
+    """The Health counters docs/devices.md's table lists for ``reader`` (``frames_bad_{a,b}`` expanded)."""
+    row = next(line for line in (ROOT / "docs" / "devices.md").read_text().splitlines()
+               if line.startswith(f"| {reader} |"))
+    column = re.sub(r"\([^)]*\)", "", row.split("|")[3])         # "frames_ok (sentences used)"
+    names = []
+    for stem, reasons in re.findall(r"([a-z_]+)(?:\{([a-z_,]+)\})?", column):
+        names += [stem + r for r in reasons.split(",")] if reasons else [stem]
+    return names
+
+
+def test_a_fresh_reader_reports_every_documented_counter_at_zero(procs, router, bus):
+    """Before any byte comes, the first Health of each reader has every counter docs/devices.md lists,
+    at zero: a monitoring script indexes ``counters["port_errors"]`` and never meets a missing key."""
+    ptys = {name: Pty() for name in ("imu-reader", "compass-reader", "gps-reader")}
+    try:
+        readers = [_reader(procs, f"services.{name.replace('-', '_')}", "--port", p.path, router=router)
+                   for name, p in ptys.items()]
+        for name in ptys:
+            bus.wait_health(name, lambda h: True, timeout=20)
+            first = next(h for h in bus.of(Health) if h.service == name)
+            documented = _documented_counters(name)
+            assert len(documented) >= 10 and "frames_bad_invalid" in documented, documented
+            assert {c: first.counters.get(c) for c in documented} == dict.fromkeys(documented, 0), first.counters
+        for reader in readers:
+            assert reader.stop(timeout=10) == 0, reader.output
+    finally:
+        for p in ptys.values():
+            p.close()
 
 
 def test_missing_port_keeps_retrying_then_reads(procs, router, bus, tmp_path):

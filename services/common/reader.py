@@ -52,6 +52,7 @@ NO_VALID_FRAME_S = 5.0  # bytes without one valid frame this long: "degraded" (a
 DEVICE_INFO_FIRST_S = 1.0  # the first repeats come soon: a subscriber's declaration may still be on its way
 DEVICE_INFO_PERIOD_S = 10.0  # then this often, for a subscriber that joins late
 NETWORK_SCHEMES = ("socket", "rfc2217")  # URL schemes that name a TCP host and port
+LOOP_COUNTERS = ("bytes", "reconnects", "open_failures", "port_errors", "parser_errors")  # read_loop's
 STANDARD_BAUDS = (300, 600, 1200, 2400, 4800, 9600, 14400, 19200, 28800, 38400, 57600, 115200, 230400,
                   460800, 500000, 921600, 1000000)
 
@@ -185,11 +186,20 @@ class ReaderService(Service):
     :data:`DEVICE_INFO_FIRST_S`, doubling up to every
     :data:`DEVICE_INFO_PERIOD_S`. Status is "degraded" while the port is not open, and while
     bytes come but no valid frame has for :data:`NO_VALID_FRAME_S`.
+
+    Health has every counter of a reader from the first report, zero until it happens:
+    ``frames_ok``, ``frames_bad``, ``frames_bad_<reason>`` for each of ``bad_reasons`` (the
+    parser's) and ``invalid`` (:class:`FrameBook`), :data:`LOOP_COUNTERS`, and the reader's own
+    ``counters`` (``dropped``, ``fixes``, ...).
     """
 
     def __init__(self, *args, extra_rates: Callable[[], dict[str, float]] | None = None,
-                 device: dict[str, object] | None = None, **kwargs):
+                 device: dict[str, object] | None = None, bad_reasons: Iterable[str] = (),
+                 counters: Iterable[str] = (), **kwargs):
         super().__init__(*args, **kwargs)
+        self.counters.declare(["frames_ok", "frames_bad",
+                               *(f"frames_bad_{reason}" for reason in (*bad_reasons, FrameBook.INVALID)),
+                               *LOOP_COUNTERS, *counters])
         self.extra_rates = extra_rates
         self.port_open = False
         self.port_detail = "starting"

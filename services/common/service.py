@@ -55,6 +55,13 @@ class Counters:
         with self._lock:
             self._values[name] = int(value)
 
+    def declare(self, names: Iterable[str]) -> None:
+        """Report each of ``names`` from now on, zero until it is counted: a counter a service
+        documents is in its first Health, so a script can index it."""
+        with self._lock:
+            for name in names:
+                self._values.setdefault(name, 0)
+
     def __getitem__(self, name: str) -> int:
         with self._lock:
             return self._values[name]

@@ -5,7 +5,8 @@ Inputs: ``$C...*cc`` sentences. Outputs: ``{prefix}/{unit}/sensor/compass``
 time at ``--baud``, 10 bits per byte), ``{prefix}/{unit}/raw/compass``
 (RawChunk), ``health/compass-reader`` (frames_ok, frames_bad and
 frames_bad_<reason>, ``invalid`` for a sentence that could not be
-published, bytes, reconnects; rates_hz: frames_ok), ``{prefix}/{unit}/device/compass``
+published, bytes, reconnects, open_failures, port_errors, parser_errors,
+every one from the first report; rates_hz: frames_ok), ``{prefix}/{unit}/device/compass``
 (DeviceInfo: model, port, baud, mag units, true north) and the liveliness
 token ``alive/compass-reader``. Units and axes: see
 devices/os5000.py and docs/devices.md.
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 
 from bus_schema import keys
 from bus_schema.messages import CompassSample
-from devices.os5000 import CompassParser, to_fields
+from devices.os5000 import BAD_REASONS, CompassParser, to_fields
 from services.common import ArgumentParser, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
 from services.common.reader import (FrameBook, PortConfig, ReaderService, add_port_arguments,
@@ -57,7 +58,7 @@ def run(config: CompassConfig) -> int:
     parser = CompassParser(byte_ns)
     device = device_facts("compass", "oceanserver-os5000", port=config.port, mag_units=config.mag_units,
                           true_north=config.true_north)
-    with ReaderService(NAME, config.bus, rates=("frames_ok",), device=device) as svc:
+    with ReaderService(NAME, config.bus, rates=("frames_ok",), device=device, bad_reasons=BAD_REASONS) as svc:
         pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "compass"), CompassSample)
         book = FrameBook(svc)
 

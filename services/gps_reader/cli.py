@@ -7,7 +7,8 @@ the host clock), ``{prefix}/{unit}/raw/gps`` (RawChunk, serial mode only:
 gpsd's JSON is not the device's byte stream), ``health/gps-reader``
 (frames_ok, frames_bad and frames_bad_<reason>, ``invalid`` for a fix that
 could not be published, sentences_ignored, fixes,
-bytes, reconnects; rates_hz: frames_ok, fixes), ``{prefix}/{unit}/device/gps``
+bytes, reconnects, open_failures, port_errors, parser_errors, every one from
+the first report; rates_hz: frames_ok, fixes), ``{prefix}/{unit}/device/gps``
 (DeviceInfo: model, port and baud or gpsd) and the liveliness token
 ``alive/gps-reader``.
 """
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 
 from bus_schema import keys
 from bus_schema.messages import GpsFix
-from devices.nmea import NmeaDecoder
+from devices.nmea import BAD_REASONS, NmeaDecoder
 from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
 from services.common.reader import (FrameBook, PortConfig, ReaderService, add_port_arguments,
@@ -94,7 +95,9 @@ def run(config: GpsConfig) -> int:
         device = device_facts("gps", "gpsd", gpsd=config.port.url.removeprefix("socket://"))
     else:
         device = device_facts("gps", "nmea-0183", port=config.port)
-    with ReaderService(NAME, config.bus, rates=("frames_ok", "fixes"), device=device) as svc:
+    # "range": a value no receiver can mean, from the epoch assembler or gpsd's decoder
+    with ReaderService(NAME, config.bus, rates=("frames_ok", "fixes"), device=device,
+                       bad_reasons=(*BAD_REASONS, "range"), counters=("sentences_ignored", "fixes")) as svc:
         pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "gps"), GpsFix)
         book = FrameBook(svc)
 

@@ -5,8 +5,9 @@ Inputs: the device's byte stream (binary or ASCII frames). Outputs:
 z down, ``t_ns`` from the counter clock model), ``{prefix}/{unit}/raw/imu``
 (RawChunk, the bytes as read), ``health/imu-reader`` (frames_ok, frames_bad
 and frames_bad_<reason>: the parser's reasons, and ``invalid`` for a frame
-that could not be published, bytes, reconnects, dropped, duplicates,
-clock_resets, clock_outliers; rates_hz: frames_ok and sample_rate_hz, the device's measured
+that could not be published, bytes, reconnects, open_failures, port_errors,
+parser_errors, dropped, duplicates, clock_resets, clock_outliers, every one
+from the first report; rates_hz: frames_ok and sample_rate_hz, the device's measured
 rate), ``{prefix}/{unit}/device/imu`` (DeviceInfo: model, port, baud,
 format, calibration, channels) and the liveliness token ``alive/imu-reader``.
 """
@@ -18,7 +19,7 @@ from dataclasses import dataclass, replace
 
 from bus_schema import keys
 from bus_schema.messages import ImuSample
-from devices.sparkfun_6dof import CHANNELS, Calibration, CalibrationError, ImuFrame, make_parser
+from devices.sparkfun_6dof import BAD_REASONS, CHANNELS, Calibration, CalibrationError, ImuFrame, make_parser
 from services.common import ArgumentParser, ConfigError, add_bus_arguments, bus_config_from_args, cli
 from services.common.bus import BusConfig
 from services.common.reader import (FrameBook, PortConfig, ReaderService, add_port_arguments,
@@ -98,7 +99,8 @@ def run(config: ImuConfig) -> int:
     device = device_facts("imu", "sparkfun-imu-6dof-v4", port=config.port, format=config.fmt,
                           calibration=config.calibration_file or "default",
                           channels=[g for g in GROUPS if cal.has(g)], accel_range_g=cal.accel_range_g)
-    with ReaderService(NAME, config.bus, rates=("frames_ok",), device=device,
+    with ReaderService(NAME, config.bus, rates=("frames_ok",), device=device, bad_reasons=BAD_REASONS,
+                       counters=("dropped", "duplicates", "clock_resets", "clock_outliers"),
                        extra_rates=lambda: {"sample_rate_hz": clock.rate_hz}) as svc:
         pub = svc.publisher(keys.sensor(svc.prefix, svc.unit, "imu"), ImuSample)
         book = FrameBook(svc)
