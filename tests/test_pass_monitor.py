@@ -154,7 +154,7 @@ def test_pass_monitor_process_alarm_clear_and_manual(procs, router):
         assert manual.wait(timeout=15) == 0, manual.output
         assert "manual (trapped under debris)" in manual.output
     assert monitor.stop(timeout=10) == 0
-    assert "alarm" in monitor.output
+    assert "pass-monitor unit1: alarm (no motion for 4 s)" in monitor.output
 
 
 def test_a_manual_alarm_while_the_imu_is_silent_is_stamped_and_repeated():
@@ -228,6 +228,8 @@ def test_pass_monitor_ignores_a_command_from_long_ago(procs, router):
         session.put(keys.alert_cmd("d2s2", "unit1"), command(2, time.time_ns() - 3600 * NS, "manual"))
         wait_for(lambda: alerts.first("manual"), 15, what=f"the hour-old manual alarm: {alerts.kinds()}")
     assert monitor.stop(timeout=10) == 0
+    assert monitor.stdout_lines[0] == ("pass-monitor: watching d2s2/unit1/sensor/imu for motion (pre-alarm 20 s, "
+                                       "alarm 30 s) -> d2s2/unit1/alert")
     assert "ignored a clear command 3600 s old" in monitor.output
     assert "obeyed a manual command 3600 s old" in monitor.output
 

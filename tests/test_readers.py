@@ -387,6 +387,10 @@ def test_gps_reader_through_a_real_gpsd(procs, router, bus, pty, tmp_path):
     assert reader.popen.returncode == 0
 
 
+MODELS = {"imu": "sparkfun-imu-6dof-v4 (binary)", "compass": "oceanserver-os5000", "gps": "nmea-0183"}
+BAUDS = {"imu": 115200, "compass": 19200, "gps": 4800}
+
+
 def _documented_counters(reader: str) -> list[str]:
     """The Health counters docs/devices.md's table lists for ``reader`` (``frames_bad_{a,b}`` expanded)."""
     row = next(line for line in (ROOT / "docs" / "devices.md").read_text().splitlines()
@@ -398,9 +402,10 @@ def _documented_counters(reader: str) -> list[str]:
     return names
 
 
-def test_a_fresh_reader_reports_every_documented_counter_at_zero(procs, router, bus):
-    """Before any byte comes, the first Health of each reader has every counter docs/devices.md lists,
-    at zero: a monitoring script indexes ``counters["port_errors"]`` and never meets a missing key."""
+def test_a_fresh_reader_says_what_it_reads_and_reports_every_documented_counter_at_zero(procs, router, bus):
+    """At start each reader prints one line: its device, its port, the keys it publishes. Before any
+    byte comes, its first Health has every counter docs/devices.md lists, at zero: a monitoring
+    script indexes ``counters["port_errors"]`` and never meets a missing key."""
     ptys = {name: Pty() for name in ("imu-reader", "compass-reader", "gps-reader")}
     try:
         readers = [_reader(procs, f"services.{name.replace('-', '_')}", "--port", p.path, router=router)
@@ -411,8 +416,11 @@ def test_a_fresh_reader_reports_every_documented_counter_at_zero(procs, router, 
             documented = _documented_counters(name)
             assert len(documented) >= 10 and "frames_bad_invalid" in documented, documented
             assert {c: first.counters.get(c) for c in documented} == dict.fromkeys(documented, 0), first.counters
-        for reader in readers:
+        for (name, p), reader in zip(ptys.items(), readers):
             assert reader.stop(timeout=10) == 0, reader.output
+            device = name.removesuffix("-reader")
+            assert reader.stdout_lines[:1] == [f"{name}: {MODELS[device]} on {p.path} at {BAUDS[device]} baud -> "
+                                               f"d2s2/unit1/sensor/{device}, d2s2/unit1/raw/{device}"], reader.output
     finally:
         for p in ptys.values():
             p.close()

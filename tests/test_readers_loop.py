@@ -14,7 +14,7 @@ from services.common.service import Counters
 class FakeService:
     """What read_loop and FrameBook use of a ReaderService; stops after ``sleeps`` backoff waits."""
 
-    prefix, unit = "d2s2", "unit1"
+    name, prefix, unit, device = "gps-reader", "d2s2", "unit1", None
 
     def __init__(self, sleeps: int = 3):
         self.counters = Counters()

@@ -11,7 +11,8 @@ The loop opens the port with ``serial.serial_for_url`` (so ``/dev/ttyUSB0``,
 reads whatever bytes are waiting, stamps them with the host clock
 (``t_rx_ns``, taken right after the read returns, i.e. when the chunk's last
 byte was read), publishes them as a :class:`~bus_schema.messages.RawChunk`
-(unless ``raw`` is off) and hands them to the parser. When the port is
+(unless ``raw`` is off) and hands them to the parser; it says once at start, on
+stdout, what it reads and what it publishes (:func:`start_line`). When the port is
 missing, disappears or errors, it is reopened with exponential backoff;
 every reopen after a loss counts one ``reconnects`` once the port proves
 alive (bytes arrive, or it stays open a second without error). Nothing
@@ -291,6 +292,7 @@ def read_loop(svc: ReaderService, port: PortConfig, on_data: Callable[[bytes, in
         Called with the host time when a read returned nothing (flush timeouts).
     """
     raw_pub = svc.publisher(keys.raw(svc.prefix, svc.unit, port.device), RawChunk) if port.raw else None
+    print(start_line(svc, port), flush=True)
     backoff = port.backoff_min_s
     was_open = False
     while not svc.stopping:
@@ -323,6 +325,21 @@ def read_loop(svc: ReaderService, port: PortConfig, on_data: Callable[[bytes, in
             _close(ser)
         if not svc.stopping and svc.sleep(backoff):
             break
+
+
+def start_line(svc: ReaderService, port: PortConfig) -> str:
+    """What a reader says once at start, as fusion and the recorder do: its device, where it reads
+    it, the keys it publishes (``imu-reader: sparkfun-imu-6dof-v4 (binary) on /dev/ttyUSB0 at
+    115200 baud -> d2s2/unit1/sensor/imu, d2s2/unit1/raw/imu``)."""
+    facts = svc.device or {}
+    device = str(facts.get("model") or port.device)
+    if facts.get("format"):
+        device += f" ({facts['format']})"
+    where = str(facts["gpsd"]) if facts.get("gpsd") else f"{port.url} at {port.baud} baud"
+    published = [keys.sensor(svc.prefix, svc.unit, port.device)]
+    if port.raw:
+        published.append(keys.raw(svc.prefix, svc.unit, port.device))
+    return f"{svc.name}: {device} on {where} -> {', '.join(published)}"
 
 
 def _close(ser) -> None:

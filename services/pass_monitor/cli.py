@@ -127,6 +127,8 @@ def run_monitor(a: MonitorArgs) -> int:
             return "ok", "watching for motion"
 
         svc.status_fn = status
+        print(f"pass-monitor: watching {imu.keyexpr} for motion (pre-alarm {a.pass_cfg.pre_alarm_s:g} s, "
+              f"alarm {a.pass_cfg.alarm_s:g} s) -> {out.key}", flush=True)
         while not svc.stopping:
             first = imu.get(timeout=0.2)
             if first is not None:
