@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import tomllib
 from concurrent.futures import ThreadPoolExecutor
@@ -28,6 +29,24 @@ def test_every_command_and_subcommand_answers_help():
         assert proc.stdout.startswith("usage: "), (argv, proc.stdout[:200])
         assert argv[-1] in proc.stdout.splitlines()[0], (argv, proc.stdout.splitlines()[0])
         assert len(proc.stdout.splitlines()) > 3 and not proc.stderr.strip(), (argv, proc.stderr)
+
+
+def test_every_option_of_every_command_is_in_the_docs():
+    """A user who reads README.md and docs/ meets every option --help lists (by its short form,
+    ``-o``, where it has one), so the docs cannot fall behind a new option unnoticed."""
+    docs = "\n".join(p.read_text() for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))])
+
+    def named(option: str) -> bool:
+        return re.search(rf"(?<![\w-]){re.escape(option)}(?![\w-])", docs) is not None
+
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(_help, [(s,) for s in SCRIPTS] + SUBCOMMANDS))
+    missing = []
+    for argv, proc in results:
+        short = dict((long, short) for short, long in re.findall(r"^\s+(-\w)(?: \S+)?, (--[\w-]+)", proc.stdout, re.M))
+        options = set(re.findall(r"(?<![\w-])(--[a-z][\w-]*)", proc.stdout)) - {"--help"}
+        missing += [f"{' '.join(argv)} {o}" for o in sorted(options) if not named(o) and not named(short.get(o, o))]
+    assert not missing, missing
 
 
 def _run(argv: tuple[str, ...]) -> tuple[tuple[str, ...], subprocess.CompletedProcess]:
