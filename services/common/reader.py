@@ -11,7 +11,8 @@ The loop opens the port with ``serial.serial_for_url`` (so ``/dev/ttyUSB0``,
 reads whatever bytes are waiting, stamps them with the host clock
 (``t_rx_ns``, taken right after the read returns, i.e. when the chunk's last
 byte was read), publishes them as a :class:`~bus_schema.messages.RawChunk`
-(unless ``raw`` is off) and hands them to the parser. When the port is
+(unless ``raw`` is off) and hands them to the parser; it says once at start, on
+stdout, what it reads and what it publishes (:func:`start_line`). When the port is
 missing, disappears or errors, it is reopened with exponential backoff;
 every reopen after a loss counts one ``reconnects`` once the port proves
 alive (bytes arrive, or it stays open a second without error). Nothing
@@ -52,6 +53,7 @@ NO_VALID_FRAME_S = 5.0  # bytes without one valid frame this long: "degraded" (a
 DEVICE_INFO_FIRST_S = 1.0  # the first repeats come soon: a subscriber's declaration may still be on its way
 DEVICE_INFO_PERIOD_S = 10.0  # then this often, for a subscriber that joins late
 NETWORK_SCHEMES = ("socket", "rfc2217")  # URL schemes that name a TCP host and port
+LOOP_COUNTERS = ("bytes", "reconnects", "open_failures", "port_errors", "parser_errors")  # read_loop's
 STANDARD_BAUDS = (300, 600, 1200, 2400, 4800, 9600, 14400, 19200, 28800, 38400, 57600, 115200, 230400,
                   460800, 500000, 921600, 1000000)
 
@@ -185,11 +187,20 @@ class ReaderService(Service):
     :data:`DEVICE_INFO_FIRST_S`, doubling up to every
     :data:`DEVICE_INFO_PERIOD_S`. Status is "degraded" while the port is not open, and while
     bytes come but no valid frame has for :data:`NO_VALID_FRAME_S`.
+
+    Health has every counter of a reader from the first report, zero until it happens:
+    ``frames_ok``, ``frames_bad``, ``frames_bad_<reason>`` for each of ``bad_reasons`` (the
+    parser's) and ``invalid`` (:class:`FrameBook`), :data:`LOOP_COUNTERS`, and the reader's own
+    ``counters`` (``dropped``, ``fixes``, ...).
     """
 
     def __init__(self, *args, extra_rates: Callable[[], dict[str, float]] | None = None,
-                 device: dict[str, object] | None = None, **kwargs):
+                 device: dict[str, object] | None = None, bad_reasons: Iterable[str] = (),
+                 counters: Iterable[str] = (), **kwargs):
         super().__init__(*args, **kwargs)
+        self.counters.declare(["frames_ok", "frames_bad",
+                               *(f"frames_bad_{reason}" for reason in (*bad_reasons, FrameBook.INVALID)),
+                               *LOOP_COUNTERS, *counters])
         self.extra_rates = extra_rates
         self.port_open = False
         self.port_detail = "starting"
@@ -281,6 +292,7 @@ def read_loop(svc: ReaderService, port: PortConfig, on_data: Callable[[bytes, in
         Called with the host time when a read returned nothing (flush timeouts).
     """
     raw_pub = svc.publisher(keys.raw(svc.prefix, svc.unit, port.device), RawChunk) if port.raw else None
+    print(start_line(svc, port), flush=True)
     backoff = port.backoff_min_s
     was_open = False
     while not svc.stopping:
@@ -313,6 +325,21 @@ def read_loop(svc: ReaderService, port: PortConfig, on_data: Callable[[bytes, in
             _close(ser)
         if not svc.stopping and svc.sleep(backoff):
             break
+
+
+def start_line(svc: ReaderService, port: PortConfig) -> str:
+    """What a reader says once at start, as fusion and the recorder do: its device, where it reads
+    it, the keys it publishes (``imu-reader: sparkfun-imu-6dof-v4 (binary) on /dev/ttyUSB0 at
+    115200 baud -> d2s2/unit1/sensor/imu, d2s2/unit1/raw/imu``)."""
+    facts = svc.device or {}
+    device = str(facts.get("model") or port.device)
+    if facts.get("format"):
+        device += f" ({facts['format']})"
+    where = str(facts["gpsd"]) if facts.get("gpsd") else f"{port.url} at {port.baud} baud"
+    published = [keys.sensor(svc.prefix, svc.unit, port.device)]
+    if port.raw:
+        published.append(keys.raw(svc.prefix, svc.unit, port.device))
+    return f"{svc.name}: {device} on {where} -> {', '.join(published)}"
 
 
 def _close(ser) -> None:
