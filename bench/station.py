@@ -119,7 +119,7 @@ def _web_up(port: int, owner, timeout: float = 20.0) -> None:
 def man_down(workdir: Path) -> dict:
     from bus_schema import Alert, codec, keys
     from services.common.bus import BusConfig, open_session
-    from tools.radio import Relay, radio_config, station_config
+    from tools.radio import Relay, radio_config, socket_endpoint, station_config
     from tools.stack import Stack, free_port
     from tools.tak import TakClient, write_taky_config
 
@@ -128,8 +128,8 @@ def man_down(workdir: Path) -> dict:
     relay = viewer = stream = None
     at_station: list[tuple[str, int]] = []
     try:
-        station.router("--config", str(station_config(workdir / "router-station.json5", sockets / "station.sock")),
-                       name="station-router")
+        station.router("--config", str(station_config(workdir / "router-station.json5")),
+                       "--listen", socket_endpoint(sockets / "station.sock"), name="station-router")
         relay = Relay(sockets / "radio.sock", sockets / "station.sock")
         cim.router("--config", str(radio_config(workdir / "router-cim.json5")), "--connect", relay.endpoint)
         tak_port, web_port = free_port(), free_port()

@@ -110,15 +110,10 @@ def test_every_script_has_a_module_folder():
 
 @pytest.mark.parametrize("config", ["router-cim.json5", "router-cim-wideband.json5", "router-station.json5"])
 def test_router_configs_start_a_real_router(procs, config, tmp_path):
-    # ``--listen`` adds to the config's own endpoint (7447), which another test or a local router may hold:
-    # start from a copy without it, so the router binds only a free port.
-    text = (ROOT / "config" / config).read_text()
-    stripped, n = re.subn(r"listen: \{ endpoints: \[[^\]]*\] \},", "listen: { endpoints: [] },", text)
-    assert n == 1, f"{config}: no listen endpoints to strip"
-    copy = tmp_path / config
-    copy.write_text(stripped)
+    # ``--listen`` replaces the config's own endpoint (7447, which another test or a local router may hold):
+    # the router binds only the free port it is given
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = procs.module("services.router", "--config", str(copy), "--listen", endpoint)
+    proc = procs.module("services.router", "--config", str(ROOT / "config" / config), "--listen", endpoint)
     line = proc.wait_line("listening on", timeout=20)
     assert line.endswith(f"listening on {endpoint}"), line
 
@@ -193,3 +188,24 @@ def test_a_built_wheel_holds_every_data_file_the_packages_read(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     (wheel,) = (tmp_path / "dist").glob("*.whl")
     assert data <= set(zipfile.ZipFile(wheel).namelist()), data - set(zipfile.ZipFile(wheel).namelist())
+
+
+def test_the_command_lines_endpoints_replace_the_configs():
+    """The shipped configs say where a router runs by default (7447, the station's name); a deployment's
+    --listen and --connect say where this one runs, in their place (a second router on one host, a
+    backup station), and the file's stand only when none is given."""
+    import json
+
+    from services.router.cli import build_config, parse_args
+
+    tls = str(ROOT / "config" / "tls" / "router-cim-tls.json5")
+
+    def endpoints(*argv):
+        conf = build_config(parse_args(list(argv)))
+        return [json.loads(conf.get_json(f"{kind}/endpoints")) for kind in ("listen", "connect")]
+
+    listen, connect = endpoints("--config", tls)
+    assert listen and connect == ["tls/station:7448"]
+    assert endpoints("--config", tls, "--listen", "tcp/127.0.0.1:7450", "--connect", "tls/10.0.0.2:7448") == \
+        [["tcp/127.0.0.1:7450"], ["tls/10.0.0.2:7448"]]
+    assert endpoints("--config", tls, "--connect", "tls/10.0.0.2:7448")[0] == listen

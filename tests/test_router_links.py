@@ -207,15 +207,15 @@ def test_one_host_radio_relay_throttles_only_the_link(procs, tmp_path):
     (tools/radio.py). Its local subscriber gets every sample; across the relay only nav at 1 Hz."""
     import tempfile
 
-    from tools.radio import Relay, radio_config, station_config
+    from tools.radio import Relay, radio_config, socket_endpoint, station_config
     from tools.stack import free_port
 
     sockets = Path(tempfile.mkdtemp(prefix="d2s2-t-"))
     relay = None
     try:
         station_ep, cim_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
-        procs.module("services.router", "--config", str(station_config(tmp_path / "st.json5", sockets / "st.sock")),
-                     "--listen", station_ep).wait_line("listening")
+        procs.module("services.router", "--config", str(station_config(tmp_path / "st.json5")),
+                     "--listen", station_ep, "--listen", socket_endpoint(sockets / "st.sock")).wait_line("listening")
         relay = Relay(sockets / "radio.sock", sockets / "st.sock")
         procs.module("services.router", "--config", str(radio_config(tmp_path / "cim.json5")), "--listen", cim_ep,
                      "--connect", relay.endpoint).wait_line("listening")

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from bench.evaluate import error_stats, horizontal_error_m, load
-from tools.radio import Relay, radio_config, station_config
+from tools.radio import Relay, radio_config, socket_endpoint, station_config
 from tools.stack import PYTHON, ROOT, Stack, start_system
 
 DEADLINE_S = 270  # the whole demo must end by itself in under 5 minutes
@@ -48,8 +48,8 @@ def run(scenario: str, seed: int, out: Path, duration_s: float | None = None) ->
     relay = None
     _say(f"d2s2 demo: scenario {scenario!r}, seed {seed}; logs in {out / 'logs'}")
     try:
-        station.router("--config", str(station_config(out / "router-station.json5", sockets / "station.sock")),
-                       name="station-router")
+        station.router("--config", str(station_config(out / "router-station.json5")),
+                       "--listen", socket_endpoint(sockets / "station.sock"), name="station-router")
         relay = Relay(sockets / "radio.sock", sockets / "station.sock")
         station.start("recorder-station", "services.recorder", "-o", str(station_mcap), "--unit", "station")
         kids = start_system(stack, scenario=scenario, seed=seed, mcap=mcap, bft_snapshot=team, duration_s=duration_s,

@@ -87,23 +87,25 @@ class Relay:
 
 
 def radio_config(out: Path, source: Path = ROOT / "config" / "router-cim.json5") -> Path:
-    """The CIM router config with its radio rules (downsampling, QoS) on the relay's link protocol only,
-    and without its own listen endpoint (the stack gives the router a free port: a router of this host on
-    7447 is left alone)."""
+    """The CIM router config with its radio rules (downsampling, QoS) on the relay's link protocol only
+    (the stack gives the router a free port with ``--listen``, in place of the config's 7447)."""
     text = source.read_text()
-    text = text.replace('listen: { endpoints: ["tcp/127.0.0.1:7447"] },', "listen: { endpoints: [] },")
     text = re.sub(r"^(\s*)flows: \[\"egress\"\],", rf'\1link_protocols: ["{PROTOCOL}"],\n\1flows: ["egress"],',
                   text, flags=re.M)
     out.write_text(text)
     return out
 
 
-def station_config(out: Path, sock: Path, source: Path = ROOT / "config" / "router-station.json5") -> Path:
-    """The station router config, also listening on the unix socket the relay forwards to."""
+def station_config(out: Path, source: Path = ROOT / "config" / "router-station.json5") -> Path:
+    """The station router config with its rules on the relay's link protocol only; give it
+    ``--listen`` the socket the relay forwards to (:func:`socket_endpoint`) and its own port."""
     text = source.read_text()
     text = re.sub(r"^(\s*)flows: \[\"egress\"\],", rf'\1link_protocols: ["{PROTOCOL}"],\n\1flows: ["egress"],',
                   text, flags=re.M)
-    text = text.replace('listen: { endpoints: ["tcp/0.0.0.0:7447"] },',
-                        f'listen: {{ endpoints: [{json.dumps(PROTOCOL + "/" + str(sock))}] }},')
     out.write_text(text)
     return out
+
+
+def socket_endpoint(sock: Path) -> str:
+    """The Zenoh endpoint of a unix socket of the relay."""
+    return f"{PROTOCOL}/{sock}"

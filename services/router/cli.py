@@ -1,7 +1,7 @@
 """``d2s2-router``: a real Zenoh router, in-process (eclipse-zenoh, mode "router").
 
-Takes zenohd's JSON5 config format (``--config``), plus ``--listen`` and
-``--connect`` endpoints that are applied on top of it. Multicast scouting is
+Takes zenohd's JSON5 config format (``--config``); ``--listen`` and
+``--connect`` endpoints, when given, replace the config's. Multicast scouting is
 always off: routers are linked by explicit endpoints.
 
 Downsampling and QoS overrides are for the radio, never for the services of
@@ -33,9 +33,11 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = ArgumentParser(prog="d2s2-router", description=__doc__.splitlines()[0])
     parser.add_argument("--listen", action="append", default=[], metavar="EP",
-                        help=f"endpoint to listen on, added to the config's, repeatable (default {DEFAULT_LISTEN} if none)")
+                        help=f"endpoint to listen on, repeatable; replaces the config's (default: the config's, "
+                             f"else {DEFAULT_LISTEN})")
     parser.add_argument("--connect", action="append", default=[], metavar="EP",
-                        help="another router to link to (e.g. the station across the radio), added to the config's, repeatable")
+                        help="another router to link to (e.g. the station across the radio), repeatable; replaces "
+                             "the config's (default: the config's)")
     parser.add_argument("--config", metavar="FILE.json5", help="router config in zenohd's JSON5 format")
     args = parser.parse_args(argv)
     for endpoint in args.listen:
@@ -53,14 +55,15 @@ def _endpoints(conf: zenoh.Config, path: str) -> list[str]:
 
 
 def build_config(args: argparse.Namespace) -> zenoh.Config:
-    """The config file (if any), with ``--listen`` and ``--connect`` added to its endpoints."""
+    """The config file (if any), ``--listen`` and ``--connect`` in place of its endpoints when given
+    (the file holds a deployment's defaults, the command line says where this router runs)."""
     if args.config and not os.path.isfile(args.config):
         raise ConfigError(f"--config {args.config}: no such file")
     base = zenoh_config(BusConfig(connect=(), zenoh_config=args.config), mode="router")
     # Without a file, zenoh's built-in router default (tcp/[::]:7447) is not "the config's":
     # taking it would make every router also bind 7447 on all interfaces.
-    listen = (_endpoints(base, "listen/endpoints") if args.config else []) + list(args.listen)
-    connect = _endpoints(base, "connect/endpoints") + list(args.connect)
+    listen = list(args.listen) or (_endpoints(base, "listen/endpoints") if args.config else [])
+    connect = list(args.connect) or _endpoints(base, "connect/endpoints")
     conf = zenoh_config(BusConfig(connect=tuple(dict.fromkeys(connect)), zenoh_config=args.config), mode="router",
                         listen=tuple(dict.fromkeys(listen or [DEFAULT_LISTEN])))
     check_downsampling(conf, args.config)
