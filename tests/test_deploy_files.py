@@ -118,7 +118,8 @@ def test_router_configs_start_a_real_router(procs, config, tmp_path):
     assert line.endswith(f"listening on {endpoint}"), line
 
 
-@pytest.mark.parametrize("config", ["router-cim.json5", "router-cim-wideband.json5", "tls/router-cim-tls.json5"])
+@pytest.mark.parametrize("config", ["router-cim.json5", "router-cim-wideband.json5", "tls/router-cim-tls.json5",
+                                    "acl/router-cim-acl.json5"])
 def test_cim_router_configs_send_alerts_first_and_never_throttle_them(config):
     """Man-down alerts cross the radio at real-time priority and no downsampling rule holds them back."""
     import zenoh
@@ -133,7 +134,8 @@ def test_cim_router_configs_send_alerts_first_and_never_throttle_them(config):
     assert not [rule for rule in rules if zenoh.KeyExpr(rule["key_expr"]).intersects(alert)]
 
 
-@pytest.mark.parametrize("config", ["router-cim.json5", "router-cim-wideband.json5", "tls/router-cim-tls.json5"])
+@pytest.mark.parametrize("config", ["router-cim.json5", "router-cim-wideband.json5", "tls/router-cim-tls.json5",
+                                    "acl/router-cim-acl.json5"])
 def test_every_cim_service_health_is_throttled_on_the_radio(config):
     """A CIM service whose 1 Hz Health had no rule would cross at full rate (pass-monitor's once took
     a quarter of the radio budget): every service of compose's CIM profile has one."""
@@ -147,7 +149,7 @@ def test_every_cim_service_health_is_throttled_on_the_radio(config):
     assert not missing, missing
 
 
-def test_both_cim_router_configs_throttle_the_radio_the_same_way():
+def test_every_cim_router_config_throttles_the_radio_the_same_way():
     import zenoh
 
     def downsampling(path):
@@ -155,6 +157,7 @@ def test_both_cim_router_configs_throttle_the_radio_the_same_way():
 
     plain = downsampling(ROOT / "config" / "router-cim.json5")
     assert plain and plain == downsampling(ROOT / "config" / "tls" / "router-cim-tls.json5")
+    assert plain == downsampling(ROOT / "config" / "acl" / "router-cim-acl.json5")
     rules = {rule["key_expr"]: rule["freq"] for item in plain for rule in item["rules"]}
     assert len(rules) == sum(len(item["rules"]) for item in plain)
     # a wildcard rule shares one timer among its keys: only blocking rules (freq 0) may use one
