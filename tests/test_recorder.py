@@ -745,3 +745,32 @@ def test_sink_keeps_distinct_messages_that_repeat_a_seq_and_drops_only_true_dupl
     assert lats == [f.lat_deg for f in fixes]
     summary = read_metadata(tmp_path / "seq.mcap")["summary"][0]
     assert (summary["repeated_seq_total"], summary["duplicates_total"]) == ("4", "1")
+
+
+@pytest.mark.parametrize("rotate_s", [None, 1.0], ids=["one-file", "rotating"])
+def test_a_restarted_recorder_never_overwrites_what_an_earlier_run_recorded(tmp_path, rotate_s):
+    """A supervisor (systemd, compose) or a reboot starts the recorder again with the same -o: it goes
+    on in the next free file, and every file of the earlier run stays byte for byte as it was."""
+    key = keys.sensor("d2s2", UNIT, "imu")
+
+    def run(first_seq: int) -> list[Path]:
+        clock = FakeClock()
+        sink = RecordingSink(SinkConfig(path=tmp_path / "cim.mcap", rotate_s=rotate_s, fsync=False), clock=clock)
+        for seq in range(first_seq, first_seq + 250):
+            sink.add(key, _imu(seq), time.time_ns())
+            clock.t += 0.01
+            sink.tick()
+        sink.close()
+        return sink.files
+
+    first = run(0)
+    kept = {path: path.read_bytes() for path in first}
+    second = run(1000)
+    assert not set(first) & set(second)
+    assert {path: path.read_bytes() for path in first} == kept
+    names = [p.name for p in first + second]
+    if rotate_s:
+        assert names == [f"cim-{i:03d}.mcap" for i in range(len(names))]
+    else:
+        assert names == ["cim.mcap", "cim-001.mcap"]
+    assert [r.sequence for p in second for r in iter_records(p)] == list(range(1000, 1250))

@@ -306,13 +306,18 @@ class RecordingSink:
 
     def _segment_path(self, index: int) -> Path:
         path = self.config.path
-        if not self.rotating:
+        if not self.rotating and index == 0:
             return path
         return path.with_name(f"{path.stem}-{index:03d}{path.suffix or '.mcap'}")
 
     def _open_segment(self) -> None:
+        # never over a file of an earlier run: a recorder restarted (after a crash, a reboot, by its
+        # supervisor) with the same -o goes on with the next free name, PATH-001.mcap and on
         self._segment += 1
         path = self._segment_path(self._segment)
+        while path.exists():
+            self._segment += 1
+            path = self._segment_path(self._segment)
         path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = BusMcapWriter(path, chunk_size=self.config.chunk_size, compression=self.config.compression)
         self.files.append(path)
