@@ -19,10 +19,10 @@ demo: $(STAMP)
 
 # What only Debian has, installed when missing (as root, with apt): `ip` (iproute2) for the two-host
 # tests, Chromium and its driver for the tests that open a page in a real browser, gpsd for the
-# gps-reader's gpsd mode against the real daemon.
+# gps-reader's gpsd mode against the real daemon, systemd-analyze (systemd) to verify the unit files.
 SYSTEM_PKGS = $(if $(shell command -v ip),,iproute2) \
               $(if $(shell command -v chromium),,chromium) $(if $(shell command -v chromedriver),,chromium-driver) \
-              $(if $(wildcard /usr/sbin/gpsd),,gpsd)
+              $(if $(wildcard /usr/sbin/gpsd),,gpsd) $(if $(shell command -v systemd-analyze),,systemd)
 system-deps:
 	@[ -z "$(strip $(SYSTEM_PKGS))" ] || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 \
 	  && echo "installing $(strip $(SYSTEM_PKGS))" && apt-get update -qq \
