@@ -8,6 +8,7 @@ backlog is full drops the SYNs, so a connect hangs as it does over a dead
 radio link, where the old sender blocked the loop 2 s per try), then comes up.
 
     python tests/test_bft_tak.py --connect EP --units alpha,bravo --rate-hz 2   # the publisher
+    python tests/test_bft_tak.py bft HANG_S [bft's options]       # bft, its TAK connects hanging HANG_S
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import socket
 import ssl
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 import xml.etree.ElementTree as ET
@@ -224,34 +226,49 @@ def _read_until(conn: socket.socket, needle: bytes, timeout: float = 10.0) -> by
     return data
 
 
-@pytest.mark.timeout(30)
-def test_send_never_blocks_while_the_server_is_away():
+@pytest.mark.timeout(60)
+def test_send_never_blocks_while_the_server_is_away(caplog):
+    """With one TAK server's connect hanging (for longer than this test: nothing ends it but the
+    test) and another refusing, send() returns, the queues keep the newest, and close() ends the
+    sender without waiting for the hanging connect. No stopwatch: a send() or a close() that waited
+    for that connect would wait until the test gave up on it."""
     hole = BlackHole()
     refused = free_port()
     payload = cot.position_event(_nav(), now_ns=time.time_ns())
     out = cot.CotOut([cot.CotTarget("tcp", "127.0.0.1", hole.port), cot.CotTarget("tcp", "127.0.0.1", refused),
-                      cot.CotTarget("udp", "127.0.0.1", refused)], queue_len=64)
+                      cot.CotTarget("udp", "127.0.0.1", refused)], queue_len=64, connect_timeout_s=3600.0)
+    hanging = out.links[0]
     try:
-        time.sleep(0.2)   # the sender is mid-connect on the black hole, retrying the refused port
+        # the refused port fails twice (its first try, then one after the backoff): every link's first
+        # connect has started by then, and the black hole's is still under way
+        wait_for(lambda: out.counters()["errors"] >= 2, 20, what="the refused port's connects failing")
         times_ns = []
-        for _ in range(5000):
-            t0 = time.perf_counter_ns()
-            out.send(payload)
-            times_ns.append(time.perf_counter_ns() - t0)
+
+        def sends():
+            for _ in range(5000):
+                t0 = time.perf_counter_ns()
+                out.send(payload)
+                times_ns.append(time.perf_counter_ns() - t0)
+
+        sender = threading.Thread(target=sends, name="sends", daemon=True)
+        sender.start()
+        sender.join(30)
+        assert not sender.is_alive(), f"send() waits for the hanging connect: {len(times_ns)} of 5000 calls returned"
+        assert not hanging.connected and hanging.counts["errors"] == 0   # all 5000 returned while it hung
         times_ns.sort()
-        median_us, p99_us, max_us = (times_ns[len(times_ns) // 2] / 1e3, times_ns[int(len(times_ns) * 0.99)] / 1e3,
-                                     times_ns[-1] / 1e3)
-        print(f"send() with the TAK server away: median {median_us:.1f} us, p99 {p99_us:.1f} us, "
-              f"max {max_us:.0f} us over {len(times_ns)} calls")
-        # not a speed bound (how fast send() is belongs in bench/): the old sender blocked 2 s per
-        # call on the connect, so every call returning in under a quarter of that is the behaviour
-        assert max_us < 500_000
-        counts = wait_for(lambda: (c := out.counters())["errors"] >= 2 and c, 5, what="connect errors counted")
-        assert counts["connected"] == 1 and counts["sent"] > 0        # udp is "up"; the two tcp ones are not
+        print(f"send() with the TAK server away: median {times_ns[len(times_ns) // 2] / 1e3:.1f} us, "
+              f"max {times_ns[-1] / 1e3:.0f} us over {len(times_ns)} calls")   # a report, not a bound (bench/)
+        counts = wait_for(lambda: (c := out.counters())["sent"] > 0 and c, 20, what="udp sending")
+        assert counts["connected"] == 1                               # udp is "up"; the two tcp ones are not
         assert counts["dropped"] >= 2 * (5000 - 64)                   # the two tcp queues kept the newest 64
-        t0 = time.perf_counter()
+        # one warning per outage, however many connects the refused port has failed since
+        refusals = [r for r in caplog.records
+                    if r.name == "bft.cot" and f":{refused}: cannot connect" in r.getMessage()]
+        assert len(refusals) == 1 and out.links[1].counts["errors"] >= 2, (refusals, out.links[1].counts)
         out.close()
-        assert time.perf_counter() - t0 < 2.0                         # a hanging connect does not hold the exit
+        out._thread.join(20)
+        assert not out._thread.is_alive(), "close() waits for the hanging connect"
+        assert hanging.counts["errors"] == 0   # it ended still hanging: given up, not waited for
     finally:
         out.close()
         hole.close()
@@ -428,7 +445,13 @@ def test_a_wearer_down_reaches_the_tak_client_as_911_and_its_cancel(procs, route
         viewer.close()
 
 
-@pytest.mark.timeout(60)
+#: how long the bft of the test below lets one TAK connect hang: longer than the test (the kernel gives
+#: up on an unanswered SYN first, after about two minutes), so while the server is away its first
+#: connect is under way the whole time, and what the loop does meanwhile it does during that connect
+HANGING_CONNECT_S = 600.0
+
+
+@pytest.mark.timeout(180)
 def test_bft_feeds_a_tak_server_and_keeps_its_loop_while_the_server_is_away(procs, router, tmp_path):
     tak_port, web_port = free_port(), free_port()
     hole = BlackHole(tak_port)
@@ -436,9 +459,10 @@ def test_bft_feeds_a_tak_server_and_keeps_its_loop_while_the_server_is_away(proc
     udp.bind(("127.0.0.1", 0))
     udp.settimeout(10)
     try:
-        bft = procs.module("services.bft", "--connect", router, "--web", f"127.0.0.1:{web_port}",
+        bft = procs.start([PYTHON, __file__, "bft", str(HANGING_CONNECT_S),
+                           "--connect", router, "--web", f"127.0.0.1:{web_port}",
                            "--cot", f"tcp://127.0.0.1:{tak_port}", "--cot", f"udp://127.0.0.1:{udp.getsockname()[1]}",
-                           "--callsign-prefix", "E1-", "--table-period", "0.25")
+                           "--callsign-prefix", "E1-", "--table-period", "0.25"])
         procs.start([PYTHON, __file__, "--connect", router, "--units", "alpha,bravo", "--rate-hz", "4"])
         units = f"http://127.0.0.1:{web_port}/units.json"
 
@@ -450,32 +474,36 @@ def test_bft_feeds_a_tak_server_and_keeps_its_loop_while_the_server_is_away(proc
 
         wait_for(heard, 20, what="both units at bft")
 
-        # The server is away (connects hang): the loop still turns on time and the mesh still gets SA.
+        # The server is away (its connect hangs): the loop still turns and the mesh still gets SA. A loop
+        # that waited for the connect would print no table, send no datagram, until the connect ended.
         tables = lambda: sum(" alpha " in line for line in list(bft.stdout_lines))  # noqa: E731  (its row)
         tables_before, lat_before = tables(), _get_json(units)
-        t0 = time.monotonic()
+        wait_for(lambda: tables() - tables_before >= 6, 30,
+                 what="six more tables while the TAK server's connect hangs (the loop waits for it)")
         datagrams = set()
-        while time.monotonic() - t0 < 3.0:
-            datagrams.add(ET.fromstring(udp.recvfrom(65536)[0]).get("uid"))
-        printed = tables() - tables_before
-        # 12 on time; a loop blocked by the connects (the old sender: 2 s per try) prints 1 or 2
-        assert printed >= 6, f"{printed} tables in {time.monotonic() - t0:.1f} s at a 0.25 s period: loop blocked"
-        assert datagrams == {"d2s2-alpha", "d2s2-bravo"}
+        deadline = time.monotonic() + 30
+        while datagrams != {"d2s2-alpha", "d2s2-bravo"} and time.monotonic() < deadline:
+            try:
+                datagrams.add(ET.fromstring(udp.recvfrom(65536)[0]).get("uid"))
+            except TimeoutError:
+                pass
+        assert datagrams == {"d2s2-alpha", "d2s2-bravo"}, f"the mesh got CoT of {datagrams} in 30 s"
         alpha = lambda rows: next(r for r in rows if r["unit"] == "alpha")  # noqa: E731
-        assert alpha(_get_json(units))["lat_deg"] > alpha(lat_before)["lat_deg"]   # positions keep flowing
-        t1 = time.perf_counter()
-        _get_json(units)
-        print(f"/units.json with the TAK server away: {1e3 * (time.perf_counter() - t1):.1f} ms; "
-              f"{printed} tables in 3 s")
+        wait_for(lambda: alpha(_get_json(units))["lat_deg"] > alpha(lat_before)["lat_deg"], 20,
+                 what="alpha's position to move on at bft")                 # positions keep flowing
+        # and all of that while the first connect was still under way: it has not failed yet
+        assert not [line for line in bft.stderr_lines if "cannot connect" in line], bft.stderr_lines
+        print(f"{tables() - tables_before} tables with the TAK server away")
 
-        # The server comes up on that port: bft's backoff finds it, and a TAK client sees the team.
+        # The server comes up on that port: bft's connect (the kernel's next SYN, or a retry after it was
+        # refused) finds it, and a TAK client sees the team.
         hole.close()
         t_up = time.monotonic()
         start_taky(procs, tmp_path, tak_port)
         viewer = TakClient(tak_port)
         try:
             for unit in ("alpha", "bravo"):
-                got = viewer.wait(_uid_type(f"d2s2-{unit}", "a-f-G-U-C"), 30, f"{unit} at the TAK client")
+                got = viewer.wait(_uid_type(f"d2s2-{unit}", "a-f-G-U-C"), 90, f"{unit} at the TAK client")
                 assert got.find("detail/contact").get("callsign") == f"E1-{unit}"
                 assert got.get("how") == "m-g"
                 point = got.find("point")
@@ -486,7 +514,9 @@ def test_bft_feeds_a_tak_server_and_keeps_its_loop_while_the_server_is_away(proc
             viewer.close()
         assert bft.stop() == 0
         assert "Traceback" not in bft.output
-        assert sum("cannot connect" in line for line in bft.stderr_lines) == 1   # one line per outage
+        # one line per outage at most (none when the hanging connect itself reached the server);
+        # test_send_never_blocks_while_the_server_is_away counts it over several refused connects
+        assert sum("cannot connect" in line for line in bft.stderr_lines) <= 1, bft.stderr_lines
     finally:
         hole.close()
         udp.close()
@@ -534,5 +564,23 @@ def publish(argv=None) -> int:
     return 0
 
 
+def bft_with_hanging_connects(argv) -> None:
+    """``bft`` whose TAK connects may hang for ``argv[0]`` s instead of the sender's default (5 s): what
+    its loop does while one connect is under way can then be told apart from what it does between
+    connects without a stopwatch. The rest of ``argv`` is bft's own."""
+    from services.bft import cli as bft_cli
+
+    hang_s = float(argv[0])
+
+    class HangingConnects(cot.CotOut):
+        def __init__(self, targets, **kwargs):
+            super().__init__(targets, **dict(kwargs, connect_timeout_s=hang_s))
+
+    bft_cli.CotOut = HangingConnects
+    bft_cli.main(argv[1:])
+
+
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["bft"]:
+        bft_with_hanging_connects(sys.argv[2:])
     sys.exit(publish())
