@@ -1,5 +1,6 @@
 """device-sim in real time as a real process: ptys, a ports file, paced frames, clean exits."""
 
+import dataclasses
 import json
 import re
 import signal
@@ -15,6 +16,9 @@ from devices.sentences import checksum_hex
 from support import PYTHON, wait_for
 
 SIM = [PYTHON, "-m", "simulator"]
+#: the simulator maps its scenario clock onto the host clock once, from two readings; a few ms
+#: cover that and the clocks' slew over a run (a simulator writing ahead is seconds early)
+EARLY_SLACK_NS = 20_000_000
 
 
 def _imu_frames(data: bytes) -> list[int]:
@@ -37,6 +41,14 @@ def _imu_frames(data: bytes) -> list[int]:
 
 
 def test_ptys_stream_valid_frames_at_the_scenario_rates(procs, tmp_path):
+    """Each port carries the model's bytes for this seed, in order, none of them before its time.
+
+    The pacing is checked on the side a loaded machine cannot blur: a byte read at host time T was
+    written no later than T, so no frame may be read before its scheduled arrival (a simulator that
+    wrote ahead of the scenario clock, or all at once, fails). How late frames come is the machine's
+    business, not the simulator's: the read goes on until the first seconds of every device are in."""
+    from simulator import devices, realtime, scenario
+
     ports_file = tmp_path / "ports.json"
     sim = procs.start([*SIM, "--scenario", "demo", "--seed", "2", "--ports-file", str(ports_file),
                        "--duration", "30"])
@@ -46,39 +58,49 @@ def test_ptys_stream_valid_frames_at_the_scenario_rates(procs, tmp_path):
     assert set(ports) == {"imu", "compass", "gps"} and all(p.startswith("/dev/pts/") for p in ports.values())
     lines = {d: serial.serial_for_url(p, baudrate=b, timeout=0.05)
              for (d, p), b in zip(ports.items(), (115200, 19200, 4800))}
+    # enough to see every device at work: 6 s of IMU frames and compass sentences, six GPS epochs
+    enough = {"imu": lambda b: len(b) >= 600 * 22, "compass": lambda b: b.count(b"\r\n") >= 60,
+              "gps": lambda b: b.count(b"GGA,") >= 6}
+    got = {d: bytearray() for d in lines}
+    reads = {d: [] for d in lines}    # (host time just after the read, bytes read so far)
     try:
-        streaming = sim.wait_line("device-sim: streaming", timeout=20)
-        start_ns = int(re.search(r"from t_ns (\d+)", streaming).group(1))   # its first frame's (wall-clock) time
-        got = {d: bytearray() for d in lines}
-        deadline = time.monotonic() + 30
-        first = None
-        while time.monotonic() < deadline:
+        deadline = time.monotonic() + 60          # only against a hang
+        while not all(enough[d](got[d]) for d in got) and time.monotonic() < deadline:
             for d, line in lines.items():
-                got[d] += line.read(4096)
-            if first is None and got["imu"]:
-                first = time.monotonic()
-            if first is not None and time.monotonic() - first > 6.0:
-                break
-        # what was written since the stream began, whenever this loop first got to read (a first read
-        # late on a loaded machine returns what waited in the pty)
-        span = (time.time_ns() - start_ns) / 1e9
+                chunk = line.read(4096)
+                if chunk:
+                    got[d] += chunk
+                    reads[d].append((time.time_ns(), len(got[d])))
     finally:
         for line in lines.values():
             line.close()
-    # byte for byte what the model emits for this seed (the IMU's bytes do not depend on the start time)
-    from simulator import devices, scenario
-    expected = b"".join(devices.simulate(scenario.load("demo"), 2, 30.0).imu.frames())
-    assert len(got["imu"]) > 1000 and bytes(got["imu"]) == expected[:len(got["imu"])]
+    assert all(enough[d](got[d]) for d in got), {d: len(b) for d, b in got.items()}
+    start_ns = int(re.search(r"from t_ns (\d+)", sim.wait_line("device-sim: streaming", timeout=20)).group(1))
+
+    # byte for byte what the model emits for this seed and start (the GPS sentences carry the time)
+    model = devices.simulate(dataclasses.replace(scenario.load("demo"), start_ns=start_ns), 2, 30.0)
+    plan = realtime.schedule(model)
+    for k, d in enumerate(realtime.DEVICES):
+        idx = np.flatnonzero(plan.dev == k)
+        expected = b"".join(plan.data[i] for i in idx)
+        assert bytes(got[d]) == expected[:len(got[d])], d
+        # none early: the write that holds the last byte of each read was due by the time of the read
+        ends = np.cumsum([len(plan.data[i]) for i in idx])
+        due_ns = start_ns + plan.t_s[idx] * 1e9
+        early = [(t_read, n, due_ns[np.searchsorted(ends, n)] - t_read) for t_read, n in reads[d]
+                 if due_ns[np.searchsorted(ends, n)] > t_read + EARLY_SLACK_NS]
+        assert not early, (d, "read before they were due (host ns, bytes, ns early):", early[:5])
     counters = _imu_frames(bytes(got["imu"]))
-    assert len(counters) >= 0.9 * 100 * span and len(counters) <= 1.1 * 100 * span + 5
+    assert len(counters) == len(got["imu"]) // 22
+    assert counters == [c % 65536 for c in range(counters[0], counters[0] + len(counters))]
     compass = [s for s in bytes(got["compass"]).split(b"\r\n") if s.startswith(b"$C") and b"*" in s]
-    assert len(compass) == pytest.approx(10 * span, rel=0.2)
+    assert len(compass) >= 60
     for s in compass:
         body, cc = s[1:].split(b"*")
         assert checksum_hex(body) == cc.decode()
     nmea = [s + b"\r\n" for s in bytes(got["gps"]).split(b"\r\n") if s.startswith(b"$GP")]
     ids = [NMEAReader.parse(s, validate=1).msgID for s in nmea]
-    assert ids.count("GGA") == pytest.approx(span, abs=2) and "RMC" in ids and "GST" in ids
+    assert ids.count("GGA") >= 6 and "RMC" in ids and "GST" in ids
     sim.signal(signal.SIGTERM)
     assert sim.wait(timeout=15) == 0
     assert "device-sim: done (stopped)" in sim.output
