@@ -3,6 +3,11 @@
 The values are checked against the simulator's own model of the same run:
 ``simulate(scenario, seed)`` with the start time device-sim printed gives
 the exact counts, sentences and epochs it wrote.
+
+Nothing here depends on how fast the machine is: the simulator runs long enough for readers that
+start late and is stopped once they have published what the checks need; a host receive time is
+only held to what the simulator had written by then (never earlier), and the timestamps the
+readers derive are held to the simulator's truth by the clock models' own rules.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ import dataclasses
 import json
 import math
 import re
+import signal
 
 import numpy as np
 import pytest
@@ -18,13 +24,20 @@ import pytest
 from bus_schema.messages import CompassSample, GpsFix, ImuSample, RawChunk
 from devices.constants import STANDARD_GRAVITY_MPS2
 from devices.sparkfun_6dof import Calibration
+from services.common.reader import byte_time_ns
 from support import PYTHON, wait_for
 from test_readers import Bus
 
 from simulator import devices as simulator
 from simulator import scenario as scenario_mod
 
-SCENARIO, SEED, DURATION_S = "demo", 3, 12.0
+SCENARIO, SEED = "demo", 3
+#: device-sim's run: long enough for readers that start late; it is stopped once they have ENOUGH
+RUN_S = 60.0
+ENOUGH = {ImuSample: 1000, CompassSample: 100, GpsFix: 8}   # about 10 s of each device
+#: the simulator maps its scenario clock onto the host clock once, from two readings: a few ms cover
+#: that and the clocks' slew over a run, when a receive time is held to the write it cannot precede
+SLACK_NS = 20_000_000
 
 
 def _jitter(t: np.ndarray, ideal: np.ndarray) -> tuple[float, float]:
@@ -62,7 +75,7 @@ def test_simulated_devices_end_to_end(procs, router, tmp_path):
 def _run(procs, router, bus, tmp_path):
     ports_file = tmp_path / "ports.json"
     sim = procs.start([PYTHON, "-m", "simulator", "--scenario", SCENARIO, "--seed", str(SEED),
-                       "--ports-file", str(ports_file), "--duration", str(DURATION_S), "--connect", router])
+                       "--ports-file", str(ports_file), "--duration", str(RUN_S), "--connect", router])
     wait_for(ports_file.exists, 20, what="the ports file")
     ports = json.loads(ports_file.read_text())
     sc = scenario_mod.load(SCENARIO)
@@ -75,16 +88,20 @@ def _run(procs, router, bus, tmp_path):
     ]
     line = sim.wait_line("streaming", timeout=20)
     start_ns = int(re.search(r"from t_ns (\d+)", line).group(1))
-    assert sim.wait(DURATION_S + 30) == 0
-    wait_for(lambda: bus.of(GpsFix) and bus.of(GpsFix)[-1].t_utc_ns >= start_ns + int((DURATION_S - 2) * 1e9),
-             10, what="the last GPS fixes")
+    # however late the readers came: once each has published about 10 s, what they published while
+    # the devices streamed is what is checked (the deadline is only against a hang: the run's end)
+    wait_for(lambda: all(len(bus.of(cls)) >= n for cls, n in ENOUGH.items()), RUN_S + 10,
+             what=f"{ENOUGH} from the readers: {[(c.__name__, len(bus.of(c))) for c in ENOUGH]}")
+    samples, got, fixes, chunks = bus.of(ImuSample), bus.of(CompassSample), bus.of(GpsFix), bus.of(RawChunk)
     health = {name: bus.wait_health(name, lambda h: h.counters.get("frames_ok", 0) > 0)
               for name in ("imu-reader", "compass-reader", "gps-reader")}
+    sim.signal(signal.SIGTERM)
+    assert sim.wait(20) == 0, sim.output
     for r in readers:
         r.stop()
         assert r.popen.returncode == 0
 
-    model = simulator.simulate(dataclasses.replace(sc, start_ns=start_ns), SEED, DURATION_S)
+    model = simulator.simulate(dataclasses.replace(sc, start_ns=start_ns), SEED, RUN_S)
     report = {}
 
     # ---------------------------------------------------------------- IMU
@@ -92,13 +109,7 @@ def _run(procs, router, bus, tmp_path):
     sent = np.flatnonzero(imu.sent)
     by_count = {int(imu.count[i]): i for i in sent}
     cal = Calibration(accel_range_g=sc.imu.accel_range_g, active=sc.imu.active)
-    samples = bus.of(ImuSample)
-    assert samples, "no IMU sample"
     idx = np.array([by_count[s.count] for s in samples])
-    # the readers start while the simulator already streams (late on a loaded machine): from the first
-    # frame a reader published on, it publishes (nearly) every one
-    assert idx[0] < sent[sent.size // 2], ("the IMU reader's first sample", idx[0], "of", sent.size)
-    assert len(samples) > 0.8 * np.count_nonzero(sent >= idx[0])
     active = imu.active_idx
     for s, i in zip(samples[::37], idx[::37]):
         counts = imu.counts[i][active].tolist()
@@ -106,10 +117,15 @@ def _run(procs, router, bus, tmp_path):
         assert s.accel_mps2 == pytest.approx(cal.accel_mps2(imu.counts[i][3:6]).tolist())
         assert s.gyro_radps == pytest.approx(cal.gyro_radps(imu.counts[i][6:9]).tolist())
         assert s.mag_ut == pytest.approx(cal.mag_ut(imu.counts[i][0:3]).tolist())
+    # the readers start while the simulator already streams (late on a loaded machine): from the first
+    # frame a reader published on, it publishes every one
     assert [s.count for s in samples] == [int(imu.count[i]) for i in sent[sent >= idx[0]]][:len(samples)]
     t_true = start_ns + imu.t_s[idx] * 1e9
     t_ns = np.array([s.t_ns for s in samples])
     t_rx = np.array([s.t_rx_ns for s in samples])
+    # a frame is never received before the simulator wrote it (how much later is the machine's doing)
+    early = np.flatnonzero(t_rx < start_ns + imu.t_rx_s[idx] * 1e9 - SLACK_NS)
+    assert early.size == 0, ("IMU frames received before they were written", early[:10])
     warm = _settled(t_rx, t_true, samples.__len__() // 5)
     std_ns, ptp_ns = _jitter(t_ns[warm:], t_true[warm:])
     std_rx, ptp_rx = _jitter(t_rx[warm:], t_true[warm:])
@@ -125,16 +141,17 @@ def _run(procs, router, bus, tmp_path):
 
     # ---------------------------------------------------------------- compass
     comp = model.compass
-    got = bus.of(CompassSample)
-    assert got, "no compass sample"
     sim_rx = start_ns + comp.t_rx_s * 1e9
+    byte_ns = byte_time_ns(sc.compass.baud)
     # the first sample: the sentence with its values nearest in time; then they follow one by one
     same = [k for k in range(comp.t_s.size) if comp.heading_deg[k] == got[0].heading_deg
             and comp.pitch_deg[k] == got[0].pitch_deg and comp.roll_deg[k] == got[0].roll_deg]
     k0 = min(same, key=lambda k: abs(sim_rx[k] - got[0].t_rx_ns))
-    assert k0 < comp.t_s.size // 2 and len(got) > 0.8 * (comp.t_s.size - k0)   # from its first sample on, as the IMU
-    for i, c in enumerate(got):
+    for i, c in enumerate(got):          # from its first sample on, every sentence, as the IMU
         k = k0 + i
+        # received when the simulator had written it or later; stamped when its first byte was sent
+        assert c.t_rx_ns >= sim_rx[k] - SLACK_NS, (i, k, (sim_rx[k] - c.t_rx_ns) / 1e6, "ms early")
+        assert c.t_rx_ns - c.t_ns == len(comp.sentences[k]) * byte_ns, (i, k)
         assert c.heading_deg == pytest.approx(float(comp.heading_deg[k]))
         assert c.pitch_deg == pytest.approx(float(comp.pitch_deg[k])) and c.roll_deg == pytest.approx(float(comp.roll_deg[k]))
         fx, fy, fz = comp.accel_g[k]
@@ -142,16 +159,16 @@ def _run(procs, router, bus, tmp_path):
                                               -fz * STANDARD_GRAVITY_MPS2])
         mx, my, mz = comp.mag_mg[k]
         assert c.mag_ut == pytest.approx([mx * 0.1, -my * 0.1, -mz * 0.1])
+    # its t_ns is a host receive time less the sentence's time on the wire: its rate is the host's
+    # scheduling as much as the compass's, so it is reported, not bounded (every sentence is there, above)
     t_c = np.array([c.t_ns for c in got], float)
     compass_rate = (len(got) - 1) / ((t_c[-1] - t_c[0]) / 1e9)
     report["compass"] = dict(samples=len(got), rate_hz=compass_rate, true_rate_hz=sc.compass.rate_hz)
-    assert abs(compass_rate - sc.compass.rate_hz) / sc.compass.rate_hz < 0.01
 
     # ---------------------------------------------------------------- GPS
     epochs = {ep.t_utc_ns: ep for ep in model.gps}
-    fixes = bus.of(GpsFix)
-    from_first = [t for t in epochs if t >= fixes[0].t_utc_ns]                # from its first fix on, as the IMU
-    assert len(from_first) > len(model.gps) // 2 and len(fixes) >= len(from_first) - 3
+    from_first = sorted(t for t in epochs if t >= fixes[0].t_utc_ns)        # from its first fix on, as the IMU
+    assert [f.t_utc_ns for f in fixes] == from_first[:len(fixes)]
     for f in fixes:
         ep = epochs[f.t_utc_ns]
         if ep.fix is None:
@@ -163,15 +180,20 @@ def _run(procs, router, bus, tmp_path):
         # the satellites come in GGA: a reader that opened its port mid-epoch has a first fix without it
         assert f.num_sats == ep.fix["num_sats"] or (f is fixes[0] and "GPGGA" not in f.sentences), f
         assert (f.pos_std_m is not None) == sc.gps.gst
+        # the epoch is received once the simulator has written its last sentence; it is stamped with
+        # its fix time on the host clock, after the receiver's latency and before its receipt
+        assert f.t_rx_ns >= start_ns + ep.t_rx_s[-1] * 1e9 - SLACK_NS, f
+        assert f.t_utc_ns + sc.gps.latency_s * 1e9 - SLACK_NS <= f.t_ns <= f.t_rx_ns, f
+    # t_ns = UTC + the least delay seen so far (serial and scheduling only ever delay): an epoch that came
+    # late never moves the offset up, so how late the machine made any of them does not show in t_ns
+    offsets = np.array([f.t_ns - f.t_utc_ns for f in fixes])
+    assert np.all(np.diff(offsets) <= 0), offsets
     t_g = np.array([f.t_ns for f in fixes], float)
     gps_rate = (len(fixes) - 1) / ((t_g[-1] - t_g[0]) / 1e9)
-    offsets = np.array([f.t_ns - f.t_utc_ns for f in fixes], float) / 1e6
     report["gps"] = dict(fixes=len(fixes), rate_hz=gps_rate, true_rate_hz=sc.gps.rate_hz,
-                         t_ns_minus_utc_ms=(float(offsets.min()), float(offsets.max())))
-    assert abs(gps_rate - sc.gps.rate_hz) / sc.gps.rate_hz < 0.01
-    assert not math.isnan(gps_rate)
+                         t_ns_minus_utc_ms=(float(offsets.min()) / 1e6, float(offsets.max()) / 1e6))
 
-    raw = b"".join(c.data for c in bus.of(RawChunk) if c.device == "gps")
+    raw = b"".join(c.data for c in chunks if c.device == "gps")
     assert raw.count(b"$") >= 4 * len(fixes)
     print("\nend-to-end:", json.dumps(report, indent=1))
 
@@ -183,7 +205,7 @@ def test_devices_served_on_tcp_ports_as_ser2net_does(procs, router, tmp_path):
     try:
         urls_file = tmp_path / "urls.json"
         sim = procs.start([PYTHON, "-m", "simulator", "--scenario", SCENARIO, "--seed", str(SEED),
-                           "--serve", "127.0.0.1:0", "--urls-file", str(urls_file), "--duration", "10"])
+                           "--serve", "127.0.0.1:0", "--urls-file", str(urls_file), "--duration", str(RUN_S)])
         wait_for(urls_file.exists, 20, what="the URLs file")
         urls = json.loads(urls_file.read_text())
         assert all(u.startswith("socket://127.0.0.1:") for u in urls.values()), urls
@@ -194,8 +216,9 @@ def test_devices_served_on_tcp_ports_as_ser2net_does(procs, router, tmp_path):
                      "--connect", router)
         procs.module("services.gps_reader", "--port", urls["gps"], "--baud", str(sc.gps.baud), "--connect", router)
         wait_for(lambda: len(bus.of(ImuSample)) > 300 and len(bus.of(CompassSample)) > 20
-                 and any(g.fix for g in bus.of(GpsFix)), 30, what="samples of all three devices over TCP")
-        assert sim.wait(40) == 0
+                 and any(g.fix for g in bus.of(GpsFix)), RUN_S + 10, what="samples of all three devices over TCP")
+        sim.signal(signal.SIGTERM)
+        assert sim.wait(20) == 0, sim.output
         imu = bus.of(ImuSample)
         assert all(abs(math.sqrt(sum(a * a for a in m.accel_mps2)) - 9.81) < 3.0 for m in imu[:50])
     finally:
