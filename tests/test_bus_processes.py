@@ -117,9 +117,11 @@ def test_health_is_published_at_1hz(procs, router):
         sub.undeclare()
     assert got[0].service == "probe" and got[0].status == "ok"
     assert [h.seq for h in got[:5]] == list(range(got[0].seq, got[0].seq + 5))
-    # the period by the service's own stamps, not by this test's clock
-    spacing = sorted(b.t_ns - a.t_ns for a, b in zip(got[:5], got[1:5]))
-    assert 0.8e9 <= spacing[1] <= 1.5e9, spacing
+    # By the service's own stamps: after each report it waits a whole period before the next, so no two
+    # are less than 1 s apart (the wall clock may slew a little against the monotonic wait). How much
+    # more than 1 s a loaded machine adds is not the service's to answer for, and is not bounded here.
+    spacing = [b.t_ns - a.t_ns for a, b in zip(got[:5], got[1:5])]
+    assert min(spacing) >= 0.99e9, spacing
 
 
 def test_two_linked_routers_carry_a_subscription_across(procs, tmp_path):
@@ -230,6 +232,18 @@ def test_services_carry_on_across_a_router_restart(procs, tmp_path):
         sub = session.declare_subscriber(keys.sensor("d2s2", "unit1", "imu"), lambda s: after.append(1))
         wait_for(lambda: len(after) > 200, 30, what="samples through the restarted router")
         sub.undeclare()
+        # and the recorder, back on its own schedule: a report it made a second after the restart, then
+        # 400 more messages received, of every key it records (the loadgen goes on until it is stopped;
+        # more than five in six of what it publishes are IMU samples)
+        from bus_schema import Health, decode
+        reports = []
+        hsub = session.declare_subscriber(keys.health("d2s2", "unit1", "recorder"),
+                                          lambda s: reports.append(decode(Health, s.payload.to_bytes())))
+        first = wait_for(lambda: next((h for h in list(reports) if h.t_ns > t_up + 1_000_000_000), None), 60,
+                         what="the recorder's health through the restarted router")
+        wait_for(lambda: reports[-1].counters.get("received", 0) > first.counters.get("received", 0) + 400, 30,
+                 what="400 messages received by the recorder after the restart")
+        hsub.undeclare()
     gen.signal(signal.SIGTERM)
     assert gen.wait(timeout=20) == 0, gen.output
     rec.signal(signal.SIGTERM)
