@@ -207,7 +207,8 @@ def test_live_mode_keeps_a_valid_gpx_of_the_team_on_disk(procs, router, tmp_path
             for unit in ("unit1", "unit2")]
     checks = 0
     deadline = time.monotonic() + 30
-    while any(g.popen.poll() is None for g in gens) and time.monotonic() < deadline:
+    # looking while the team walks, and at least three times however slowly the looks go on this machine
+    while (checks < 3 or any(g.popen.poll() is None for g in gens)) and time.monotonic() < deadline:
         ok, err = gpx_valid(gpx)  # whenever we look, the file is whole and valid
         assert ok, err
         checks += 1
