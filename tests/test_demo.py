@@ -28,6 +28,9 @@ def test_the_demo_ends_by_itself_and_writes_its_files(tmp_path):
     assert {"d2s2/unit1/sensor/imu", "d2s2/unit1/nav/fused", "d2s2/unit1/nav/ins"} <= topics
     ok, err = gpx_valid(out / "demo.gpx")
     assert ok, err
-    assert {"gps", "ins", "fused"} <= set(tracks_of(out / "demo.gpx"))
+    assert {"gps", "ins", "fused", "smoothed"} <= set(tracks_of(out / "demo.gpx"))
+    assert "(after the mission: fusion smooth)" in text
+    report = (out / "report.html").read_text()
+    assert "unit1" in report and ("<img" in report or "<svg" in report)
     assert (out / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert ET.parse(out / "demo.gpx").getroot() is not None

@@ -5,8 +5,9 @@ on a unix socket that counts what crosses it; the CIM router's radio rules
 apply to that link only). On the CIM side: device simulator on
 pseudo-terminals, the three readers, fusion (fused and INS-only), the
 man-down alarm (pass-monitor) and the recorder; on the station side: bft and a recorder of the team. When the
-simulated walk is over, the CIM's recording is exported to GPX and PNG and a
-summary is printed: distance walked, GPS-only / INS-only / fused error against
+simulated walk is over, what follows a mission: the CIM's recording smoothed
+(``fusion smooth``), exported to GPX and PNG, and the mission report; and a
+summary is printed: distance walked, GPS-only / INS-only / fused / smoothed error against
 the simulator's truth, the bytes per second that crossed the radio, what the
 station recorded, and the files written.
 
@@ -102,12 +103,17 @@ def run(scenario: str, seed: int, out: Path, duration_s: float | None = None) ->
             relay.close()
         shutil.rmtree(sockets, ignore_errors=True)
 
-    export = subprocess.run([PYTHON, "-m", "services.gpx_exporter", str(mcap), "-o", str(gpx), "--plot", str(png)],
-                            cwd=ROOT, capture_output=True, text=True, timeout=120)
-    if export.returncode != 0:
-        _say(f"gpx-exporter failed: {export.stderr.strip()}")
-        return 1
-    _summary(mcap, [mcap, gpx, png, team, station_mcap], time.monotonic() - t_start, radio)
+    # after the mission, as the README says: the smoothed track, the GPX and its picture, the report
+    smoothed, report = out / "smoothed.mcap", out / "report.html"
+    for what, command in (
+            ("fusion smooth", ["services.fusion", "smooth", str(mcap), "-o", str(smoothed)]),
+            ("gpx-exporter", ["services.gpx_exporter", str(mcap), str(smoothed), "-o", str(gpx), "--plot", str(png)]),
+            ("the mission report", ["services.gpx_exporter", str(mcap), str(smoothed), "--report", str(report)])):
+        done = subprocess.run([PYTHON, "-m", *command], cwd=ROOT, capture_output=True, text=True, timeout=180)
+        if done.returncode != 0:
+            _say(f"{what} failed: {done.stderr.strip()}")
+            return 1
+    _summary(mcap, [mcap, gpx, png, team, station_mcap, smoothed, report], time.monotonic() - t_start, radio)
     return 0
 
 
@@ -141,9 +147,14 @@ def _summary(mcap: Path, files: list[Path], elapsed_s: float, radio=None) -> Non
     _say("")
     _say(f"Distance walked (truth): {walked:.0f} m in {(truth[-1, 0] - truth[0, 0]) / 1e9:.0f} s")
     _say(f"{'track':8s} {'points':>7s} {'RMS':>9s} {'max':>9s} {'end':>9s}   horizontal error against the truth")
-    for name, track in (("gps", tracks.gps), ("ins", tracks.nav["ins"]), ("fused", tracks.nav["fused"])):
+    after = load(files[5]).nav.get("smoothed") if files[5].exists() else None
+    for name, track in (("gps", tracks.gps), ("ins", tracks.nav["ins"]), ("fused", tracks.nav["fused"]),
+                        ("smoothed", after)):
+        if track is None:
+            continue
         s = error_stats(track, truth)
-        _say(f"{name:8s} {s['n']:7d} {_fmt(s['rms_m'])} {_fmt(s['max_m'])} {_fmt(s['end_m'])}")
+        _say(f"{name:8s} {s['n']:7d} {_fmt(s['rms_m'])} {_fmt(s['max_m'])} {_fmt(s['end_m'])}"
+             + ("   (after the mission: fusion smooth)" if name == "smoothed" else ""))
     fused = tracks.nav["fused"]
     if len(fused) and len(truth):
         outdoors = truth[truth[:, 5] > 0]
@@ -171,7 +182,8 @@ def _summary(mcap: Path, files: list[Path], elapsed_s: float, radio=None) -> Non
     for path in files:
         if path.exists():
             _say(f"  {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}  ({_size(path.stat().st_size)})")
-    _say(f"Demo finished in {elapsed_s:.0f} s. Open {files[2]} to see the tracks; {files[0].name} opens in Foxglove.")
+    _say(f"Demo finished in {elapsed_s:.0f} s. Open {files[2]} to see the tracks and {files[6]} for the mission "
+         f"report; {files[0].name} opens in Foxglove.")
 
 
 def main(argv=None) -> int:
