@@ -185,3 +185,18 @@ def test_a_recording_across_the_step_is_renavigated_as_it_came(walk, tmp_path):
     clean = {n["t_ns"]: n for n in fused if n["lat_deg"] is not None}
     moved = [_distance_m(n, clean[n["t_ns"]]) for n in smoothed if n["t_ns"] in clean]
     assert len(moved) > 600 and max(moved) < 10.0
+
+
+@pytest.mark.parametrize("silent_s, lost", [(1.5, 0), (3.0, 2)])
+def test_a_gap_in_the_imu_just_after_the_step_still_makes_one_step(walk, silent_s, lost):
+    """Two samples on the new clock, then the IMU silent (a reader reopening its port): a short gap
+    stays in the run held, a long one breaks it and the next run makes the step; either way one step,
+    and only the two samples before a long gap are lost."""
+    messages = stepped(walk)
+    t0 = walk[0][1].log_time_ns
+    at = t0 + int((AT_S + LAG_S["imu"] - STEP_S) * 1e9)
+    imu_after = [i for i, (kind, msg) in enumerate(messages) if kind == "imu" and at <= msg.t_ns < t0]
+    silent = set(imu_after[2:2 + int(silent_s * 100)])
+    engine, navs = run([m for i, m in enumerate(messages) if i not in silent])
+    assert engine.counters["clock_steps"] == 1 and engine.counters["imu_out_of_order"] == lost
+    assert sum(n["t_ns"] < t0 + int((AT_S - STEP_S / 2) * 1e9) for n in navs) > 300

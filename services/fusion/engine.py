@@ -79,7 +79,8 @@ class FusionConfig:
     predictor_tau_att_s: float = 0.5
     max_gap_s: float = 0.5                        # longer IMU gaps are not integrated
     future_s: float = 5.0                         # a sample this far ahead of its stream is held as suspect
-    clock_step_s: float = 1.0                     # the CIM's clock stepped back at least this much: re-based
+    clock_step_s: float = 2.0                     # the CIM's clock stepped back at least this much: re-based (more
+                                                  # than twice the latest a measurement comes, so it is put on its clock)
     clock_step_confirm: int = 5                   # ... when this many IMU samples in a row say so
     align_s: float = 1.0
     yaw_wait_s: float = 3.0                       # wait this long for a compass heading
@@ -419,6 +420,8 @@ class FusionEngine:
             newest = self._newest_imu_t
             if newest is not None and msg.t_ns + clock.offset <= newest:
                 released = clock.hold(msg, newest, self._imu_interval_ns)
+                if clock.dropped:                       # a run held before this one was out of order
+                    self.counters["imu_out_of_order"] += clock.take_dropped()
                 if released is None:
                     self.counters["imu_out_of_order"] += 1
                     return False
@@ -426,7 +429,7 @@ class FusionEngine:
                     return False                    # held: taken or counted out of order later
                 self.counters["clock_steps"] += 1
                 return [self._push_imu(m, m.t_ns + clock.offset) for m in released][-1]
-            if clock.held:
+            if clock.held or clock.dropped:
                 self.counters["imu_out_of_order"] += clock.drop_held()
             return self._push_imu(msg, msg.t_ns + clock.offset)
         t = clock.measurement_t(msg.t_ns, self._newest_imu_t)

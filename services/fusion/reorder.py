@@ -136,6 +136,7 @@ class ClockSteps:
         self.offset = 0
         self.steps: list[tuple[int, int]] = []     # (filter time from which, offset)
         self.held: list = []                       # IMU messages behind, in order among themselves
+        self.dropped = 0                           # held messages given up as out of order
 
     def measurement_t(self, t_ns: int, newest_t: int | None) -> int:
         """``t_ns`` on the filter's time: the offset that puts it nearest the newest IMU sample."""
@@ -151,9 +152,14 @@ class ClockSteps:
         refused as out of order; [] while held; the held messages, now on the new offset, once
         ``confirm`` of them make a step."""
         t = msg.t_ns + self.offset
-        held = self.held
-        if newest_t - t < self.min_step_ns or (held and not 0 < msg.t_ns - held[-1].t_ns <= self.min_step_ns):
+        if newest_t - t < self.min_step_ns:
             return None
+        held = self.held
+        if held and not 0 < msg.t_ns - held[-1].t_ns <= self.min_step_ns:
+            # not in line with the run held (a gap in it, or the clock stepped again): the run
+            # was out of order, and a new one starts from this sample
+            self.dropped += len(held)
+            held.clear()
         held.append(msg)
         if len(held) < self.confirm:
             return []
@@ -163,9 +169,15 @@ class ClockSteps:
         return held
 
     def drop_held(self) -> int:
-        """Forget the held messages (a sample in order came: they were out of order); how many."""
-        n = len(self.held)
-        self.held = []
+        """Forget the held messages (a sample in order came: they were out of order), and return how
+        many were given up since the last call."""
+        n = len(self.held) + self.dropped
+        self.held, self.dropped = [], 0
+        return n
+
+    def take_dropped(self) -> int:
+        """How many held messages were given up (a run broken) since the last call."""
+        n, self.dropped = self.dropped, 0
         return n
 
     def host_time(self, t_ns: int) -> int:
