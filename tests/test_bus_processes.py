@@ -200,6 +200,14 @@ def test_bus_options_command_line_then_environment_then_defaults():
     assert (bus.connect, bus.prefix, bus.unit) == (("tcp/127.0.0.1:7447",), "d2s2", "unit1")
     with pytest.raises(ConfigError):
         bus_config_from_args(parser.parse_args([]), {"D2S2_UNIT": "a/b"})
+    # the credentials file too (a unit file's environment), the command line first
+    creds = str(ROOT / "config" / "acl" / "client-unit1.json5")
+    assert bus_config_from_args(parser.parse_args([]), {"D2S2_ZENOH_CONFIG": creds}).zenoh_config == creds
+    other = str(ROOT / "config" / "acl" / "client-unit2.json5")
+    assert bus_config_from_args(parser.parse_args(["--zenoh-config", other]),
+                                {"D2S2_ZENOH_CONFIG": creds}).zenoh_config == other
+    with pytest.raises(ConfigError, match="D2S2_ZENOH_CONFIG /no/such.json5: no such file"):
+        bus_config_from_args(parser.parse_args([]), {"D2S2_ZENOH_CONFIG": "/no/such.json5"})
 
 
 def test_services_carry_on_across_a_router_restart(procs, tmp_path):

@@ -81,7 +81,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
                        help=f"router endpoint, repeatable: the service starts on the first that answers "
                             f"(env D2S2_CONNECT, comma-separated; default {DEFAULT_CONNECT})")
     group.add_argument("--zenoh-config", metavar="FILE.json5",
-                       help="Zenoh JSON5 config file applied before the options above")
+                       help="Zenoh JSON5 config file applied before the options above: credentials, TLS "
+                            "(env D2S2_ZENOH_CONFIG)")
     group.add_argument("--prefix", help=f"key prefix (env D2S2_PREFIX; default {DEFAULT_PREFIX})")
     group.add_argument("--unit", help=f"unit id (env D2S2_UNIT; default {DEFAULT_UNIT})")
 
@@ -105,9 +106,10 @@ def bus_config_from_args(args: argparse.Namespace, environ: dict | None = None) 
         keys.unit_all(prefix, unit)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    zconf = getattr(args, "zenoh_config", None)
+    zconf = getattr(args, "zenoh_config", None) or env.get("D2S2_ZENOH_CONFIG") or None
     if zconf and not os.path.isfile(zconf):
-        raise ConfigError(f"--zenoh-config {zconf}: no such file")
+        source = "--zenoh-config" if getattr(args, "zenoh_config", None) else "D2S2_ZENOH_CONFIG"
+        raise ConfigError(f"{source} {zconf}: no such file")
     return BusConfig(connect=connect, zenoh_config=zconf, prefix=prefix, unit=unit)
 
 
