@@ -37,12 +37,15 @@ class BusMcapWriter:
         Uncompressed bytes per chunk before a chunk is closed.
     compression : str
         "zstd" (default), "lz4" or "none".
+    exclusive : bool
+        Refuse (FileExistsError) a path that exists instead of truncating it.
     """
 
-    def __init__(self, path, *, chunk_size: int = 256 * 1024, compression: str = "zstd"):
+    def __init__(self, path, *, chunk_size: int = 256 * 1024, compression: str = "zstd", exclusive: bool = False):
         if isinstance(path, (str, os.PathLike)):
             self.path = Path(path)
-            self._stream: BinaryIO = open(self.path, "wb")
+            # exclusive: FileExistsError rather than over a file that is there
+            self._stream: BinaryIO = open(self.path, "xb" if exclusive else "wb")
             self._owns = True
         else:
             self.path = None

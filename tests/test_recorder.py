@@ -774,3 +774,9 @@ def test_a_restarted_recorder_never_overwrites_what_an_earlier_run_recorded(tmp_
     else:
         assert names == ["cim.mcap", "cim-001.mcap"]
     assert [r.sequence for p in second for r in iter_records(p)] == list(range(1000, 1250))
+    assert read_metadata(second[0])["session"][0]["previous_file"] == first[-1].name
+    # the earlier run's first file moved away (copied off the CIM): the next run still goes on after the
+    # highest, so the newest recording is never the lowest name
+    first[0].unlink()
+    third = run(2000)
+    assert third[0].name == f"cim-{len(names):03d}.mcap"

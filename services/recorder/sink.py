@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import platform
+import re
 import socket
 import time
 from dataclasses import dataclass, field
@@ -284,7 +285,8 @@ class RecordingSink:
         self.files: list[Path] = []
         self.started_ns = time.time_ns()
         self._writer: BusMcapWriter | None = None
-        self._segment = -1
+        first, self._earlier_file = self._earlier_run()
+        self._segment = first - 1
         self._invalid_channels: dict[str, int] = {}
         self._foxglove_channels: dict[str, int] = {}
         self._seg_counts: dict[str, int] = {}
@@ -310,16 +312,35 @@ class RecordingSink:
             return path
         return path.with_name(f"{path.stem}-{index:03d}{path.suffix or '.mcap'}")
 
+    def _earlier_run(self) -> tuple[int, str]:
+        """(first segment index, name of the last file) after what an earlier run left under this name:
+        a recorder restarted with the same -o (after a crash, a reboot, by its supervisor) goes on
+        after the highest segment there (PATH itself counting as 0), never over any of it."""
+        path = self.config.path
+        pattern = re.compile(rf"{re.escape(path.stem)}-(\d{{3,}}){re.escape(path.suffix or '.mcap')}")
+        found = {0: path.name} if path.exists() else {}
+        if path.parent.is_dir():
+            for other in path.parent.iterdir():
+                match = pattern.fullmatch(other.name)
+                if match:
+                    found[int(match.group(1))] = other.name
+        if not found:
+            return 0, ""
+        last = max(found)
+        return last + 1, found[last]
+
     def _open_segment(self) -> None:
-        # never over a file of an earlier run: a recorder restarted (after a crash, a reboot, by its
-        # supervisor) with the same -o goes on with the next free name, PATH-001.mcap and on
         self._segment += 1
         path = self._segment_path(self._segment)
-        while path.exists():
-            self._segment += 1
-            path = self._segment_path(self._segment)
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = BusMcapWriter(path, chunk_size=self.config.chunk_size, compression=self.config.compression)
+        while True:
+            try:
+                self._writer = BusMcapWriter(path, chunk_size=self.config.chunk_size,
+                                             compression=self.config.compression, exclusive=True)
+                break
+            except FileExistsError:          # another recorder took this name first
+                self._segment += 1
+                path = self._segment_path(self._segment)
         self.files.append(path)
         self._invalid_channels = {}
         self._foxglove_channels = {}
@@ -338,7 +359,7 @@ class RecordingSink:
             "start_time_utc": _iso(self.started_ns),
             "segment": str(self._segment),
             "segment_start_time_ns": str(now_ns),
-            "previous_file": self.files[-2].name if len(self.files) > 1 else "",
+            "previous_file": self.files[-2].name if len(self.files) > 1 else self._earlier_file,
             "host": socket.gethostname(),
             "python": platform.python_version(),
             "units": ",".join(sorted(self._units)),
