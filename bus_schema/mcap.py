@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import heapq
 import os
+import re
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -528,19 +529,33 @@ def iter_merged(paths, topics: Iterable[str] | None = None, *, damaged: dict | N
         yield Record(topic, type_name, item[5], item[0], item[3], item[4])
 
 
-def steps_back(path, topic: str, min_step_ns: int) -> int:
-    """How often ``topic``'s log times go back by ``min_step_ns`` or more in the order they were
-    recorded: the publisher's clock stepped back (a recording then holds two stretches of the same
-    time, which log-time order would mix)."""
-    newest, steps = None, 0
-    for item, _ in _items(path, [topic], False):
-        t = item[0]
-        if newest is not None and newest - t >= min_step_ns:
-            steps += 1
-            newest = t              # the clock has stepped: go on from where it is now
-        elif newest is None or t > newest:
-            newest = t
-    return steps
+def recorded_order(paths) -> list:
+    """Files in the order a recorder wrote them: by folder and name, ``NAME-NNN.mcap`` by its number
+    after ``NAME.mcap`` (a rotated or restarted recording), not as a shell glob sorts them."""
+    def key(path):
+        path = Path(path)
+        match = re.fullmatch(r"(.*)-(\d{3,})", path.stem)
+        base, index = (match.group(1), int(match.group(2))) if match else (path.stem, 0)
+        return str(path.parent), base, index, path.name
+    return sorted(paths, key=key)
+
+
+def steps_back(paths, topic: str, min_step_ns: int) -> list:
+    """The files (of ``paths``, read one after the other in the order given) in which ``topic``'s log
+    times go back by ``min_step_ns`` or more from the newest before, in the order they were recorded:
+    the publisher's clock stepped back (a recording then holds two stretches of the same time, which
+    log-time order would mix), within a file or from one file to the next."""
+    newest, found = None, []
+    for path in [paths] if isinstance(paths, (str, os.PathLike)) else paths:
+        for item, _ in _items(path, [topic], False):
+            t = item[0]
+            if newest is not None and newest - t >= min_step_ns:
+                if path not in found:
+                    found.append(path)
+                newest = t              # the clock has stepped: go on from where it is now
+            elif newest is None or t > newest:
+                newest = t
+    return found
 
 
 def iter_recorded_order(paths, topics: Iterable[str]) -> Iterator[tuple[str, bytes]]:

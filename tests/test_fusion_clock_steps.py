@@ -151,6 +151,39 @@ def test_one_imu_sample_stamped_ahead_costs_that_sample(walk, lead_s):
     assert len(moved) > 600 and max(moved) < 0.2
 
 
+def _write_recording(path, pairs):
+    from bus_schema.mcap import BusMcapWriter
+
+    with BusMcapWriter(path) as writer:
+        for (kind, msg), (_, rec) in pairs:
+            writer.write_bytes(keys.sensor("d2s2", "unit1", kind), codec.encode(msg), log_time_ns=msg.t_ns,
+                               publish_time_ns=rec.publish_time_ns, type_name=type(msg).__name__)
+
+
+def test_a_step_between_two_files_of_a_restarted_recorder(walk, tmp_path):
+    """The CIM rebooted with its clock behind: the recorder's first run ends on the old clock, its
+    second (cim-001.mcap) starts on the new one. Given as a shell glob sorts them (cim-001.mcap before
+    cim.mcap), they are read in the order recorded and give what one recording across the step gives."""
+    from services.fusion.offline import run_offline
+
+    messages = stepped(walk, lag_s={k: 0.0 for k in LAG_S})
+    t0 = walk[0][1].log_time_ns
+    cut = next(i for i, (_, msg) in enumerate(messages) if msg.t_ns < t0)     # the first on the new clock
+    pairs = list(zip(messages, walk))
+    _write_recording(tmp_path / "cim.mcap", pairs[:cut])
+    _write_recording(tmp_path / "cim-001.mcap", pairs[cut:])
+    _write_recording(tmp_path / "whole.mcap", pairs)
+    results = {}
+    for name, inputs in (("whole", [tmp_path / "whole.mcap"]),
+                         ("parts", sorted(tmp_path.glob("cim*.mcap")))):
+        assert name == "whole" or [p.name for p in inputs] == ["cim-001.mcap", "cim.mcap"]
+        out = tmp_path / f"{name}-out.mcap"
+        res = run_offline(inputs, out, FusionConfig(declination_deg=2.1))
+        assert res.stepped and res.counters["clock_steps"] == 1
+        results[name] = [r.data for r in iter_records(out) if r.topic.endswith("/nav/fused")]
+    assert len(results["whole"]) > 600 and results["parts"] == results["whole"]
+
+
 def test_a_recording_across_the_step_is_renavigated_as_it_came(walk, tmp_path):
     """The recorder files messages by t_ns, and a file across a step back holds the same two minutes
     twice; fusion offline reads it in the order it was recorded and gives what the live fusion gave."""

@@ -93,8 +93,8 @@ def _file_config(args) -> FusionConfig:
 def _say_stepped(prog: str, res) -> None:
     if res.stepped:
         print(f"{prog}: {res.prefix}/{res.unit}: the CIM's clock stepped back in {', '.join(res.stepped)}: "
-              f"read in the order recorded (files in the order given), the filter's time running on across "
-              f"the step")
+              f"read in the order recorded (the recorder's files by their numbers), the filter's time running "
+              f"on across the step")
 
 
 def offline_main(argv: list[str]) -> int:

@@ -3,8 +3,9 @@
 A recording is one MCAP file or several read as one (a recording's rotated
 segments, the recordings of the team's CIMs: :func:`bus_schema.mcap.iter_merged`),
 in ``t_ns`` order; a recording across a step back of the CIM's clock in the
-order it was recorded (:func:`bus_schema.mcap.iter_recorded_order`), as the
-live fusion had it.
+order it was recorded (:func:`bus_schema.mcap.recorded_order`, then each file
+as written: :func:`bus_schema.mcap.iter_recorded_order`), as the live fusion
+had it.
 Reads any contract-following MCAP (any prefix and unit; extra channels
 ignored; a missing compass or GPS channel is fine; channels recorded under
 another publisher's schema name are accepted when the key says what they
@@ -21,7 +22,7 @@ import os
 from dataclasses import dataclass, field
 
 from bus_schema import OFFLINE_INS_SRC, OFFLINE_SRC, SMOOTHER_SRC, codec, keys
-from bus_schema.mcap import BusMcapWriter, iter_message_data, iter_recorded_order, read_metadata, steps_back, topics
+from bus_schema.mcap import BusMcapWriter, iter_message_data, iter_recorded_order, read_metadata, recorded_order, steps_back, topics
 
 from .engine import FusionConfig, FusionEngine
 from .outputs import OutputStamper
@@ -127,9 +128,10 @@ def _forward(recording, writer: BusMcapWriter, engine: FusionEngine, prefix: str
     # the CIM's clock stepped back during the recording: log-time order would mix the two stretches of
     # the same time, so the messages go to the engine as they came (its own time runs on across the step)
     step_ns = int(engine.cfg.clock_step_s * 1e9)
-    result.stepped = [str(p) for p in paths if steps_back(p, devs["imu"], step_ns)]
+    ordered = recorded_order(paths)
+    result.stepped = [str(p) for p in steps_back(ordered, devs["imu"], step_ns)]
     if result.stepped:
-        stream = iter_recorded_order(paths, kind_of)
+        stream = iter_recorded_order(ordered, kind_of)
     else:
         stream = iter_message_data(paths[0] if len(paths) == 1 else paths, kind_of)
     for topic, data in stream:

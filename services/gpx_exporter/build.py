@@ -148,7 +148,7 @@ class TrackSet:
     def _add_nav(self, nav: NavState) -> bool:
         rerun = nav.source in self._rerun and nav.src in RERUN_SRCS
         track = self._rerun[nav.source] if rerun else self.tracks[nav.source]
-        mode_key = "rerun" if rerun else nav.source
+        mode_key = f"rerun-{nav.source}" if rerun else nav.source
         previous = self._mode.get(mode_key)
         self._mode[mode_key] = nav.mode
         if nav.mode == "initializing":
