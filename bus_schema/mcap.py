@@ -558,20 +558,44 @@ def steps_back(paths, topic: str, min_step_ns: int) -> list:
     return found
 
 
-def iter_recorded_order(paths, topics: Iterable[str]) -> Iterator[tuple[str, bytes]]:
-    """``(topic, data)`` of the files in the order they were recorded: the files in the order
-    given, each in its own order; a message already given (the same topic, log time and bytes)
-    is left out. For a recording across a step back of the clock, which log-time order mixes."""
-    chosen = set(topics)
+def _recorded(paths, topics, damaged: dict | None):
+    """``(topic, type name, item)`` of the files in the order given, each in its own order, a message
+    already given (the same topic, log time and bytes) left out."""
     seen: set = set()
     for path in paths:
-        for item, channels in _items(path, chosen, False):
-            topic, data = channels.by_id[item[2]][0], item[5]
-            key = (topic, item[0], hash(data))
+        for item, channels in _items(path, topics, False, None if damaged is None else damaged.setdefault(path, [])):
+            topic, type_name = channels.by_id[item[2]]
+            key = (topic, item[0], hash(item[5]))
             if key in seen:
                 continue
             seen.add(key)
-            yield topic, data
+            yield topic, type_name, item
+
+
+def iter_recorded_order(paths, topics: Iterable[str]) -> Iterator[tuple[str, bytes]]:
+    """``(topic, data)`` of the files in the order they were recorded: the files in the order
+    given (:func:`recorded_order` sorts a recorder's), each in its own order; a message already
+    given (the same topic, log time and bytes) is left out. For a recording across a step back of
+    the clock, which log-time order mixes."""
+    for topic, _, item in _recorded(paths, set(topics), None):
+        yield topic, item[5]
+
+
+def read_recording(paths, topics: Iterable[str] | None = None, *, clock_topics: Iterable[str] = (),
+                   min_step_ns: int = 2_000_000_000, damaged: dict | None = None) -> tuple[list, Iterator[Record]]:
+    """The messages of a recording (one or several files) as :func:`iter_merged` gives them, or,
+    when one of ``clock_topics`` goes back in time by ``min_step_ns`` as recorded (the CIM's clock
+    stepped back: log-time order would mix the two stretches of the same time), in the order
+    recorded. Returns (the files where a step was seen, the records)."""
+    chosen = None if topics is None else set(topics)
+    ordered = recorded_order(list(paths))
+    stepped: list = []
+    for topic in clock_topics:
+        stepped += [p for p in steps_back(ordered, topic, min_step_ns) if p not in stepped]
+    if not stepped:
+        return [], iter_merged(list(paths), chosen, damaged=damaged)
+    return stepped, (Record(topic, type_name, item[5], item[0], item[3], item[4])
+                     for topic, type_name, item in _recorded(ordered, chosen, damaged))
 
 
 def iter_message_data(paths, topics: Iterable[str]) -> Iterator[tuple[str, bytes]]:

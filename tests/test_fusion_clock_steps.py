@@ -233,3 +233,55 @@ def test_a_gap_in_the_imu_just_after_the_step_still_makes_one_step(walk, silent_
     engine, navs = run([m for i, m in enumerate(messages) if i not in silent])
     assert engine.counters["clock_steps"] == 1 and engine.counters["imu_out_of_order"] == lost
     assert sum(n["t_ns"] < t0 + int((AT_S - STEP_S / 2) * 1e9) for n in navs) > 300
+
+
+def test_the_track_across_a_step_is_drawn_without_a_jump_back_and_forth(walk, tmp_path):
+    """The CIM's recording across a step of 20 s holds the live nav on the new clock repeating those
+    20 s, which log-time order interleaves with the old: the GPX and the report follow it as
+    recorded, a new segment where time goes back."""
+    import subprocess
+
+    from bus_schema.messages import NavState
+    from services.fusion.outputs import OutputStamper
+    from support import PYTHON
+    from test_gpx_exporter import gpx_valid
+    import xml.etree.ElementTree as ET
+
+    messages = stepped(walk, step_s=20.0)
+    engine = FusionEngine(FusionConfig(declination_deg=2.1))
+    stamper = OutputStamper("d2s2", "unit1", "fusion-live", "fused")
+    recording = tmp_path / "cim.mcap"
+    from bus_schema.mcap import BusMcapWriter
+    with BusMcapWriter(recording) as writer:     # as the recorder has it: each message as it came
+        for (kind, msg), (_, rec) in zip(messages, walk):
+            data = codec.encode(msg)             # before the engine sets its own time on it
+            engine.push(kind, msg)
+            writer.write_bytes(keys.sensor("d2s2", "unit1", kind), data, log_time_ns=codec.decode(type(msg), data).t_ns,
+                               publish_time_ns=rec.publish_time_ns, type_name=type(msg).__name__)
+            for key, nav in stamper.messages(engine.drain()):
+                if isinstance(nav, NavState):
+                    writer.write(key, nav)
+    gpx = tmp_path / "cim.gpx"
+    proc = subprocess.run([PYTHON, "-m", "services.gpx_exporter", str(recording), "-o", str(gpx)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "clock stepped back" in proc.stdout
+    ok, why = gpx_valid(gpx)
+    assert ok, why
+    ns = "{http://www.topografix.com/GPX/1/1}"
+    for trk in ET.parse(gpx).getroot().findall(f"{ns}trk"):
+        if trk.find(f"{ns}name").text != "fused":
+            continue
+        segments = trk.findall(f"{ns}trkseg")
+        assert len(segments) >= 2
+        for seg in segments:
+            pts = [(float(p.get("lat")), float(p.get("lon"))) for p in seg.findall(f"{ns}trkpt")]
+            jumps = [_distance_m({"lat_deg": a[0], "lon_deg": a[1]}, {"lat_deg": b[0], "lon_deg": b[1]})
+                     for a, b in zip(pts, pts[1:])]
+            assert max(jumps) < 5.0, max(jumps)
+    from services.gpx_exporter import report
+    units, _ = report.read([recording])
+    track = units["unit1"].fused
+    steps = [_distance_m({"lat_deg": a[1], "lon_deg": a[2]}, {"lat_deg": b[1], "lon_deg": b[2]})
+             for a, b in zip(track, track[1:])]
+    assert len(track) > 600 and max(steps) < 5.0, max(steps)

@@ -102,7 +102,7 @@ def load(paths: list[Path], *, unit: str | None, gap_s: float):
 
     Returns (TrackSet, truth points, unit, count of undecodable messages skipped).
     """
-    from bus_schema.mcap import iter_merged
+    from bus_schema.mcap import read_recording
 
     from .plot import TruthPoint
 
@@ -128,8 +128,14 @@ def load(paths: list[Path], *, unit: str | None, gap_s: float):
     truth: list[TruthPoint] = []
     bad = 0
     damaged: dict = {}
+    # across a step back of the CIM's clock the nav and the fixes repeat a stretch of time: read as
+    # recorded, each stretch is a segment of its own (a track breaks where time goes back)
+    stepped, records = read_recording(files, wanted, clock_topics=sorted(wanted), damaged=damaged)
+    if stepped:
+        print(f"gpx-exporter: the CIM's clock stepped back in {', '.join(map(str, stepped))}: read in the "
+              f"order recorded, a new segment where time goes back")
     try:
-        for record in iter_merged(files, wanted, damaged=damaged):
+        for record in records:
             try:
                 msg = record.decode()
             except codec.MessageError:

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from bus_schema import codec, keys
-from bus_schema.mcap import iter_merged, read_metadata
+from bus_schema.mcap import read_metadata, read_recording, topics
 from bus_schema.messages import RERUN_SRCS, AidReport, Alert, GpsFix, Health, NavState
 
 from .build import warn_damaged
@@ -59,7 +59,10 @@ def read(paths: list[Path]) -> tuple[dict[str, UnitLog], dict]:
         except Exception:  # a file without readable metadata still has its messages
             pass
     damaged: dict = {}
-    for rec in iter_merged(paths, damaged=damaged):
+    fused = sorted({t for path in paths for t in topics(path) if t.endswith("/nav/fused")})
+    # across a step back of the CIM's clock (its nav repeats a stretch of time) read as recorded, in order
+    stepped, records = read_recording(paths, clock_topics=fused, damaged=damaged)
+    for rec in records:
         try:
             key = keys.parse(rec.topic)
         except ValueError:
@@ -97,9 +100,10 @@ def read(paths: list[Path]) -> tuple[dict[str, UnitLog], dict]:
         warn_damaged(path, skipped)
     for log in units.values():
         _choose_fusion(log)
-        log.fused.sort()
-        log.smoothed.sort()
-        log.gps.sort()
+        if not stepped:     # several files: one time order (across a clock step, the order recorded)
+            log.fused.sort()
+            log.smoothed.sort()
+            log.gps.sort()
         log.alerts = _changes(sorted(log.alerts, key=lambda a: a[0]))
     return {u: log for u, log in sorted(units.items()) if log.fused or log.smoothed}, dict(meta)
 
