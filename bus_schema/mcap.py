@@ -547,7 +547,7 @@ def steps_back(paths, topic: str, min_step_ns: int) -> list:
     log-time order would mix), within a file or from one file to the next."""
     newest, found = None, []
     for path in [paths] if isinstance(paths, (str, os.PathLike)) else paths:
-        for item, _ in _items(path, [topic], False):
+        for item, _ in _items(path, [topic], False, []):     # a damaged chunk: the reading proper says so
             t = item[0]
             if newest is not None and newest - t >= min_step_ns:
                 if path not in found:
