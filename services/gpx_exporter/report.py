@@ -257,6 +257,10 @@ def _table(rows: list[tuple], head: tuple) -> str:
     return f"<table><tr>{th}</tr>{body}</table>"
 
 
+def _count(n: int, one: str, many: str) -> str:
+    return f"{n} {one if n == 1 else many}"
+
+
 def render(units: dict[str, UnitLog], meta: dict, sources: list[str]) -> str:
     if not units:
         raise ValueError("no unit with nav/fused or nav/smoothed in the recording")
@@ -280,7 +284,7 @@ def render(units: dict[str, UnitLog], meta: dict, sources: list[str]) -> str:
 <div class="numbers">
 <p class="distance">distance walked: <b>{dist:.0f} m</b></p>
 <p class="indoors">time without GPS (dead reckoning, as indoors): <b>{without / 60:.1f} min</b>
-in {len(outages(log.fused))} stretches</p>
+in {_count(len(outages(log.fused)), "stretch", "stretches")}</p>
 <p class="tracks">track points: {len(log.fused)} fused, {len(log.smoothed)} smoothed, {len(log.gps)} GPS fixes</p>
 </div>
 <h3>Accuracy over time</h3>
@@ -323,7 +327,7 @@ img {{ max-width: 100%; }}
 .none {{ color: #777; }}
 </style></head><body>
 <h1>Mission report</h1>
-<p class="sources">from {html.escape(", ".join(sources))}; {len(units)} units: {html.escape(", ".join(units))}</p>
+<p class="sources">from {html.escape(", ".join(sources))}; {_count(len(units), "unit", "units")}: {html.escape(", ".join(units))}</p>
 <section id="team-map"><h2>Team map</h2>
 <img class="map" alt="team tracks" src="{team_map(units)}"></section>
 {"".join(parts)}
