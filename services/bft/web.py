@@ -424,7 +424,7 @@ function renderTable() {
       `<td>${fmt(r.dist_m, 0, " m")}</td></tr>`;
   }, id));
   document.querySelector("#team tbody").innerHTML = rows.join("");
-  document.getElementById("count").textContent = `${team.units.size} units`;
+  document.getElementById("count").textContent = `${team.units.size} unit${team.units.size === 1 ? "" : "s"}`;
 }
 function renderBanner() {
   const lines = [];
