@@ -163,7 +163,7 @@ class ClockSteps:
         held.append(msg)
         if len(held) < self.confirm:
             return []
-        self.offset += newest_t + interval_ns - held[0].t_ns - self.offset
+        self.offset = newest_t + interval_ns - held[0].t_ns      # the first held follows the newest
         self.steps.append((newest_t + interval_ns, self.offset))
         self.held = []
         return held
