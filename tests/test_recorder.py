@@ -780,3 +780,19 @@ def test_a_restarted_recorder_never_overwrites_what_an_earlier_run_recorded(tmp_
     first[0].unlink()
     third = run(2000)
     assert third[0].name == f"cim-{len(names):03d}.mcap"
+
+
+def test_the_station_recorder_notices_a_silence_on_the_cims_new_clock_after_it_stepped_back():
+    """The radio-cut recovery asks for what a silence of a unit's nav missed. After the CIM's clock
+    stepped back an hour, its nav comes stamped an hour earlier: a silence then must still be seen."""
+    from services.recorder.service import Recovery
+
+    key = keys.nav("d2s2", UNIT, "fused")
+    watch = Recovery(None, None, gap_s=2.0, period_s=1.0)
+    t = 1_700_000_000_000_000_000
+    second = 1_000_000_000
+    assert [watch.missed(key, t + i * second // 10) for i in range(20)] == [None] * 20
+    assert watch.missed(key, t + 10 * second) == (t + 19 * second // 10, t + 10 * second)   # a radio cut
+    back = t + 10 * second - 3600 * second                    # the clock stepped back an hour
+    assert [watch.missed(key, back + i * second // 10) for i in range(10)] == [None] * 10
+    assert watch.missed(key, back + 8 * second) == (back + 9 * second // 10, back + 8 * second)

@@ -135,13 +135,22 @@ class Recovery:
             t_ns = codec.decode(NavState, data).t_ns
         except codec.MessageError:
             return
+        missed = self.missed(key, t_ns)
+        if missed is not None:
+            selector = (f"{keys.nav_history(parsed.prefix, parsed.unit)}"
+                        f"?since={missed[0]};until={missed[1]};period_s={self.period_s}")
+            threading.Thread(target=self._ask, args=(key, selector), daemon=True).start()
+
+    def missed(self, key: str, t_ns: int) -> tuple[int, int] | None:
+        """(since, until) of the silence that a nav message at ``t_ns`` ends, if it was longer than the
+        gap; None otherwise. A message that far *behind* the newest is the CIM's clock stepped back:
+        the watch goes on from there, so a silence after the step is noticed on the new clock too."""
         last = self._last.get(key)
-        if last is None or t_ns > last:
+        if last is None or t_ns > last or last - t_ns > self.gap_ns:
             self._last[key] = t_ns
         if last is not None and t_ns - last > self.gap_ns:
-            selector = (f"{keys.nav_history(parsed.prefix, parsed.unit)}"
-                        f"?since={last};until={t_ns};period_s={self.period_s}")
-            threading.Thread(target=self._ask, args=(key, selector), daemon=True).start()
+            return last, t_ns
+        return None
 
     def _ask(self, key: str, selector: str) -> None:
         got = 0
