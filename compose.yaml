@@ -15,11 +15,15 @@
 #   docker compose --profile station up                    on the station
 #
 # On a CIM, say where the station's router is and which serial devices the readers get, e.g.
-#   D2S2_UNIT=alpha D2S2_STATION=tls/station.example:7448 D2S2_DECLINATION_DEG=2.1 \
+#   D2S2_UNIT=alpha D2S2_STATION=tcp/station.example:7447 D2S2_DECLINATION_DEG=2.1 \
 #   D2S2_IMU_DEV=/dev/ttyUSB0 D2S2_IMU_PORT=/dev/d2s2-imu \
 #   D2S2_COMPASS_DEV=/dev/ttyUSB1 D2S2_COMPASS_PORT=/dev/d2s2-compass \
 #   D2S2_GPS_DEV=/dev/ttyACM0 D2S2_GPS_PORT=/dev/d2s2-gps docker compose --profile cim up
-# (the TLS variant of the router configs is in config/tls; README "Deploying the CIM and the station").
+# Toward a secured station the CIM router takes another config, D2S2_ROUTER_CONFIG (e.g.
+# config/tls/router-cim-tls.json5 with D2S2_STATION=tls/HOST:7448, or config/acl/router-cim-acl.json5 and
+# D2S2_ZENOH_CONFIG=config/acl/client-unit1.json5 for the CIM's services), with its certificate or
+# dictionary files mounted where the config names them (docs/security.md; README "Deploying the CIM
+# and the station").
 
 # The CIM's services share its router's network and reach it on loopback: the router's radio rules
 # (sensor streams never cross, nav/fused at 1 Hz) apply to every link but loopback, and a service
@@ -31,6 +35,7 @@ x-cim: &cim
   environment:
     D2S2_CONNECT: tcp/127.0.0.1:7447
     D2S2_UNIT: ${D2S2_UNIT:-unit1}
+    D2S2_ZENOH_CONFIG: ${D2S2_ZENOH_CONFIG:-}
   depends_on:
     d2s2-router: {condition: service_started}
   restart: unless-stopped
@@ -59,7 +64,7 @@ services:
     profiles: [cim, sim]
     # downsampling and QoS toward the radio are in the config; they apply to every link but loopback.
     # It listens on loopback only (the config): its services share its network, nothing else dials in
-    command: ["d2s2-router", "--config", "config/router-cim.json5",
+    command: ["d2s2-router", "--config", "${D2S2_ROUTER_CONFIG:-config/router-cim.json5}",
               "--connect", "${D2S2_STATION:-tcp/d2s2-router-station:7447}"]
     restart: unless-stopped
 

@@ -67,6 +67,10 @@ def test_compose_profiles_cim_station_sim():
     assert "8080:8080" in services["d2s2-router-station"]["ports"]
     cmd = services["d2s2-router"]["command"]
     assert _env_default(cmd[cmd.index("--connect") + 1]) == "tcp/d2s2-router-station:7447"
+    assert (ROOT / _env_default(cmd[cmd.index("--config") + 1])).is_file()
+    # the CIM's services take their credentials from the environment when a secured station wants them
+    assert all(_env_default(services[name]["environment"]["D2S2_ZENOH_CONFIG"]) == ""
+               for name in cim - {"d2s2-router", "device-sim"})
     # sim: device-sim serves imu, compass, gps on consecutive TCP ports and each reader opens its own
     serve = services["device-sim"]["command"]
     base = int(serve[serve.index("--serve") + 1].rsplit(":", 1)[1])
