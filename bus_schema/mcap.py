@@ -525,7 +525,8 @@ def iter_merged(paths, topics: Iterable[str] | None = None, *, damaged: dict | N
     under its path; without it a damaged chunk raises :class:`RecordingError`.
     """
     chosen = None if topics is None else set(topics)
-    for _, _, _, topic, type_name, item in _merged(list(paths), chosen, damaged):
+    unique = list(dict.fromkeys(Path(p) for p in paths))     # a file named twice is read (and warned of) once
+    for _, _, _, topic, type_name, item in _merged(unique, chosen, damaged):
         yield Record(topic, type_name, item[5], item[0], item[3], item[4])
 
 

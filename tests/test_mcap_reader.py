@@ -172,5 +172,8 @@ def test_a_damaged_chunk_of_one_file_is_noted_under_its_path(tmp_path):
     damaged: dict = {}
     merged = list(mcap.iter_merged([good, bad], damaged=damaged))
     assert damaged[good] == [] and len(damaged[bad]) == 1
+    twice: dict = {}
+    assert len(list(mcap.iter_merged([good, bad, bad], damaged=twice))) == len(merged)
+    assert len(twice[bad]) == 1                        # a file named twice is read, and warned of, once
     kept = len(list(mcap.iter_records(bad, damaged=[])))
     assert kept < len(list(mcap.iter_records(good))) and len(merged) == len(list(mcap.iter_records(good))) + kept
