@@ -116,6 +116,14 @@ def _reader(procs, module: str, *args: str, router: str):
     return procs.module(module, *args, "--connect", router)
 
 
+def _imu_reader_on_a_link(procs, router: str, tmp_path: Path):
+    """An imu-reader on a udev-style link to a pseudo-terminal, as a USB device is named: (link, pty, reader)."""
+    link = tmp_path / "ttyIMU"
+    first = Pty()
+    os.symlink(first.path, link)
+    return link, first, _reader(procs, "services.imu_reader", "--port", str(link), router=router)
+
+
 def _counts(cal: Calibration, i: int) -> list[int]:
     """Deterministic channel counts that include bytes equal to 'A' (0x41) and 'Z' (0x5A)."""
     base = [0x41, 0x15A, 0x241, 0x35A, 512, 1023, 0, 0x141 + (i % 7), 600 + (i % 50)]
@@ -451,10 +459,7 @@ def test_missing_port_keeps_retrying_then_reads(procs, router, bus, tmp_path):
 
 
 def test_pty_closed_and_reopened_reconnects_once_and_loses_nothing(procs, router, bus, tmp_path):
-    link = tmp_path / "ttyIMU"
-    first = Pty()
-    os.symlink(first.path, link)
-    reader = _reader(procs, "services.imu_reader", "--port", str(link), router=router)
+    link, first, reader = _imu_reader_on_a_link(procs, router, tmp_path)
     cal = Calibration()
     try:
         bus.wait_health("imu-reader", lambda h: h.status == "ok")
@@ -492,10 +497,7 @@ def test_pty_closed_and_reopened_reconnects_once_and_loses_nothing(procs, router
 def test_reopened_port_never_splices_old_and_new_bytes_into_a_frame(procs, router, bus, tmp_path):
     """The device goes away in the middle of a frame; the new connection starts in the middle of
     another. Neither half makes a sample with the other: the parser starts afresh on reopen."""
-    link = tmp_path / "ttyIMU"
-    first = Pty()
-    os.symlink(first.path, link)
-    reader = _reader(procs, "services.imu_reader", "--port", str(link), router=router)
+    link, first, reader = _imu_reader_on_a_link(procs, router, tmp_path)
     cal = Calibration()
     try:
         bus.wait_health("imu-reader", lambda h: h.status == "ok")
