@@ -76,6 +76,48 @@ def test_a_step_back_of_the_clock_neither_stops_nor_moves_the_track(walk):
     assert 0 < engine.counters["compass_late"] <= 5
 
 
+def _on_new_clock(t_ns, t0, step_s):
+    """Whether an output at ``t_ns`` is on the clock after a step of ``step_s`` (back when positive)."""
+    since_step = t_ns - (t0 + int(AT_S * 1e9))
+    return since_step < -step_s / 2 * 1e9 if step_s > 0 else since_step > -step_s / 2 * 1e9
+
+
+def _sigma_h(nav):
+    return math.hypot(*nav["pos_std_ned_m"][:2])
+
+
+@pytest.mark.parametrize("step_s", [-3.0, -3600.0])
+def test_a_step_ahead_of_the_clock_neither_stops_nor_moves_the_track(walk, step_s):
+    """The clock set ahead (a CIM without a real-time clock, set from GPS or a time service an hour
+    after it booted): the IMU's frame counter says no sample was lost, so it is a step, not a gap.
+    Taken as a gap, dead reckoning stopped for the step's length and the covariance grew by it."""
+    t0 = walk[0][1].log_time_ns
+    _, plain = run([(kind, rec.decode()) for kind, rec in walk])
+    engine, navs = run(stepped(walk, step_s=step_s))
+    assert engine.counters["clock_steps"] == 1
+    assert engine.counters["imu_gaps"] == 0 and engine.counters["imu_out_of_order"] == 0
+    assert len(navs) >= len(plain) - 2 and all(a["t_ns"] < b["t_ns"] for a, b in zip(navs, navs[1:]))
+    after = [n for n in navs if _on_new_clock(n["t_ns"], t0, step_s)]
+    assert len(after) > 300
+    clean = {n["t_ns"]: n for n in plain}
+    step = int(step_s * 1e9)
+    pairs = [(n, clean[n["t_ns"] + step]) for n in after if n["t_ns"] + step in clean and n["lat_deg"] is not None]
+    assert len(pairs) > 300
+    assert max(_distance_m(n, c) for n, c in pairs) < 0.5
+    assert max(abs(_sigma_h(n) - _sigma_h(c)) for n, c in pairs) < 0.1     # no gap's worth of doubt
+
+
+def test_samples_lost_are_a_gap_not_a_step(walk):
+    """Three seconds of IMU frames lost (the counter moves on by 300): a gap, not integrated, the
+    covariance widened by it, and no step of the clock."""
+    msgs = [(kind, rec.decode()) for kind, rec in walk]
+    imu = [i for i, (kind, _) in enumerate(msgs) if kind == "imu"]
+    lost = set(imu[4000:4300])
+    engine, navs = run([m for i, m in enumerate(msgs) if i not in lost])
+    assert engine.counters["imu_gaps"] == 1 and engine.counters["clock_steps"] == 0
+    assert all(a["t_ns"] < b["t_ns"] for a, b in zip(navs, navs[1:]))
+
+
 def test_samples_out_of_order_are_refused_not_taken_for_a_step(walk):
     msgs = [(kind, rec.decode()) for kind, rec in walk]
     imu = [i for i, (kind, _) in enumerate(msgs) if kind == "imu"]
@@ -95,16 +137,18 @@ def test_a_short_step_back_loses_no_more_than_its_length(walk):
     assert 0 < engine.counters["imu_out_of_order"] <= 51
 
 
-def test_live_fusion_goes_on_through_a_step_back(procs, router, walk):
-    """The service, a real process behind a real router, given the readers' messages with the step."""
+@pytest.mark.parametrize("step_s", [STEP_S, -STEP_S])
+def test_live_fusion_goes_on_through_a_step(procs, router, walk, step_s):
+    """The service, a real process behind a real router, given the readers' messages with the step
+    (back, then ahead)."""
     from services.common.bus import BusConfig, open_session
     from services.common.service import Publisher
     from bus_schema.messages import Health, NavState
     from support import PYTHON, wait_for
     from test_fusion_live import Collector, _wait_fusion_ready
 
-    messages = stepped(walk)
-    _, offline = run(stepped(walk))
+    messages = stepped(walk, step_s=step_s)
+    _, offline = run(stepped(walk, step_s=step_s))
     fusion = procs.start([PYTHON, "-m", "services.fusion", "--connect", router, "--declination-deg", "2.1"])
     fusion.wait_line("running on", timeout=30)
     with open_session(BusConfig(connect=(router,))) as session:
@@ -124,8 +168,9 @@ def test_live_fusion_goes_on_through_a_step_back(procs, router, walk):
         counters = health[-1].counters
         hsub.undeclare()
     assert counters["clock_steps"] == 1 and counters.get("imu_out_of_order", 0) == 0
+    assert counters.get("imu_gaps", 0) == 0
     t0 = walk[0][1].log_time_ns
-    new_clock = [m for m in col.items if m.t_ns < t0 + int((AT_S - STEP_S / 2) * 1e9)]
+    new_clock = [m for m in col.items if _on_new_clock(m.t_ns, t0, step_s)]
     assert len(new_clock) > 300
     same = {n["t_ns"]: n for n in offline}
     moved = [_distance_m(codec.to_dict(m), same[m.t_ns]) for m in new_clock if m.t_ns in same and m.lat_deg is not None]

@@ -8,7 +8,7 @@ import pytest
 from devices.sparkfun_6dof import AsciiParser, encode_ascii
 from services.common.reader import byte_time_ns
 from services.gps_reader.timing import GpsClock
-from services.imu_reader.clock import CounterClock
+from services.imu_reader.clock import CounterClock, HostStamps
 
 T0 = 1_767_225_600_000_000_000
 
@@ -58,6 +58,31 @@ def test_counter_clock_long_silence_with_hidden_wraps_and_restart():
     # the device restarts: its counter starts again at 0; the model restarts once three frames agree
     restart = [clock.update(k, int(t_rx[-1] + (gap + 5 + k) * 1e7)) for k in range(3)]
     assert restart[:2] == [None, None] and restart[2].n == 2 and clock.resets == 1 and clock.outliers == 0
+
+
+@pytest.mark.parametrize("step_s", [3600.0, 120.0, -120.0])
+def test_imu_stamps_follow_a_host_clock_step_at_once(step_s):
+    """The host clock stepped (set from GPS, a time service) while the monotonic clock ran on: the
+    model, fitted on the monotonic clock, neither restarts nor takes the step for lost samples (an
+    hour ahead on the host clock alone reads as five hidden wraps, 327680 samples), and the stamps
+    follow the host clock from the next frame on."""
+    counts, t_rx, t_true, _ = simulate(100.0, 6000, 5)
+    mono_base = 123_000_000_000
+    step, at = int(step_s * 1e9), 3000
+    stamps, out = HostStamps(), []
+    for k, (c, t) in enumerate(zip(counts, t_rx)):
+        host = int(t) + (step if k >= at else 0)
+        stamps.observe(host, int(t) - T0 + mono_base)
+        out.append(stamps.update(int(c), host))
+    clock = stamps.clock
+    assert clock.resets == 0 and clock.dropped == 0 and clock.outliers == 0 and stamps.steps == 1
+    t_ns = np.array([s.t_ns for s in out], float) - (np.arange(len(out)) >= at) * step
+    err = (t_ns - t_true)[1000:]
+    assert np.ptp(err - np.median(err)) < 1e6      # across the step as before it
+    host_only = CounterClock()
+    for k, (c, t) in enumerate(zip(counts, t_rx)):
+        host_only.update(int(c), int(t) + (step if k >= at else 0))
+    assert host_only.resets + host_only.dropped > 0        # what fitting on the host clock made of it
 
 
 def test_counter_clock_survives_stall_then_burst():

@@ -295,6 +295,11 @@ class FusionEngine:
         self._buffer = DelayBuffer()
         self._arrived: deque = deque()        # admitted IMU samples not processed yet (live: waiting for advance)
         self._newest_imu_t: int | None = None
+        self._newest_imu_count: int | None = None
+        self._gap_ns = int(cfg.max_gap_s * 1e9)
+        # the latest step ahead (steps so far, its offset change, the newest IMU time then), for a
+        # caller holding times of its own (the live service's watermark)
+        self.clock_rebased: tuple[int, int, int] | None = None
         self._imu_interval_ns = 10_000_000      # the latest IMU sample interval (a step back is re-based by it)
         self._clock = ClockSteps(int(cfg.clock_step_s * 1e9), cfg.clock_step_confirm)
         # what the prediction costs: each output's position against the filter's when it gets there
@@ -431,6 +436,19 @@ class FusionEngine:
                 return [self._push_imu(m, m.t_ns + clock.offset) for m in released][-1]
             if clock.held or clock.dropped:
                 self.counters["imu_out_of_order"] += clock.drop_held()
+            if (newest is not None and msg.t_ns + clock.offset - newest > self._gap_ns
+                    and self._newest_imu_count is not None):
+                before = clock.offset
+                taken = clock.ahead(msg, newest, self._newest_imu_count, self._imu_interval_ns, self._gap_ns)
+                if taken is not None:
+                    if not taken:
+                        if clock.ahead_refused:
+                            self.counters["imu_future"] += clock.take_ahead_refused()
+                        return False                # waits for the next sample: a step, or alone ahead
+                    self._stepped_ahead(newest, clock.offset - before)
+                    return [self._push_imu(m, m.t_ns + clock.offset) for m in taken][-1]
+            if clock.ahead_waiting is not None or clock.ahead_refused:
+                self.counters["imu_future"] += clock.forget_ahead()
             return self._push_imu(msg, msg.t_ns + clock.offset)
         t = clock.measurement_t(msg.t_ns, self._newest_imu_t)
         if not self._future.admit(kind, t):           # ahead of every stream
@@ -444,6 +462,17 @@ class FusionEngine:
             self.counters[f"{kind}_late"] += 1      # older than the filter's horizon
             return False
         return True
+
+    def _stepped_ahead(self, newest: int, delta: int) -> None:
+        """The clock stepped ahead (:meth:`ClockSteps.ahead`), the filter's time by ``delta`` against
+        it: the measurements already waiting on the new clock move with the filter's time, and the
+        future guard starts again from the newest."""
+        self.counters["clock_steps"] += 1
+        _, late = self._buffer.rebase(newest, delta)
+        for kind in late:
+            self.counters[f"{kind}_late"] += 1
+        self._future.rebase(max(newest, self._buffer.newest_t()))
+        self.clock_rebased = (self.counters["clock_steps"], delta, newest)
 
     def _push_imu(self, msg, t: int) -> bool:
         """An IMU message in order, at filter time ``t``: the future guard, the plausibility check, taken."""
@@ -462,6 +491,7 @@ class FusionEngine:
         if last is not None and t - last <= self._imu_interval_ns * 4:
             self._imu_interval_ns = t - last
         self._newest_imu_t = t
+        self._newest_imu_count = getattr(msg, "count", None)     # None: a caller's own message type
         self._arrived.append((t, fx, fy, fz, wx, wy, wz, 0.0 if last is None else (t - last) * 1e-9))
         if self.auto_release:
             self.advance()

@@ -52,6 +52,12 @@ class FutureGuard:
             self._newest_all = t_ns
         return True
 
+    def rebase(self, newest_t: int) -> None:
+        """The filter's time was re-based (:class:`ClockSteps`): ``newest_t`` is every stream's newest
+        now, and a candidate held on the old time is forgotten."""
+        self._newest_all = newest_t
+        self._candidate.clear()
+
 
 class DelayBuffer:
     """IMU samples and measurements between the filter's horizon and now, merged in time order."""
@@ -82,6 +88,26 @@ class DelayBuffer:
         if upto_t > self.horizon_t:
             self.horizon_t = upto_t
 
+    def rebase(self, newest_t: int, delta_ns: int) -> tuple[int, int]:
+        """The filter's time moved by ``delta_ns`` for the streams that have followed the CIM's clock
+        (:class:`ClockSteps`, a step ahead): a waiting measurement that ``delta_ns`` brings nearer
+        ``newest_t`` (the newest IMU sample) was stamped on the new clock and is moved with it. Returns
+        how many moved, and the kinds of those the move put behind the horizon (refused as late)."""
+        moved, late = 0, []
+        kept = []
+        for t, rank, arrival, kind, msg in self._heap:
+            if abs(t + delta_ns - newest_t) < abs(t - newest_t):
+                moved += 1
+                t += delta_ns
+                if t <= self.horizon_t:
+                    late.append(kind)
+                    continue
+                msg.t_ns = t
+            kept.append((t, rank, arrival, kind, msg))
+        heapq.heapify(kept)
+        self._heap = kept
+        return moved, late
+
     def newest_t(self) -> int:
         t = self.imu[-1][0] if self.imu else self.horizon_t
         return max([t] + [item[0] for item in self._heap])
@@ -106,8 +132,13 @@ class DelayBuffer:
             self.horizon_t = upto_t
 
 
+def _counts_between(earlier: int, later: int) -> int:
+    """Frames from counter ``earlier`` to ``later`` (16 bits, wrapping)."""
+    return (later - earlier) % 65536
+
+
 class ClockSteps:
-    """The filter's own time, continuous across a step back of the CIM's clock.
+    """The filter's own time, continuous across a step of the CIM's clock, back or ahead.
 
     The readers stamp samples on the host clock; when it steps back (set from
     GPS, corrected by a time service) every stream's ``t_ns`` does, at moments
@@ -122,10 +153,17 @@ class ClockSteps:
     time is given back on the clock its moment had (:meth:`host_time`).
 
     Fewer behind in a row is a sample out of order, refused as before; a step
-    back shorter than ``min_step_ns`` loses at most that much IMU. A step
-    ahead is left alone: it cannot be told from every stream stopping for a
-    while, and a longer gap only makes the filter less certain. With no step
-    the offset is 0 and nothing changes.
+    back shorter than ``min_step_ns`` loses at most that much IMU.
+
+    A step ahead is told from a gap by the IMU's frame counter
+    (:meth:`ahead`): a sample more than the integration gap ahead whose
+    counter follows the newest sample's is a clock that jumped, not samples
+    that were lost. When the next sample follows it too (one sample stamped
+    ahead is refused alone), the offset shrinks so that it follows the
+    newest by as many sample intervals as the counter moved. Taken as a gap
+    it would stop dead reckoning for the step's length and widen the
+    covariance by it: an hour for a clock set an hour ahead.
+    With no step the offset is 0 and nothing changes.
     """
 
     KEEP = 3          # offsets a late measurement may still be on
@@ -137,6 +175,8 @@ class ClockSteps:
         self.steps: list[tuple[int, int]] = []     # (filter time from which, offset)
         self.held: list = []                       # IMU messages behind, in order among themselves
         self.dropped = 0                           # held messages given up as out of order
+        self.ahead_waiting = None                  # an IMU message ahead, waiting for the next to follow it
+        self.ahead_refused = 0                     # such messages no other followed
 
     def measurement_t(self, t_ns: int, newest_t: int | None) -> int:
         """``t_ns`` on the filter's time: the offset that puts it nearest the newest IMU sample."""
@@ -167,6 +207,39 @@ class ClockSteps:
         self.steps.append((newest_t + interval_ns, self.offset))
         self.held = []
         return held
+
+    def ahead(self, msg, newest_t: int, newest_count: int, interval_ns: int, gap_ns: int) -> tuple | None:
+        """An IMU message more than ``gap_ns`` ahead of the newest (``newest_t``, filter time;
+        ``newest_count`` its frame counter). None when its counter says samples were lost (a gap,
+        for the guards to judge); ``()`` while it waits for the next sample to follow it; the two
+        messages, to be taken at ``t_ns + offset`` on the new offset, once it does."""
+        count = _counts_between(newest_count, msg.count)
+        if count == 0 or count * interval_ns > gap_ns:
+            return None
+        first = self.ahead_waiting
+        if first is None or not (0 < msg.t_ns - first.t_ns <= gap_ns
+                                 and 0 < _counts_between(first.count, msg.count) * interval_ns <= gap_ns):
+            self.ahead_refused += first is not None      # the one before was ahead alone
+            self.ahead_waiting = msg
+            return ()
+        self.ahead_waiting = None
+        count = _counts_between(newest_count, first.count)
+        start = newest_t + count * interval_ns          # where the counter puts the first of them
+        self.offset = start - first.t_ns
+        self.steps.append((start, self.offset))
+        return first, msg
+
+    def forget_ahead(self) -> int:
+        """A sample in line came: the one waiting ahead (if any) was stamped ahead alone. How many
+        were, since the last call."""
+        n = self.ahead_refused + (self.ahead_waiting is not None)
+        self.ahead_waiting, self.ahead_refused = None, 0
+        return n
+
+    def take_ahead_refused(self) -> int:
+        """How many messages waiting ahead no other followed, since the last call."""
+        n, self.ahead_refused = self.ahead_refused, 0
+        return n
 
     def drop_held(self) -> int:
         """Forget the held messages (a sample in order came: they were out of order), and return how

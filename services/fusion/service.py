@@ -83,6 +83,13 @@ class Watermark:
             self.latest[kind] = t_ns
         self.seen_wall[kind] = now
 
+    def rebase(self, delta_ns: int, newest_t: int) -> None:
+        """The filter's time moved by ``delta_ns`` against the CIM's clock (a step ahead): a
+        stream's newest that ``delta_ns`` brings nearer ``newest_t`` was on the new clock."""
+        for kind, t in self.latest.items():
+            if abs(t + delta_ns - newest_t) < abs(t - newest_t):
+                self.latest[kind] = t + delta_ns
+
     def value(self, now: float) -> int:
         """Release bound; ``HOLD`` while a stream may still be starting, ``OPEN`` when none constrains."""
         if self.first_wall is None or now - self.first_wall < self.startup_hold_s:
@@ -227,6 +234,7 @@ def run(config: LiveConfig) -> int:
 
         last_rx = time.monotonic()
         flushed = True
+        rebased = None          # the engine's latest step ahead, once the watermark followed it
         print(f"{name}: running on {keys.unit_all(prefix, unit)}", flush=True)
         while not svc.stopping:
             try:
@@ -248,6 +256,9 @@ def run(config: LiveConfig) -> int:
                 kind = keys.parse(item.key).name
                 # the engine refuses a t_ns far in the future; it must not lift the watermark
                 if engine.push(kind, item.msg):
+                    if engine.clock_rebased is not rebased:
+                        rebased = engine.clock_rebased
+                        mark.rebase(rebased[1], rebased[2])
                     mark.update(kind, item.msg.t_ns, now)
                 engine.advance(mark.value(now))
             except Exception:  # a bug on one odd message must not stop navigation

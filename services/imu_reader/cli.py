@@ -15,6 +15,7 @@ format, calibration, channels) and the liveliness token ``alive/imu-reader``.
 from __future__ import annotations
 
 import argparse
+import time
 from dataclasses import dataclass, replace
 
 from bus_schema import keys
@@ -25,7 +26,7 @@ from services.common.bus import BusConfig
 from services.common.reader import (FrameBook, PortConfig, ReaderService, add_port_arguments,
                                     byte_time_ns, device_facts, port_config_from_args, read_loop)
 
-from .clock import CounterClock
+from .clock import HostStamps
 
 NAME = "imu-reader"
 GROUPS = ("mag", "accel", "gyro")
@@ -90,8 +91,21 @@ class ImuConverter:
                     raw=list(v), temp_c=None)
 
 
+def host_and_monotonic_ns() -> tuple[int, int] | None:
+    """The host clock and the monotonic clock read together (within 0.1 ms; None if the scheduler
+    kept coming between them)."""
+    for _ in range(3):
+        before = time.time_ns()
+        mono = time.monotonic_ns()
+        after = time.time_ns()
+        if 0 <= after - before < 100_000:
+            return (before + after) // 2, mono
+    return None
+
+
 def run(config: ImuConfig) -> int:
-    clock = CounterClock()
+    stamps = HostStamps()
+    clock = stamps.clock
     parser = make_parser(config.fmt, len(config.calibration.active), byte_time_ns(config.port.baud))
     convert = ImuConverter(config.calibration)
     byte_ns = byte_time_ns(config.port.baud)
@@ -106,13 +120,16 @@ def run(config: ImuConfig) -> int:
         book = FrameBook(svc)
 
         def publish(frame: ImuFrame) -> None:
-            stamp = clock.update(frame.count, frame.t_rx_ns, frame.size * byte_ns)
+            stamp = stamps.update(frame.count, frame.t_rx_ns, frame.size * byte_ns)
             if stamp is None:
                 return
             pub.put(t_ns=stamp.t_ns, t_rx_ns=frame.t_rx_ns, **convert.fields(frame))
             svc.counters.inc("frames_ok")
 
         def on_data(data: bytes, t_rx_ns: int) -> None:
+            pair = host_and_monotonic_ns()
+            if pair is not None:
+                stamps.observe(*pair)
             book.each(parser.feed(data, t_rx_ns), publish)
             book.count_bad(parser.bad)
             svc.counters.set("dropped", clock.dropped)

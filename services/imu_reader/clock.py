@@ -25,6 +25,13 @@ how many wraps a long silence hid. The fitted period is bounded by what the
 device can do (DESIGN 7: 1-300 Hz, with a margin): a fit outside that is
 refused and the previous model kept.
 
+The model is fitted on the host's monotonic clock and its stamps are given on
+the host clock (:class:`HostStamps`): the two move together except when the
+host clock is stepped (set from GPS, corrected by a time service), and a step
+must not look like a long silence (a step ahead of an hour read as five
+wraps of the counter, 327680 samples dropped) or restart the model. Across
+a step the stamps follow the host clock from the next frame on.
+
 A frame that does not fit the model -- its counter goes back, it lies far
 below the line, or its counter moved further than the device could have
 counted in the host time since the last frame -- is held back (not stamped,
@@ -239,3 +246,37 @@ class CounterClock:
         self._n0, self._t0 = n0, t0
         self._T = slope
         self._b = ys[j] - slope * xs[j]
+
+
+class HostStamps:
+    """A :class:`CounterClock` fitted on the monotonic clock, its stamps on the host clock.
+
+    ``offset`` is the host clock less the monotonic one, taken from a pair of
+    readings made together (``time.time_ns()``, ``time.monotonic_ns()``); it
+    moves only when the host clock is stepped, by more than ``step_ns``, so
+    the microseconds between the two readings put no jitter on the stamps.
+    """
+
+    def __init__(self, clock: CounterClock | None = None, step_ns: int = 1_000_000):
+        self.clock = clock or CounterClock()
+        self.step_ns = step_ns
+        self.offset: int | None = None
+        self.steps = 0          # host clock steps seen
+
+    def observe(self, host_ns: int, monotonic_ns: int) -> None:
+        """A pair of readings of the host and the monotonic clock, made together."""
+        offset = host_ns - monotonic_ns
+        if self.offset is None:
+            self.offset = offset
+        elif abs(offset - self.offset) > self.step_ns:
+            self.offset = offset
+            self.steps += 1
+
+    def update(self, count: int, t_rx_ns: int, tx_ns: int = 0) -> Stamp | None:
+        """:meth:`CounterClock.update` for a frame received at ``t_rx_ns`` on the host clock (read
+        after the latest :meth:`observe`); the stamp is on the host clock."""
+        offset = self.offset or 0
+        stamp = self.clock.update(count, t_rx_ns - offset, tx_ns)
+        if stamp is None:
+            return None
+        return Stamp(stamp.t_ns + offset, stamp.n, stamp.dropped, stamp.fitted)
