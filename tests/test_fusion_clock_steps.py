@@ -107,15 +107,32 @@ def test_a_step_ahead_of_the_clock_neither_stops_nor_moves_the_track(walk, step_
     assert max(abs(_sigma_h(n) - _sigma_h(c)) for n, c in pairs) < 0.1     # no gap's worth of doubt
 
 
-def test_samples_lost_are_a_gap_not_a_step(walk):
-    """Three seconds of IMU frames lost (the counter moves on by 300): a gap, not integrated, the
-    covariance widened by it, and no step of the clock."""
+def test_samples_lost_are_a_gap_the_walker_crosses_at_their_velocity(walk):
+    """Three seconds of IMU frames lost while walking (the counter moves on by 300; a reader
+    restarted): a gap, not a step of the clock. The position goes on at the velocity before it, and
+    the steps after it are not taken for a stop: the track within two metres of the run
+    that lost nothing. Left standing where the gap began, as before, it was 3-4 m behind."""
     msgs = [(kind, rec.decode()) for kind, rec in walk]
     imu = [i for i, (kind, _) in enumerate(msgs) if kind == "imu"]
     lost = set(imu[4000:4300])
-    engine, navs = run([m for i, m in enumerate(msgs) if i not in lost])
-    assert engine.counters["imu_gaps"] == 1 and engine.counters["clock_steps"] == 0
-    assert all(a["t_ns"] < b["t_ns"] for a, b in zip(navs, navs[1:]))
+    t_back = msgs[imu[4300]][1].t_ns
+    _, plain = run([(kind, rec.decode()) for kind, rec in walk])
+    clean = {n["t_ns"]: n for n in plain}
+
+    def behind(config):
+        engine = FusionEngine(config)
+        for kind, msg in (m for i, m in enumerate(msgs) if i not in lost):
+            engine.push(kind, codec.decode(type(msg), codec.encode(msg)))
+        engine.finish()
+        navs = [item[1] for item in engine.drain() if item[0] == "nav"]
+        assert engine.counters["imu_gaps"] == 1 and engine.counters["clock_steps"] == 0
+        assert all(a["t_ns"] < b["t_ns"] for a, b in zip(navs, navs[1:]))
+        after = [_distance_m(n, clean[n["t_ns"]]) for n in navs if n["t_ns"] >= t_back and n["t_ns"] in clean]
+        assert len(after) > 100
+        return after[:20]                  # the first two seconds back
+
+    assert max(behind(FusionConfig(declination_deg=2.1))) < 2.0
+    assert behind(FusionConfig(declination_deg=2.1, gap_velocity_tau_s=0.0))[0] > 2.5     # standing still
 
 
 def test_samples_out_of_order_are_refused_not_taken_for_a_step(walk):

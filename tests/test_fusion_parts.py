@@ -14,7 +14,7 @@ from services.fusion.engine import FusionConfig, FusionEngine
 from services.fusion.magfield import MagneticFieldMonitor
 from services.fusion.predictor import OutputPredictor
 from services.fusion.reorder import DelayBuffer
-from services.fusion.strapdown import Strapdown, dcm_to_euler, quat_to_dcm
+from services.fusion.strapdown import Strapdown, dcm_to_euler, gap_travel_s, quat_to_dcm
 
 LAT, LON = math.radians(52.0), math.radians(5.0)
 
@@ -319,3 +319,28 @@ def test_gait_direction_is_the_surge_at_the_step_rate_not_the_wider_sway(walking
         g.add(i * 10_000_000, rng.normal(0, 0.3), rng.normal(0, 0.3), steps=i // 50)
     _, sigma, amplitude = g.direction(step_hz)
     assert math.degrees(sigma) > 5.0 or amplitude < 0.1, (sigma, amplitude)
+
+
+def test_a_gap_is_crossed_at_a_velocity_that_decorrelates():
+    """The walker keeps going through a short gap and covers at most tau seconds of it in a long
+    one; tau 0 leaves them standing."""
+    assert gap_travel_s(1.0, 5.0) == pytest.approx(5.0 * (1.0 - math.exp(-0.2)))
+    assert 0.9 < gap_travel_s(1.0, 5.0) < 1.0
+    assert gap_travel_s(600.0, 5.0) == pytest.approx(5.0)
+    assert gap_travel_s(3.0, 0.0) == 0.0
+
+
+def test_the_step_detector_counts_no_stop_across_a_gap():
+    """After samples were lost the time without a step counts from the gap's end, and the first
+    step after it does not make an interval with the last one before."""
+    det = StepDetector()
+    t = 0
+    for k in range(400):                 # 4 s of a 2 Hz bounce: steps
+        t = k * 10_000_000
+        a = 9.81 + 3.0 * math.sin(2 * math.pi * 2.0 * k / 100.0)
+        det.add(t, 0.0, 0.0, -a)
+    assert det.intervals and det.idle_s(t) < 1.0
+    back = t + 3_000_000_000
+    det.gap(back)
+    assert det.idle_s(back + 500_000_000) == pytest.approx(0.5)
+    assert not det.intervals and not det.walking(back)

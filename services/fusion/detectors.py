@@ -140,6 +140,7 @@ class StepDetector:
         self._peak = 0.0
         self._peak_t = 0
         self.last_step_ns: int | None = None
+        self._idle_from: int | None = None
         self.intervals: deque = deque(maxlen=4)
         self.steps = 0
         self.new_step = False
@@ -182,13 +183,23 @@ class StepDetector:
                 return True
         return False
 
+    def gap(self, t_ns: int) -> None:
+        """The samples before ``t_ns`` were lost: the step under way and the intervals are forgotten,
+        and the time without a step counts from ``t_ns`` (the walker's steps went on unseen)."""
+        self.last_step_ns = None
+        self.intervals.clear()
+        self._above = False
+        self._last_t = None
+        self._idle_from = t_ns
+
     def walking(self, t_ns: int) -> bool:
         """A step in the last ``1.5 * max_interval_s``."""
         return self.last_step_ns is not None and t_ns - self.last_step_ns < self.max_interval_ns * 1.5
 
     def idle_s(self, t_ns: int) -> float:
-        """Seconds since the last step (infinite before the first)."""
-        return math.inf if self.last_step_ns is None else (t_ns - self.last_step_ns) * 1e-9
+        """Seconds since the last step, or since a gap in the samples (infinite before either)."""
+        last = self.last_step_ns if self.last_step_ns is not None else self._idle_from
+        return math.inf if last is None else (t_ns - last) * 1e-9
 
     def excursion_m(self) -> float:
         """Vertical excursion of the chest over the last step, m (sinusoidal bounce at the step rate)."""

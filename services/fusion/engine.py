@@ -43,7 +43,7 @@ from .magfield import MagneticFieldMonitor
 from .predictor import OutputPredictor
 from .reorder import ClockSteps, DelayBuffer, FutureGuard
 from .state import DOWN, EAST, NORTH, S
-from .strapdown import Strapdown, dcm_to_euler, quat_to_dcm
+from .strapdown import Strapdown, dcm_to_euler, gap_travel_s, quat_to_dcm
 UNKNOWN_STD = 1.0e4   # reported sigma while a quantity is not initialised yet
 DEG = math.pi / 180.0
 MAX_MOUNT_RAD = 30 * DEG   # beyond this the unit is not strapped on facing forward
@@ -77,7 +77,8 @@ class FusionConfig:
     predictor_tau_pos_s: float = 0.25             # output predictor time constants (PX4 EKF2_TAU_POS/VEL)
     predictor_tau_vel_s: float = 0.25
     predictor_tau_att_s: float = 0.5
-    max_gap_s: float = 0.5                        # longer IMU gaps are not integrated
+    max_gap_s: float = 0.5                        # longer IMU gaps are not integrated: across one the walker
+    gap_velocity_tau_s: float = 5.0               # goes on at a velocity that decorrelates over this (0: stands)
     future_s: float = 5.0                         # a sample this far ahead of its stream is held as suspect
     clock_step_s: float = 2.0                     # the CIM's clock stepped back at least this much: re-based (more
                                                   # than twice the latest a measurement comes, so it is put on its clock)
@@ -309,6 +310,7 @@ class FusionEngine:
         self.smoother_log = smoother_log
         self._next_log_ns: int | None = None
         self.predictor = OutputPredictor(cfg.predictor_tau_pos_s, cfg.predictor_tau_vel_s, cfg.predictor_tau_att_s,
+                                         max_gap_s=cfg.max_gap_s, gap_velocity_tau_s=cfg.gap_velocity_tau_s,
                                          correct_every=cfg.cov_every)
         self._predictor_reset = False
         self._period_ns = int(round(1e9 / cfg.rate_hz))
@@ -539,12 +541,9 @@ class FusionEngine:
         pred = self.predictor
         if self.ins is not None and (self._predictor_reset or not pred.active):
             self._predictor_reset = False
-            max_gap = self.cfg.max_gap_s
-            pred.reset(self.ins, self.t_ns, [s[:7] + (s[7] if s[7] <= max_gap else 0.0,)
-                                             for s in self._buffer.imu])
+            pred.reset(self.ins, self.t_ns, self._buffer.imu)
         elif pred.active:
-            pred.step(t, dt if dt <= self.cfg.max_gap_s else 0.0, sample[1], sample[2], sample[3], sample[4],
-                      sample[5], sample[6])
+            pred.step(t, dt, sample[1], sample[2], sample[3], sample[4], sample[5], sample[6])
             if self._yaw_known:
                 pred.correct(self.ins, self.t_ns)
             else:
@@ -564,6 +563,14 @@ class FusionEngine:
             self.counters["imu_gaps"] += 1
             if ins is not None:
                 self._propagate_cov(extra_T=dt)
+                ins.coast(gap_travel_s(dt, self.cfg.gap_velocity_tau_s))
+                # what was being summed over a step, and the gait's window, span the gap: forgotten;
+                # the time without a step counts from here (the walker's steps went on unseen)
+                self.steps.gap(t)
+                self._step_acc.clear()
+                self._pending_step = None
+                if self.gait.start_ns is not None:
+                    self.gait.reset()
             self.t_ns = t
             return
         if ins is None:

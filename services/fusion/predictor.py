@@ -40,7 +40,7 @@ from __future__ import annotations
 import math
 from collections import deque
 
-from .strapdown import Strapdown, rotate_nav
+from .strapdown import Strapdown, gap_travel_s, rotate_nav
 
 
 class OutputPredictor:
@@ -58,8 +58,9 @@ class OutputPredictor:
     """
 
     def __init__(self, tau_pos_s: float = 0.25, tau_vel_s: float = 0.25, tau_att_s: float = 0.5,
-                 correct_every: int = 5):
+                 correct_every: int = 5, max_gap_s: float = 0.5, gap_velocity_tau_s: float = 0.0):
         self.tau_pos_s, self.tau_vel_s, self.tau_att_s = tau_pos_s, tau_vel_s, tau_att_s
+        self.max_gap_s, self.gap_velocity_tau_s = max_gap_s, gap_velocity_tau_s
         self.correct_every = correct_every
         self.active = False
         self.t_ns: int | None = None
@@ -97,8 +98,15 @@ class OutputPredictor:
                            self.qa, self.qb, self.qc, self.qd, self._cum))
 
     def step(self, t_ns: int, dt: float, fx: float, fy: float, fz: float, wx: float, wy: float, wz: float) -> None:
-        """Integrate one IMU sample (``dt`` 0: a gap, the state is only time-stamped, as in the filter)."""
-        if dt > 0.0:
+        """Integrate one IMU sample. After a gap (``dt`` over ``max_gap_s``) it is not integrated, as
+        in the filter: the position moves on as the filter's does (:func:`~.strapdown.gap_travel_s`)."""
+        if dt > self.max_gap_s:
+            travel = gap_travel_s(dt, self.gap_velocity_tau_s)
+            if travel > 0.0:
+                self.lat += self.vn * travel / self.rn_h
+                self.lon += self.ve * travel / (self.re_h * self.cos_lat)
+                self.h -= self.vd * travel
+        elif dt > 0.0:
             bg, ba = self.bg, self.ba
             wx -= bg[0]; wy -= bg[1]; wz -= bg[2]
             fx -= ba[0]; fy -= ba[1]; fz -= ba[2]

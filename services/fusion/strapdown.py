@@ -70,6 +70,18 @@ def dcm_to_euler(C_nb: np.ndarray) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
+def gap_travel_s(dt_s: float, tau_s: float) -> float:
+    """How many seconds of the velocity before a gap of ``dt_s`` in the IMU's samples the walker is
+    taken to have covered: the expected displacement of a velocity that decorrelates over ``tau_s``
+    (first-order Gauss-Markov), ``tau (1 - exp(-dt / tau))``. About ``dt`` for a short gap, at most
+    ``tau`` for a long one (0: stood still). Nothing measured the motion in the gap; a walker keeps
+    going for a second, but over several turns and stops (a backyard of tight turns, real walk:
+    2-3 s; the simulator's corridors: over 10 s)."""
+    if tau_s <= 0.0:
+        return 0.0
+    return tau_s * -math.expm1(-dt_s / tau_s)
+
+
 class Strapdown:
     """Navigation state (nominal) and its per-sample mechanization.
 
@@ -193,6 +205,16 @@ class Strapdown:
         self.lat += 0.5 * (vn + vn2) * dt / rn_h
         self.lon += 0.5 * (ve + ve2) * dt / (re_h * self.cos_lat)
         self.h -= 0.5 * (vd + vd2) * dt
+
+    def coast(self, travel_s: float) -> None:
+        """Move on by ``travel_s`` seconds of the current velocity, the velocity and attitude held:
+        what a gap in the IMU's samples leaves to go on."""
+        if travel_s <= 0.0:
+            return
+        self.lat += self.vn * travel_s / (self.r_n + self.h)
+        self.lon += self.ve * travel_s / ((self.r_e + self.h) * self.cos_lat)
+        self.h -= self.vd * travel_s
+        self.refresh_earth()
 
     # ------------------------------------------------------------------ helpers
     def C_nb(self) -> np.ndarray:
