@@ -248,13 +248,20 @@ def test_engine_output_runs_ahead_of_its_filter_by_the_horizon():
 
 def test_nav_history_keeps_its_window_and_answers_at_a_period():
     from services.fusion.service import NavHistory
-    hist = NavHistory(keep_s=60.0)
+    published = iter(range(0, 1 << 40, 100_000_000))
+    hist = NavHistory(keep_s=60.0, clock=lambda: next(published))
     for k in range(1000):                       # 100 s of nav at 10 Hz
         hist.add(k * 100_000_000, bytes([k % 256]))
     assert len(hist.between(0, 1 << 62)) == 601          # the last 60 s only (both ends)
     got = hist.between(50_000_000_000, 60_000_000_000, period_s=1.0)
     assert len(got) == 9 and got[0] == bytes([510 % 256])   # exclusive ends, one per second
     assert hist.between(95_000_000_000, 96_000_000_000) == [bytes([k % 256]) for k in range(951, 960)]
+    # the CIM's clock steps an hour ahead: what was published before is still there to be asked for
+    hour = 3600 * 10**9
+    for k in range(1000, 1100):
+        hist.add(hour + k * 100_000_000, bytes([k % 256]))
+    assert hist.between(95_000_000_000, 96_000_000_000) == [bytes([k % 256]) for k in range(951, 960)]
+    assert len(hist.between(0, 1 << 62)) == 601 and len(hist.between(hour, 1 << 62)) == 100
 
 
 def test_prediction_error_is_each_navstate_against_the_filter_at_the_same_instant(tmp_path):

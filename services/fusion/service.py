@@ -108,26 +108,31 @@ OPEN = 1 << 62        # no measurement stream holds the IMU back
 
 
 class NavHistory:
-    """The last ``keep_s`` of published NavStates (encoded), for ``nav/history`` queries: after a
-    radio cut the station asks for what it missed, at the rate its link carries (``period_s``)."""
+    """The NavStates (encoded) published in the last ``keep_s``, for ``nav/history`` queries: after
+    a radio cut the station asks for what it missed, at the rate its link carries (``period_s``).
 
-    def __init__(self, keep_s: float):
+    Kept by when they were published (``clock``, monotonic), not by their ``t_ns``: a step of the
+    CIM's clock an hour ahead would otherwise drop at once what the station may still ask for."""
+
+    def __init__(self, keep_s: float, clock=time.monotonic_ns):
         self.keep_ns = int(keep_s * 1e9)
-        self._items: deque = deque()       # (t_ns, bytes), in order
+        self._clock = clock
+        self._items: deque = deque()       # (t_ns, bytes, published at), in publishing order
         self._lock = threading.Lock()
 
     def add(self, t_ns: int, data: bytes) -> None:
+        now = self._clock()
         with self._lock:
             items = self._items
-            items.append((t_ns, data))
-            while items and t_ns - items[0][0] > self.keep_ns:
+            items.append((t_ns, data, now))
+            while items and now - items[0][2] > self.keep_ns:
                 items.popleft()
 
     def between(self, since_ns: int, until_ns: int, period_s: float = 0.0) -> list[bytes]:
         """Messages with ``since < t_ns < until``; with ``period_s`` one per period: the first at or
         after each multiple of it from ``since`` (less 5 % of a period, for the source's jitter)."""
         with self._lock:
-            items = [(t, d) for t, d in self._items if since_ns < t < until_ns]
+            items = sorted((t, d) for t, d, _ in self._items if since_ns < t < until_ns)
         if period_s <= 0.0:
             return [d for _, d in items]
         # at most one per period, the first at or after each multiple of it from ``since``: the grid
