@@ -135,6 +135,40 @@ def test_samples_lost_are_a_gap_the_walker_crosses_at_their_velocity(walk):
     assert behind(FusionConfig(declination_deg=2.1, gap_velocity_tau_s=0.0))[0] > 2.5     # standing still
 
 
+@pytest.mark.parametrize("lost_s", [0.6, 0.8])
+def test_a_short_gap_on_a_jittery_imu_is_a_gap(walk, lost_s):
+    """Sample intervals that jitter (4-16 ms, as the real walk's consumer IMU), a little over half a
+    second of frames lost: the counter explains the lead, so it is a gap, not a clock step."""
+    import random
+    rng = random.Random(3)
+    msgs = [(kind, rec.decode()) for kind, rec in walk]
+    for kind, msg in msgs:
+        if kind == "imu":
+            msg.t_ns += rng.randint(-3_000_000, 3_000_000)
+    imu = [i for i, (kind, _) in enumerate(msgs) if kind == "imu"]
+    lost = set(imu[4000:4000 + int(lost_s * 100)])
+    engine, _ = run([m for i, m in enumerate(msgs) if i not in lost])
+    assert engine.counters["clock_steps"] == 0 and engine.counters["imu_gaps"] == 1
+
+
+def test_a_step_ahead_under_two_seconds_is_a_gap(walk):
+    """A step ahead as short as a fix can be late is not re-based (a fix could land on the wrong
+    clock): the filter takes it as a gap and crosses it at the walker's velocity."""
+    engine, navs = run(stepped(walk, step_s=-1.2, lag_s={k: 0.0 for k in LAG_S}))
+    assert engine.counters["clock_steps"] == 0 and engine.counters["imu_gaps"] == 1
+    assert all(a["t_ns"] < b["t_ns"] for a, b in zip(navs, navs[1:]))
+
+
+def test_a_sample_waiting_ahead_at_the_end_is_counted(walk):
+    """The recording ends on a sample that could start a step ahead: it is refused and counted, so
+    the IMU counters add up to what was sent."""
+    msgs = [(kind, rec.decode()) for kind, rec in walk if kind == "imu"][:500]
+    msgs[-1][1].t_ns += 3_600 * 10**9
+    engine, _ = run(msgs)
+    assert engine.counters["imu"] + engine.counters["imu_future"] == 500
+    assert engine.counters["imu_future"] == 1
+
+
 def test_samples_out_of_order_are_refused_not_taken_for_a_step(walk):
     msgs = [(kind, rec.decode()) for kind, rec in walk]
     imu = [i for i, (kind, _) in enumerate(msgs) if kind == "imu"]

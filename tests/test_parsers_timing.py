@@ -79,6 +79,18 @@ def test_imu_stamps_follow_a_host_clock_step_at_once(step_s):
     t_ns = np.array([s.t_ns for s in out], float) - (np.arange(len(out)) >= at) * step
     err = (t_ns - t_true)[1000:]
     assert np.ptp(err - np.median(err)) < 1e6      # across the step as before it
+    # read in chunks of five frames, the pair a little after each chunk's receive time, and the step
+    # between the two for the chunk at the step: that chunk is on the old clock
+    stamps, out = HostStamps(), []
+    for k, (c, t) in enumerate(zip(counts, t_rx)):
+        host = int(t) + (step if k >= at else 0)
+        if k % 5 == 0:
+            pair_host = int(t) + 50_000 + (step if k + 5 >= at else 0)   # chunk 2995-2999: stepped after it
+            stamps.observe(pair_host, int(t) + 50_000 - T0 + mono_base, host)
+        out.append(stamps.update(int(c), host))
+    assert stamps.clock.resets == 0 and stamps.clock.dropped == 0 and stamps.clock.outliers == 0
+    t_ns = np.array([s.t_ns for s in out], float) - (np.arange(len(out)) >= at) * step
+    assert np.ptp((t_ns - t_true)[1000:] - np.median((t_ns - t_true)[1000:])) < 1e6
     host_only = CounterClock()
     for k, (c, t) in enumerate(zip(counts, t_rx)):
         host_only.update(int(c), int(t) + (step if k >= at else 0))

@@ -171,6 +171,28 @@ class ErrorStateEKF:
             self.log.propagate(t_ns, self.P, Phi, q)
         self.P = 0.5 * (P + P.T)
 
+    def propagate_gap(self, T: float, travel_s: float, t_ns: int = 0) -> None:
+        """Propagate ``P`` over a gap of ``T`` s in the IMU's samples, across which nothing was
+        integrated and the position moved on by ``travel_s`` seconds of the velocity
+        (:func:`~.strapdown.gap_travel_s`): the position error takes that much of the velocity
+        error, the slow states decay and gain their noise over ``T``, and the attitude and the
+        velocity keep theirs (no force or rate was integrated to couple them)."""
+        if T <= 0.0:
+            return
+        Phi = self._I.copy()
+        Phi[S.pos, S.vel] = np.eye(3) * travel_s
+        noise = self.noise
+        for block, tau in ((S.ba, noise["tau_ba_s"]), (S.bg, noise["tau_bg_s"]), (S.gps, noise["tau_gps_s"])):
+            Phi[block, block] = np.eye(3) * math.exp(-T / tau)
+        P = Phi @ self.P @ Phi.T
+        q = self._qc * T
+        q[S.gps] = 2.0 * self.gps_sigma ** 2 / noise["tau_gps_s"] * T
+        q[S.pos] += noise["accel_psd_m2ps3"] * T ** 3 / 3.0
+        P[self._diag] += q
+        if self.log is not None:
+            self.log.propagate(t_ns, self.P, Phi, q)
+        self.P = 0.5 * (P + P.T)
+
     def correct(self, z: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float | None,
                 fuse: bool = True, frozen=None, gate_floor_var: float = 0.0) -> Correction:
         """Gate and fuse ``z = H dx + v``, ``v ~ N(0, R)``.

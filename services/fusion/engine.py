@@ -302,6 +302,7 @@ class FusionEngine:
         # caller holding times of its own (the live service's watermark)
         self.clock_rebased: tuple[int, int, int] | None = None
         self._imu_interval_ns = 10_000_000      # the latest IMU sample interval (a step back is re-based by it)
+        self._imu_mean_interval_ns = 10_000_000.0   # and its mean over about 100 (what a counter step is worth)
         self._clock = ClockSteps(int(cfg.clock_step_s * 1e9), cfg.clock_step_confirm)
         # what the prediction costs: each output's position against the filter's when it gets there
         self._emitted: deque = deque()        # (t_ns, lat, lon) of NavStates the filter has not reached yet
@@ -412,10 +413,11 @@ class FusionEngine:
         order among themselves are counted when they reach the filter.)
 
         A taken message's ``t_ns`` is set to the filter's time, which differs
-        from the CIM's clock only after that clock stepped back
+        from the CIM's clock only after that clock stepped
         (:class:`~.reorder.ClockSteps`, counted in ``clock_steps``): IMU
-        samples that make such a step are held (False) until enough of them
-        say so, then taken together (True).
+        samples that make a step back are held (False) until enough of them
+        say so, then taken together (True); one that makes a step ahead is
+        held until the next follows it.
         """
         t_rx = getattr(msg, "t_rx_ns", None)
         # ahead of its own receipt time (the very first message of all included)
@@ -441,7 +443,8 @@ class FusionEngine:
             if (newest is not None and msg.t_ns + clock.offset - newest > self._gap_ns
                     and self._newest_imu_count is not None):
                 before = clock.offset
-                taken = clock.ahead(msg, newest, self._newest_imu_count, self._imu_interval_ns, self._gap_ns)
+                taken = clock.ahead(msg, newest, self._newest_imu_count, int(self._imu_mean_interval_ns),
+                                    self._gap_ns)
                 if taken is not None:
                     if not taken:
                         if clock.ahead_refused:
@@ -492,6 +495,7 @@ class FusionEngine:
         msg.t_ns = t
         if last is not None and t - last <= self._imu_interval_ns * 4:
             self._imu_interval_ns = t - last
+            self._imu_mean_interval_ns += (t - last - self._imu_mean_interval_ns) * 0.01
         self._newest_imu_t = t
         self._newest_imu_count = getattr(msg, "count", None)     # None: a caller's own message type
         self._arrived.append((t, fx, fy, fz, wx, wy, wz, 0.0 if last is None else (t - last) * 1e-9))
@@ -511,7 +515,13 @@ class FusionEngine:
             self._on_imu_sample(arrived.popleft())
 
     def finish(self) -> None:
-        """Process everything still buffered (end of a recording, or an idle live input)."""
+        """Process everything still buffered (end of a recording, or an idle live input). IMU samples
+        still waiting to make a step (back or ahead) are given up, each counted as refused."""
+        clock = self._clock
+        if clock.ahead_waiting is not None or clock.ahead_refused:
+            self.counters["imu_future"] += clock.forget_ahead()
+        if clock.held or clock.dropped:
+            self.counters["imu_out_of_order"] += clock.drop_held()
         self.advance()
         self._run_filter(self._buffer.newest_t())
 
@@ -562,8 +572,14 @@ class FusionEngine:
         if dt > self.cfg.max_gap_s:
             self.counters["imu_gaps"] += 1
             if ins is not None:
-                self._propagate_cov(extra_T=dt)
-                ins.coast(gap_travel_s(dt, self.cfg.gap_velocity_tau_s))
+                self._propagate_cov()              # the samples before the gap, at their time
+                travel = gap_travel_s(dt, self.cfg.gap_velocity_tau_s)
+                self.t_ns = t
+                self.ekf.propagate_gap(dt, travel, t_ns=t)
+                ins.coast(travel)
+                if self._block_start_t is not None:
+                    # the block's distance and dead reckoning's displacement count the gap as travel
+                    self._block_start_t += int(round((dt - travel) * 1e9))
                 # what was being summed over a step, and the gait's window, span the gap: forgotten;
                 # the time without a step counts from here (the walker's steps went on unseen)
                 self.steps.gap(t)
@@ -712,7 +728,7 @@ class FusionEngine:
             self.gps_bias = [b * a for b in self.gps_bias]
         self._bias_decayed_t = now
 
-    def _propagate_cov(self, extra_T: float = 0.0) -> None:
+    def _propagate_cov(self) -> None:
         ins = self.ins
         dv, T = ins.take_accumulated()
         self._decay_gps_bias()
@@ -722,9 +738,6 @@ class FusionEngine:
             cor = w_in + np.array([ins.wie_n, 0.0, ins.wie_d])
             held = None if ins.bg_hold is None else np.array([h is not None for h in ins.bg_hold])
             self.ekf.propagate(T, f_n, ins.C_nb(), w_in, cor, t_ns=self.t_ns, bg_held=held)
-        if extra_T > 0.0:
-            self.ekf.propagate(extra_T, np.array([0.0, 0.0, -ins.g]), ins.C_nb(), ins.omega_in_n(), np.zeros(3),
-                               t_ns=self.t_ns)
 
     def _block(self, t: int) -> None:
         """Every ``cov_every`` IMU samples: covariance step, detectors, periodic aids."""

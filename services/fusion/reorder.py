@@ -156,13 +156,13 @@ class ClockSteps:
     back shorter than ``min_step_ns`` loses at most that much IMU.
 
     A step ahead is told from a gap by the IMU's frame counter
-    (:meth:`ahead`): a sample more than the integration gap ahead whose
-    counter follows the newest sample's is a clock that jumped, not samples
-    that were lost. When the next sample follows it too (one sample stamped
-    ahead is refused alone), the offset shrinks so that it follows the
-    newest by as many sample intervals as the counter moved. Taken as a gap
-    it would stop dead reckoning for the step's length and widen the
-    covariance by it: an hour for a clock set an hour ahead.
+    (:meth:`ahead`): a sample at least ``min_step_ns`` further ahead than its
+    counter says samples were lost is a clock that jumped. When the next
+    sample follows it too (one sample stamped ahead is refused alone), the
+    offset shrinks so that it follows the newest by as many sample intervals
+    as the counter moved. Taken as a gap it would stop dead reckoning for the
+    step's length and widen the covariance by it: an hour for a clock set an
+    hour ahead. A shorter step ahead is left a gap.
     With no step the offset is 0 and nothing changes.
     """
 
@@ -209,12 +209,16 @@ class ClockSteps:
         return held
 
     def ahead(self, msg, newest_t: int, newest_count: int, interval_ns: int, gap_ns: int) -> tuple | None:
-        """An IMU message more than ``gap_ns`` ahead of the newest (``newest_t``, filter time;
-        ``newest_count`` its frame counter). None when its counter says samples were lost (a gap,
-        for the guards to judge); ``()`` while it waits for the next sample to follow it; the two
-        messages, to be taken at ``t_ns + offset`` on the new offset, once it does."""
+        """An IMU message ahead of the newest (``newest_t``, filter time; ``newest_count`` its frame
+        counter; ``interval_ns`` the mean sample interval). None unless the lead is ``min_step_ns``
+        more than its counter explains (and a tenth of that, for the interval's own error): a gap,
+        for the guards to judge; ``()`` while it waits for the next sample to follow it (within
+        ``gap_ns``); the two messages, to be taken at ``t_ns + offset`` on the new offset, once it
+        does. Steps ahead shorter than ``min_step_ns`` are gaps, for the reason steps back are: a
+        fix up to 0.7 s late could be put on the wrong clock."""
         count = _counts_between(newest_count, msg.count)
-        if count == 0 or count * interval_ns > gap_ns:
+        explained = count * interval_ns
+        if count == 0 or msg.t_ns + self.offset - newest_t - explained < max(self.min_step_ns, explained // 10):
             return None
         first = self.ahead_waiting
         if first is None or not (0 < msg.t_ns - first.t_ns <= gap_ns

@@ -132,7 +132,7 @@ class NavHistory:
         """Messages with ``since < t_ns < until``; with ``period_s`` one per period: the first at or
         after each multiple of it from ``since`` (less 5 % of a period, for the source's jitter)."""
         with self._lock:
-            items = sorted((t, d) for t, d, _ in self._items if since_ns < t < until_ns)
+            items = [(t, d) for t, d, _ in self._items if since_ns < t < until_ns]
         if period_s <= 0.0:
             return [d for _, d in items]
         # at most one per period, the first at or after each multiple of it from ``since``: the grid

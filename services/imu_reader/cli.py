@@ -91,16 +91,19 @@ class ImuConverter:
                     raw=list(v), temp_c=None)
 
 
-def host_and_monotonic_ns() -> tuple[int, int] | None:
-    """The host clock and the monotonic clock read together (within 0.1 ms; None if the scheduler
-    kept coming between them)."""
+def host_and_monotonic_ns() -> tuple[int, int]:
+    """The host clock and the monotonic clock read together: the closest of three tries (a few
+    microseconds apart unless the scheduler came between them)."""
+    best = None
     for _ in range(3):
         before = time.time_ns()
         mono = time.monotonic_ns()
         after = time.time_ns()
+        if best is None or 0 <= after - before < best[0]:
+            best = (after - before, (before + after) // 2, mono)
         if 0 <= after - before < 100_000:
-            return (before + after) // 2, mono
-    return None
+            break
+    return best[1], best[2]
 
 
 def run(config: ImuConfig) -> int:
@@ -127,9 +130,7 @@ def run(config: ImuConfig) -> int:
             svc.counters.inc("frames_ok")
 
         def on_data(data: bytes, t_rx_ns: int) -> None:
-            pair = host_and_monotonic_ns()
-            if pair is not None:
-                stamps.observe(*pair)
+            stamps.observe(*host_and_monotonic_ns(), t_rx_ns)
             book.each(parser.feed(data, t_rx_ns), publish)
             book.count_bad(parser.bad)
             svc.counters.set("dropped", clock.dropped)

@@ -39,8 +39,8 @@ counted in the host time since the last frame -- is held back (not stamped,
 bit) must not throw the model away, and must not become the first point of
 a new one. If the next frame continues the old model, the held frame was an
 ``outliers``; if ``confirm`` frames in a row continue one another instead
-(the device restarted, the host clock was stepped), the model restarts from
-them (``resets``). A run of frames far above the line that lasts longer than
+(the device restarted; on the host clock alone, a step of it), the model
+restarts from them (``resets``). A run of frames far above the line that lasts longer than
 a stall followed by a catch-up burst can also resets it.
 """
 
@@ -251,31 +251,42 @@ class CounterClock:
 class HostStamps:
     """A :class:`CounterClock` fitted on the monotonic clock, its stamps on the host clock.
 
-    ``offset`` is the host clock less the monotonic one, taken from a pair of
-    readings made together (``time.time_ns()``, ``time.monotonic_ns()``); it
-    moves only when the host clock is stepped, by more than ``step_ns``, so
-    the microseconds between the two readings put no jitter on the stamps.
+    ``offset`` is the host clock less the monotonic one, from a pair of
+    readings made together (``time.time_ns()``, ``time.monotonic_ns()``) at
+    each chunk; it moves only when the host clock is stepped by more than
+    ``step_ns``, so the microseconds between the two readings put no jitter on
+    the stamps. A chunk's receive time was read before its pair: if the host
+    clock stepped between the two, the chunk is on the old offset (the one
+    that puts its receive time just before the pair's monotonic reading).
     """
 
-    def __init__(self, clock: CounterClock | None = None, step_ns: int = 1_000_000):
+    def __init__(self, clock: CounterClock | None = None, step_ns: int = 5_000_000):
         self.clock = clock or CounterClock()
         self.step_ns = step_ns
         self.offset: int | None = None
+        self._chunk_offset = 0
         self.steps = 0          # host clock steps seen
 
-    def observe(self, host_ns: int, monotonic_ns: int) -> None:
-        """A pair of readings of the host and the monotonic clock, made together."""
+    def observe(self, host_ns: int, monotonic_ns: int, t_rx_ns: int | None = None) -> None:
+        """The pair read for a chunk received at ``t_rx_ns`` (host clock, read before the pair)."""
         offset = host_ns - monotonic_ns
         if self.offset is None:
             self.offset = offset
         elif abs(offset - self.offset) > self.step_ns:
-            self.offset = offset
+            old, self.offset = self.offset, offset
             self.steps += 1
+            if t_rx_ns is not None:
+                # the chunk was read on whichever clock puts its receipt just before the pair
+                lag_old, lag_new = monotonic_ns - (t_rx_ns - old), monotonic_ns - (t_rx_ns - offset)
+                if 0 <= lag_old and (lag_new < 0 or lag_old < lag_new):
+                    self._chunk_offset = old
+                    return
+        self._chunk_offset = self.offset
 
     def update(self, count: int, t_rx_ns: int, tx_ns: int = 0) -> Stamp | None:
-        """:meth:`CounterClock.update` for a frame received at ``t_rx_ns`` on the host clock (read
-        after the latest :meth:`observe`); the stamp is on the host clock."""
-        offset = self.offset or 0
+        """:meth:`CounterClock.update` for a frame of the chunk last observed, received at
+        ``t_rx_ns`` on the host clock; the stamp is on the host clock."""
+        offset = self._chunk_offset
         stamp = self.clock.update(count, t_rx_ns - offset, tx_ns)
         if stamp is None:
             return None
