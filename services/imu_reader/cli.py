@@ -99,10 +99,13 @@ def host_and_monotonic_ns() -> tuple[int, int]:
         before = time.time_ns()
         mono = time.monotonic_ns()
         after = time.time_ns()
-        if best is None or 0 <= after - before < best[0]:
-            best = (after - before, (before + after) // 2, mono)
-        if 0 <= after - before < 100_000:
+        spread = after - before           # negative: the host clock stepped back between the two
+        if spread >= 0 and (best is None or spread < best[0]):
+            best = (spread, (before + after) // 2, mono)
+        if best is not None and best[0] < 100_000:
             break
+    if best is None:
+        return time.time_ns(), time.monotonic_ns()
     return best[1], best[2]
 
 
