@@ -207,12 +207,14 @@ def fixes_through_reader(data: Path = DATA, speed: float = 8.0) -> list[GpsFix]:
 
 def write_recording(path: Path, walk: Walk, *, outages=(), degrade_sigma_m: float = 0.0, seed: int = 0,
                     degrade_tau_s: float = 60.0, white_share: float = 0.36, on_s: float = 0.0,
-                    reader_fixes: list[GpsFix] | None = None) -> np.ndarray:
+                    reader_fixes: list[GpsFix] | None = None, imu_lost=()) -> np.ndarray:
     """The walk as a bus recording; returns the GNSS fixes given to fusion (t, lat, lon) for scoring.
 
     With ``reader_fixes`` (from :func:`fixes_through_reader`) those are the GNSS input,
     withheld in the same windows, instead of the receiver's solution file. ``on_s``: the unit is
-    switched on this long after the first fix (nothing before it is recorded).
+    switched on this long after the first fix (nothing before it is recorded). ``imu_lost``:
+    windows ``(a, b]`` (s from the first fix) whose IMU samples are not recorded, the frame
+    counter moving on past them as a device's does (:mod:`bench.gaps`).
     """
     outages = tuple(outages) + (((-1e9, on_s),) if on_s > 0.0 else ())
     imu_topic, gps_topic = keys.sensor("d2s2", UNIT, "imu"), keys.sensor("d2s2", UNIT, "gps")
@@ -240,7 +242,8 @@ def write_recording(path: Path, walk: Walk, *, outages=(), degrade_sigma_m: floa
         given &= ~((t_rel > a) & (t_rel <= b))
     msgs = []
     for i, row in enumerate(walk.imu):
-        if walk.rel(row[0]) < on_s:
+        rel = walk.rel(row[0])
+        if rel < on_s or any(a < rel <= b for a, b in imu_lost):
             continue
         t_ns = int(round(row[0] * 1e9))
         msgs.append((t_ns, 0, imu_topic, ImuSample(
@@ -294,7 +297,7 @@ SETTLE_S = 30.0     # a unit switched on is scored from this long after
 
 
 def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | None = None,
-             reader_fixes: list[GpsFix] | None = None) -> dict:
+             reader_fixes: list[GpsFix] | None = None, imu_lost=()) -> dict:
     from bench.evaluate import load
     from services.fusion.engine import FusionConfig, FusionEngine
     from services.fusion.offline import run_smooth
@@ -303,7 +306,7 @@ def run_case(walk: Walk, name: str, seed: int, workdir: Path, overrides: dict | 
     spec = CASES[name]
     rec = workdir / f"realwalk-{name}-s{seed}.mcap"
     out = workdir / f"realwalk-{name}-s{seed}-fused.mcap"
-    given = write_recording(rec, walk, seed=seed, reader_fixes=reader_fixes, **spec)
+    given = write_recording(rec, walk, seed=seed, reader_fixes=reader_fixes, imu_lost=imu_lost, **spec)
     engine = FusionEngine(FusionConfig(**{"imu_profile": IMU_PROFILE, "gnss_profile": GNSS_PROFILE,
                                           **(overrides or {})}), smoother_log=SmootherLog())
     result = run_smooth(rec, out, engine.cfg, engines=[engine])[0]     # forward (nav/fused) and smoothed

@@ -13,7 +13,7 @@ import sys
 import time
 import traceback
 
-BENCHMARKS = ["codec", "accuracy", "realwalk", "campaign", "consistency", "throughput", "latency", "radio", "recorder", "cpu", "station"]
+BENCHMARKS = ["codec", "accuracy", "realwalk", "campaign", "gaps", "consistency", "throughput", "latency", "radio", "recorder", "cpu", "station"]
 
 
 def main(argv=None) -> int:

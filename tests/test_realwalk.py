@@ -100,3 +100,21 @@ def test_the_receivers_velocity_error_is_correlated_over_a_fraction_of_a_second(
     white = realwalk.velocity_error_correlation(dataclasses.replace(walk, gnss=g))
     assert abs(white["rho"][0]) < 0.15 and white["tau_equiv_s"] < 0.2
     assert white["std_mps"] == pytest.approx(0.1, rel=0.15)
+
+
+def test_imu_samples_lost_in_the_real_walk_are_a_gap_for_fusion(walk, tmp_path):
+    """The real walk with 3 s of IMU samples not recorded (``imu_lost``, bench.gaps): the frame
+    counter moves on past them as a device's does, so fusion counts a gap, not a clock step."""
+    from bus_schema.mcap import iter_records
+    from services.fusion.engine import FusionConfig
+    from services.fusion.offline import run_offline
+
+    rec = tmp_path / "lost.mcap"
+    realwalk.write_recording(rec, walk, imu_lost=((60.0, 63.0),), **realwalk.CASES["outage30"])
+    imu = [r.decode() for r in iter_records(rec) if r.topic.endswith("/sensor/imu")]
+    jumps = [((b.count - a.count) % 65536, (b.t_ns - a.t_ns) / 1e9) for a, b in zip(imu, imu[1:])
+             if b.t_ns - a.t_ns > 500_000_000]
+    assert len(jumps) == 1 and 200 < jumps[0][0] < 320 and 2.9 < jumps[0][1] < 3.1, jumps
+    res = run_offline(rec, tmp_path / "out.mcap", FusionConfig(imu_profile=realwalk.IMU_PROFILE,
+                                                               gnss_profile=realwalk.GNSS_PROFILE))
+    assert res.counters["imu_gaps"] == 1 and res.counters.get("clock_steps", 0) == 0
