@@ -151,6 +151,20 @@ def test_a_short_gap_on_a_jittery_imu_is_a_gap(walk, lost_s):
     assert engine.counters["clock_steps"] == 0 and engine.counters["imu_gaps"] == 1
 
 
+def test_a_gap_the_counter_does_not_show_is_a_gap_when_the_others_went_on(walk):
+    """Ten seconds without IMU, and a counter that goes on as if nothing was lost (a device that
+    restarted, a silence of whole counter wraps): the compass and GPS messages stamped inside the
+    jump say the time passed, so it is a gap, not a step of the clock."""
+    msgs = [(kind, rec.decode()) for kind, rec in walk]
+    imu = [i for i, (kind, _) in enumerate(msgs) if kind == "imu"]
+    lost = set(imu[4000:5000])
+    count = msgs[imu[3999]][1].count
+    for k, i in enumerate(imu[5000:]):
+        msgs[i][1].count = (count + 1 + k) % 65536
+    engine, _ = run([m for i, m in enumerate(msgs) if i not in lost])
+    assert engine.counters["imu_gaps"] == 1 and engine.counters["clock_steps"] == 0
+
+
 def test_a_step_ahead_under_two_seconds_is_a_gap(walk):
     """A step ahead as short as a fix can be late is not re-based (a fix could land on the wrong
     clock): the filter takes it as a gap and crosses it at the walker's velocity."""

@@ -297,6 +297,7 @@ class FusionEngine:
         self._arrived: deque = deque()        # admitted IMU samples not processed yet (live: waiting for advance)
         self._newest_imu_t: int | None = None
         self._newest_imu_count: int | None = None
+        self._measured_since_imu: list[int] = []    # GPS and compass times taken since the newest IMU sample
         self._gap_ns = int(cfg.max_gap_s * 1e9)
         # the latest step ahead (steps so far, its offset change, the newest IMU time then), for a
         # caller holding times of its own (the live service's watermark)
@@ -444,7 +445,7 @@ class FusionEngine:
                     and self._newest_imu_count is not None):
                 before = clock.offset
                 taken = clock.ahead(msg, newest, self._newest_imu_count, int(self._imu_mean_interval_ns),
-                                    self._gap_ns)
+                                    self._gap_ns, self._measured_since_imu)
                 if taken is not None:
                     if not taken:
                         if clock.ahead_refused:
@@ -466,6 +467,7 @@ class FusionEngine:
         if not self._buffer.add(kind, msg):
             self.counters[f"{kind}_late"] += 1      # older than the filter's horizon
             return False
+        self._measured_since_imu.append(t)
         return True
 
     def _stepped_ahead(self, newest: int, delta: int) -> None:
@@ -498,6 +500,8 @@ class FusionEngine:
             self._imu_mean_interval_ns += (t - last - self._imu_mean_interval_ns) * 0.01
         self._newest_imu_t = t
         self._newest_imu_count = getattr(msg, "count", None)     # None: a caller's own message type
+        if self._measured_since_imu:
+            self._measured_since_imu = []
         self._arrived.append((t, fx, fy, fz, wx, wy, wz, 0.0 if last is None else (t - last) * 1e-9))
         if self.auto_release:
             self.advance()

@@ -208,17 +208,24 @@ class ClockSteps:
         self.held = []
         return held
 
-    def ahead(self, msg, newest_t: int, newest_count: int, interval_ns: int, gap_ns: int) -> tuple | None:
+    def ahead(self, msg, newest_t: int, newest_count: int, interval_ns: int, gap_ns: int,
+              measured=()) -> tuple | None:
         """An IMU message ahead of the newest (``newest_t``, filter time; ``newest_count`` its frame
-        counter; ``interval_ns`` the mean sample interval). None unless the lead is ``min_step_ns``
-        more than its counter explains (and a tenth of that, for the interval's own error): a gap,
-        for the guards to judge; ``()`` while it waits for the next sample to follow it (within
-        ``gap_ns``); the two messages, to be taken at ``t_ns + offset`` on the new offset, once it
-        does. Steps ahead shorter than ``min_step_ns`` are gaps, for the reason steps back are: a
-        fix up to 0.7 s late could be put on the wrong clock."""
+        counter; ``interval_ns`` the mean sample interval; ``measured``: the GPS and compass times
+        taken since the newest). None unless the lead is ``min_step_ns`` more than its counter
+        explains (and a tenth of that, for the interval's own error) and no measurement was stamped
+        inside the jump (time that passed: the IMU was silent while the others went on, a gap the
+        counter cannot tell when it wrapped or the device restarted): a gap, for the guards to
+        judge; ``()`` while it waits for the next sample to follow it (within ``gap_ns``); the two
+        messages, to be taken at ``t_ns + offset`` on the new offset, once it does. Steps ahead
+        shorter than ``min_step_ns`` are gaps, for the reason steps back are: a fix up to 0.7 s
+        late could be put on the wrong clock."""
         count = _counts_between(newest_count, msg.count)
         explained = count * interval_ns
-        if count == 0 or msg.t_ns + self.offset - newest_t - explained < max(self.min_step_ns, explained // 10):
+        t = msg.t_ns + self.offset
+        if count == 0 or t - newest_t - explained < max(self.min_step_ns, explained // 10):
+            return None
+        if any(newest_t + self.min_step_ns < m < t - self.min_step_ns for m in measured):
             return None
         first = self.ahead_waiting
         if first is None or not (0 < msg.t_ns - first.t_ns <= gap_ns
