@@ -302,7 +302,19 @@ def test_nav_history_answers_at_one_a_second_unless_asked_and_refuses_a_bad_peri
                     for r in session.get(f"{key}?{params}" if params else key, timeout=10.0,
                                          consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
 
-        every = wait_for(lambda: len(ask("period_s=0")) > 150 and ask("period_s=0"), 30, what="the whole history")
+        # the whole history: fusion publishes the outputs still held on its horizon when its input has
+        # been idle for idle_flush_s (1.5 s), so the count must have stood still for longer than that
+        seen: dict = {}
+
+        def settled() -> bool:
+            n = len(ask("period_s=0"))
+            if n != seen.get("n"):
+                seen.update(n=n, since=time.monotonic())
+                return False
+            return n > 150 and time.monotonic() - seen["since"] > 2.5
+
+        wait_for(settled, 40, interval=0.2, what="the whole history")
+        every = ask("period_s=0")
         default = ask("")
         assert 10 <= len(default) <= len(every) / 5, (len(default), len(every))
         spacing = sorted(b.t_ns - a.t_ns for a, b in zip(default, default[1:]))
